@@ -1,0 +1,537 @@
+"""Scenario files: one TOML file holds every value a run needs.
+
+The file is read into frozen, typed dataclasses. Every key is checked: unknown
+keys, wrong types and values out of range raise :class:`ScenarioError` with one
+line that names the key (``section.key``) and what is allowed, e.g.::
+
+    scenario error: control.kp = -1.0 is out of range (allowed: > 0)
+
+Units are in the key names (``_s``, ``_m``, ``_kg``, ``_hz``, …) and in the
+field docstrings below. Frames: the paper's body frame B (FLU, centred at the
+true COM) unless a name says otherwise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "ScenarioError",
+    "Scenario",
+    "PayloadConfig",
+    "FormationConfig",
+    "ControlConfig",
+    "PlantConfig",
+    "NetworkConfig",
+    "load_scenario",
+    "parse_scenario",
+    "ROLES",
+]
+
+ROLES = ("nominal", "leader", "follower")
+
+
+class ScenarioError(ValueError):
+    """A scenario value is missing, unknown, of the wrong type or out of range."""
+
+
+# --------------------------------------------------------------------------- sections
+
+
+@dataclass(frozen=True)
+class PayloadConfig:
+    """The carried object (paper Sec. II)."""
+
+    mass_kg: float = 8.0
+    """Object mass m_obj [kg]; F = m_obj g / n per AM (paper leaves it open)."""
+    g_mps2: float = 9.81
+    """Gravitational acceleration g [m/s²]."""
+    inertia_kgm2: tuple[float, float, float] = (96.2, 96.2, 192.4)
+    """Diagonal of the inertia tensor J about the true COM, body axes [kg m²]."""
+    initial_attitude: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    """q_IB(0) = [w, x, y, z], body FLU → world NWU (normalized on load)."""
+    initial_omega_radps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """ω(0) [rad/s, body FLU] (Table I: 0)."""
+    gyroscopic: bool = False
+    """Add −J⁻¹(ω × Jω) to eq. 3 (the paper omits it)."""
+    position_ned_m: tuple[float, float, float] = (0.0, 0.0, -10.0)
+    """Payload COM [m, world NED]; fixed (the paper models attitude only)."""
+    present: bool = True
+    """False: no payload (free-flying AMs; attitude frozen at initial_attitude)."""
+
+
+@dataclass(frozen=True)
+class FormationConfig:
+    """AM count, initial placement (paper eq. 22) and the formation (eqs. 12–15)."""
+
+    n: int = 8
+    """Number of AMs (paper: n ≥ 3)."""
+    z_ref_m: float = 4.0
+    """Side length of the reference regular polygon [m] (Table I 'z_ref')."""
+    com_estimate_m: tuple[float, float] = (-1.5, 0.5)
+    """Estimate of the COM, r̃_com [m, body xy] (Table I)."""
+    radius_min_m: float = 0.5
+    """Lower bound of the initial radius draw r ~ U(min, max) [m] (eq. 22)."""
+    radius_max_m: float = 1.5
+    """Upper bound of the initial radius draw [m]."""
+    radius_draw: str = "per_agent"
+    """'per_agent': one r per AM; 'shared': one r for all (eq. 22 is ambiguous)."""
+    height_m: float = 0.0
+    """Body z of every AM [m]; has no effect on torque (F is along z)."""
+    graph: str = "path"
+    """Communication graph: 'path' (paper Fig. 3: i — i+1) or 'edges' (see ``edges``)."""
+    edges: tuple[tuple[int, int], ...] = ()
+    """With graph = 'edges': (tail, head) pairs, 0-based; must form a spanning tree."""
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """Gains (Table I) and the discrete-time realisation of the controllers."""
+
+    kp: float = 10.0
+    """Attitude-rate proportional gain k_p [eq. 7]."""
+    kd: float = 5.0
+    """Attitude-rate derivative gain k_d [eq. 7]."""
+    kq: float = 1.0
+    """Attitude gain k_q [eq. 20]."""
+    k_form: float = 5.0
+    """Formation gain k_form [eq. 14]."""
+    q_d: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    """Desired attitude q_d = [w, x, y, z] (Table I)."""
+    rate_hz: float = 100.0
+    """Control rate [Hz]; commands are held (zero-order hold) between samples."""
+    omega_dot_estimator: str = "backward_difference"
+    """How ω̇ is estimated from sampled ω: 'backward_difference'."""
+    omega_dot_cutoff_hz: float = 0.0
+    """First-order low-pass on the ω̇ estimate [Hz]; 0 = off."""
+    rate_allocation: str = "split"
+    """'split': u_i = ū/n (paper text, eq. 7); 'full': u_i = ū (what eq. 10 assumes)."""
+    staleness_s: float = 0.5
+    """A neighbour older than this [s of sim time] drops its edge term."""
+    max_speed_mps: float = 10.0
+    """Saturation of each AM's commanded speed |u_i| [m/s] (far above the paper's)."""
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Numerical integration and AM actuation."""
+
+    dt_s: float = 0.001
+    """RK4 step [s]."""
+    velocity_lag_s: float = 0.0
+    """First-order lag τ between commanded and actual AM velocity [s]; 0 = paper."""
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """Addresses of the MAVLink links and the Zenoh neighbour bus."""
+
+    host: str = "127.0.0.1"
+    """Address the plant binds and sends to (loopback unless told otherwise)."""
+    offboard_base_port: int = 14540
+    """Vehicle i sends its offboard link to host:(offboard_base_port + i·stride)."""
+    local_base_port: int = 14580
+    """Vehicle i sends from local port local_base_port + i·stride (PX4: 14580+i)."""
+    port_stride: int = 1
+    """Port distance between consecutive vehicles."""
+    gcs_port: int = 14550
+    """Every vehicle also streams to host:gcs_port (QGroundControl, MAVProxy); 0 = off."""
+    zenoh_base_port: int = 7447
+    """Agent i listens for Zenoh peers on tcp/host:(zenoh_base_port + i)."""
+    swarm: str = ""
+    """Zenoh key prefix loadshare/<swarm>/…; default: the scenario name."""
+    dialect: str = "px4"
+    """Autopilot the plant imitates: 'px4' or 'ardupilot'."""
+
+
+# --------------------------------------------------------------------------- scenario
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A complete, validated scenario."""
+
+    name: str
+    description: str = ""
+    duration_s: float = 30.0
+    """Simulated duration [s]."""
+    seed: int = 1
+    """Seed of the initial radius draw (eq. 22)."""
+    payload: PayloadConfig = field(default_factory=PayloadConfig)
+    formation: FormationConfig = field(default_factory=FormationConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    roles: tuple[str, ...] = ()
+    """Role of each AM: 'nominal', 'leader' or 'follower' (length n)."""
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    paper: dict[str, Any] = field(default_factory=dict)
+    """The paper's reported figures for this scenario (for reports only)."""
+    source: str = ""
+    """Path of the file this came from ('' if built in code)."""
+
+    # ---- derived quantities (pure functions of the fields) ----
+
+    @property
+    def n(self) -> int:
+        """Number of AMs."""
+        return self.formation.n
+
+    @property
+    def force_n(self) -> float:
+        """Per-AM force F = m_obj g / n [N], along body +z."""
+        return self.payload.mass_kg * self.payload.g_mps2 / self.n
+
+    @property
+    def control_period_s(self) -> float:
+        """Control period [s]."""
+        return 1.0 / self.control.rate_hz
+
+    @property
+    def substeps(self) -> int:
+        """RK4 steps per control period."""
+        return int(round(self.control_period_s / self.plant.dt_s))
+
+    @property
+    def steps(self) -> int:
+        """Control steps in the whole run."""
+        return int(round(self.duration_s * self.control.rate_hz))
+
+    @property
+    def swarm(self) -> str:
+        """Zenoh key prefix component for this swarm."""
+        return self.network.swarm or self.name
+
+    def edges(self) -> list[tuple[int, int]]:
+        """Edges (tail, head) of the communication graph, 0-based, in incidence-column order."""
+        if self.formation.graph == "path":
+            return [(k, k + 1) for k in range(self.n - 1)]
+        return [tuple(e) for e in self.formation.edges]
+
+    def initial_positions(self) -> np.ndarray:
+        """r_i(0) [m, body FLU], shape (n, 3), from eq. 22 with the scenario's seed.
+
+        ``r_i(0) = r_i [cos 2πi/n, sin 2πi/n] + r̃_com`` for i = 1..n (paper
+        indexing), r ~ U(radius_min, radius_max) drawn with
+        ``numpy.random.default_rng(seed)``.
+        """
+        f = self.formation
+        rng = np.random.default_rng(self.seed)
+        count = self.n if f.radius_draw == "per_agent" else 1
+        radii = rng.uniform(f.radius_min_m, f.radius_max_m, size=count)
+        radii = np.broadcast_to(radii, (self.n,))
+        angles = 2.0 * np.pi * np.arange(1, self.n + 1) / self.n
+        r = np.zeros((self.n, 3))
+        r[:, 0] = radii * np.cos(angles) + f.com_estimate_m[0]
+        r[:, 1] = radii * np.sin(angles) + f.com_estimate_m[1]
+        r[:, 2] = f.height_m
+        return r
+
+    def reference_positions(self) -> np.ndarray:
+        """r_ref,i [m, body xy], shape (n, 2): regular n-gon of side z_ref around r̃_com."""
+        f = self.formation
+        radius = f.z_ref_m / (2.0 * math.sin(math.pi / self.n))
+        angles = 2.0 * np.pi * np.arange(1, self.n + 1) / self.n
+        return np.stack([radius * np.cos(angles), radius * np.sin(angles)], axis=1) + np.asarray(
+            f.com_estimate_m
+        )
+
+    def z_ref(self) -> np.ndarray:
+        """z_ref [m, body xy], shape (n−1, 2): r_ref,head − r_ref,tail per edge (eq. 13)."""
+        rr = self.reference_positions()
+        return np.array([rr[h] - rr[t] for t, h in self.edges()])
+
+    def leaders(self) -> list[int]:
+        """Ids of the AMs that run the attitude controllers ('nominal' or 'leader')."""
+        return [i for i, role in enumerate(self.roles) if role != "follower"]
+
+    def with_n(self, n: int) -> "Scenario":
+        """The same scenario with n AMs: the formation, roles and graph scaled to n.
+
+        Roles: with a leader-follower scenario the leader ids that still exist are
+        kept (at least AM 0 leads); otherwise all keep the scenario's role.
+        """
+        if n < 3:
+            raise ScenarioError(f"scenario error: formation.n = {n} is out of range (allowed: >= 3)")
+        if self.formation.graph != "path":
+            raise ScenarioError("scenario error: --n needs formation.graph = 'path'")
+        kinds = set(self.roles)
+        if kinds == {"nominal"} or kinds == {"follower"}:
+            roles = (self.roles[0],) * n
+        else:
+            leaders = [i for i in self.leaders() if i < n] or [0]
+            roles = tuple("leader" if i in leaders else "follower" for i in range(n))
+        return dataclasses.replace(
+            self, formation=dataclasses.replace(self.formation, n=n), roles=roles
+        )
+
+
+# --------------------------------------------------------------------------- parsing
+
+
+_SECTIONS = {
+    "payload": PayloadConfig,
+    "formation": FormationConfig,
+    "control": ControlConfig,
+    "plant": PlantConfig,
+    "network": NetworkConfig,
+}
+
+# (predicate, description of what is allowed) per key
+_POS = (lambda v: v > 0, "> 0")
+_NONNEG = (lambda v: v >= 0, ">= 0")
+_RULES: dict[str, tuple[Any, str]] = {
+    "scenario.duration_s": (lambda v: 0 < v <= 86400, "> 0 and <= 86400"),
+    "scenario.seed": (lambda v: 0 <= v < 2**63, ">= 0"),
+    "payload.mass_kg": (lambda v: 0 < v <= 1e5, "> 0 and <= 1e5"),
+    "payload.g_mps2": (lambda v: 0 < v <= 100, "> 0 and <= 100"),
+    "payload.inertia_kgm2": (lambda v: all(0 < x <= 1e6 for x in v), "3 values > 0 and <= 1e6"),
+    "formation.n": (lambda v: 3 <= v <= 250, ">= 3 and <= 250"),
+    "formation.z_ref_m": (lambda v: 0 < v <= 1000, "> 0 and <= 1000"),
+    "formation.radius_min_m": _POS,
+    "formation.radius_max_m": _POS,
+    "formation.radius_draw": (lambda v: v in ("per_agent", "shared"), "'per_agent' or 'shared'"),
+    "formation.graph": (lambda v: v in ("path", "edges"), "'path' or 'edges'"),
+    "control.kp": _POS,
+    "control.kd": _NONNEG,
+    "control.kq": _POS,
+    "control.k_form": _NONNEG,
+    "control.rate_hz": (lambda v: 1 <= v <= 1000, ">= 1 and <= 1000"),
+    "control.omega_dot_estimator": (lambda v: v in ("backward_difference",), "'backward_difference'"),
+    "control.omega_dot_cutoff_hz": _NONNEG,
+    "control.rate_allocation": (lambda v: v in ("split", "full"), "'split' or 'full'"),
+    "control.staleness_s": _POS,
+    "control.max_speed_mps": (lambda v: 0 < v <= 100, "> 0 and <= 100"),
+    "plant.dt_s": (lambda v: 1e-5 <= v <= 0.1, ">= 1e-5 and <= 0.1"),
+    "plant.velocity_lag_s": (lambda v: 0 <= v <= 10, ">= 0 and <= 10"),
+    "network.offboard_base_port": (lambda v: 1 <= v <= 65535, "1..65535"),
+    "network.local_base_port": (lambda v: 1 <= v <= 65535, "1..65535"),
+    "network.port_stride": (lambda v: 1 <= v <= 100, "1..100"),
+    "network.gcs_port": (lambda v: 0 <= v <= 65535, "0..65535"),
+    "network.zenoh_base_port": (lambda v: 1 <= v <= 65535, "1..65535"),
+    "network.dialect": (lambda v: v in ("px4", "ardupilot"), "'px4' or 'ardupilot'"),
+}
+
+
+def _err(key: str, value: Any, allowed: str) -> ScenarioError:
+    return ScenarioError(f"scenario error: {key} = {value!r} is out of range (allowed: {allowed})")
+
+
+def _coerce(key: str, value: Any, default: Any) -> Any:
+    """Check ``value`` against the type of ``default`` and convert it."""
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ScenarioError(f"scenario error: {key} = {value!r} must be true or false")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ScenarioError(f"scenario error: {key} = {value!r} must be an integer")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ScenarioError(f"scenario error: {key} = {value!r} must be a number")
+        if not math.isfinite(value):
+            raise ScenarioError(f"scenario error: {key} = {value!r} must be finite")
+        return float(value)
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ScenarioError(f"scenario error: {key} = {value!r} must be a string")
+        return value
+    if isinstance(default, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ScenarioError(f"scenario error: {key} = {value!r} must be an array")
+        if key == "formation.edges":
+            out = []
+            for e in value:
+                if (
+                    not isinstance(e, (list, tuple))
+                    or len(e) != 2
+                    or not all(isinstance(x, int) and not isinstance(x, bool) for x in e)
+                ):
+                    raise ScenarioError(f"scenario error: {key} = {value!r} must be [[tail, head], ...]")
+                out.append((int(e[0]), int(e[1])))
+            return tuple(out)
+        if len(value) != len(default):
+            raise ScenarioError(
+                f"scenario error: {key} = {value!r} must have {len(default)} elements"
+            )
+        return tuple(_coerce(f"{key}[{i}]", v, d) for i, (v, d) in enumerate(zip(value, default)))
+    raise AssertionError(f"no coercion for {key}")  # pragma: no cover - schema bug
+
+
+def _section(name: str, cls: type, table: Any) -> Any:
+    if not isinstance(table, dict):
+        raise ScenarioError(f"scenario error: [{name}] must be a table")
+    defaults = cls()
+    known = {f.name for f in dataclasses.fields(cls)}
+    values = {}
+    for key, value in table.items():
+        full = f"{name}.{key}"
+        if key not in known:
+            raise ScenarioError(
+                f"scenario error: unknown key {full} (known: {', '.join(sorted(known))})"
+            )
+        value = _coerce(full, value, getattr(defaults, key))
+        rule = _RULES.get(full)
+        if rule is not None and not rule[0](value):
+            raise _err(full, value, rule[1])
+        values[key] = value
+    return dataclasses.replace(defaults, **values)
+
+
+def parse_scenario(doc: dict[str, Any], source: str = "") -> Scenario:
+    """Validate a parsed TOML document and build a :class:`Scenario`.
+
+    Raises
+    ------
+    ScenarioError
+        With one line naming the offending key and the allowed values.
+    """
+    doc = dict(doc)
+    head = doc.pop("scenario", None)
+    if not isinstance(head, dict) or "name" not in head:
+        raise ScenarioError("scenario error: missing [scenario] table with a 'name'")
+    head = dict(head)
+    name = head.pop("name")
+    if not isinstance(name, str) or not name or not all(c.isalnum() or c in "-_" for c in name):
+        raise ScenarioError(
+            f"scenario error: scenario.name = {name!r} is out of range (allowed: letters, digits, '-', '_')"
+        )
+    kwargs: dict[str, Any] = {"name": name, "source": source}
+    for key, default in (("description", ""), ("duration_s", 30.0), ("seed", 1)):
+        if key in head:
+            value = _coerce(f"scenario.{key}", head.pop(key), default)
+            rule = _RULES.get(f"scenario.{key}")
+            if rule is not None and not rule[0](value):
+                raise _err(f"scenario.{key}", value, rule[1])
+            kwargs[key] = value
+    if head:
+        raise ScenarioError(
+            f"scenario error: unknown key scenario.{sorted(head)[0]} "
+            "(known: name, description, duration_s, seed)"
+        )
+    for sec, cls in _SECTIONS.items():
+        kwargs[sec] = _section(sec, cls, doc.pop(sec, {}))
+    roles_raw = doc.pop("roles", {"default": "nominal"})
+    paper = doc.pop("paper", {})
+    if doc:
+        raise ScenarioError(
+            f"scenario error: unknown table [{sorted(doc)[0]}] "
+            f"(known: scenario, {', '.join(_SECTIONS)}, roles, paper)"
+        )
+    if not isinstance(paper, dict):
+        raise ScenarioError("scenario error: [paper] must be a table")
+    kwargs["paper"] = paper
+    n = kwargs["formation"].n
+    kwargs["roles"] = _parse_roles(roles_raw, n)
+    sc = Scenario(**kwargs)
+    _check_cross(sc)
+    return sc
+
+
+def _parse_roles(raw: Any, n: int) -> tuple[str, ...]:
+    """``[roles]`` with ``default = 'nominal'|'leader'|'follower'`` and optional ``leaders = [ids]``."""
+    if not isinstance(raw, dict):
+        raise ScenarioError("scenario error: [roles] must be a table")
+    raw = dict(raw)
+    default = raw.pop("default", "nominal")
+    if default not in ROLES:
+        raise _err("roles.default", default, "'nominal', 'leader' or 'follower'")
+    leaders = raw.pop("leaders", [])
+    if raw:
+        raise ScenarioError(f"scenario error: unknown key roles.{sorted(raw)[0]} (known: default, leaders)")
+    if not isinstance(leaders, list) or not all(
+        isinstance(i, int) and not isinstance(i, bool) for i in leaders
+    ):
+        raise ScenarioError(f"scenario error: roles.leaders = {leaders!r} must be a list of AM ids")
+    for i in leaders:
+        if not 0 <= i < n:
+            raise _err("roles.leaders", leaders, f"ids 0..{n - 1}")
+    if len(set(leaders)) != len(leaders):
+        raise ScenarioError(f"scenario error: roles.leaders = {leaders!r} has duplicates")
+    if leaders and default == "nominal":
+        raise ScenarioError(
+            "scenario error: roles.leaders needs roles.default = 'follower' (leaders and nominal AMs cannot mix)"
+        )
+    return tuple("leader" if i in leaders else default for i in range(n))
+
+
+def _check_cross(sc: Scenario) -> None:
+    """Checks that involve several keys."""
+    f = sc.formation
+    if f.radius_max_m < f.radius_min_m:
+        raise ScenarioError(
+            f"scenario error: formation.radius_max_m = {f.radius_max_m!r} is out of range "
+            f"(allowed: >= formation.radius_min_m = {f.radius_min_m!r})"
+        )
+    ratio = sc.control_period_s / sc.plant.dt_s
+    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+        raise ScenarioError(
+            f"scenario error: plant.dt_s = {sc.plant.dt_s!r} is out of range "
+            f"(allowed: 1/control.rate_hz = {sc.control_period_s!r} divided by a whole number)"
+        )
+    if abs(sc.control_period_s * 1000 - round(sc.control_period_s * 1000)) > 1e-9:
+        raise ScenarioError(
+            f"scenario error: control.rate_hz = {sc.control.rate_hz!r} is out of range "
+            "(allowed: a period that is a whole number of milliseconds, e.g. 20, 50, 100, 250, 500, 1000)"
+        )
+    q = np.asarray(sc.payload.initial_attitude)
+    if np.linalg.norm(q) < 1e-6:
+        raise _err("payload.initial_attitude", list(q), "a non-zero quaternion [w, x, y, z]")
+    if np.linalg.norm(sc.control.q_d) < 1e-6:
+        raise _err("control.q_d", list(sc.control.q_d), "a non-zero quaternion [w, x, y, z]")
+    if f.graph == "edges":
+        _check_tree(f.edges, f.n)
+    if sc.payload.present and not sc.leaders():
+        raise ScenarioError(
+            "scenario error: roles: with a payload at least one AM must be 'nominal' or 'leader'"
+        )
+    top = sc.network.offboard_base_port + (f.n - 1) * sc.network.port_stride
+    if top > 65535:
+        raise _err("network.offboard_base_port", sc.network.offboard_base_port, f"ports up to 65535 for n = {f.n}")
+
+
+def _check_tree(edges: tuple[tuple[int, int], ...], n: int) -> None:
+    if len(edges) != n - 1:
+        raise _err("formation.edges", [list(e) for e in edges], f"{n - 1} edges (a spanning tree of n = {n})")
+    parent = list(range(n))
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for t, h in edges:
+        if not (0 <= t < n and 0 <= h < n) or t == h:
+            raise _err("formation.edges", [t, h], f"distinct ids 0..{n - 1}")
+        a, b = find(t), find(h)
+        if a == b:
+            raise _err("formation.edges", [list(e) for e in edges], "a spanning tree (this has a cycle)")
+        parent[a] = b
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario TOML file.
+
+    Raises
+    ------
+    ScenarioError
+        If the file is missing, is not TOML, or any value is invalid.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(f"scenario error: cannot read {p}: {exc.strerror}") from None
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"scenario error: {p} is not valid TOML: {exc}") from None
+    return parse_scenario(doc, source=str(p))

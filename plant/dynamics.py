@@ -1,0 +1,188 @@
+"""Payload attitude dynamics and AM kinematics (paper eqs. 1, 3, 4). No I/O.
+
+State (:class:`PlantState`), all in the paper's frames (see ``loadshare.bridge.frames``):
+
+* ``q``     — q_IB [w, x, y, z], body FLU → world NWU, unit norm;
+* ``omega`` — ω_IB [rad/s, body FLU];
+* ``r``     — r_i [m, body FLU, from the *true* COM], shape (n, 3);
+* ``v``     — actual AM velocity ṙ_i [m/s, body FLU], shape (n, 3).
+
+Dynamics::
+
+    q̇ = ½ q ⊗ (0, ω)                               (eq. 4)
+    ω̇ = J⁻¹ Σ_i r_i × F_i,  F_i = [0, 0, F]          (eq. 3)  [− J⁻¹ ω×Jω if gyroscopic]
+    ṙ_i = v_i                                          (eq. 1 when τ = 0: v_i = u_i)
+    v̇_i = (u_i − v_i) / τ                             (optional AM velocity-loop lag τ > 0)
+
+Integrated with classic fixed-step RK4; the commands ``u`` are held constant over
+a step (zero-order hold) and ``q`` is renormalized after every step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from loadshare.bridge.scenario import Scenario
+
+__all__ = ["PlantParams", "PlantState", "Plant", "state_derivative"]
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """Physical parameters of the plant."""
+
+    n: int
+    """Number of AMs."""
+    force_n: float
+    """Per-AM force F [N] along body +z (F = m g / n)."""
+    inertia_kgm2: tuple[float, float, float]
+    """Diagonal of J [kg m²]."""
+    velocity_lag_s: float = 0.0
+    """τ [s]; 0 means the AM velocity equals its command."""
+    gyroscopic: bool = False
+    """Include −J⁻¹(ω × Jω) (not in the paper)."""
+    payload: bool = True
+    """False: free-flying AMs, the attitude does not evolve."""
+
+    @classmethod
+    def from_scenario(cls, sc: Scenario) -> "PlantParams":
+        """Parameters of a scenario."""
+        return cls(
+            n=sc.n,
+            force_n=sc.force_n,
+            inertia_kgm2=tuple(sc.payload.inertia_kgm2),
+            velocity_lag_s=sc.plant.velocity_lag_s,
+            gyroscopic=sc.payload.gyroscopic,
+            payload=sc.payload.present,
+        )
+
+
+@dataclass
+class PlantState:
+    """Full plant state at time ``t``; see the module docstring for frames and units."""
+
+    t: float
+    """Simulation time [s]."""
+    q: np.ndarray
+    """q_IB [w, x, y, z], body FLU → world NWU."""
+    omega: np.ndarray
+    """ω_IB [rad/s, body FLU]."""
+    r: np.ndarray
+    """AM positions r_i [m, body FLU, from the true COM], shape (n, 3)."""
+    v: np.ndarray
+    """AM velocities ṙ_i [m/s, body FLU], shape (n, 3)."""
+
+    def copy(self) -> "PlantState":
+        """Deep copy."""
+        return PlantState(self.t, self.q.copy(), self.omega.copy(), self.r.copy(), self.v.copy())
+
+    def omega_dot(self, params: PlantParams) -> np.ndarray:
+        """ω̇ [rad/s², body FLU] implied by the current state (eq. 3); for records only."""
+        return _omega_dot(params, self.omega, self.r)
+
+
+def _omega_dot(p: PlantParams, omega: np.ndarray, r: np.ndarray) -> np.ndarray:
+    if not p.payload:
+        return np.zeros(3)
+    s = r.sum(axis=0)
+    # Σ r_i × [0, 0, F] = F [Σy, −Σx, 0]
+    torque = p.force_n * np.array([s[1], -s[0], 0.0])
+    j = np.asarray(p.inertia_kgm2)
+    if p.gyroscopic:
+        torque = torque - np.cross(omega, j * omega)
+    return torque / j
+
+
+def _q_dot(q: np.ndarray, omega: np.ndarray) -> np.ndarray:
+    w, x, y, z = q
+    a, b, c = omega
+    return 0.5 * np.array(
+        [
+            -x * a - y * b - z * c,
+            w * a + y * c - z * b,
+            w * b + z * a - x * c,
+            w * c + x * b - y * a,
+        ]
+    )
+
+
+def state_derivative(
+    p: PlantParams, q: np.ndarray, omega: np.ndarray, r: np.ndarray, v: np.ndarray, u: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Time derivative (q̇, ω̇, ṙ, v̇) of the state under held commands ``u`` [m/s, body, (n, 3)]."""
+    if p.velocity_lag_s > 0.0:
+        vel = v
+        v_dot = (u - v) / p.velocity_lag_s
+    else:
+        vel = u
+        v_dot = np.zeros_like(v)
+    q_dot = _q_dot(q, omega) if p.payload else np.zeros(4)
+    return q_dot, _omega_dot(p, omega, r), vel, v_dot
+
+
+class Plant:
+    """Fixed-step RK4 integrator of the payload and all AMs.
+
+    Parameters
+    ----------
+    params : PlantParams
+        Physical parameters.
+    state : PlantState
+        Initial state (copied).
+    dt : float
+        RK4 step [s].
+    """
+
+    def __init__(self, params: PlantParams, state: PlantState, dt: float):
+        if dt <= 0:
+            raise ValueError(f"dt must be > 0, got {dt}")
+        self.params = params
+        self.state = state.copy()
+        self.dt = float(dt)
+        self._steps = 0
+
+    @classmethod
+    def from_scenario(cls, sc: Scenario) -> "Plant":
+        """The plant of a scenario at t = 0 (initial attitude, ω(0), eq. 22 positions, v = 0)."""
+        q0 = np.asarray(sc.payload.initial_attitude, dtype=float)
+        q0 = q0 / np.linalg.norm(q0)
+        state = PlantState(
+            t=0.0,
+            q=q0,
+            omega=np.asarray(sc.payload.initial_omega_radps, dtype=float).copy(),
+            r=sc.initial_positions(),
+            v=np.zeros((sc.n, 3)),
+        )
+        return cls(PlantParams.from_scenario(sc), state, sc.plant.dt_s)
+
+    def step(self, u: np.ndarray) -> PlantState:
+        """Advance one RK4 step with commands ``u`` [m/s, body FLU, shape (n, 3)] held.
+
+        Returns the new state (the live object; copy it to keep it).
+        """
+        p, s, h = self.params, self.state, self.dt
+        f = state_derivative
+        k1 = f(p, s.q, s.omega, s.r, s.v, u)
+        k2 = f(p, s.q + 0.5 * h * k1[0], s.omega + 0.5 * h * k1[1], s.r + 0.5 * h * k1[2], s.v + 0.5 * h * k1[3], u)
+        k3 = f(p, s.q + 0.5 * h * k2[0], s.omega + 0.5 * h * k2[1], s.r + 0.5 * h * k2[2], s.v + 0.5 * h * k2[3], u)
+        k4 = f(p, s.q + h * k3[0], s.omega + h * k3[1], s.r + h * k3[2], s.v + h * k3[3], u)
+        sixth = h / 6.0
+        q = s.q + sixth * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        s.q = q / np.linalg.norm(q)
+        s.omega = s.omega + sixth * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+        s.r = s.r + sixth * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
+        s.v = u.copy() if p.velocity_lag_s == 0.0 else s.v + sixth * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])
+        self._steps += 1
+        s.t = self._steps * h
+        return s
+
+    def advance(self, u: np.ndarray, substeps: int) -> PlantState:
+        """Advance ``substeps`` RK4 steps with ``u`` held (one control period)."""
+        u = np.asarray(u, dtype=float)
+        if u.shape != (self.params.n, 3):
+            raise ValueError(f"u must have shape ({self.params.n}, 3), got {u.shape}")
+        for _ in range(substeps):
+            self.step(u)
+        return self.state

@@ -1,0 +1,72 @@
+"""``loadshare`` command line.
+
+Each subcommand lives in the module that owns it; that module provides
+``add_arguments(parser)`` and ``run(args) -> int``. Errors that a user can fix
+(:class:`CliError`, :class:`~loadshare.bridge.scenario.ScenarioError`) end the
+program with one line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+__all__ = ["main", "CliError", "COMMANDS"]
+
+
+class CliError(Exception):
+    """A user-facing error: printed as one line, exit status 2."""
+
+
+#: subcommand -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "reference": ("loadshare.tools.reference_cli", "run a scenario in-process (no sockets) and report it"),
+    "plant": ("loadshare.plant.server", "serve every AM of a scenario as a MAVLink vehicle on UDP"),
+    "agent": ("loadshare.agents.runner", "run one AM's decentralized controller over MAVLink and Zenoh"),
+    "run": ("loadshare.tools.run", "bring up plant, agents and Zenoh; record and report a scenario"),
+    "plot": ("loadshare.tools.report", "re-render the plots of a finished run"),
+    "summary": ("loadshare.tools.report", "print the metrics table of a finished run"),
+    "bench": ("loadshare.tools.bench", "measure loop speed and scaling"),
+}
+
+
+def _load(name: str):
+    module = importlib.import_module(COMMANDS[name][0])
+    return module
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``loadshare`` console script."""
+    argv = sys.argv[1:] if argv is None else argv
+    parser = argparse.ArgumentParser(prog="loadshare", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    # Only the chosen command's module is imported (fast start, independent parts).
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    for name, (_, help_) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_, description=help_)
+        if name == chosen:
+            try:
+                mod = _load(name)
+            except ModuleNotFoundError as exc:
+                print(f"loadshare: error: command '{name}' is not available ({exc.name})", file=sys.stderr)
+                return 2
+            adder = getattr(mod, f"add_{name}_arguments", None) or mod.add_arguments
+            adder(p)
+            p.set_defaults(_run=getattr(mod, f"run_{name}", None) or mod.run)
+    args = parser.parse_args(argv)
+    from loadshare.bridge.scenario import ScenarioError
+
+    try:
+        return int(args._run(args) or 0)
+    except (CliError, ScenarioError) as exc:
+        print(f"loadshare: error: {str(exc).removeprefix('loadshare: error: ')}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("loadshare: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,76 @@
+"""The in-process reference run: plant and n controllers in one loop, no sockets.
+
+The loop is the contract every other run reproduces (the lockstep MAVLink/Zenoh
+run must match it to float32 precision): at each control sample t_k = k·Ts
+
+1. every agent observes the truth (q, ω, and r_j − r_i of its graph neighbours);
+2. each computes u_i (:class:`~loadshare.agents.control.AgentController`);
+3. the plant integrates ``substeps`` RK4 steps with u held (zero-order hold).
+
+The sample at t_k is recorded before u_k is applied.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from loadshare.agents.control import AgentController, Observation
+from loadshare.bridge.scenario import Scenario
+from loadshare.plant.dynamics import Plant
+from loadshare.tools.records import Trajectory, TruthRecorder
+
+__all__ = ["run_reference", "observations"]
+
+
+def observations(controllers: list[AgentController], t: float, q: np.ndarray, omega: np.ndarray, r: np.ndarray) -> list[Observation]:
+    """The exact (noise-free, float64) observation of every agent at one sample."""
+    return [
+        Observation(t=t, q=q, omega=omega, rel={j: r[j] - r[c.agent] for j in c.neighbours})
+        for c in controllers
+    ]
+
+
+def run_reference(sc: Scenario, truth_path: str | Path | None = None) -> Trajectory:
+    """Run the closed loop of a scenario in-process.
+
+    Parameters
+    ----------
+    sc : Scenario
+        The scenario.
+    truth_path : path, optional
+        If given, the truth CSV is written there as the run goes.
+
+    Returns
+    -------
+    Trajectory
+        steps + 1 samples at the control rate (t = 0 … duration).
+    """
+    plant = Plant.from_scenario(sc)
+    controllers = [AgentController(sc, i) for i in range(sc.n)]
+    steps, sub = sc.steps, sc.substeps
+    T = steps + 1
+    ts = np.empty(T)
+    qs = np.empty((T, 4))
+    ws = np.empty((T, 3))
+    rs = np.empty((T, sc.n, 3))
+    vs = np.empty((T, sc.n, 3))
+    rec = TruthRecorder(truth_path, sc.n, flush_every=200) if truth_path else None
+    try:
+        u = np.zeros((sc.n, 3))
+        for k in range(T):
+            s = plant.state
+            t = k * sc.control_period_s
+            ts[k], qs[k], ws[k], rs[k], vs[k] = t, s.q, s.omega, s.r, s.v
+            if rec:
+                rec.write(t, s.q, s.omega, s.r, s.v)
+            if k == steps:
+                break
+            for i, obs in enumerate(observations(controllers, t, s.q, s.omega, s.r)):
+                u[i] = controllers[i].step(obs)
+            plant.advance(u, sub)
+    finally:
+        if rec:
+            rec.close()
+    return Trajectory(ts, qs, ws, rs, vs)
