@@ -1,0 +1,561 @@
+"""Zenoh neighbour bus: each agent publishes its state and receives its graph neighbours'.
+
+Key expressions
+---------------
+``loadshare/<swarm>/agent/<id>/state``
+    State of agent ``<id>`` (0-based), published by that agent only. An agent declares
+    one publisher on its own key and **one subscriber per graph neighbour key** (no
+    wildcard), so Zenoh does not even forward non-neighbour states to it.
+``loadshare/<swarm>/agent/<id>/alive``
+    Liveliness token declared by agent ``<id>`` after its subscribers are declared;
+    :meth:`NeighbourBus.wait_ready` waits for the neighbours' tokens.
+
+Wire format (schema version 1, fixed 64 bytes, little-endian, ``struct`` ``<4sBBHII3d3d``)
+-------------------------------------------------------------------------------------
+======  ====  ==========  =========================================================
+offset  size  type        field
+======  ====  ==========  =========================================================
+0       4     bytes       magic ``b"LSNB"``
+4       1     u8          schema version = 1
+5       1     u8          flags: bit 0 = velocity valid; other bits 0
+6       2     u16         agent id (must equal the id in the key)
+8       4     u32         seq, strictly increasing per publisher
+12      4     u32         time_boot_ms [ms of simulation time] (as MAVLink)
+16      24    3 × f64     position [m, world NED]
+40      24    3 × f64     velocity [m/s, world NED] (zeros when flag bit 0 is clear)
+======  ====  ==========  =========================================================
+
+Decoding checks magic, version, exact length, finite floats and reserved flag bits.
+Received messages that fail a check are dropped and counted, never raised; see
+:attr:`NeighbourBus.counters` for the counter names and the order of the checks.
+
+Threading: Zenoh subscriber callbacks run directly on Zenoh's receive threads
+(``zenoh.handlers.Callback(..., indirect=False)``); they decode, take one lock, update
+the latest state and wake :meth:`NeighbourBus.wait_for` when its last missing
+neighbour arrives.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import struct
+import threading
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+__all__ = [
+    "MAGIC",
+    "SCHEMA_VERSION",
+    "MESSAGE_SIZE",
+    "NeighbourState",
+    "DecodeError",
+    "encode_state",
+    "decode_state",
+    "state_key",
+    "alive_key",
+    "NeighbourBus",
+]
+
+MAGIC = b"LSNB"
+SCHEMA_VERSION = 1
+FLAG_VELOCITY = 0x01
+_STRUCT = struct.Struct("<4sBBHII3d3d")
+MESSAGE_SIZE = _STRUCT.size  # 64
+_U32 = 0xFFFFFFFF
+_HISTORY = 16  # recent messages kept per neighbour for wait_for's exact-stamp lookup
+
+COUNTER_NAMES = (
+    "published",
+    "received",
+    "dropped_malformed",
+    "dropped_bad_schema_version",
+    "dropped_unknown_id",
+    "dropped_not_neighbour",
+    "dropped_id_mismatch",
+    "dropped_duplicate",
+    "dropped_out_of_order",
+    "stale_edges",
+    "recovered_edges",
+    "wait_timeouts",
+)
+
+
+@dataclass(frozen=True, slots=True)
+class NeighbourState:
+    """One received neighbour state.
+
+    Attributes
+    ----------
+    agent_id : int
+        Sender id (0-based).
+    seq : int
+        Sender's message sequence number.
+    time_boot_ms : int
+        Stamp [ms of simulation time].
+    position_ned_m : np.ndarray
+        Position (3,) [m, world NED].
+    receive_wall_time : float
+        ``time.monotonic()`` at receipt [s] (system-wide clock: comparable between
+        processes on one host).
+    velocity_ned_mps : np.ndarray or None
+        Velocity (3,) [m/s, world NED], if the sender sent one.
+    """
+
+    agent_id: int
+    seq: int
+    time_boot_ms: int
+    position_ned_m: np.ndarray
+    receive_wall_time: float
+    velocity_ned_mps: np.ndarray | None = None
+
+
+class DecodeError(ValueError):
+    """A payload that is not a valid schema-1 message; ``reason`` is a counter name."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+def _check_swarm(swarm: str) -> str:
+    if not swarm or any(c in swarm for c in "/*$?#") or swarm != swarm.strip():
+        raise ValueError(f"invalid swarm name for a Zenoh key: {swarm!r}")
+    return swarm
+
+
+def state_key(swarm: str, agent_id: int) -> str:
+    """Key expression of agent ``agent_id``'s state: ``loadshare/<swarm>/agent/<id>/state``."""
+    return f"loadshare/{_check_swarm(swarm)}/agent/{int(agent_id)}/state"
+
+
+def alive_key(swarm: str, agent_id: int) -> str:
+    """Liveliness key of agent ``agent_id``: ``loadshare/<swarm>/agent/<id>/alive``."""
+    return f"loadshare/{_check_swarm(swarm)}/agent/{int(agent_id)}/alive"
+
+
+def encode_state(
+    agent_id: int,
+    seq: int,
+    time_boot_ms: int,
+    position_ned_m,
+    velocity_ned_mps=None,
+) -> bytes:
+    """Encode one state message (schema 1, 64 bytes; layout in the module docstring).
+
+    Parameters
+    ----------
+    agent_id : int
+        Sender id, 0..65535.
+    seq : int
+        Sequence number, 0..2**32-1.
+    time_boot_ms : int
+        Stamp [ms of simulation time], 0..2**32-1.
+    position_ned_m : array_like
+        Position (3,) [m, world NED], finite.
+    velocity_ned_mps : array_like, optional
+        Velocity (3,) [m/s, world NED], finite.
+
+    Raises
+    ------
+    ValueError
+        Out-of-range integers, wrong shapes or non-finite values.
+    """
+    if not 0 <= agent_id <= 0xFFFF:
+        raise ValueError(f"agent id {agent_id} out of range 0..65535")
+    if not 0 <= seq <= _U32 or not 0 <= time_boot_ms <= _U32:
+        raise ValueError(f"seq {seq} / time_boot_ms {time_boot_ms} out of u32 range")
+    px, py, pz = (float(v) for v in np.asarray(position_ned_m, dtype=float).reshape(3))
+    flags = 0
+    vx = vy = vz = 0.0
+    if velocity_ned_mps is not None:
+        vx, vy, vz = (float(v) for v in np.asarray(velocity_ned_mps, dtype=float).reshape(3))
+        flags |= FLAG_VELOCITY
+    if not all(map(math.isfinite, (px, py, pz, vx, vy, vz))):
+        raise ValueError("position/velocity must be finite")
+    return _STRUCT.pack(MAGIC, SCHEMA_VERSION, flags, agent_id, seq, time_boot_ms, px, py, pz, vx, vy, vz)
+
+
+def decode_state(payload: bytes, receive_wall_time: float = 0.0) -> NeighbourState:
+    """Decode and validate one message.
+
+    Parameters
+    ----------
+    payload : bytes
+        Raw message.
+    receive_wall_time : float
+        Stored in the result [s].
+
+    Raises
+    ------
+    DecodeError
+        ``reason`` 'dropped_malformed' (short/long, bad magic, reserved flags, non-finite
+        floats) or 'dropped_bad_schema_version'.
+    """
+    n = len(payload)
+    if n < 6 or payload[:4] != MAGIC:
+        raise DecodeError("dropped_malformed", f"bad magic or too short ({n} bytes)")
+    if payload[4] != SCHEMA_VERSION:
+        raise DecodeError("dropped_bad_schema_version", f"schema version {payload[4]}, expected {SCHEMA_VERSION}")
+    if n != MESSAGE_SIZE:
+        raise DecodeError("dropped_malformed", f"length {n}, expected {MESSAGE_SIZE}")
+    _, _, flags, aid, seq, stamp, px, py, pz, vx, vy, vz = _STRUCT.unpack(payload)
+    if flags & ~FLAG_VELOCITY:
+        raise DecodeError("dropped_malformed", f"reserved flag bits set (0x{flags:02x})")
+    if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(pz)
+            and math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz)):
+        raise DecodeError("dropped_malformed", "non-finite position/velocity")
+    vel = np.array((vx, vy, vz)) if flags & FLAG_VELOCITY else None
+    return NeighbourState(aid, seq, stamp, np.array((px, py, pz)), receive_wall_time, vel)
+
+
+class NeighbourBus:
+    """Publish this agent's state and receive its graph neighbours' over Zenoh.
+
+    Parameters
+    ----------
+    swarm : str
+        Key prefix component (``sc.swarm``).
+    agent_id : int
+        This agent's id (0-based).
+    neighbours : iterable of int
+        Graph neighbour ids; one subscriber is declared per neighbour key.
+    known_ids : iterable of int
+        All ids of the swarm (``range(sc.n)``); others are counted as unknown.
+    config : zenoh.Config
+        Session configuration (``loadshare.bridge.zenoh_config``).
+    staleness_s : float
+        A neighbour whose latest stamp is older than this [s of sim time] is not fresh.
+    clock : {'sim', 'wall'}
+        'sim': age = ``now_ms - msg.time_boot_ms``; 'wall': age = time since receipt
+        (``time.monotonic()``), ``now_ms`` ignored.
+    logger : logging.Logger, optional
+        Default: this module's logger.
+
+    Notes
+    -----
+    Use as a context manager (or call :meth:`open` / :meth:`close`). Counters
+    (:attr:`counters`), checked in this order for each received message:
+    ``dropped_malformed`` / ``dropped_bad_schema_version`` (decode), ``dropped_unknown_id``
+    (payload id not in ``known_ids``), ``dropped_not_neighbour`` (known id that is not a
+    neighbour), ``dropped_id_mismatch`` (payload id ≠ id in the key), ``dropped_duplicate``
+    (seq equal to the last accepted), ``dropped_out_of_order`` (seq lower), else
+    ``received``. ``stale_edges`` / ``recovered_edges`` count edge transitions seen by
+    :meth:`fresh`, ``wait_timeouts`` the :meth:`wait_for` calls that timed out.
+    A publisher that restarts must continue its seq (use the control step index).
+    """
+
+    def __init__(
+        self,
+        swarm: str,
+        agent_id: int,
+        neighbours: Iterable[int],
+        known_ids: Iterable[int],
+        *,
+        config: zenoh.Config,
+        staleness_s: float,
+        clock: str = "sim",
+        logger: logging.Logger | None = None,
+    ):
+        if clock not in ("sim", "wall"):
+            raise ValueError(f"clock must be 'sim' or 'wall', got {clock!r}")
+        if not staleness_s > 0:
+            raise ValueError(f"staleness_s must be > 0, got {staleness_s}")
+        self.swarm = _check_swarm(swarm)
+        self.agent_id = int(agent_id)
+        self.neighbours = tuple(sorted({int(j) for j in neighbours}))
+        self.known_ids = frozenset(int(j) for j in known_ids)
+        if self.agent_id in self.neighbours:
+            raise ValueError(f"agent {agent_id} cannot be its own neighbour")
+        self.staleness_s = float(staleness_s)
+        self._staleness_ms = self.staleness_s * 1000.0
+        self.clock = clock
+        self.log = logger or logging.getLogger(__name__)
+        self._config = config
+        self._neighbour_set = frozenset(self.neighbours)
+        self._cond = threading.Condition(threading.Lock())
+        self._counters = dict.fromkeys(COUNTER_NAMES, 0)
+        self._last_seq: dict[int, int] = {}
+        self._history: dict[int, collections.deque] = {j: collections.deque(maxlen=_HISTORY) for j in self.neighbours}
+        self._edge_fresh: dict[int, bool | None] = dict.fromkeys(self.neighbours)
+        self._wait_stamp = -1
+        self._pending: set[int] = set()
+        self._alive: set[int] = set()
+        self._session: zenoh.Session | None = None
+        self._publisher = None
+        self._entities: list = []
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def open(self) -> NeighbourBus:
+        """Open the Zenoh session, declare the publisher, subscribers and liveliness token."""
+        if self._session is not None:
+            return self
+        self._session = zenoh.open(self._config)
+        try:
+            self._publisher = self._session.declare_publisher(
+                state_key(self.swarm, self.agent_id),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                express=True,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+            for j in self.neighbours:
+                self._entities.append(self._session.declare_subscriber(
+                    state_key(self.swarm, j), zenoh.handlers.Callback(self._make_callback(j), indirect=False)))
+                self._entities.append(self._session.liveliness().declare_subscriber(
+                    alive_key(self.swarm, j),
+                    zenoh.handlers.Callback(self._make_alive_callback(j), indirect=False), history=True))
+            self._entities.append(self._session.liveliness().declare_token(alive_key(self.swarm, self.agent_id)))
+        except Exception:
+            self.close()
+            raise
+        return self
+
+    def close(self) -> None:
+        """Undeclare everything and close the session (idempotent)."""
+        session, self._session = self._session, None
+        if session is None:
+            return
+        for ent in reversed(self._entities):
+            try:
+                ent.undeclare()
+            except zenoh.ZError as exc:
+                self.log.debug("undeclare failed: %s", exc)
+        self._entities.clear()
+        if self._publisher is not None:
+            try:
+                self._publisher.undeclare()
+            except zenoh.ZError as exc:
+                self.log.debug("undeclare publisher failed: %s", exc)
+            self._publisher = None
+        session.close()
+        with self._cond:
+            self._cond.notify_all()
+
+    def __enter__(self) -> NeighbourBus:
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def session(self) -> zenoh.Session | None:
+        """The underlying Zenoh session (None when closed)."""
+        return self._session
+
+    # ------------------------------------------------------------------ callbacks (Zenoh threads)
+
+    def _make_callback(self, key_id: int):
+        counters = self._counters
+        cond = self._cond
+        known = self.known_ids
+        nbrs = self._neighbour_set
+        last_seq = self._last_seq
+        history = self._history[key_id]
+        monotonic = time.monotonic
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            t = monotonic()
+            try:
+                st = decode_state(sample.payload.to_bytes(), t)
+            except DecodeError as exc:
+                with cond:
+                    counters[exc.reason] += 1
+                return
+            aid = st.agent_id
+            if aid not in known:
+                reason = "dropped_unknown_id"
+            elif aid not in nbrs:
+                reason = "dropped_not_neighbour"
+            elif aid != key_id:
+                reason = "dropped_id_mismatch"
+            else:
+                reason = None
+            with cond:
+                if reason is None:
+                    prev = last_seq.get(aid)
+                    if prev is not None and st.seq <= prev:
+                        reason = "dropped_duplicate" if st.seq == prev else "dropped_out_of_order"
+                if reason is not None:
+                    counters[reason] += 1
+                    return
+                last_seq[aid] = st.seq
+                history.append(st)
+                counters["received"] += 1
+                if aid in self._pending and st.time_boot_ms >= self._wait_stamp:
+                    self._pending.discard(aid)
+                    if not self._pending:
+                        cond.notify_all()
+
+        return on_sample
+
+    def _make_alive_callback(self, j: int):
+        def on_alive(sample: zenoh.Sample) -> None:
+            with self._cond:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    self._alive.add(j)
+                    self._cond.notify_all()
+                else:
+                    self._alive.discard(j)
+        return on_alive
+
+    # ------------------------------------------------------------------ API
+
+    def publish(self, seq: int, time_boot_ms: int, position_ned_m: np.ndarray, extra: dict | None = None) -> None:
+        """Publish this agent's state.
+
+        Parameters
+        ----------
+        seq : int
+            Strictly increasing per agent (the control step index is a good choice).
+        time_boot_ms : int
+            Stamp [ms of simulation time].
+        position_ned_m : np.ndarray
+            Position (3,) [m, world NED].
+        extra : dict, optional
+            ``{"velocity_ned_mps": (3,) [m/s, world NED]}``; other keys are an error.
+
+        Raises
+        ------
+        ValueError
+            Bad values or unknown extra keys. RuntimeError when the bus is not open.
+        """
+        vel = None
+        if extra:
+            unknown = set(extra) - {"velocity_ned_mps"}
+            if unknown:
+                raise ValueError(f"unknown extra fields {sorted(unknown)}; schema 1 carries velocity_ned_mps only")
+            vel = extra.get("velocity_ned_mps")
+        payload = encode_state(self.agent_id, seq, time_boot_ms, position_ned_m, vel)
+        if self._publisher is None:
+            raise RuntimeError("NeighbourBus is not open")
+        self._publisher.put(payload)
+        with self._cond:
+            self._counters["published"] += 1
+
+    def wait_ready(self, timeout_s: float) -> bool:
+        """Wait until every neighbour's liveliness token is visible (its subscribers exist).
+
+        Returns True when all neighbours are up, False on timeout.
+        """
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while not self._alive.issuperset(self.neighbours):
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or self._session is None:
+                    return False
+                self._cond.wait(remaining)
+            return True
+
+    def missing(self) -> list[int]:
+        """Neighbours whose liveliness token is not visible."""
+        with self._cond:
+            return [j for j in self.neighbours if j not in self._alive]
+
+    def wait_for(self, time_boot_ms: int, timeout_s: float) -> dict[int, NeighbourState]:
+        """Wait (bounded) until every neighbour's message stamped ``time_boot_ms`` arrived.
+
+        A neighbour counts as arrived once any message with a stamp ≥ ``time_boot_ms``
+        was accepted (delivery is in order). Neighbours that are already stale at
+        ``time_boot_ms`` (sim clock; heard from before but older than the staleness bound)
+        are not waited for, so a dead neighbour costs one timeout per staleness period only.
+
+        Returns
+        -------
+        dict
+            id → state for every neighbour heard from: the message with exactly that stamp
+            if it is among the recent ones, else the latest (use :meth:`fresh` for ages).
+        """
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            pending = set()
+            for j, hist in self._history.items():
+                if hist and hist[-1].time_boot_ms >= time_boot_ms:
+                    continue
+                if hist and self.clock == "sim" and time_boot_ms - hist[-1].time_boot_ms > self._staleness_ms:
+                    continue
+                pending.add(j)
+            self._pending = pending
+            self._wait_stamp = time_boot_ms
+            while self._pending:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or self._session is None:
+                    self._counters["wait_timeouts"] += 1
+                    break
+                self._cond.wait(remaining)
+            self._pending = set()
+            self._wait_stamp = -1
+            out = {}
+            for j, hist in self._history.items():
+                if not hist:
+                    continue
+                pick = hist[-1]
+                if pick.time_boot_ms != time_boot_ms:
+                    for st in reversed(hist):
+                        if st.time_boot_ms == time_boot_ms:
+                            pick = st
+                            break
+                out[j] = pick
+            return out
+
+    def latest(self) -> dict[int, NeighbourState]:
+        """Latest accepted state of every neighbour heard from."""
+        with self._cond:
+            return {j: h[-1] for j, h in self._history.items() if h}
+
+    def fresh(self, now_ms: int) -> dict[int, NeighbourState]:
+        """Neighbours whose latest message is not older than the staleness bound.
+
+        Sim clock: fresh iff ``now_ms - msg.time_boot_ms <= staleness_s * 1000``. Logs one
+        warning when an edge goes stale (also when a neighbour was never heard from once
+        ``now_ms`` exceeds the bound) and one info line when it recovers.
+        """
+        now_wall = time.monotonic()
+        out: dict[int, NeighbourState] = {}
+        events = []
+        with self._cond:
+            for j, hist in self._history.items():
+                st = hist[-1] if hist else None
+                if st is None:
+                    ok, age = False, None
+                elif self.clock == "sim":
+                    age = now_ms - st.time_boot_ms
+                    ok = age <= self._staleness_ms
+                else:
+                    age = (now_wall - st.receive_wall_time) * 1000.0
+                    ok = age <= self._staleness_ms
+                if ok:
+                    out[j] = st
+                prev = self._edge_fresh[j]
+                if ok:
+                    if prev is False:
+                        self._counters["recovered_edges"] += 1
+                        events.append((logging.INFO, j, st, age))
+                    self._edge_fresh[j] = True
+                elif st is not None or now_ms > self._staleness_ms:  # grace until the bound at start
+                    if prev is not False:
+                        self._counters["stale_edges"] += 1
+                        events.append((logging.WARNING, j, st, age))
+                    self._edge_fresh[j] = False
+        for level, j, st, age in events:
+            if level == logging.INFO:
+                self.log.info("agent %d: neighbour %d fresh again (age %.0f ms, stamp %d ms)",
+                              self.agent_id, j, age, st.time_boot_ms)
+            elif st is None:
+                self.log.warning("agent %d: neighbour %d never heard from by t = %d ms; dropping its edge",
+                                 self.agent_id, j, now_ms)
+            else:
+                self.log.warning("agent %d: neighbour %d stale (age %.0f ms > %.0f ms); dropping its edge",
+                                 self.agent_id, j, age, self._staleness_ms)
+        return out
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """Snapshot of the counters (names in the class notes)."""
+        with self._cond:
+            return dict(self._counters)
