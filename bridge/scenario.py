@@ -30,6 +30,7 @@ __all__ = [
     "ControlConfig",
     "PlantConfig",
     "NetworkConfig",
+    "AgentConfig",
     "load_scenario",
     "parse_scenario",
     "ROLES",
@@ -115,8 +116,9 @@ class ControlConfig:
     """'split': u_i = ū/n (paper text, eq. 7); 'full': u_i = ū (what eq. 10 assumes)."""
     staleness_s: float = 0.5
     """A neighbour older than this [s of sim time] drops its edge term."""
-    max_speed_mps: float = 10.0
-    """Saturation of each AM's commanded speed |u_i| [m/s] (far above the paper's)."""
+    max_speed_mps: float = 100.0
+    """Saturation of each AM's commanded speed |u_i| [m/s]. The paper has none; the
+    default lies above every speed the paper scenarios reach (≈ 33 m/s at t = 0)."""
 
 
 @dataclass(frozen=True)
@@ -151,6 +153,30 @@ class NetworkConfig:
     """Autopilot the plant imitates: 'px4' or 'ardupilot'."""
 
 
+@dataclass(frozen=True)
+class AgentConfig:
+    """How an agent drives its vehicle (``loadshare agent``; matters for real autopilots)."""
+
+    position_source: str = "local"
+    """'local': LOCAL_POSITION_NED (plant, or autopilots sharing one origin); 'global':
+    GLOBAL_POSITION_INT converted to NED about the reference point below (real multi-vehicle SITL)."""
+    reference_lat_deg: float = 47.397742
+    """Shared reference latitude [deg] for position_source = 'global' (default: PX4 SITL home)."""
+    reference_lon_deg: float = 8.545594
+    """Shared reference longitude [deg]."""
+    reference_alt_m: float = 488.0
+    """Shared reference altitude [m, AMSL]."""
+    takeoff_alt_m: float = 5.0
+    """Takeoff / climb altitude [m above the start] when the vehicle reports itself landed."""
+    attitude_source: str = "telemetry"
+    """'telemetry': q, ω from ATTITUDE_QUATERNION (carried payload); 'scenario': q = payload.initial_attitude,
+    ω = 0 (free-flying vehicles whose own tilt and heading must not rotate the formation)."""
+    arm_timeout_s: float = 120.0
+    """Give up arming after this long [s of wall time] (real ArduPilot refuses for ~45 s after boot)."""
+    lockstep_wait_s: float = 2.0
+    """Lockstep: wall-clock bound of the wait for the neighbours' messages of one sample [s]."""
+
+
 # --------------------------------------------------------------------------- scenario
 
 
@@ -171,6 +197,7 @@ class Scenario:
     """Role of each AM: 'nominal', 'leader' or 'follower' (length n)."""
     plant: PlantConfig = field(default_factory=PlantConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
     paper: dict[str, Any] = field(default_factory=dict)
     """The paper's reported figures for this scenario (for reports only)."""
     source: str = ""
@@ -281,6 +308,7 @@ _SECTIONS = {
     "control": ControlConfig,
     "plant": PlantConfig,
     "network": NetworkConfig,
+    "agent": AgentConfig,
 }
 
 # (predicate, description of what is allowed) per key
@@ -307,7 +335,7 @@ _RULES: dict[str, tuple[Any, str]] = {
     "control.omega_dot_cutoff_hz": _NONNEG,
     "control.rate_allocation": (lambda v: v in ("split", "full"), "'split' or 'full'"),
     "control.staleness_s": _POS,
-    "control.max_speed_mps": (lambda v: 0 < v <= 100, "> 0 and <= 100"),
+    "control.max_speed_mps": (lambda v: 0 < v <= 1000, "> 0 and <= 1000"),
     "plant.dt_s": (lambda v: 1e-5 <= v <= 0.1, ">= 1e-5 and <= 0.1"),
     "plant.velocity_lag_s": (lambda v: 0 <= v <= 10, ">= 0 and <= 10"),
     "network.offboard_base_port": (lambda v: 1 <= v <= 65535, "1..65535"),
@@ -316,6 +344,14 @@ _RULES: dict[str, tuple[Any, str]] = {
     "network.gcs_port": (lambda v: 0 <= v <= 65535, "0..65535"),
     "network.zenoh_base_port": (lambda v: 1 <= v <= 65535, "1..65535"),
     "network.dialect": (lambda v: v in ("px4", "ardupilot"), "'px4' or 'ardupilot'"),
+    "agent.position_source": (lambda v: v in ("local", "global"), "'local' or 'global'"),
+    "agent.reference_lat_deg": (lambda v: -90 <= v <= 90, "-90..90"),
+    "agent.reference_lon_deg": (lambda v: -180 <= v <= 180, "-180..180"),
+    "agent.reference_alt_m": (lambda v: -1000 <= v <= 10000, "-1000..10000"),
+    "agent.takeoff_alt_m": (lambda v: 0.5 <= v <= 500, "0.5..500"),
+    "agent.attitude_source": (lambda v: v in ("telemetry", "scenario"), "'telemetry' or 'scenario'"),
+    "agent.arm_timeout_s": (lambda v: 0 < v <= 3600, "> 0 and <= 3600"),
+    "agent.lockstep_wait_s": (lambda v: 0 < v <= 60, "> 0 and <= 60"),
 }
 
 

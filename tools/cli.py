@@ -52,9 +52,12 @@ def main(argv: list[str] | None = None) -> int:
             except ModuleNotFoundError as exc:
                 print(f"loadshare: error: command '{name}' is not available ({exc.name})", file=sys.stderr)
                 return 2
-            adder = getattr(mod, f"add_{name}_arguments", None) or mod.add_arguments
+            if hasattr(mod, f"add_{name}_arguments"):  # a module serving several commands
+                adder, runner = getattr(mod, f"add_{name}_arguments"), getattr(mod, f"run_{name}")
+            else:
+                adder, runner = mod.add_arguments, mod.run
             adder(p)
-            p.set_defaults(_run=getattr(mod, f"run_{name}", None) or mod.run)
+            p.set_defaults(_run=runner)
     args = parser.parse_args(argv)
     from loadshare.bridge.scenario import ScenarioError
 

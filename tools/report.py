@@ -1,0 +1,147 @@
+"""Reports of finished runs: ``loadshare summary DIR``, ``loadshare plot DIR``, ``report.md``.
+
+A run directory holds ``scenario.toml`` (a copy of the scenario file),
+``summary.json`` (metrics, with ``overrides`` applied on top of the file) and
+``truth.csv``; everything here is re-derived from those.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+from loadshare.bridge.scenario import Scenario, load_scenario
+from loadshare.tools.metrics import METRIC_KEYS
+
+__all__ = [
+    "metrics_table",
+    "save_scenario",
+    "load_run_scenario",
+    "write_report",
+    "add_plot_arguments",
+    "run_plot",
+    "add_summary_arguments",
+    "run_summary",
+]
+
+_UNITS = {
+    "max_abs_omega_y": "rad/s", "omega_track_10pct_s": "s", "attitude_settle_s": "s",
+    "formation_settle_s": "s", "formation_error_final_m": "m", "centroid_to_com_final_m": "m",
+    "max_abs_omega_z": "rad/s", "max_am_speed_mps": "m/s", "converged": "",
+}
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "never"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def metrics_table(summary: dict[str, Any], reference: dict[str, Any] | None = None, markdown: bool = False) -> str:
+    """The metrics of a summary as a table, next to the paper's and (optionally) the reference's."""
+    paper = summary.get("paper", {}) or {}
+    cols = ["metric", "unit", "this run"] + (["reference"] if reference else []) + ["paper"]
+    rows = []
+    for k in METRIC_KEYS:
+        row = [k, _UNITS[k], _fmt(summary.get(k))]
+        if reference:
+            row.append(_fmt(reference.get(k)))
+        row.append(_fmt(paper[k]) if k in paper else "–")
+        rows.append(row)
+    if markdown:
+        lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+        lines += ["| " + " | ".join(r) + " |" for r in rows]
+        return "\n".join(lines)
+    widths = [max(len(str(x)) for x in col) for col in zip(cols, *rows)]
+    fmt = "  ".join(f"{{:<{w}}}" for w in widths)
+    head = f"{summary.get('scenario', '?')} (n = {summary.get('n', '?')}, {summary.get('mode', '?')}, {_fmt(summary.get('duration_s'))} s)"
+    return "\n".join([head, fmt.format(*cols)] + [fmt.format(*r) for r in rows])
+
+
+def save_scenario(out: Path, sc: Scenario) -> None:
+    """Copy the scenario file into a run directory (as ``scenario.toml``)."""
+    if sc.source:
+        shutil.copyfile(sc.source, out / "scenario.toml")
+
+
+def load_run_scenario(run_dir: Path) -> tuple[Scenario, dict[str, Any]]:
+    """The effective scenario and the summary of a finished run directory."""
+    from loadshare.tools.cli import CliError
+
+    summary_path = run_dir / "summary.json"
+    if not summary_path.is_file() or not (run_dir / "scenario.toml").is_file():
+        raise CliError(f"{run_dir} is not a run directory (needs summary.json and scenario.toml)")
+    try:
+        summary = json.loads(summary_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise CliError(f"{summary_path} is not valid JSON: {exc}") from None
+    sc = load_scenario(run_dir / "scenario.toml")
+    ov = summary.get("overrides", {}) or {}
+    if "n" in ov:
+        sc = sc.with_n(int(ov["n"]))
+    if "duration_s" in ov:
+        sc = dataclasses.replace(sc, duration_s=float(ov["duration_s"]))
+    return sc, summary
+
+
+def write_report(run_dir: Path, summary: dict[str, Any], reference: dict[str, Any] | None = None) -> Path:
+    """``report.md``: the metrics next to the paper's and the reference's, with the figures."""
+    lines = [f"# {summary.get('scenario')} — {summary.get('mode')} run", ""]
+    lines.append(metrics_table(summary, reference, markdown=True))
+    lines.append("")
+    dev = summary.get("deviation_from_reference")
+    if dev:
+        lines += ["## Deviation from the in-process reference", ""]
+        lines += [f"- {k}: {_fmt(v)}" for k, v in dev.items()]
+        lines.append("")
+    extra = {k: summary[k] for k in ("mode", "wall_s", "realtime_factor", "interrupted") if k in summary}
+    if extra:
+        lines += ["## Run", ""] + [f"- {k}: {_fmt(v)}" for k, v in extra.items()] + [""]
+    lines += ["## Figures", "", "![state evolution](states.png)", "", "![AM trajectories](trajectories.png)", ""]
+    path = run_dir / "report.md"
+    path.write_text("\n".join(lines))
+    return path
+
+
+def add_plot_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``loadshare plot``."""
+    p.add_argument("run_dir", help="directory of a finished run")
+
+
+def run_plot(args: argparse.Namespace) -> int:
+    """Re-render the figures of a run from its truth.csv."""
+    from loadshare.tools.cli import CliError
+    from loadshare.tools.plots import render_all
+    from loadshare.tools.records import load_truth
+
+    run_dir = Path(args.run_dir)
+    sc, _ = load_run_scenario(run_dir)
+    try:
+        tr = load_truth(run_dir / "truth.csv")
+    except (OSError, ValueError) as exc:
+        raise CliError(f"cannot read {run_dir / 'truth.csv'}: {exc}") from None
+    if len(tr.t) < 2:
+        raise CliError(f"{run_dir / 'truth.csv'} has fewer than two samples")
+    for p in render_all(tr, sc, run_dir):
+        print(f"wrote {p}")
+    return 0
+
+
+def add_summary_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``loadshare summary``."""
+    p.add_argument("run_dir", help="directory of a finished run")
+
+
+def run_summary(args: argparse.Namespace) -> int:
+    """Print the metrics table of a run."""
+    _, summary = load_run_scenario(Path(args.run_dir))
+    print(metrics_table(summary, summary.get("reference_metrics")))
+    return 0
