@@ -457,13 +457,15 @@ class NeighbourBus:
         with self._cond:
             return [j for j in self.neighbours if j not in self._alive]
 
-    def wait_for(self, time_boot_ms: int, timeout_s: float) -> dict[int, NeighbourState]:
+    def wait_for(self, time_boot_ms: int, timeout_s: float, *, skip_stale: bool = True) -> dict[int, NeighbourState]:
         """Wait (bounded) until every neighbour's message stamped ``time_boot_ms`` arrived.
 
         A neighbour counts as arrived once any message with a stamp ≥ ``time_boot_ms``
-        was accepted (delivery is in order). Neighbours that are already stale at
-        ``time_boot_ms`` (sim clock; heard from before but older than the staleness bound)
-        are not waited for, so a dead neighbour costs one timeout per staleness period only.
+        was accepted (delivery is in order). With ``skip_stale`` (default), neighbours that
+        are already stale at ``time_boot_ms`` (sim clock; heard from before but older than
+        the staleness bound) are not waited for, so a dead neighbour costs timeouts only
+        until it goes stale; a recovering one then rejoins one step late (its message of
+        that step may still arrive in time). ``skip_stale=False`` waits for every neighbour.
 
         Returns
         -------
@@ -477,7 +479,7 @@ class NeighbourBus:
             for j, hist in self._history.items():
                 if hist and hist[-1].time_boot_ms >= time_boot_ms:
                     continue
-                if hist and self.clock == "sim" and time_boot_ms - hist[-1].time_boot_ms > self._staleness_ms:
+                if skip_stale and hist and self.clock == "sim" and time_boot_ms - hist[-1].time_boot_ms > self._staleness_ms:
                     continue
                 pending.add(j)
             self._pending = pending

@@ -1,0 +1,203 @@
+"""Integration tests of the Zenoh neighbour bus: real Zenoh sessions on loopback (fixed 274xx
+ports, multicast and gossip scouting off), separate processes where the name says so.
+
+Dynamics-free: sim time is driven only through the stamps passed to the bus; wall-clock
+timeouts are failure guards only.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from loadshare.bridge.neighbours import NeighbourBus, encode_state, state_key
+from loadshare.bridge.zenoh_config import session_config
+
+pytestmark = pytest.mark.integration
+
+HERE = Path(__file__).resolve().parent
+HELPER = str(HERE / "neighbour_helper.py")
+GUARD_S = 60.0
+
+
+def _ep(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def _spawn(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, HELPER, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def _collect(procs: list[subprocess.Popen]) -> list[dict]:
+    out = []
+    try:
+        for p in procs:
+            stdout, stderr = p.communicate(timeout=GUARD_S)
+            assert p.returncode == 0, stderr[-2000:]
+            out.append(json.loads(stdout.strip().splitlines()[-1]))
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    return out
+
+
+def _zero_drops(c: dict) -> bool:
+    return all(v == 0 for k, v in c.items() if k.startswith("dropped_")) and c["wait_timeouts"] == 0
+
+
+def test_path_graph_three_processes_deliver_every_stamp_in_order():
+    steps, base = 200, 27410
+    procs = [
+        _spawn("lockstep", "--id", "0", "--neighbours", "1", "--steps", str(steps), "--base-port", str(base)),
+        _spawn("lockstep", "--id", "1", "--neighbours", "0,2", "--steps", str(steps), "--base-port", str(base)),
+        _spawn("lockstep", "--id", "2", "--neighbours", "1", "--steps", str(steps), "--base-port", str(base)),
+    ]
+    res = _collect(procs)
+    for r, degree in zip(res, (1, 2, 1)):
+        assert r["ready"], r
+        assert r["n_errors"] == 0, r["errors"]
+        # every message (steps + the closing one) of every neighbour, none dropped
+        assert r["counters"]["received"] == (steps + 1) * degree, r["counters"]
+        assert r["counters"]["published"] == steps + 1
+        assert _zero_drops(r["counters"]), r["counters"]
+    # gossip off: the path stays a path (Zenoh's default gossip would link 0 and 2 directly)
+    assert [r["links"] for r in res] == [1, 2, 1]
+
+
+def test_router_two_client_processes_meet():
+    port = 27450
+    router = subprocess.Popen([sys.executable, "-m", "loadshare.bridge.zenoh_router", "--listen", _ep(port)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = router.stderr.readline()
+        assert "listening" in line, line
+        steps = 100
+        procs = [
+            _spawn("lockstep", "--id", "0", "--neighbours", "1", "--n", "2", "--steps", str(steps),
+                   "--connect", _ep(port), "--swarm", "routed"),
+            _spawn("lockstep", "--id", "1", "--neighbours", "0", "--n", "2", "--steps", str(steps),
+                   "--connect", _ep(port), "--swarm", "routed"),
+        ]
+        res = _collect(procs)
+        for r in res:
+            assert r["ready"] and r["n_errors"] == 0, r
+            assert r["counters"]["received"] == steps + 1, r["counters"]
+            assert _zero_drops(r["counters"]), r["counters"]
+            assert r["links"] == 1  # the router only
+    finally:
+        router.terminate()
+        try:
+            assert router.wait(timeout=10) == 0
+        finally:
+            if router.poll() is None:
+                router.kill()
+
+
+def _pair(base: int, staleness_s: float = 0.5):
+    a = NeighbourBus("stale", 0, [1], [0, 1], staleness_s=staleness_s,
+                     config=session_config(listen=[_ep(base)], connect=[_ep(base + 1)]))
+    b = NeighbourBus("stale", 1, [0], [0, 1], staleness_s=staleness_s,
+                     config=session_config(listen=[_ep(base + 1)], connect=[_ep(base)]))
+    return a, b
+
+
+def test_stale_neighbour_drops_out_and_recovers(caplog):
+    a, b = _pair(27420)
+    with a, b:
+        assert a.wait_ready(20) and b.wait_ready(20)
+        caplog.set_level(logging.INFO, logger="loadshare.bridge.neighbours")
+        for k in range(101):  # b publishes stamps 0..1000 ms, then goes silent
+            b.publish(k, 10 * k, np.array([1.0, 2.0, float(k)]))
+            got = a.wait_for(10 * k, 10.0)
+            assert got[1].time_boot_ms == 10 * k
+            assert set(a.fresh(10 * k)) == {1}
+        assert set(a.fresh(1500)) == {1}  # age 500 ms == bound: still fresh
+        t0 = time.monotonic()
+        assert a.wait_for(1510, 10.0)[1].time_boot_ms == 1000  # already stale: not waited for
+        assert time.monotonic() - t0 < 5.0
+        for now in range(1510, 2001, 10):
+            assert a.fresh(now) == {}
+        warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
+        assert len(warnings) == 1 and "neighbour 1 stale" in warnings[0].getMessage()
+        assert a.counters["stale_edges"] == 1
+
+        b.publish(101, 2010, np.array([1.0, 2.0, 101.0]))  # resumes
+        assert a.wait_for(2010, 10.0, skip_stale=False)[1].seq == 101
+        assert set(a.fresh(2010)) == {1}
+        assert set(a.fresh(2020)) == {1}
+        infos = [r for r in caplog.records if r.levelno == logging.INFO and "fresh again" in r.getMessage()]
+        assert len(infos) == 1
+        c = a.counters
+        assert (c["stale_edges"], c["recovered_edges"], c["received"]) == (1, 1, 102)
+
+
+def test_never_heard_neighbour_warns_once_after_the_bound(caplog):
+    a, _ = _pair(27425)
+    with a:  # neighbour 1 never starts
+        caplog.set_level(logging.WARNING, logger="loadshare.bridge.neighbours")
+        assert a.fresh(0) == {} and a.fresh(500) == {}
+        assert not caplog.records
+        assert a.fresh(510) == {} and a.fresh(520) == {}
+        assert len(caplog.records) == 1 and "never heard" in caplog.records[0].getMessage()
+        assert a.wait_for(0, 0.2) == {}
+        assert a.counters["wait_timeouts"] == 1
+
+
+def test_malformed_payloads_are_dropped_and_counted():
+    port = 27431
+    bus = NeighbourBus("raw", 1, [0, 2], range(4), staleness_s=0.5,
+                       config=session_config(listen=[_ep(port)], connect=[]))
+    raw_cfg = session_config(listen=[], connect=[_ep(port)])
+    with bus, zenoh.open(raw_cfg) as raw:
+        pub = raw.declare_publisher(state_key("raw", 0), express=True,
+                                    congestion_control=zenoh.CongestionControl.BLOCK)
+        pub2 = raw.declare_publisher(state_key("raw", 2), express=True,
+                                     congestion_control=zenoh.CongestionControl.BLOCK)
+        deadline = time.monotonic() + 20
+        while not (pub.matching_status and pub2.matching_status):
+            assert time.monotonic() < deadline, "bus subscriber never matched"
+            time.sleep(0.01)
+        good = encode_state(0, 5, 50, [1.0, 2.0, 3.0])
+        wrong_version = bytearray(good)
+        wrong_version[4] = 2
+        nan = bytearray(good)
+        nan[16:24] = np.array([np.nan]).tobytes()
+        pub.put(good)                                      # accepted
+        pub.put(b"\x00garbage")                            # malformed
+        pub.put(bytes(nan))                                # malformed
+        pub.put(good[:40])                                 # malformed (short)
+        pub.put(bytes(wrong_version))                      # bad version
+        pub.put(good)                                      # duplicate seq 5
+        pub.put(encode_state(0, 3, 30, [0.0, 0.0, 0.0]))   # out of order
+        pub.put(encode_state(9, 6, 60, [0.0, 0.0, 0.0]))   # unknown id
+        pub.put(encode_state(3, 6, 60, [0.0, 0.0, 0.0]))   # known id, not a neighbour
+        pub.put(encode_state(2, 6, 60, [0.0, 0.0, 0.0]))   # neighbour 2's id on neighbour 0's key
+        raw.put(state_key("raw", 3), encode_state(3, 1, 60, [9.0, 9.0, 9.0]))  # non-neighbour key
+        pub.put(encode_state(0, 6, 60, [4.0, 5.0, 6.0]))   # accepted: the bus keeps delivering
+        pub2.put(encode_state(2, 0, 60, [7.0, 8.0, 9.0]))  # neighbour 2: accepted
+        got = bus.wait_for(60, 20.0)
+        assert got[0].seq == 6 and got[0].position_ned_m.tolist() == [4.0, 5.0, 6.0]
+        assert got[2].position_ned_m.tolist() == [7.0, 8.0, 9.0]
+        assert set(got) == {0, 2}
+        c = bus.counters
+        assert c["wait_timeouts"] == 0
+        assert c["received"] == 3
+        assert c["dropped_malformed"] == 3
+        assert c["dropped_bad_schema_version"] == 1
+        assert c["dropped_duplicate"] == 1
+        assert c["dropped_out_of_order"] == 1
+        assert c["dropped_unknown_id"] == 1
+        assert c["dropped_not_neighbour"] == 1
+        assert c["dropped_id_mismatch"] == 1
+        assert set(bus.latest()) == {0, 2}
