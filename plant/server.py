@@ -1,0 +1,473 @@
+"""``loadshare plant``: the payload and all n AMs served as MAVLink 2 vehicles over UDP.
+
+One non-blocking UDP socket per vehicle, bound to ``host:local_port(i)``; a single
+selector loop serves all of them. Each vehicle sends to ``host:offboard_port(i)``,
+to the GCS port (if not 0) and to every address it has heard valid MAVLink from.
+Clocks follow system contract 4 (lockstep / real time); see docs/plant.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import math
+import os
+import selectors
+import signal
+import socket
+import struct
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+from loadshare.bridge.ports import layout  # noqa: E402
+from loadshare.bridge.scenario import Scenario, load_scenario  # noqa: E402
+from loadshare.plant import telemetry  # noqa: E402
+from loadshare.plant.dynamics import Plant  # noqa: E402
+from loadshare.plant.vehicle import Vehicle  # noqa: E402
+from loadshare.tools.records import TruthRecorder  # noqa: E402
+
+__all__ = ["add_arguments", "run", "PlantServer"]
+
+log = logging.getLogger("loadshare.plant")
+
+if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # imported earlier without MAVLINK20
+    mavutil.set_dialect(mavutil.current_dialect)
+_mavlink = mavutil.mavlink
+
+_MAX_PEERS = 8
+_HEARTBEAT_WALL_S = 1.0
+
+
+def _event(event: str, **fields) -> None:
+    """One structured log line: ``event=NAME key=value ...``."""
+    if log.isEnabledFor(logging.INFO):
+        log.info("event=%s %s", event, " ".join(f"{k}={v}" for k, v in fields.items()))
+
+
+class _Link:
+    """The UDP side of one vehicle: socket, destinations, parsers, encoder, tlog."""
+
+    def __init__(self, i: int, sock: socket.socket, fixed: list[tuple[str, int]], tlog_path: Path | None):
+        self.i = i
+        self.sock = sock
+        self.fixed = list(dict.fromkeys(fixed))
+        self.peers: dict[tuple[str, int], object] = {}  # address -> parser
+        self.dests = list(self.fixed)
+        self.tlog = open(tlog_path, "wb") if tlog_path else None
+        self.send_errors = 0
+        self.mav = _mavlink.MAVLink(self, srcSystem=i + 1, srcComponent=1)
+
+    def write(self, buf: bytes) -> None:
+        """File interface used by ``MAVLink.send``: one frame to every destination (+ tlog)."""
+        for addr in self.dests:
+            try:
+                self.sock.sendto(buf, addr)
+            except OSError:
+                self.send_errors += 1
+        if self.tlog:
+            self.tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + buf)
+
+    def log_rx(self, buf: bytes) -> None:
+        if self.tlog:
+            self.tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(buf))
+
+    def parser(self, addr: tuple[str, int]):
+        p = self.peers.get(addr)
+        if p is None:
+            p = _mavlink.MAVLink(None, srcSystem=self.i + 1, srcComponent=1)
+            p.robust_parsing = True
+        return p
+
+    def add_peer(self, addr: tuple[str, int], parser) -> None:
+        if addr in self.peers:
+            return
+        if len(self.peers) >= _MAX_PEERS:
+            self.peers.pop(next(iter(self.peers)))
+        self.peers[addr] = parser
+        self.dests = list(dict.fromkeys(self.fixed + list(self.peers)))
+        _event("peer", vehicle=self.i, addr=f"{addr[0]}:{addr[1]}")
+
+    def close(self) -> None:
+        if self.tlog and not self.tlog.closed:
+            self.tlog.close()
+        self.sock.close()
+
+
+class PlantServer:
+    """The plant process.
+
+    Parameters
+    ----------
+    sc : Scenario
+        Scenario (dialect and host already overridden as wanted).
+    lockstep : bool
+        Lockstep (True) or real-time clock.
+    speed : float
+        Real-time factor (sim seconds per wall second) of real-time pacing.
+    out_dir : path or None
+        Where truth.csv and vehicle{i}.tlog go; None = no records.
+    lockstep_timeout_s : float
+        Wall-clock watchdog of a vehicle that stops answering in lockstep.
+    steps : int
+        Control steps after the start gate before the plant exits.
+    """
+
+    def __init__(self, sc: Scenario, lockstep: bool, speed: float, out_dir: Path | None, lockstep_timeout_s: float, steps: int):
+        self.sc = sc
+        self.lockstep = lockstep
+        self.speed = speed
+        self.timeout = lockstep_timeout_s
+        self.steps = steps
+        self.ts = sc.control_period_s
+        self.plant = Plant.from_scenario(sc)
+        self.payload_ned = np.asarray(sc.payload.position_ned_m, dtype=float)
+        self.stop = False
+        self.t = 0.0  # simulation time since boot [s]
+        self.wall0 = time.monotonic()
+        lay = layout(sc)
+        host = sc.network.host
+        self.sel = selectors.DefaultSelector()
+        self.links: list[_Link] = []
+        self.vehicles: list[Vehicle] = []
+        limit = max(50.0, 2.0 * sc.control.max_speed_mps)
+        if out_dir is not None:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            for i in range(sc.n):
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                try:
+                    sock.bind((host, lay.local_port(i)))
+                except OSError as exc:
+                    sock.close()
+                    raise OSError(f"cannot bind {host}:{lay.local_port(i)} (vehicle {i}): {exc.strerror}") from None
+                sock.setblocking(False)
+                fixed = [(host, lay.offboard_port(i))] + ([(host, lay.gcs_port)] if lay.gcs_port else [])
+                link = _Link(i, sock, fixed, out_dir / f"vehicle{i}.tlog" if out_dir else None)
+                self.links.append(link)
+                self.vehicles.append(Vehicle(i, sc.network.dialect, link.mav, limit, log=self._vlog))
+                self.sel.register(sock, selectors.EVENT_READ, i)
+        except OSError:
+            self.close()
+            raise
+        self.truth = TruthRecorder(out_dir / "truth.csv", sc.n, flush_every=1) if out_dir else None
+        self.last_hb_wall = [-math.inf] * sc.n
+        self.unresponsive = [False] * sc.n
+        self.expect_stamp: int | None = None
+        self.answered = [False] * sc.n
+        _event("start", n=sc.n, dialect=sc.network.dialect, clock="lockstep" if lockstep else "realtime",
+               local=f"{host}:{lay.local_port(0)}", offboard=f"{host}:{lay.offboard_port(0)}", gcs=lay.gcs_port)
+
+    def _vlog(self, event: str, **fields) -> None:
+        _event(event, **fields)
+
+    # ------------------------------------------------------------------ I/O
+
+    def wall(self) -> float:
+        return time.monotonic() - self.wall0
+
+    def _views(self, stamp_ms: int) -> telemetry.AmViews:
+        s = self.plant.state
+        return telemetry.am_views(s.q, s.omega, s.r, s.v, self.payload_ned, stamp_ms)
+
+    def _send(self, i: int, msg) -> None:
+        if msg is not None:
+            self.links[i].mav.send(msg)
+
+    def _emit(self, i: int, msg_id: int, views: telemetry.AmViews) -> None:
+        m = telemetry.build(self.links[i].mav, msg_id, self.vehicles[i], views, i, int(time.time() * 1e6))
+        if m is not None:
+            self._send(i, m)
+            if msg_id == 0:
+                self.last_hb_wall[i] = self.wall()
+
+    def _serve_due(self, i: int, views: telemetry.AmViews, sched_now: float, skip: tuple[int, ...] = ()) -> None:
+        v = self.vehicles[i]
+        v.set_schedule_clock(sched_now)
+        for mid in v.schedule.due(sched_now):
+            if mid not in skip:
+                self._emit(i, mid, views)
+        if self.wall() - self.last_hb_wall[i] >= _HEARTBEAT_WALL_S:
+            self._emit(i, 0, views)
+
+    def _drain_requests(self, i: int, views: telemetry.AmViews) -> None:
+        v = self.vehicles[i]
+        while v.requested:
+            self._emit(i, v.requested.pop(0), views)
+
+    def poll(self, timeout: float, stamp_ms: int) -> None:
+        """Receive and handle everything that arrives within ``timeout`` [s wall]."""
+        for key, _ in self.sel.select(max(0.0, timeout)):
+            i = key.data
+            link, veh = self.links[i], self.vehicles[i]
+            while True:
+                try:
+                    data, addr = link.sock.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:
+                    veh.counters["recv_error"] += 1
+                    break
+                self._datagram(i, link, veh, data, addr, stamp_ms)
+
+    def _datagram(self, i: int, link: _Link, veh: Vehicle, data: bytes, addr, stamp_ms: int) -> None:
+        parser = link.parser(addr)
+        try:
+            msgs = parser.parse_buffer(data) or []
+        except Exception as exc:  # noqa: BLE001 - pymavlink raises many kinds on hostile input
+            veh.counters["parse_error"] += 1
+            _event("parse_error", vehicle=i, error=type(exc).__name__)
+            msgs = []
+        if parser.buf_len() > 0:  # a datagram holds whole frames: drop a torn tail
+            veh.counters["truncated"] += 1
+            parser = _mavlink.MAVLink(None, srcSystem=i + 1, srcComponent=1)
+            parser.robust_parsing = True
+            if addr in link.peers:
+                link.peers[addr] = parser
+        good = False
+        views = None
+        for m in msgs:
+            if m.get_type() != "BAD_DATA":
+                good = True
+                link.log_rx(m.get_msgbuf())
+            if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and veh.accepts_target(m):
+                if self.unresponsive[i]:
+                    self.unresponsive[i] = False
+                    _event("rejoin", vehicle=i, t=f"{self.t:.3f}")
+                if self.expect_stamp is not None and int(m.time_boot_ms) == self.expect_stamp:
+                    self.answered[i] = True
+            try:
+                replies = veh.handle(m, self.t, self.wall(), self.plant.state.q)
+            except Exception as exc:  # noqa: BLE001 - one bad message must not stop the plant
+                veh.counters["handler_error"] += 1
+                _event("handler_error", vehicle=i, msg=m.get_type(), error=repr(exc))
+                replies = []
+            for r in replies:
+                self._send(i, r)
+            if veh.requested:
+                views = views or self._views(stamp_ms)
+                self._drain_requests(i, views)
+        if good:
+            link.add_peer(addr, parser)
+        elif msgs:
+            veh.counters["garbage_datagram"] += 1
+
+    def flush(self) -> None:
+        for link in self.links:
+            if link.tlog:
+                link.tlog.flush()
+
+    # ------------------------------------------------------------------ clocks
+
+    def _all_active(self) -> bool:
+        return all(v.active for v in self.vehicles)
+
+    def _gate_tick(self, views: telemetry.AmViews, sched_now: float) -> None:
+        for i, v in enumerate(self.vehicles):
+            for m in v.tick(self.t, self.wall()):
+                self._send(i, m)
+            self._serve_due(i, views, sched_now)
+        self.flush()
+
+    def _truth_row(self, t: float) -> None:
+        """Truth row of the current state at time ``t`` [s since the start gate]."""
+        if self.truth:
+            s = self.plant.state
+            self.truth.write(t, s.q, s.omega, s.r, s.v)
+
+    def run_lockstep(self) -> int:
+        """Contract 4, lockstep. Returns the exit status."""
+        # Gate: sim time frozen at 0, wall-clock paced service, stamps 0.
+        next_tick = self.wall()
+        while not self.stop:
+            self.poll(next_tick - self.wall(), 0)
+            if self.wall() < next_tick:
+                continue
+            self._gate_tick(self._views(0), self.wall())
+            next_tick += self.ts
+            if self.wall() - next_tick > 0.5:
+                next_tick = self.wall()
+            if self._all_active():
+                break
+        if self.stop:
+            return 0
+        _event("gate_open", t="0.000", wall=f"{self.wall():.3f}")
+        for v in self.vehicles:
+            v.schedule.reset(0.0)
+        for k in range(self.steps + 1):
+            if self.stop:
+                break
+            self.t = k * self.ts
+            stamp = int(round(self.t * 1000))
+            self._truth_row(self.t)
+            views = self._views(stamp)
+            for i, v in enumerate(self.vehicles):
+                for m in v.tick(self.t, self.wall()):
+                    self._send(i, m)
+                self._emit(i, 32, views)
+                self._emit(i, 31, views)
+                self._serve_due(i, views, self.t, skip=(31, 32))
+            self.flush()
+            if k == self.steps:
+                break
+            self._wait_step(stamp, views)
+            u = np.array([v.u_applied() for v in self.vehicles])
+            self.plant.advance(u, self.sc.substeps)
+        if not self.stop:
+            _event("end", t=f"{self.t:.3f}", steps=self.steps)
+        return 0
+
+    def _wait_step(self, stamp: int, views: telemetry.AmViews) -> None:
+        self.expect_stamp = stamp
+        self.answered = [False] * self.sc.n
+        sent = self.wall()
+        while not self.stop:
+            waiting = [
+                i for i, v in enumerate(self.vehicles)
+                if v.active and not self.unresponsive[i] and not self.answered[i]
+            ]
+            now = self.wall()
+            if not waiting:
+                pace_until = sent + self.ts / self.speed
+                if any(self.answered) or now >= pace_until:
+                    break
+                self.poll(min(pace_until - now, 0.05), stamp)
+                continue
+            if now - sent > self.timeout:
+                for i in waiting:
+                    self.unresponsive[i] = True
+                    _event("watchdog", vehicle=i, t=f"{self.t:.3f}", waited_s=f"{now - sent:.2f}")
+                    self._send(i, self.vehicles[i].text(4, f"Plant: vehicle {i + 1} stopped answering setpoints"))
+                continue
+            self.poll(min(0.05, self.timeout - (now - sent) + 1e-3), stamp)
+            for i in range(self.sc.n):  # wall-clock heartbeats while waiting
+                if self.wall() - self.last_hb_wall[i] >= _HEARTBEAT_WALL_S:
+                    self._emit(i, 0, views)
+            self.flush()
+        self.expect_stamp = None
+
+    def run_realtime(self) -> int:
+        """Contract 4, real time paced at ``speed``. Returns the exit status."""
+        k = 0
+        start_k: int | None = None
+        base_wall = self.wall()
+        while not self.stop:
+            target = base_wall + (k * self.ts) / self.speed
+            now = self.wall()
+            if now < target:
+                self.poll(target - now, int(round(self.t * 1000)))
+                continue
+            if now - target > 0.5:
+                _event("overrun", t=f"{self.t:.3f}", behind_s=f"{now - target:.3f}")
+                base_wall = now - (k * self.ts) / self.speed
+            self.t = k * self.ts
+            if start_k is None and self._all_active():
+                start_k = k
+                _event("gate_open", t=f"{self.t:.3f}", wall=f"{now:.3f}")
+            stamp = int(round(self.t * 1000))
+            views = self._views(stamp)
+            if start_k is not None:
+                self._truth_row((k - start_k) * self.ts)
+            for i, v in enumerate(self.vehicles):
+                for m in v.tick(self.t, now):
+                    self._send(i, m)
+                self._serve_due(i, views, self.t)
+            self.flush()
+            if start_k is not None:
+                if k - start_k >= self.steps:
+                    _event("end", t=f"{self.t:.3f}", steps=self.steps)
+                    break
+                u = np.array([v.u_applied() for v in self.vehicles])
+                self.plant.advance(u, self.sc.substeps)
+            k += 1
+        return 0
+
+    def close(self) -> None:
+        """Flush records and release the sockets."""
+        if getattr(self, "truth", None):
+            self.truth.close()
+        for link in self.links:
+            try:
+                self.sel.unregister(link.sock)
+            except (KeyError, ValueError):
+                pass
+            link.close()
+        for i, v in enumerate(self.vehicles):
+            if v.counters:
+                _event("counters", vehicle=i, **dict(sorted(v.counters.items())))
+
+
+# ---------------------------------------------------------------------- CLI
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``loadshare plant``."""
+    p.add_argument("scenario", help="scenario TOML file")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", dest="lockstep", action="store_true", default=True,
+                      help="simulated time advances only when every active vehicle answered (default)")
+    mode.add_argument("--realtime", dest="lockstep", action="store_false", help="simulated time follows the wall clock")
+    p.add_argument("--speed", type=float, default=1.0, help="real-time factor (sim s per wall s), default 1")
+    p.add_argument("--dialect", choices=("px4", "ardupilot"), default=None, help="autopilot to imitate (default: scenario)")
+    p.add_argument("--out", type=Path, default=None, help="directory for truth.csv and vehicle{i}.tlog (default: none)")
+    p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
+                   help="wall-clock seconds before a silent vehicle is no longer waited for (default 5)")
+    p.add_argument("--host", default=None, help="address to bind and send to (default: scenario network.host)")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="simulated seconds after the start gate")
+    p.add_argument("--n", type=int, default=None, help="override the number of AMs")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+
+
+def _setup_logging(level: str) -> None:
+    if not log.handlers:
+        h = logging.StreamHandler(sys.stderr)
+        h.setFormatter(logging.Formatter("ts=%(asctime)s level=%(levelname)s %(message)s"))
+        log.addHandler(h)
+        log.propagate = False
+    log.setLevel(level)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``loadshare plant``."""
+    from loadshare.tools.cli import CliError
+
+    _setup_logging(args.log_level)
+    sc = load_scenario(args.scenario)
+    if args.n is not None:
+        sc = sc.with_n(args.n)
+    net = sc.network
+    if args.dialect:
+        net = dataclasses.replace(net, dialect=args.dialect)
+    if args.host:
+        net = dataclasses.replace(net, host=args.host)
+    sc = dataclasses.replace(sc, network=net)
+    if not (math.isfinite(args.speed) and args.speed > 0):
+        raise CliError(f"--speed {args.speed} must be > 0")
+    if not (math.isfinite(args.lockstep_timeout) and args.lockstep_timeout > 0):
+        raise CliError(f"--lockstep-timeout {args.lockstep_timeout} must be > 0")
+    duration = sc.duration_s if args.duration is None else args.duration
+    if not (math.isfinite(duration) and duration > 0):
+        raise CliError(f"--duration {args.duration} must be > 0")
+    steps = int(round(duration / sc.control_period_s))
+    try:
+        server = PlantServer(sc, args.lockstep, args.speed, args.out, args.lockstep_timeout, steps)
+    except OSError as exc:
+        raise CliError(str(exc)) from None
+
+    def _stop(signum, _frame):
+        server.stop = True
+        _event("signal", signal=signal.Signals(signum).name)
+
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        return server.run_lockstep() if args.lockstep else server.run_realtime()
+    finally:
+        server.close()
+        for s, h in old.items():
+            signal.signal(s, h)

@@ -1,0 +1,178 @@
+"""Helpers for tests of the plant process: temporary scenarios, a plant subprocess, pymavlink clients.
+
+Used by ``tests/test_plant_*.py``; real processes and real UDP on loopback.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+__all__ = ["write_scenario", "PlantProcess", "Client", "free_port_block", "PX4_OFFBOARD", "PX4_HOLD"]
+
+PX4_OFFBOARD = 393216
+PX4_HOLD = 50593792
+
+
+def free_port_block(count: int, lo: int = 24000, hi: int = 30000) -> int:
+    """A base port such that ``count`` consecutive UDP ports are free on 127.0.0.1 (best effort)."""
+    import random
+
+    rng = random.Random(os.getpid() ^ int(time.time() * 1e6))
+    for _ in range(200):
+        base = rng.randrange(lo, hi - count)
+        socks = []
+        try:
+            for p in range(base, base + count):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", p))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free port block")
+
+
+def write_scenario(
+    path: Path,
+    n: int = 3,
+    dialect: str = "px4",
+    present: bool = True,
+    attitude: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0),
+    duration_s: float = 30.0,
+    rate_hz: float = 100.0,
+    extra: str = "",
+) -> tuple[Path, int, int]:
+    """Write a small scenario with free ports. Returns (path, offboard_base, local_base)."""
+    base = free_port_block(2 * n + 2)
+    off, loc = base, base + n + 1
+    text = f"""
+[scenario]
+name = "plant-test"
+duration_s = {duration_s}
+seed = 3
+
+[payload]
+initial_attitude = [{", ".join(repr(float(x)) for x in attitude)}]
+present = {"true" if present else "false"}
+
+[formation]
+n = {n}
+
+[control]
+rate_hz = {rate_hz}
+
+[network]
+offboard_base_port = {off}
+local_base_port = {loc}
+gcs_port = 0
+dialect = "{dialect}"
+{extra}
+"""
+    path.write_text(text)
+    return path, off, loc
+
+
+class PlantProcess:
+    """``loadshare plant`` as a subprocess; always ``stop()`` it (fixtures do)."""
+
+    def __init__(self, scenario: Path, *args: str, log_path: Path | None = None):
+        self.log_path = log_path
+        self._log = open(log_path, "wb") if log_path else subprocess.DEVNULL
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "loadshare.tools.cli", "plant", str(scenario), *args],
+            stdout=subprocess.DEVNULL,
+            stderr=self._log,
+        )
+
+    def wait(self, timeout: float) -> int:
+        return self.proc.wait(timeout)
+
+    def stop(self) -> int | None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        if self._log is not subprocess.DEVNULL:
+            self._log.close()
+        return self.proc.returncode
+
+    def log_text(self) -> str:
+        return self.log_path.read_text(errors="replace") if self.log_path else ""
+
+
+class Client:
+    """A pymavlink client listening on a vehicle's offboard port (``udpin``)."""
+
+    def __init__(self, port: int, source_system: int = 250, source_component: int = 190):
+        self.m = mavutil.mavlink_connection(
+            f"udpin:127.0.0.1:{port}", source_system=source_system, source_component=source_component
+        )
+        self.port = port
+
+    @property
+    def mav(self):
+        return self.m.mav
+
+    def recv(self, types=None, timeout: float = 10.0, cond=None):
+        """Next message of ``types`` (list) satisfying ``cond``; None on timeout."""
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            msg = self.m.recv_match(type=types, blocking=True, timeout=min(left, 0.2))
+            if msg is None:
+                continue
+            if cond is None or cond(msg):
+                return msg
+
+    def heartbeat(self, timeout: float = 20.0):
+        hb = self.recv(["HEARTBEAT"], timeout)
+        if hb is None:
+            raise TimeoutError(f"no heartbeat on port {self.port}")
+        self.m.target_system, self.m.target_component = hb.get_srcSystem(), 1
+        return hb
+
+    def command(self, cmd: int, *params: float, timeout: float = 5.0, target=None, use_int: bool = False):
+        """Send COMMAND_LONG (or COMMAND_INT) and return its COMMAND_ACK (or None)."""
+        p = list(params) + [0.0] * (7 - len(params))
+        ts, tc = target if target else (self.m.target_system, 1)
+        if use_int:
+            self.mav.command_int_send(ts, tc, 0, cmd, 0, 0, p[0], p[1], p[2], p[3], int(p[4]), int(p[5]), p[6])
+        else:
+            self.mav.command_long_send(ts, tc, cmd, 0, *p)
+        return self.recv(["COMMAND_ACK"], timeout, cond=lambda a: a.command == cmd)
+
+    def setpoint(self, stamp_ms: int, vx: float, vy: float, vz: float, frame: int = 1, mask: int = 1479, target=None):
+        ts, tc = target if target else (self.m.target_system, 1)
+        self.mav.set_position_target_local_ned_send(
+            stamp_ms, ts, tc, frame, mask, 0, 0, 0, vx, vy, vz, 0, 0, 0, 0, 0
+        )
+
+    def stream_setpoints(self, seconds: float, vel=(0.0, 0.0, 0.0), frame: int = 1, hz: float = 20.0) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.setpoint(0, *vel, frame=frame)
+            self.m.recv_match(blocking=True, timeout=1.0 / hz)
+
+    def close(self) -> None:
+        self.m.close()
+
+
+def isclose(a: float, b: float, tol: float) -> bool:
+    return math.isfinite(a) and abs(a - b) <= tol
