@@ -29,10 +29,11 @@ Decoding checks magic, version, exact length, finite floats and reserved flag bi
 Received messages that fail a check are dropped and counted, never raised; see
 :attr:`NeighbourBus.counters` for the counter names and the order of the checks.
 
-Threading: Zenoh subscriber callbacks run directly on Zenoh's receive threads
-(``zenoh.handlers.Callback(..., indirect=False)``); they decode, take one lock, update
-the latest state and wake :meth:`NeighbourBus.wait_for` when its last missing
-neighbour arrives.
+Threading: subscriber callbacks are plain Python callables, which zenoh-python runs on
+its own callback thread (the default ``indirect=True``; running them directly on the
+network thread with ``indirect=False`` was not faster here: p99 worse, GIL contention).
+They decode, take one lock, update the latest state and wake
+:meth:`NeighbourBus.wait_for` only when its last missing neighbour arrives.
 """
 
 from __future__ import annotations
@@ -272,6 +273,8 @@ class NeighbourBus:
         self.known_ids = frozenset(int(j) for j in known_ids)
         if self.agent_id in self.neighbours:
             raise ValueError(f"agent {agent_id} cannot be its own neighbour")
+        if not self.known_ids.issuperset(self.neighbours):
+            raise ValueError(f"neighbours {sorted(set(self.neighbours) - self.known_ids)} are not known ids")
         self.staleness_s = float(staleness_s)
         self._staleness_ms = self.staleness_s * 1000.0
         self.clock = clock
@@ -306,10 +309,10 @@ class NeighbourBus:
             )
             for j in self.neighbours:
                 self._entities.append(self._session.declare_subscriber(
-                    state_key(self.swarm, j), zenoh.handlers.Callback(self._make_callback(j), indirect=False)))
+                    state_key(self.swarm, j), self._make_callback(j)))
                 self._entities.append(self._session.liveliness().declare_subscriber(
                     alive_key(self.swarm, j),
-                    zenoh.handlers.Callback(self._make_alive_callback(j), indirect=False), history=True))
+                    self._make_alive_callback(j), history=True))
             self._entities.append(self._session.liveliness().declare_token(alive_key(self.swarm, self.agent_id)))
         except Exception:
             self.close()

@@ -11,6 +11,8 @@ Modes
               stamp k; pong (id 1) waits for k and echoes it. Ping reports one-way
               latencies (pong's receive time − ping's send time, both
               ``time.monotonic()``) and round trips.
+``latency``   ping here + pong in a child process; prints p50/p99 [µs], e.g.
+              ``python tests/neighbour_helper.py latency --steps 2000 --base-port 27500``.
 """
 
 from __future__ import annotations
@@ -86,9 +88,28 @@ def ping_pong(args) -> dict:
             "counters": counters}
 
 
+def latency(args) -> dict:
+    """Run pong in a child process and ping here; one-way and round-trip percentiles [µs]."""
+    import subprocess
+
+    child = subprocess.Popen([sys.executable, __file__, "pong", "--steps", str(args.steps),
+                              "--base-port", str(args.base_port), "--swarm", args.swarm],
+                             stdout=subprocess.PIPE, text=True)
+    args.mode = "ping"
+    a = ping_pong(args)
+    b = json.loads(child.communicate(timeout=120)[0].strip().splitlines()[-1])
+    n = args.steps
+    one_way = np.array([r - s for s, r in zip(a["sends"][:n], b["recv"][:n])]) * 1e6
+    rtt = np.array(a["rtts"][:n]) * 1e6
+    pct = lambda x, q: round(float(np.percentile(x, q)), 1)  # noqa: E731
+    return {"messages": n, "one_way_us": {"p50": pct(one_way, 50), "p99": pct(one_way, 99), "max": round(float(one_way.max()), 1)},
+            "round_trip_us": {"p50": pct(rtt, 50), "p99": pct(rtt, 99)},
+            "drops": {k: v for k, v in a["counters"].items() if k.startswith("dropped_") and v}}
+
+
 def main() -> int:
     p = argparse.ArgumentParser()
-    p.add_argument("mode", choices=["lockstep", "ping", "pong"])
+    p.add_argument("mode", choices=["lockstep", "ping", "pong", "latency"])
     p.add_argument("--swarm", default="test")
     p.add_argument("--id", type=int, default=0)
     p.add_argument("--neighbours", default="")
@@ -97,7 +118,10 @@ def main() -> int:
     p.add_argument("--base-port", type=int, default=27400)
     p.add_argument("--connect", default=None, help="client mode via this router endpoint")
     args = p.parse_args()
-    out = lockstep(args) if args.mode == "lockstep" else ping_pong(args)
+    if args.mode == "latency":
+        out = latency(args)
+    else:
+        out = lockstep(args) if args.mode == "lockstep" else ping_pong(args)
     sys.stdout.write(json.dumps(out) + "\n")
     return 0
 
