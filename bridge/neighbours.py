@@ -61,6 +61,7 @@ __all__ = [
     "state_key",
     "alive_key",
     "NeighbourBus",
+    "COUNTER_NAMES",
 ]
 
 MAGIC = b"LSNB"

@@ -131,3 +131,25 @@ def test_zenoh_config_for_agent_three_cases(tmp_path):
         zenoh_config_for_agent(sc, 3, zenoh_config_file=str(f), zenoh_connect="tcp/1.2.3.4:7447")
     with pytest.raises(ValueError, match="out of range"):
         zenoh_config_for_agent(sc, 8)
+
+
+def test_cli_glue_reports_one_line_errors(tmp_path):
+    import argparse
+    import subprocess
+    import sys
+
+    from loadshare.bridge.zenoh_config import add_zenoh_arguments, config_from_args
+    from loadshare.tools.cli import CliError
+
+    sc = load_scenario(ROOT / "scenarios" / "paper-nominal.toml")
+    parser = argparse.ArgumentParser()
+    add_zenoh_arguments(parser)
+    args = parser.parse_args(["--zenoh-config", str(tmp_path / "nope.json5")])
+    with pytest.raises(CliError, match="not found"):
+        config_from_args(sc, 0, args)
+    cfg = config_from_args(sc, 0, parser.parse_args(["--zenoh-connect", "tcp/127.0.0.1:7447"]))
+    assert json.loads(cfg.get_json("mode")) == "client"
+    res = subprocess.run([sys.executable, "-m", "loadshare.bridge.zenoh_router", "--config",
+                          str(tmp_path / "nope.json5")], capture_output=True, text=True, timeout=30)
+    assert res.returncode == 2
+    assert res.stderr.strip().count("\n") == 0 and "not found" in res.stderr
