@@ -72,4 +72,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # ``python -m loadshare.tools.cli``: run the imported module's main, so that the
+    # CliError raised by subcommand modules (loadshare.tools.cli.CliError) is the class
+    # main() catches, not a copy defined in __main__.
+    from loadshare.tools.cli import main as _main
+
+    sys.exit(_main())
