@@ -506,16 +506,16 @@ def _check_cross(sc: Scenario) -> None:
             f"scenario error: formation.radius_max_m = {f.radius_max_m!r} is out of range "
             f"(allowed: >= formation.radius_min_m = {f.radius_min_m!r})"
         )
+    if abs(sc.control_period_s * 1000 - round(sc.control_period_s * 1000)) > 1e-9:
+        raise ScenarioError(
+            f"scenario error: control.rate_hz = {sc.control.rate_hz!r} is out of range "
+            "(allowed: a period that is a whole number of milliseconds, e.g. 20, 50, 100, 250, 500, 1000)"
+        )
     ratio = sc.control_period_s / sc.plant.dt_s
     if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
         raise ScenarioError(
             f"scenario error: plant.dt_s = {sc.plant.dt_s!r} is out of range "
             f"(allowed: 1/control.rate_hz = {sc.control_period_s!r} divided by a whole number)"
-        )
-    if abs(sc.control_period_s * 1000 - round(sc.control_period_s * 1000)) > 1e-9:
-        raise ScenarioError(
-            f"scenario error: control.rate_hz = {sc.control.rate_hz!r} is out of range "
-            "(allowed: a period that is a whole number of milliseconds, e.g. 20, 50, 100, 250, 500, 1000)"
         )
     q = np.asarray(sc.payload.initial_attitude)
     if np.linalg.norm(q) < 1e-6:

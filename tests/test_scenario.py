@@ -1,0 +1,94 @@
+"""Scenario loading and validation: one clear line naming the key and the allowed range."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from loadshare.bridge.scenario import ScenarioError, load_scenario, parse_scenario
+
+
+def _doc(**sections):
+    doc = {"scenario": {"name": "t"}}
+    doc.update(sections)
+    return doc
+
+
+@pytest.mark.parametrize(
+    "doc, fragment",
+    [
+        (_doc(control={"kp": -1.0}), "control.kp = -1.0 is out of range (allowed: > 0)"),
+        (_doc(control={"kp": "ten"}), "control.kp = 'ten' must be a number"),
+        (_doc(control={"kq": float("nan")}), "control.kq = nan must be finite"),
+        (_doc(formation={"n": 2}), "formation.n = 2 is out of range (allowed: >= 3 and <= 250)"),
+        (_doc(formation={"n": 8.5}), "formation.n = 8.5 must be an integer"),
+        (_doc(formation={"radius_min_m": 2.0, "radius_max_m": 1.0}), "formation.radius_max_m = 1.0 is out of range"),
+        (_doc(payload={"inertia_kgm2": [1.0, 2.0]}), "payload.inertia_kgm2 = [1.0, 2.0] must have 3 elements"),
+        (_doc(payload={"inertia_kgm2": [1.0, -2.0, 3.0]}), "payload.inertia_kgm2"),
+        (_doc(payload={"mass": 3.0}), "unknown key payload.mass"),
+        (_doc(control={"rate_hz": 30.0}), "control.rate_hz = 30.0 is out of range"),
+        (_doc(plant={"dt_s": 0.003}), "plant.dt_s = 0.003 is out of range"),
+        (_doc(roles={"default": "boss"}), "roles.default = 'boss' is out of range"),
+        (_doc(roles={"default": "follower", "leaders": [9]}), "roles.leaders = [9] is out of range (allowed: ids 0..7)"),
+        (_doc(roles={"default": "follower"}), "at least one AM must be 'nominal' or 'leader'"),
+        (_doc(network={"dialect": "inav"}), "network.dialect = 'inav' is out of range (allowed: 'px4' or 'ardupilot')"),
+        (_doc(formation={"graph": "edges", "edges": [[0, 1], [1, 0], [2, 3]], "n": 4}), "formation.edges"),
+        (_doc(extra={"x": 1}), "unknown table [extra]"),
+        ({"scenario": {"name": "bad name!"}}, "scenario.name = 'bad name!'"),
+        ({"payload": {}}, "missing [scenario] table"),
+    ],
+)
+def test_bad_values_name_the_key(doc, fragment):
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(doc)
+    msg = str(exc.value)
+    assert fragment in msg
+    assert "\n" not in msg and msg.startswith("scenario error: ")
+
+
+def test_paper_files_load_with_table1_values(scenario_dir):
+    sc = load_scenario(scenario_dir / "paper-nominal.toml")
+    c = sc.control
+    assert (sc.n, c.kp, c.kd, c.kq, c.k_form, sc.formation.z_ref_m) == (8, 10.0, 5.0, 1.0, 5.0, 4.0)
+    assert sc.formation.com_estimate_m == (-1.5, 0.5) and c.q_d == (1.0, 0.0, 0.0, 0.0)
+    fail = load_scenario(scenario_dir / "paper-failure.toml")
+    assert (fail.control.kp, fail.control.kd) == (1.0, 0.1)
+    lf = load_scenario(scenario_dir / "paper-leader-follower.toml")
+    assert lf.roles == ("leader",) + ("follower",) * 7
+
+
+def test_initial_positions_follow_eq22_and_seed(scenario_dir):
+    sc = load_scenario(scenario_dir / "paper-nominal.toml")
+    r = sc.initial_positions()
+    rel = r[:, :2] - np.array(sc.formation.com_estimate_m)
+    radii = np.linalg.norm(rel, axis=1)
+    assert np.all((radii >= 0.5) & (radii <= 1.5))
+    expected = 2 * np.pi * np.arange(1, 9) / 8  # 2πi/n, i = 1..n
+    np.testing.assert_allclose(rel / radii[:, None], np.stack([np.cos(expected), np.sin(expected)], 1), atol=1e-12)
+    np.testing.assert_array_equal(r, sc.initial_positions())  # seeded: same draw every time
+
+
+def test_with_n_scales_formation_and_roles(scenario_dir):
+    lf = load_scenario(scenario_dir / "paper-leader-follower.toml").with_n(16)
+    assert lf.n == 16 and lf.roles.count("leader") == 1 and len(lf.edges()) == 15
+    with pytest.raises(ScenarioError):
+        lf.with_n(2)
+
+
+def test_missing_file_and_bad_toml(tmp_path):
+    with pytest.raises(ScenarioError, match="cannot read"):
+        load_scenario(tmp_path / "nope.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[scenario\nname=")
+    with pytest.raises(ScenarioError, match="not valid TOML"):
+        load_scenario(bad)
+
+
+def test_cli_bad_scenario_is_one_line_and_exit_2(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[scenario]\nname = "x"\n[control]\nkp = -3.0\n')
+    proc = subprocess.run([sys.executable, "-m", "loadshare.tools.cli", "reference", str(bad), "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == "loadshare: error: scenario error: control.kp = -3.0 is out of range (allowed: > 0)"
+    assert not (tmp_path / "o").exists()  # nothing started, nothing written

@@ -1,0 +1,123 @@
+"""Closed-loop eigenvalues: numerical linearization of the implemented laws vs analytic forms.
+
+The linearizations use the real code (``plant.dynamics.state_derivative`` and the
+laws of ``agents.control``) in continuous time with the true ω̇ (what the paper's
+analysis assumes), around the equilibrium ω = 0, AMs on the reference polygon
+centred at the true COM, q = q_d = identity. Only the x/y axes are kept: about z
+there is no torque (the paper removes it too).
+
+Analytic forms, with a = F²/j for u_i = ū/n ('split', the paper's text) or
+a = n F²/j for u_i = ū ('full'):
+
+* rate loop (eq. 9), per axis: λ² + a k_d λ + a k_p = 0,
+  λ = (−a k_d ± √(a² k_d² − 4 a k_p)) / 2. The paper's eq. 10 is this with
+  a = n F²/j, i.e. the 'full' allocation.
+* rate + attitude loop (eqs. 7 + 20), per axis, with θ-small:
+  s³ + a k_d s² + a (k_p + k_d k_q / 2) s + a k_p k_q / 2 = 0,
+  stable iff k_d (k_p + k_d k_q / 2) a > k_p k_q / 2 (Routh–Hurwitz).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from loadshare.agents.control import attitude_law, rate_law
+from loadshare.bridge.scenario import Scenario
+from loadshare.plant.dynamics import PlantParams, state_derivative
+
+__all__ = [
+    "loop_gain",
+    "eq10_paper",
+    "rate_loop_eigenvalues",
+    "attitude_loop_eigenvalues",
+    "attitude_loop_stable",
+    "numerical_jacobian",
+    "linearized_rate_loop",
+    "linearized_attitude_loop",
+]
+
+
+def loop_gain(sc: Scenario, axis: int = 0) -> float:
+    """a = F²/j_axis ('split') or n F²/j_axis ('full') [1/(s² · (m/s per rad/s))]."""
+    j = sc.payload.inertia_kgm2[axis]
+    a = sc.force_n**2 / j
+    return a * sc.n if sc.control.rate_allocation == "full" else a
+
+
+def eq10_paper(force_n: float, kp: float, kd: float, j: float, n: int) -> np.ndarray:
+    """The paper's eq. 10 verbatim: (−F² k_d n ± √(F⁴ k_d² n² − 4 F² j k_p n)) / (2 j)."""
+    disc = complex(force_n**4 * kd**2 * n**2 - 4 * force_n**2 * j * kp * n)
+    root = np.sqrt(disc)
+    return np.array([(-force_n**2 * kd * n + root) / (2 * j), (-force_n**2 * kd * n - root) / (2 * j)])
+
+
+def rate_loop_eigenvalues(a: float, kp: float, kd: float) -> np.ndarray:
+    """Roots of λ² + a k_d λ + a k_p (one axis of eq. 9)."""
+    return np.roots([1.0, a * kd, a * kp]).astype(complex)
+
+
+def attitude_loop_eigenvalues(a: float, kp: float, kd: float, kq: float) -> np.ndarray:
+    """Roots of s³ + a k_d s² + a (k_p + k_d k_q/2) s + a k_p k_q/2 (one axis, eqs. 7 + 20)."""
+    return np.roots([1.0, a * kd, a * (kp + kd * kq / 2.0), a * kp * kq / 2.0]).astype(complex)
+
+
+def attitude_loop_stable(a: float, kp: float, kd: float, kq: float) -> bool:
+    """Routh–Hurwitz condition of the cubic above: a k_d (k_p + k_d k_q/2) a > a k_p k_q/2."""
+    return a * kd * (kp + kd * kq / 2.0) > kp * kq / 2.0
+
+
+def numerical_jacobian(f, x0: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """Central-difference Jacobian of f at x0."""
+    x0 = np.asarray(x0, dtype=float)
+    f0 = np.asarray(f(x0))
+    jac = np.empty((f0.size, x0.size))
+    for k in range(x0.size):
+        d = np.zeros_like(x0)
+        d[k] = eps
+        jac[:, k] = (np.asarray(f(x0 + d)) - np.asarray(f(x0 - d))) / (2 * eps)
+    return jac
+
+
+def _closed_loop(sc: Scenario, with_attitude: bool):
+    """f(x) for x = (q_x, q_y, ω_x, ω_y, c_x, c_y) (attitude) or (ω_x, ω_y, c_x, c_y) (rate only)."""
+    params = PlantParams.from_scenario(sc)
+    ref = np.zeros((sc.n, 3))
+    rr = sc.reference_positions()
+    ref[:, :2] = rr - rr.mean(axis=0)  # polygon centred at the true COM
+    c = sc.control
+    alloc = 1.0 if c.rate_allocation == "full" else 1.0 / sc.n
+    q_d = np.array([1.0, 0.0, 0.0, 0.0])
+
+    def f(x: np.ndarray) -> np.ndarray:
+        if with_attitude:
+            qx, qy, wx, wy, cx, cy = x
+        else:
+            qx = qy = 0.0
+            wx, wy, cx, cy = x
+        q = np.array([1.0, qx, qy, 0.0])
+        q = q / np.linalg.norm(q)
+        omega = np.array([wx, wy, 0.0])
+        r = ref + np.array([cx, cy, 0.0])
+        omega_dot = state_derivative(params, q, omega, r, r * 0, np.zeros_like(r))[1]
+        if with_attitude:
+            omega_d, omega_d_dot = attitude_law(q, omega, q_d, c.kq)
+        else:
+            omega_d = omega_d_dot = np.zeros(3)
+        ubar = rate_law(sc.force_n, c.kp, c.kd, omega_d, omega, omega_d_dot, omega_dot)
+        u = np.tile(alloc * ubar, (sc.n, 1))  # every AM applies the same stabilizing term
+        q_dot, w_dot, r_dot, _ = state_derivative(params, q, omega, r, r * 0, u)
+        c_dot = r_dot.mean(axis=0)
+        core = [w_dot[0], w_dot[1], c_dot[0], c_dot[1]]
+        return np.array(([q_dot[1], q_dot[2]] if with_attitude else []) + core)
+
+    return f
+
+
+def linearized_rate_loop(sc: Scenario) -> np.ndarray:
+    """Eigenvalues of the numerically linearized rate loop (x/y axes, 4 states)."""
+    return np.linalg.eigvals(numerical_jacobian(_closed_loop(sc, False), np.zeros(4)))
+
+
+def linearized_attitude_loop(sc: Scenario) -> np.ndarray:
+    """Eigenvalues of the numerically linearized rate + attitude loop (x/y axes, 6 states)."""
+    return np.linalg.eigvals(numerical_jacobian(_closed_loop(sc, True), np.zeros(6)))
