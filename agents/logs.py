@@ -1,0 +1,87 @@
+"""Structured log lines of an agent: one event per line, ``key=value``, on stderr.
+
+Every line starts with ``event=<name> vehicle=<id> t=<sim time s>``; values with
+spaces or quotes are JSON-quoted. Records from other modules' loggers (e.g. the
+Zenoh neighbour bus) go through the same handler as ``event=log level=... msg="..."``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+
+__all__ = ["EventLog", "format_fields"]
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(_fmt(v) for v in value) + "]"
+    text = str(value)
+    if not text or any(c in text for c in ' "=\n\t'):
+        return json.dumps(text)
+    return text
+
+
+def format_fields(fields: dict) -> str:
+    """``k1=v1 k2=v2`` with floats in 6 significant digits and quoted strings where needed."""
+    return " ".join(f"{k}={_fmt(v)}" for k, v in fields.items())
+
+
+class _Formatter(logging.Formatter):
+    def __init__(self, owner: "EventLog"):
+        super().__init__()
+        self.owner = owner
+
+    def format(self, record: logging.LogRecord) -> str:
+        fields = getattr(record, "fields", None)
+        head = {"event": getattr(record, "event", "log"), "vehicle": self.owner.vehicle, "t": self.owner.sim_time_s}
+        if fields is None:
+            head["level"] = record.levelname.lower()
+            head["msg"] = record.getMessage()
+            return format_fields(head)
+        if record.levelno != logging.INFO:
+            head["level"] = record.levelname.lower()
+        return format_fields({**head, **fields})
+
+
+class EventLog:
+    """Structured event logger of one agent.
+
+    Parameters
+    ----------
+    vehicle : int
+        Agent / vehicle id (0-based) written in every line.
+    stream : file, optional
+        Default ``sys.stderr``.
+    """
+
+    def __init__(self, vehicle: int, stream=None):
+        self.vehicle = int(vehicle)
+        self.sim_time_s = 0.0
+        """Sim time [s] written in every line (the runner updates it per sample)."""
+        self.logger = logging.getLogger(f"loadshare.agent.{self.vehicle}")
+        self.logger.setLevel(logging.INFO)
+        self.logger.propagate = False
+        self._handler = logging.StreamHandler(stream or sys.stderr)
+        self._handler.setFormatter(_Formatter(self))
+        self.logger.handlers[:] = [self._handler]
+
+    def child(self, name: str) -> logging.Logger:
+        """A logger for another module whose records are written as ``event=log`` lines."""
+        lg = logging.getLogger(f"loadshare.agent.{self.vehicle}.{name}")
+        lg.propagate = True
+        return lg
+
+    def event(self, _event: str, _level: int = logging.INFO, **fields) -> None:
+        """Write one ``event=name`` line with the given fields."""
+        self.logger.log(_level, _event, extra={"event": _event, "fields": fields})
+
+    def warning(self, _event: str, **fields) -> None:
+        self.event(_event, logging.WARNING, **fields)
+
+    def close(self) -> None:
+        self._handler.flush()
+        self.logger.removeHandler(self._handler)

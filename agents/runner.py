@@ -1,0 +1,350 @@
+"""``loadshare agent``: one AM's decentralized controller over MAVLink and Zenoh.
+
+The agent connects to its vehicle (:mod:`loadshare.bridge.mavlink_link`), runs the
+dialect's offboard lifecycle (:mod:`loadshare.agents.lifecycle`), then answers every
+ATTITUDE_QUATERNION sample with exactly one velocity setpoint (contract 5):
+
+1. q_IB = mavlink_quat_to_paper(q), ω = frd_to_paper_body(rates);
+2. own position [m, world NED] (LOCAL_POSITION_NED, or GLOBAL_POSITION_INT about the
+   scenario's reference point) is published on the neighbour bus *before* waiting;
+3. neighbours' positions → paper world (NWU) → body: rel_j = R(q_IB)ᵀ (r_j − r_i);
+4. u_i = AgentController.step(...) [m/s, body FLU]; v_ned = C_FLIP R(q_IB) u_i, sent in
+   frame LOCAL_NED with type_mask 1479 (yaw_rate 0 holds the heading), stamped with the
+   sample's time_boot_ms.
+
+A neighbour that has not arrived (or is stale) drops its edge term: the agent keeps
+flying on the remaining edges. See docs/agents.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import time
+
+import numpy as np
+
+from loadshare.agents.control import AgentController, Observation
+from loadshare.agents.lifecycle import Lifecycle, Status
+from loadshare.agents.logs import EventLog
+from loadshare.bridge.frames import C_FLIP, frd_to_paper_body, mavlink_quat_to_paper, ned_to_paper_world, quat_rotmat
+from loadshare.bridge.mavlink_link import (
+    NOT_A_SAMPLE_MS,
+    LinkError,
+    MavlinkLink,
+    geodetic_to_ned,
+    mavlink,
+    result_name,
+)
+from loadshare.bridge.ports import layout
+from loadshare.bridge.scenario import Scenario, load_scenario
+from loadshare.tools.cli import CliError
+
+__all__ = ["add_arguments", "run", "Agent"]
+
+STREAM_PERIOD_S = 0.05  # lifecycle setpoint stream: 20 Hz (PX4 needs >= 2 Hz, we promise >= 10)
+CLIMB_SPEED_MPS = 1.0
+KEEPALIVE_S = 0.25  # realtime only: re-send the last setpoint when telemetry pauses this long
+STOP_ZERO_S = 0.1
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``loadshare agent``."""
+    from loadshare.bridge.zenoh_config import add_zenoh_arguments
+
+    parser.add_argument("--id", type=int, required=True, help="AM id, 0-based (vehicle system id = id + 1)")
+    parser.add_argument("--scenario", required=True, metavar="FILE", help="scenario TOML file")
+    parser.add_argument("--mavlink", metavar="URL", default=None,
+                        help="pymavlink connection string (default: udpin on the vehicle's offboard port)")
+    add_zenoh_arguments(parser)
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", dest="lockstep", action="store_true", default=True,
+                      help="wait (bounded) for every neighbour's message of each sample (default)")
+    mode.add_argument("--realtime", dest="lockstep", action="store_false",
+                      help="wait at most 0.3 control periods for neighbours, then use the fresh ones")
+    parser.add_argument("--heartbeat-timeout", type=float, default=10.0, metavar="S",
+                        help="give up when the vehicle sends no HEARTBEAT for S seconds (default 10)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run one agent until the scenario ends or a signal arrives; 0 on a clean stop."""
+    from loadshare.bridge.zenoh_config import config_from_args
+
+    sc = load_scenario(args.scenario)
+    if not 0 <= args.id < sc.n:
+        raise CliError(f"--id {args.id} is out of range for scenario {sc.name!r} (allowed: 0..{sc.n - 1})")
+    if not args.heartbeat_timeout > 0:
+        raise CliError(f"--heartbeat-timeout {args.heartbeat_timeout} must be > 0")
+    url = args.mavlink or layout(sc).agent_url(args.id)
+    zcfg = config_from_args(sc, args.id, args)
+    agent = Agent(sc, args.id, url, zcfg, lockstep=args.lockstep, heartbeat_timeout_s=args.heartbeat_timeout)
+    return agent.run()
+
+
+class Agent:
+    """One agent process: link, lifecycle, neighbour bus and the control loop.
+
+    Parameters
+    ----------
+    sc : Scenario
+    agent_id : int
+        0-based id; the vehicle is MAVLink system ``agent_id + 1``.
+    url : str
+        pymavlink connection string.
+    zenoh_config : zenoh.Config
+        Neighbour bus session configuration.
+    lockstep : bool
+        Bounded wait for the neighbours' messages of each stamp (True) or real-time waits.
+    heartbeat_timeout_s : float
+        Wall-clock bound on the first HEARTBEAT and on heartbeat gaps later.
+    """
+
+    def __init__(self, sc: Scenario, agent_id: int, url: str, zenoh_config, *, lockstep: bool = True,
+                 heartbeat_timeout_s: float = 10.0):
+        self.sc = sc
+        self.id = agent_id
+        self.url = url
+        self.zenoh_config = zenoh_config
+        self.lockstep = lockstep
+        self.hb_timeout = heartbeat_timeout_s
+        self.log = EventLog(agent_id)
+        self.ctrl = AgentController(sc, agent_id)
+        self.neighbours = self.ctrl.neighbours
+        self.stop_reason: str | None = None
+        self.counters = {
+            "samples": 0, "setpoints": 0, "lifecycle_setpoints": 0, "keepalives": 0, "duplicates": 0,
+            "wait_late": 0, "wait_missed": 0, "no_position": 0, "position_stamp_mismatch": 0,
+        }
+        self._seq = 0
+        self._last_stamp: int | None = None
+        self._first_stamp: int | None = None
+        self._z_start: float | None = None
+        self._degraded = False
+        self._last_v = np.zeros(3)
+        self._last_send = 0.0
+        self._hot_s = 0.0
+        self._hot_max_s = 0.0
+        ag = sc.agent
+        self._ref = (ag.reference_lat_deg, ag.reference_lon_deg, ag.reference_alt_m)
+        if ag.attitude_source == "scenario":
+            q0 = np.asarray(sc.payload.initial_attitude, dtype=float)
+            self._fixed_q = q0 / np.linalg.norm(q0)
+            self._fixed_R = quat_rotmat(self._fixed_q)
+        else:
+            self._fixed_q = None
+            self._fixed_R = None
+
+    # ---- signals
+
+    def _on_signal(self, signum, _frame) -> None:
+        self.stop_reason = self.stop_reason or signal.Signals(signum).name
+
+    # ---- position
+
+    def position_ned(self, view) -> np.ndarray | None:
+        """Own position [m, world NED] from the configured source, None if not received yet."""
+        if self.sc.agent.position_source == "global":
+            g = view.global_pos
+            return None if g is None else geodetic_to_ned(g.lat_deg, g.lon_deg, g.alt_m, self._ref)
+        return None if view.local is None else view.local.position_ned_m
+
+    # ---- main
+
+    def run(self) -> int:
+        """Connect, fly the lifecycle and the control loop, leave to hold; returns the exit status."""
+        from loadshare.bridge.neighbours import NeighbourBus
+
+        old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            try:
+                link = MavlinkLink(self.url, self.id + 1)
+            except LinkError as exc:
+                raise CliError(str(exc)) from None
+            try:
+                link.start_heartbeat()
+                try:
+                    dialect = link.wait_heartbeat(self.hb_timeout)
+                except LinkError as exc:
+                    raise CliError(str(exc)) from None
+                self.log.event("connected", url=self.url, sysid=self.id + 1, dialect=dialect,
+                               autopilot=link.view.autopilot, custom_mode=link.view.custom_mode)
+                if dialect != self.sc.network.dialect:
+                    self.log.warning("dialect_differs", scenario=self.sc.network.dialect, vehicle=dialect)
+                with NeighbourBus(self.sc.swarm, self.id, self.neighbours, range(self.sc.n),
+                                  config=self.zenoh_config, staleness_s=self.sc.control.staleness_s,
+                                  logger=self.log.child("neighbours")) as bus:
+                    return self._fly(link, bus, dialect)
+            finally:
+                link.close()
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+            self.log.close()
+
+    def _request_rates(self, link: MavlinkLink) -> None:
+        rate = self.sc.control.rate_hz
+        wanted = [(mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, rate), (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate),
+                  (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0)]
+        if self.sc.agent.position_source == "global":
+            wanted.append((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, rate))
+        for msg_id, hz in wanted:
+            pc = link.request_interval(msg_id, hz)
+            while not pc.done and self.stop_reason is None:
+                link.poll(0.05)
+            link.take_finished()
+            name = mavlink.mavlink_map[msg_id].msgname if msg_id in mavlink.mavlink_map else str(msg_id)
+            if pc.accepted:
+                self.log.event("message_interval", message=name, rate_hz=hz, result="ACCEPTED")
+            elif pc.done:
+                self.log.warning("message_interval_refused", message=name, rate_hz=hz, result=result_name(pc.result))
+
+    def _status(self, link: MavlinkLink, now: float) -> Status:
+        v = link.view
+        pos = self.position_ned(v)
+        alt = None
+        if pos is not None:
+            if self._z_start is None:
+                self._z_start = float(pos[2])
+            alt = -(float(pos[2]) - self._z_start)
+        return Status(now=now, armed=v.armed, custom_mode=v.custom_mode, landed_state=v.landed_state, altitude_m=alt)
+
+    def _fly(self, link: MavlinkLink, bus, dialect: str) -> int:
+        ag = self.sc.agent
+        self._request_rates(link)
+        if self.lockstep and self.neighbours:
+            ok = bus.wait_ready(5.0)
+            self.log.event("neighbours_ready" if ok else "neighbours_missing", missing=bus.missing())
+        lc = Lifecycle(dialect, takeoff_alt_m=ag.takeoff_alt_m, arm_timeout_s=ag.arm_timeout_s)
+        next_stream = 0.0
+        exit_code = 0
+        while True:
+            timeout = 0.02 if not lc.active else 0.05
+            new_att = link.poll(timeout)
+            now = time.monotonic()
+            if link.view.attitude is not None:
+                self.log.sim_time_s = link.view.attitude.time_boot_ms / 1000.0
+            for pc in link.take_finished():
+                for ev, fields in lc.command_result(pc.name, pc.result, now):
+                    if "result" in fields:
+                        fields = {**fields, "result": result_name(fields["result"])}
+                    self.log.event(ev, **fields)
+            texts = link.view.statustexts
+            while texts:
+                sev, text = texts.popleft()
+                self.log.event("statustext", severity=sev, text=text)
+            if now - link.view.heartbeat_wall > self.hb_timeout:
+                self.log.warning("heartbeat_lost", seconds=round(now - link.view.heartbeat_wall, 1))
+                if lc.phase in ("stop_zero", "hold"):
+                    break  # the vehicle went away while we were leaving: nothing left to command
+                self._summary(link, bus, lc)
+                raise CliError(f"vehicle sysid {self.id + 1} on {self.url}: no HEARTBEAT for {self.hb_timeout:g} s")
+            if self.stop_reason is not None:
+                lc.request_stop()
+            step = lc.update(self._status(link, now))
+            for ev, fields in step.log:
+                self.log.event(ev, **fields)
+            if step.command is not None:
+                c = step.command
+                link.command(c.name, c.command, c.params, now)
+                self.log.event("command", name=c.name, command=c.command, params=list(c.params))
+            if step.stream in ("zero", "climb") and now >= next_stream:
+                v = np.zeros(3) if step.stream == "zero" else np.array([0.0, 0.0, -CLIMB_SPEED_MPS])
+                link.send_velocity(NOT_A_SAMPLE_MS, v)
+                self.counters["lifecycle_setpoints"] += 1
+                next_stream = now + STREAM_PERIOD_S
+            elif step.stream == "control":
+                if new_att:
+                    self._sample(link, bus)
+                    if self.stop_reason == "end_of_scenario":
+                        lc.request_stop()
+                elif not self.lockstep and now - self._last_send > KEEPALIVE_S:
+                    link.send_velocity(NOT_A_SAMPLE_MS, self._last_v)
+                    self._last_send = now
+                    self.counters["keepalives"] += 1
+            if lc.finished:
+                if lc.phase == "failed":
+                    stopping = "active" in lc.history or self.stop_reason is not None
+                    self.log.warning("lifecycle_failed", reason=lc.reason, history=",".join(lc.history))
+                    if not stopping:
+                        exit_code = 1
+                break
+        self._summary(link, bus, lc)
+        if exit_code:
+            raise CliError(f"vehicle sysid {self.id + 1}: {lc.reason}")
+        return 0
+
+    def _summary(self, link: MavlinkLink, bus, lc: Lifecycle) -> None:
+        n = max(self.counters["samples"], 1)
+        self.log.event(
+            "summary", stop=self.stop_reason or lc.phase, phases=",".join(lc.history), **self.counters,
+            arm_refusals=lc.arm_refusals, hot_path_mean_us=round(1e6 * self._hot_s / n, 1),
+            hot_path_max_us=round(1e6 * self._hot_max_s, 1),
+            **{f"link_{k}": v for k, v in link.counters.items()},
+            **{f"bus_{k}": v for k, v in bus.counters.items() if v},
+        )
+
+    # ---- one control sample (the hot path)
+
+    def _sample(self, link: MavlinkLink, bus) -> None:
+        view = link.view
+        att = view.attitude
+        stamp = att.time_boot_ms
+        if stamp == self._last_stamp and stamp != 0:
+            self.counters["duplicates"] += 1  # a repeated stamp is not a new sample (stamp 0: frozen lockstep)
+            return
+        if self._first_stamp is None:
+            self._first_stamp = stamp
+        if (stamp - self._first_stamp) / 1000.0 >= self.sc.duration_s - 1e-9:
+            self.stop_reason = self.stop_reason or "end_of_scenario"
+            return
+        self._last_stamp = stamp
+        self.log.sim_time_s = stamp / 1000.0
+        t0 = time.perf_counter()
+        if self._fixed_q is not None:
+            q, omega, R = self._fixed_q, np.zeros(3), self._fixed_R
+        else:
+            q = mavlink_quat_to_paper(att.q)
+            omega = frd_to_paper_body(att.rates_frd)
+            R = quat_rotmat(q)  # one matrix per sample, used for every rotation below
+        pos = self.position_ned(view)
+        if pos is None:
+            self.counters["no_position"] += 1
+        else:
+            if (self.sc.agent.position_source == "local" and view.local.time_boot_ms != stamp):
+                self.counters["position_stamp_mismatch"] += 1
+            self._seq += 1
+            bus.publish(self._seq, stamp, pos)
+        rel: dict[int, np.ndarray] = {}
+        if self.neighbours:
+            t_wait = time.perf_counter()
+            if self.lockstep:
+                wait_s = 0.3 * self.sc.control_period_s if (self._degraded and stamp != 0) else self.sc.agent.lockstep_wait_s
+            else:
+                wait_s = 0.3 * self.sc.control_period_s
+            got = bus.wait_for(stamp, wait_s)
+            t0 += time.perf_counter() - t_wait  # the wait is not compute time
+            arrived = [j for j in self.neighbours if j in got and got[j].time_boot_ms >= stamp]
+            if len(arrived) < len(self.neighbours):
+                self.counters["wait_missed" if self.lockstep else "wait_late"] += 1
+                if not self._degraded:
+                    self.log.warning("neighbours_missing", stamp_ms=stamp,
+                                     missing=[j for j in self.neighbours if j not in arrived])
+                self._degraded = True
+            elif self._degraded:
+                self.log.event("neighbours_back", stamp_ms=stamp)
+                self._degraded = False
+            if pos is not None:
+                p_i = ned_to_paper_world(pos)
+                for j, st in bus.fresh(stamp).items():
+                    rel[j] = (ned_to_paper_world(st.position_ned_m) - p_i) @ R
+        u = self.ctrl.step(Observation(t=stamp / 1000.0, q=q, omega=omega, rel=rel))
+        v_ned = C_FLIP @ (R @ u)
+        link.send_velocity(stamp, v_ned)
+        self._last_v = v_ned
+        self._last_send = time.monotonic()
+        self.counters["samples"] += 1
+        self.counters["setpoints"] += 1
+        dt = time.perf_counter() - t0
+        self._hot_s += dt
+        self._hot_max_s = max(self._hot_max_s, dt)

@@ -1,0 +1,455 @@
+"""Thin MAVLink link of one agent to one vehicle (pymavlink ``mavutil``).
+
+The link owns one pymavlink connection (any connection string, e.g. the
+PX4-style ``udpin:0.0.0.0:14540``), speaks MAVLink 2 as the vehicle's onboard
+computer (source system = the vehicle's system id, component 191
+MAV_COMP_ID_ONBOARD_COMPUTER) and keeps a typed, timestamped view of the
+vehicle's latest telemetry. It is single-threaded except for the 1 Hz heartbeat,
+which a small daemon thread sends under the same lock as every other send.
+
+Incoming traffic is drained without blocking: :meth:`MavlinkLink.poll` waits on
+the socket with ``select`` up to a timeout, then parses every datagram that is
+queued (measured faster than a reader thread plus a queue, see docs/agents.md).
+
+Commands (COMMAND_LONG) go through :class:`CommandSender`: 0.5 s per try and 3
+retransmissions with an incremented ``confirmation`` (as pymavlink/MAVSDK do),
+IN_PROGRESS extends the wait to 3 s; every COMMAND_ACK is matched by command id
+and source (sysid, 1).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import select
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")  # before pymavlink picks its wire protocol
+from pymavlink import mavutil  # noqa: E402
+
+mavlink = mavutil.mavlink
+
+__all__ = [
+    "LinkError",
+    "AttitudeSample",
+    "LocalPosition",
+    "GlobalPosition",
+    "VehicleView",
+    "PendingCommand",
+    "CommandSender",
+    "MavlinkLink",
+    "DIALECTS",
+    "VELOCITY_TYPE_MASK",
+    "MAV_COMP_ID_ONBOARD_COMPUTER",
+    "NOT_A_SAMPLE_MS",
+    "geodetic_to_ned",
+]
+
+#: HEARTBEAT.autopilot -> dialect name
+DIALECTS = {mavlink.MAV_AUTOPILOT_PX4: "px4", mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot"}
+#: velocity + yaw_rate used; position, acceleration and yaw ignored (0x05C7, contract 3)
+VELOCITY_TYPE_MASK = 1479
+MAV_COMP_ID_ONBOARD_COMPUTER = 191
+#: time_boot_ms of setpoints that answer no telemetry sample (lifecycle streams): never a sample stamp
+NOT_A_SAMPLE_MS = 2**32 - 1
+
+COMMAND_TRY_S = 0.5
+COMMAND_RETRIES = 3
+COMMAND_IN_PROGRESS_S = 3.0
+
+
+class LinkError(RuntimeError):
+    """The vehicle cannot be reached or does not behave as a vehicle (one-line message)."""
+
+
+# --------------------------------------------------------------------------- typed view
+
+
+@dataclass(frozen=True)
+class AttitudeSample:
+    """One ATTITUDE_QUATERNION."""
+
+    time_boot_ms: int
+    """Vehicle time stamp [ms] (plant: simulation time)."""
+    q: np.ndarray
+    """Attitude [w, x, y, z], body FRD → world NED."""
+    rates_frd: np.ndarray
+    """Body rates (rollspeed, pitchspeed, yawspeed) [rad/s, body FRD]."""
+    wall: float
+    """Receive time [s, time.monotonic()]."""
+
+
+@dataclass(frozen=True)
+class LocalPosition:
+    """One LOCAL_POSITION_NED."""
+
+    time_boot_ms: int
+    """Vehicle time stamp [ms]."""
+    position_ned_m: np.ndarray
+    """x, y, z [m, vehicle's local NED]."""
+    velocity_ned_mps: np.ndarray
+    """vx, vy, vz [m/s, local NED]."""
+    wall: float
+    """Receive time [s, time.monotonic()]."""
+
+
+@dataclass(frozen=True)
+class GlobalPosition:
+    """One GLOBAL_POSITION_INT."""
+
+    time_boot_ms: int
+    """Vehicle time stamp [ms]."""
+    lat_deg: float
+    """Latitude [deg, WGS84]."""
+    lon_deg: float
+    """Longitude [deg, WGS84]."""
+    alt_m: float
+    """Altitude [m, AMSL]."""
+    relative_alt_m: float
+    """Altitude above home [m]."""
+    wall: float
+    """Receive time [s, time.monotonic()]."""
+
+
+@dataclass
+class VehicleView:
+    """The latest state the vehicle reported (None = never received)."""
+
+    autopilot: int | None = None
+    """HEARTBEAT.autopilot (12 PX4, 3 ArduPilot)."""
+    base_mode: int = 0
+    """HEARTBEAT.base_mode flags."""
+    custom_mode: int | None = None
+    """HEARTBEAT.custom_mode (PX4 main<<16|sub<<24, ArduPilot mode number)."""
+    system_status: int = 0
+    """HEARTBEAT.system_status (MAV_STATE)."""
+    heartbeat_wall: float = 0.0
+    """Receive time of the last heartbeat [s, monotonic]."""
+    landed_state: int | None = None
+    """EXTENDED_SYS_STATE.landed_state (1 on ground, 2 in air, 3 takeoff, 4 landing)."""
+    attitude: AttitudeSample | None = None
+    local: LocalPosition | None = None
+    global_pos: GlobalPosition | None = None
+    statustexts: deque = field(default_factory=lambda: deque(maxlen=32))
+    """(severity, text) of the last STATUSTEXTs."""
+
+    @property
+    def armed(self) -> bool:
+        """Armed as shown by HEARTBEAT.base_mode bit 128."""
+        return bool(self.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+
+def geodetic_to_ned(lat_deg: float, lon_deg: float, alt_m: float, ref: tuple[float, float, float]) -> np.ndarray:
+    """Position [m, local NED tangent plane about ``ref``] of a WGS84 point.
+
+    Flat-earth approximation as ArduPilot's ``Location::get_distance_NE`` (error
+    below 1 cm per 100 m at the short distances of a formation).
+
+    Parameters
+    ----------
+    lat_deg, lon_deg : float
+        Point [deg].
+    alt_m : float
+        Point altitude [m, AMSL].
+    ref : (lat_deg, lon_deg, alt_m)
+        Reference point (origin of the plane).
+    """
+    lat0, lon0, alt0 = ref
+    scale = 6378137.0 * math.pi / 180.0  # metres per degree on the equator
+    north = (lat_deg - lat0) * scale
+    east = (lon_deg - lon0) * scale * math.cos(math.radians((lat_deg + lat0) / 2.0))
+    return np.array([north, east, -(alt_m - alt0)])
+
+
+# --------------------------------------------------------------------------- commands
+
+
+@dataclass
+class PendingCommand:
+    """A COMMAND_LONG waiting for its final COMMAND_ACK."""
+
+    name: str
+    command: int
+    params: tuple[float, ...]
+    sent_at: float = 0.0
+    tries: int = 0
+    deadline: float = 0.0
+    result: int | None = None
+    """Final MAV_RESULT, or None while pending; -1 = no ack after all retries (timeout)."""
+
+    @property
+    def done(self) -> bool:
+        return self.result is not None
+
+    @property
+    def accepted(self) -> bool:
+        return self.result == mavlink.MAV_RESULT_ACCEPTED
+
+
+def result_name(result: int | None) -> str:
+    """Readable name of a MAV_RESULT (or 'TIMEOUT' / 'PENDING')."""
+    if result is None:
+        return "PENDING"
+    if result == -1:
+        return "TIMEOUT"
+    entry = mavlink.enums["MAV_RESULT"].get(result)
+    return entry.name.removeprefix("MAV_RESULT_") if entry else str(result)
+
+
+class CommandSender:
+    """Retransmission and ack matching of COMMAND_LONG for one target (no I/O of its own).
+
+    Parameters
+    ----------
+    send : callable
+        ``send(command, confirmation, params)`` puts one COMMAND_LONG on the wire.
+    """
+
+    def __init__(self, send):
+        self._send = send
+        self.pending: dict[int, PendingCommand] = {}
+
+    def start(self, name: str, command: int, params, now: float) -> PendingCommand:
+        """Send a command (first try) and return its pending record."""
+        p = tuple(float(x) for x in params) + (0.0,) * (7 - len(params))
+        pc = PendingCommand(name, int(command), p)
+        self.pending[pc.command] = pc
+        self._transmit(pc, now)
+        return pc
+
+    def _transmit(self, pc: PendingCommand, now: float) -> None:
+        self._send(pc.command, pc.tries, pc.params)
+        pc.tries += 1
+        pc.sent_at = now
+        pc.deadline = now + COMMAND_TRY_S
+
+    def tick(self, now: float) -> list[PendingCommand]:
+        """Retransmit due commands; return the ones that timed out now."""
+        out = []
+        for pc in list(self.pending.values()):
+            if now < pc.deadline:
+                continue
+            if pc.tries <= COMMAND_RETRIES:
+                self._transmit(pc, now)
+            else:
+                pc.result = -1
+                del self.pending[pc.command]
+                out.append(pc)
+        return out
+
+    def on_ack(self, command: int, result: int, now: float) -> PendingCommand | None:
+        """Feed a COMMAND_ACK from the target; returns the command it finished, if any."""
+        pc = self.pending.get(command)
+        if pc is None:
+            return None
+        if result == mavlink.MAV_RESULT_IN_PROGRESS:
+            pc.deadline = now + COMMAND_IN_PROGRESS_S
+            pc.tries = COMMAND_RETRIES + 1  # no more retransmissions, only the long wait
+            return None
+        pc.result = int(result)
+        del self.pending[command]
+        return pc
+
+
+# --------------------------------------------------------------------------- link
+
+
+class MavlinkLink:
+    """One agent's MAVLink connection to vehicle ``sysid`` (component 1).
+
+    Parameters
+    ----------
+    url : str
+        pymavlink connection string (``udpin:0.0.0.0:14540``, ``udpout:…``, ``tcp:…``, a serial device).
+    sysid : int
+        Target system id (vehicle i → i + 1); also this link's own source system.
+    """
+
+    def __init__(self, url: str, sysid: int):
+        self.url = url
+        self.sysid = int(sysid)
+        try:
+            self.conn = mavutil.mavlink_connection(
+                url,
+                source_system=self.sysid,
+                source_component=MAV_COMP_ID_ONBOARD_COMPUTER,
+                autoreconnect=False,
+            )
+        except (OSError, ValueError) as exc:
+            raise LinkError(f"cannot open MAVLink connection {url!r}: {exc}") from None
+        except Exception as exc:  # pymavlink raises bare Exception for unknown schemes/devices
+            raise LinkError(f"cannot open MAVLink connection {url!r}: {exc}") from None
+        self.view = VehicleView()
+        self.commands = CommandSender(self._send_command_long)
+        self.finished: list[PendingCommand] = []
+        """Commands finished (acked or timed out) since the last :meth:`take_finished`."""
+        self.counters = {"rx": 0, "rx_bad": 0, "tx_setpoints": 0, "tx_commands": 0, "tx_heartbeats": 0}
+        self._lock = threading.Lock()
+        self._hb_stop = threading.Event()
+        self._hb_thread: threading.Thread | None = None
+        self._fd = self.conn.fd if getattr(self.conn, "fd", None) is not None else None
+        self._new_attitude = False
+
+    # ---- sending (all sends under one lock: the heartbeat thread shares the encoder)
+
+    def _send_command_long(self, command: int, confirmation: int, params) -> None:
+        with self._lock:
+            self.conn.mav.command_long_send(self.sysid, 1, command, confirmation, *params)
+        self.counters["tx_commands"] += 1
+
+    def send_heartbeat(self) -> None:
+        """One HEARTBEAT as an onboard controller (MAV_TYPE_ONBOARD_CONTROLLER, autopilot INVALID)."""
+        with self._lock:
+            self.conn.mav.heartbeat_send(
+                mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE
+            )
+        self.counters["tx_heartbeats"] += 1
+
+    def start_heartbeat(self, period_s: float = 1.0) -> None:
+        """Send a heartbeat now and then every ``period_s`` from a daemon thread."""
+        if self._hb_thread is not None:
+            return
+
+        def loop():
+            while not self._hb_stop.is_set():
+                try:
+                    self.send_heartbeat()
+                except OSError:
+                    pass  # transient send error (e.g. no client address yet); next beat retries
+                self._hb_stop.wait(period_s)
+
+        self._hb_thread = threading.Thread(target=loop, name="mavlink-heartbeat", daemon=True)
+        self._hb_thread.start()
+
+    def send_velocity(self, time_boot_ms: int, v_ned: np.ndarray) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED: velocity [m/s, world NED], frame LOCAL_NED, mask 1479, yaw_rate 0."""
+        with self._lock:
+            self.conn.mav.set_position_target_local_ned_send(
+                int(time_boot_ms) & 0xFFFFFFFF,
+                self.sysid,
+                1,
+                mavlink.MAV_FRAME_LOCAL_NED,
+                VELOCITY_TYPE_MASK,
+                0.0, 0.0, 0.0,
+                float(v_ned[0]), float(v_ned[1]), float(v_ned[2]),
+                0.0, 0.0, 0.0,
+                0.0, 0.0,
+            )
+        self.counters["tx_setpoints"] += 1
+
+    def command(self, name: str, command: int, params, now: float | None = None) -> PendingCommand:
+        """Start a COMMAND_LONG (ack wait and retransmission run in :meth:`poll`)."""
+        return self.commands.start(name, command, params, time.monotonic() if now is None else now)
+
+    def request_interval(self, msg_id: int, rate_hz: float) -> PendingCommand:
+        """MAV_CMD_SET_MESSAGE_INTERVAL for ``msg_id`` at ``rate_hz``."""
+        return self.command(
+            f"interval_{msg_id}", mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / rate_hz, 0, 0, 0, 0, 0)
+        )
+
+    # ---- receiving
+
+    def poll(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for traffic, then drain and parse all queued messages.
+
+        Returns True if at least one new ATTITUDE_QUATERNION arrived.
+        Command retransmissions and timeouts are handled here as well.
+        """
+        if timeout_s > 0 and self._fd is not None:
+            try:
+                select.select([self._fd], [], [], timeout_s)
+            except (OSError, ValueError):
+                pass
+        now = time.monotonic()
+        self._new_attitude = False
+        while True:
+            try:
+                msg = self.conn.recv_msg()
+            except (OSError, ValueError) as exc:
+                raise LinkError(f"MAVLink connection {self.url!r} failed: {exc}") from None
+            if msg is None:
+                break
+            self._handle(msg, now)
+        self.finished.extend(self.commands.tick(now))
+        return self._new_attitude
+
+    def take_finished(self) -> list[PendingCommand]:
+        """Commands that finished since the last call (acked or timed out)."""
+        out, self.finished = self.finished, []
+        return out
+
+    def _handle(self, msg, now: float) -> None:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            self.counters["rx_bad"] += 1
+            return
+        if msg.get_srcSystem() != self.sysid or msg.get_srcComponent() != 1:
+            return
+        self.counters["rx"] += 1
+        v = self.view
+        if mtype == "ATTITUDE_QUATERNION":
+            v.attitude = AttitudeSample(
+                int(msg.time_boot_ms),
+                np.array([msg.q1, msg.q2, msg.q3, msg.q4]),
+                np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed]),
+                now,
+            )
+            self._new_attitude = True
+        elif mtype == "LOCAL_POSITION_NED":
+            v.local = LocalPosition(
+                int(msg.time_boot_ms), np.array([msg.x, msg.y, msg.z]), np.array([msg.vx, msg.vy, msg.vz]), now
+            )
+        elif mtype == "HEARTBEAT":
+            if msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+                return
+            v.autopilot = int(msg.autopilot)
+            v.base_mode = int(msg.base_mode)
+            v.custom_mode = int(msg.custom_mode)
+            v.system_status = int(msg.system_status)
+            v.heartbeat_wall = now
+        elif mtype == "COMMAND_ACK":
+            done = self.commands.on_ack(int(msg.command), int(msg.result), now)
+            if done is not None:
+                self.finished.append(done)
+        elif mtype == "EXTENDED_SYS_STATE":
+            v.landed_state = int(msg.landed_state)
+        elif mtype == "GLOBAL_POSITION_INT":
+            v.global_pos = GlobalPosition(
+                int(msg.time_boot_ms), msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, msg.relative_alt * 1e-3, now
+            )
+        elif mtype == "STATUSTEXT":
+            v.statustexts.append((int(msg.severity), str(msg.text)))
+
+    def wait_heartbeat(self, timeout_s: float) -> str:
+        """Wait for a HEARTBEAT from (sysid, 1); return the dialect ('px4' | 'ardupilot').
+
+        Raises
+        ------
+        LinkError
+            No heartbeat within ``timeout_s`` or an autopilot that is neither PX4 nor ArduPilot.
+        """
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            self.poll(min(0.1, max(0.0, end - time.monotonic())))
+            if self.view.autopilot is not None:
+                dialect = DIALECTS.get(self.view.autopilot)
+                if dialect is None:
+                    raise LinkError(
+                        f"vehicle sysid {self.sysid} on {self.url} is autopilot {self.view.autopilot}, "
+                        "neither PX4 (12) nor ArduPilot (3)"
+                    )
+                return dialect
+        raise LinkError(f"no HEARTBEAT from vehicle sysid {self.sysid} comp 1 on {self.url} within {timeout_s:g} s")
+
+    def close(self) -> None:
+        """Stop the heartbeat thread and close the connection."""
+        self._hb_stop.set()
+        if self._hb_thread is not None:
+            self._hb_thread.join(timeout=2.0)
+        with self._lock:
+            self.conn.close()

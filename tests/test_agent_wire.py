@@ -1,0 +1,342 @@
+"""The agent process against fake PX4-style and ArduPilot-style vehicles (pymavlink, own UDP socket).
+
+The fake vehicle is a thread in the test: it sends from its own UDP socket to the agent's
+offboard port (as PX4 SITL does), streams HEARTBEAT, ATTITUDE_QUATERNION, LOCAL_POSITION_NED
+and EXTENDED_SYS_STATE, answers commands like the real autopilot would (PX4 refuses OFFBOARD
+without a setpoint stream; ArduPilot refuses arming with FAILED twice, flies NAV_TAKEOFF and
+cancels the takeoff if a velocity setpoint arrives on the ground) and records everything the
+agent sent. The agent runs as a real subprocess (``python -m loadshare.tools.cli agent``).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+ml = mavutil.mavlink
+PX4_HOLD = (4 << 16) | (3 << 24)
+PX4_OFFBOARD = 6 << 16
+
+pytestmark = pytest.mark.integration
+
+
+def write_scenario(tmp: Path, name: str, dialect: str, base: int, *, n: int = 3, duration: float = 600.0) -> Path:
+    """Free-flying followers (formation only) on non-default ports."""
+    text = f"""
+[scenario]
+name = "{name}"
+duration_s = {duration}
+[payload]
+present = false
+[formation]
+n = {n}
+[control]
+rate_hz = 50.0
+[plant]
+dt_s = 0.002
+[roles]
+default = "follower"
+[network]
+offboard_base_port = {base}
+local_base_port = {base + 40}
+zenoh_base_port = {base - 93}
+gcs_port = 0
+dialect = "{dialect}"
+[agent]
+takeoff_alt_m = 3.0
+"""
+    path = tmp / f"{name}.toml"
+    path.write_text(text)
+    return path
+
+
+class FakeVehicle(threading.Thread):
+    """A minimal PX4- or ArduPilot-like vehicle on its own UDP socket (pymavlink).
+
+    Parameters
+    ----------
+    dialect : 'px4' | 'ardupilot'
+    port : int
+        The agent's offboard port (the fake sends there, from an ephemeral port).
+    landed : bool
+        Start on the ground (ArduPilot: needs NAV_TAKEOFF).
+    arm_failures : int
+        Number of arm commands answered FAILED before one is accepted.
+    """
+
+    def __init__(self, dialect: str, port: int, sysid: int = 1, *, landed: bool = False, arm_failures: int = 0):
+        super().__init__(daemon=True)
+        self.dialect = dialect
+        self.sysid = sysid
+        self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=sysid, source_component=1)
+        self.armed = False
+        self.custom_mode = 50593792 if dialect == "px4" else 0  # PX4 HOLD / ArduPilot STABILIZE
+        self.landed_state = ml.MAV_LANDED_STATE_ON_GROUND if landed else ml.MAV_LANDED_STATE_IN_AIR
+        self.z = 0.0 if landed else -10.0
+        self.climb_to: float | None = None
+        self.arm_failures = arm_failures
+        self.events: list[tuple] = []  # ("cmd", t, command, params, confirmation) / ("sp", t, msg fields…)
+        self.setpoints: list[dict] = []
+        self.errors: list[str] = []
+        self.t0 = time.monotonic()
+        self._halt = threading.Event()
+        self.lock = threading.Lock()
+
+    def stop(self):
+        self._halt.set()
+        self.join(timeout=5)
+        self.conn.close()
+
+    def now_ms(self) -> int:
+        return int((time.monotonic() - self.t0) * 1000)
+
+    def _ack(self, command: int, result: int) -> None:
+        self.conn.mav.command_ack_send(command, result, 0, 0, 0, 0)
+
+    def _heartbeat(self) -> None:
+        autopilot = ml.MAV_AUTOPILOT_PX4 if self.dialect == "px4" else ml.MAV_AUTOPILOT_ARDUPILOTMEGA
+        base = 1 | (128 if self.armed else 0)
+        self.conn.mav.heartbeat_send(ml.MAV_TYPE_QUADROTOR, autopilot, base, self.custom_mode,
+                                     ml.MAV_STATE_ACTIVE if self.armed else ml.MAV_STATE_STANDBY)
+
+    def _handle(self, msg) -> None:
+        t = time.monotonic() - self.t0
+        mtype = msg.get_type()
+        if mtype == "COMMAND_LONG":
+            params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+            with self.lock:
+                self.events.append(("cmd", t, msg.command, params, msg.confirmation,
+                                    msg.get_srcSystem(), msg.get_srcComponent()))
+            self._command(msg.command, params)
+        elif mtype == "SET_POSITION_TARGET_LOCAL_NED":
+            rec = dict(t=t, stamp=msg.time_boot_ms, frame=msg.coordinate_frame, mask=msg.type_mask,
+                       v=(msg.vx, msg.vy, msg.vz), yaw_rate=msg.yaw_rate, landed=self.landed_state,
+                       mode=self.custom_mode, armed=self.armed, target=(msg.target_system, msg.target_component))
+            with self.lock:
+                self.events.append(("sp", t))
+                self.setpoints.append(rec)
+            if self.dialect == "ardupilot" and self.climb_to is not None and self.landed_state != ml.MAV_LANDED_STATE_IN_AIR:
+                self.climb_to = None  # real ArduPilot: a velocity on the ground cancels the takeoff
+                self.errors.append("velocity setpoint before airborne cancelled the takeoff")
+        elif mtype == "HEARTBEAT" and msg.get_srcComponent() == 191:
+            with self.lock:
+                self.events.append(("hb", t, msg.type, msg.autopilot, msg.get_srcSystem()))
+
+    def _recent_setpoints(self, window: float) -> int:
+        t = time.monotonic() - self.t0
+        return sum(1 for s in self.setpoints if t - s["t"] <= window)
+
+    def _command(self, command: int, p) -> None:
+        if command == ml.MAV_CMD_SET_MESSAGE_INTERVAL:
+            return self._ack(command, ml.MAV_RESULT_ACCEPTED)
+        if command == ml.MAV_CMD_COMPONENT_ARM_DISARM:
+            if p[0] == 1 and self.arm_failures > 0:
+                self.arm_failures -= 1
+                self.conn.mav.statustext_send(ml.MAV_SEVERITY_CRITICAL, b"PreArm: Need Position Estimate")
+                return self._ack(command, ml.MAV_RESULT_FAILED)
+            self.armed = p[0] == 1
+            return self._ack(command, ml.MAV_RESULT_ACCEPTED)
+        if command == ml.MAV_CMD_DO_SET_MODE:
+            if self.dialect == "px4":
+                mode = (int(p[1]) << 16) | (int(p[2]) << 24)
+                if mode == PX4_OFFBOARD and self._recent_setpoints(0.5) < 2:
+                    return self._ack(command, ml.MAV_RESULT_TEMPORARILY_REJECTED)
+            else:
+                mode = int(p[1])
+            self.custom_mode = mode
+            return self._ack(command, ml.MAV_RESULT_ACCEPTED)
+        if command == ml.MAV_CMD_NAV_TAKEOFF:
+            if self.dialect == "ardupilot" and self.armed and self.custom_mode == 4:
+                self.climb_to = -float(p[6])
+                self.landed_state = ml.MAV_LANDED_STATE_TAKEOFF
+                return self._ack(command, ml.MAV_RESULT_ACCEPTED)
+            return self._ack(command, ml.MAV_RESULT_FAILED)
+        return self._ack(command, ml.MAV_RESULT_UNSUPPORTED)
+
+    def run(self) -> None:
+        next_hb = next_tel = next_ext = 0.0
+        last = time.monotonic()
+        while not self._halt.is_set():
+            now = time.monotonic()
+            dt, last = now - last, now
+            if self.climb_to is not None and now - self.t0 > 0:
+                self.z = max(self.climb_to, self.z - 3.0 * dt)  # climbs at 3 m/s
+                if self.z < -0.5:
+                    self.landed_state = ml.MAV_LANDED_STATE_IN_AIR
+            if now >= next_hb:
+                self._heartbeat()
+                next_hb = now + 0.2
+            if now >= next_tel:
+                stamp = self.now_ms()
+                self.conn.mav.local_position_ned_send(stamp, 1.0, 2.0, self.z, 0, 0, 0)
+                self.conn.mav.attitude_quaternion_send(stamp, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+                next_tel = now + 0.02
+            if now >= next_ext:
+                self.conn.mav.extended_sys_state_send(0, self.landed_state)
+                next_ext = now + 0.2
+            try:
+                while (msg := self.conn.recv_msg()) is not None:
+                    self._handle(msg)
+            except OSError:
+                pass  # agent socket not up yet (ECONNREFUSED on loopback)
+            time.sleep(0.002)
+
+    def commands(self) -> list[tuple]:
+        with self.lock:
+            return [e for e in self.events if e[0] == "cmd" and e[2] != ml.MAV_CMD_SET_MESSAGE_INTERVAL]
+
+
+def start_agent(scenario: Path, *extra: str) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "loadshare.tools.cli", "agent", "--id", "0", "--scenario", str(scenario),
+           "--realtime", *extra]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def wait_until(pred, timeout: float, what: str):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def stop_agent(proc: subprocess.Popen) -> tuple[int, str]:
+    proc.send_signal(signal.SIGTERM)
+    try:
+        _, err = proc.communicate(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err = proc.communicate()
+        raise AssertionError(f"agent did not stop on SIGTERM:\n{err}")
+    return proc.returncode, err
+
+
+def test_px4_streams_setpoints_before_offboard_then_holds(tmp_path):
+    base = 25540
+    sc = write_scenario(tmp_path, "wire-px4", "px4", base)
+    veh = FakeVehicle("px4", base)
+    veh.start()
+    agent = start_agent(sc, "--mavlink", f"udpin:127.0.0.1:{base}")
+    try:
+        wait_until(lambda: veh.custom_mode == PX4_OFFBOARD and len(veh.setpoints) > 60, 30, "OFFBOARD and setpoints")
+        rc, err = stop_agent(agent)
+        wait_until(lambda: veh.custom_mode == PX4_HOLD, 5, "HOLD after SIGTERM")
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+        veh.stop()
+    assert rc == 0, err
+    cmds = veh.commands()
+    seq = [(c[2], tuple(round(x) for x in c[3][:3])) for c in cmds]
+    arm = seq.index((400, (1, 0, 0)))
+    offboard = seq.index((176, (129, 6, 0)))
+    hold = seq.index((176, (129, 4, 3)))
+    assert arm < offboard < hold, seq
+    # every command comes from the onboard computer of the vehicle's own system
+    assert {(c[5], c[6]) for c in cmds} == {(1, 191)}
+    t_offboard = cmds[offboard][1]
+    before = [s for s in veh.setpoints if s["t"] < t_offboard]
+    assert len(before) >= 10, "setpoints must stream before DO_SET_MODE OFFBOARD"
+    span = before[-1]["t"] - before[0]["t"]
+    assert len(before) - 1 >= 10 * span * 0.9, f"pre-stream below 10 Hz: {len(before)} in {span:.2f} s"
+    assert all(s["frame"] == ml.MAV_FRAME_LOCAL_NED and s["mask"] == 1479 and s["yaw_rate"] == 0.0
+               for s in veh.setpoints)
+    assert all(s["target"] == (1, 1) for s in veh.setpoints)
+    # in OFFBOARD: one setpoint per telemetry sample, stamped with the sample's time_boot_ms
+    active = [s for s in veh.setpoints if s["mode"] == PX4_OFFBOARD and s["stamp"] != 2**32 - 1]
+    assert len(active) > 20
+    stamps = [s["stamp"] for s in active]
+    assert len(set(stamps)) == len(stamps), "more than one setpoint for a sample"
+    hbs = [e for e in veh.events if e[0] == "hb"]
+    assert hbs and all(e[2:] == (ml.MAV_TYPE_ONBOARD_CONTROLLER, ml.MAV_AUTOPILOT_INVALID, 1) for e in hbs)
+    summary = [ln for ln in err.splitlines() if ln.startswith("event=summary")]
+    assert len(summary) == 1 and "vehicle=0" in summary[0] and "stop=SIGTERM" in summary[0], err
+
+
+def test_ardupilot_landed_guided_arm_retry_takeoff_then_velocity(tmp_path):
+    base = 25545
+    sc = write_scenario(tmp_path, "wire-apm", "ardupilot", base)
+    veh = FakeVehicle("ardupilot", base, landed=True, arm_failures=2)
+    veh.start()
+    agent = start_agent(sc, "--mavlink", f"udpin:127.0.0.1:{base}")
+    try:
+        wait_until(lambda: len([s for s in veh.setpoints if s["landed"] == ml.MAV_LANDED_STATE_IN_AIR]) > 30,
+                   40, "velocity setpoints in the air")
+        rc, err = stop_agent(agent)
+        wait_until(lambda: veh.custom_mode == 5, 5, "LOITER after SIGTERM")
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+        veh.stop()
+    assert rc == 0, err
+    cmds = veh.commands()
+    seq = [(c[2], round(c[3][0]), round(c[3][1])) for c in cmds]
+    assert seq[0] == (176, 1, 4), seq  # GUIDED first
+    arms = [i for i, c in enumerate(seq) if c[0] == 400]
+    assert len(arms) == 3, f"arm refused twice must be retried: {seq}"
+    takeoff = [i for i, c in enumerate(seq) if c[0] == 22]
+    assert len(takeoff) == 1 and takeoff[0] > arms[-1]
+    assert cmds[takeoff[0]][3][6] == pytest.approx(3.0)  # p7 = agent.takeoff_alt_m
+    assert seq[-1] == (176, 129, 5), seq  # leave to LOITER
+    assert not veh.errors, veh.errors
+    assert veh.setpoints and all(s["landed"] == ml.MAV_LANDED_STATE_IN_AIR for s in veh.setpoints), \
+        "no velocity setpoint before airborne"
+    assert all(s["frame"] == 1 and s["mask"] == 1479 for s in veh.setpoints)
+    assert err.count("event=arm_refused") == 2 and "Need Position Estimate" in err, err
+
+
+def test_heartbeat_timeout_is_one_clear_line(tmp_path):
+    base = 25550
+    sc = write_scenario(tmp_path, "wire-silent", "px4", base)
+    proc = subprocess.run([sys.executable, "-m", "loadshare.tools.cli", "agent", "--id", "0", "--scenario", str(sc),
+                           "--mavlink", f"udpin:127.0.0.1:{base}", "--heartbeat-timeout", "1"],
+                          capture_output=True, text=True, timeout=30)
+    assert proc.returncode != 0
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no HEARTBEAT from vehicle sysid 1" in lines[0], proc.stderr
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--id", "7"], "--id 7 is out of range"),
+        (["--id", "0", "--mavlink", "bogus:nothing"], "cannot open MAVLink connection"),
+        (["--id", "0", "--heartbeat-timeout", "-1"], "--heartbeat-timeout"),
+    ],
+)
+def test_bad_arguments_are_one_clear_line(tmp_path, args, needle):
+    sc = write_scenario(tmp_path, "wire-bad", "px4", 25555)
+    proc = subprocess.run([sys.executable, "-m", "loadshare.tools.cli", "agent", "--scenario", str(sc), *args],
+                          capture_output=True, text=True, timeout=30)
+    assert proc.returncode != 0
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], proc.stderr
+
+
+def test_unknown_autopilot_is_refused(tmp_path):
+    base = 25560
+    sc = write_scenario(tmp_path, "wire-unknown", "px4", base)
+    veh = FakeVehicle("px4", base)
+    veh.dialect = "other"
+    veh._heartbeat = lambda: veh.conn.mav.heartbeat_send(ml.MAV_TYPE_QUADROTOR, ml.MAV_AUTOPILOT_GENERIC, 1, 0, 3)
+    veh.start()
+    try:
+        proc = subprocess.run([sys.executable, "-m", "loadshare.tools.cli", "agent", "--id", "0", "--scenario",
+                               str(sc), "--mavlink", f"udpin:127.0.0.1:{base}", "--heartbeat-timeout", "5"],
+                              capture_output=True, text=True, timeout=30)
+    finally:
+        veh.stop()
+    assert proc.returncode != 0
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "neither PX4 (12) nor ArduPilot (3)" in lines[0], proc.stderr
