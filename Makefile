@@ -1,0 +1,34 @@
+# Two entry points (see README.md): `make run` and `make test`.
+# Everything is installed into .venv from PyPI; only python3 (>= 3.11) and make are needed.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+SCENARIO ?= scenarios/paper-nominal.toml
+OUT    ?= runs/paper-nominal
+
+.PHONY: setup run reference test bench clean
+
+$(STAMP): pyproject.toml
+	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "Python >= 3.11 is needed (found %s)" % sys.version.split()[0])'
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	@touch $(STAMP)
+
+setup: $(STAMP)
+
+run: $(STAMP)
+	$(BIN)/loadshare run $(SCENARIO) --out $(OUT)
+
+reference: $(STAMP)
+	$(BIN)/loadshare reference $(SCENARIO) --out $(OUT)-reference
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	$(BIN)/loadshare bench --quick --out runs/bench
+
+clean:
+	rm -rf $(VENV) runs build *.egg-info
