@@ -160,7 +160,9 @@ class PlantServer:
         self.last_hb_wall = [-math.inf] * sc.n
         self.unresponsive = [False] * sc.n
         self.expect_stamp: int | None = None
+        """Lockstep: the stamp every active vehicle must answer (None outside the stepping phase)."""
         self.answered = [False] * sc.n
+        self.gating = False
         _event("start", n=sc.n, dialect=sc.network.dialect, clock="lockstep" if lockstep else "realtime",
                local=f"{host}:{lay.local_port(0)}", offboard=f"{host}:{lay.offboard_port(0)}", gcs=lay.gcs_port)
 
@@ -240,14 +242,26 @@ class PlantServer:
                 if self.unresponsive[i]:
                     self.unresponsive[i] = False
                     _event("rejoin", vehicle=i, t=f"{self.t:.3f}")
-                if self.expect_stamp is not None and int(m.time_boot_ms) == self.expect_stamp:
+                if self.expect_stamp is not None:
+                    if int(m.time_boot_ms) != self.expect_stamp:
+                        # lockstep: an answer to an earlier sample is late; applying it would
+                        # make the run depend on timing, so it is dropped
+                        veh.counters["stale_setpoint"] += 1
+                        continue
                     self.answered[i] = True
+            was_active = veh.active
             try:
                 replies = veh.handle(m, self.t, self.wall(), self.plant.state.q)
             except Exception as exc:  # noqa: BLE001 - one bad message must not stop the plant
                 veh.counters["handler_error"] += 1
                 _event("handler_error", vehicle=i, msg=m.get_type(), error=repr(exc))
                 replies = []
+            if self.gating:
+                # step 0 is stamped 0 like the gate: a stamp-0 setpoint of an active vehicle answers it
+                if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and veh.active and int(m.time_boot_ms) == 0:
+                    self.answered[i] = True
+                elif was_active and not veh.active:
+                    self.answered[i] = False
             for r in replies:
                 self._send(i, r)
             if veh.requested:
@@ -285,6 +299,7 @@ class PlantServer:
         """Contract 4, lockstep. Returns the exit status."""
         # Gate: sim time frozen at 0, wall-clock paced service, stamps 0.
         next_tick = self.wall()
+        self.gating = True
         while not self.stop:
             self.poll(next_tick - self.wall(), 0)
             if self.wall() < next_tick:
@@ -295,9 +310,12 @@ class PlantServer:
                 next_tick = self.wall()
             if self._all_active():
                 break
+        self.gating = False
         if self.stop:
             return 0
         _event("gate_open", t="0.000", wall=f"{self.wall():.3f}")
+        answered0 = [a and v.active for a, v in zip(self.answered, self.vehicles)]
+        self.expect_stamp = 0
         for v in self.vehicles:
             v.schedule.reset(0.0)
         for k in range(self.steps + 1):
@@ -316,16 +334,16 @@ class PlantServer:
             self.flush()
             if k == self.steps:
                 break
-            self._wait_step(stamp, views)
+            self._wait_step(stamp, views, answered0 if k == 0 else None)
             u = np.array([v.u_applied() for v in self.vehicles])
             self.plant.advance(u, self.sc.substeps)
         if not self.stop:
             _event("end", t=f"{self.t:.3f}", steps=self.steps)
         return 0
 
-    def _wait_step(self, stamp: int, views: telemetry.AmViews) -> None:
+    def _wait_step(self, stamp: int, views: telemetry.AmViews, answered: list[bool] | None) -> None:
         self.expect_stamp = stamp
-        self.answered = [False] * self.sc.n
+        self.answered = list(answered) if answered else [False] * self.sc.n
         sent = self.wall()
         while not self.stop:
             waiting = [
@@ -350,7 +368,6 @@ class PlantServer:
                 if self.wall() - self.last_hb_wall[i] >= _HEARTBEAT_WALL_S:
                     self._emit(i, 0, views)
             self.flush()
-        self.expect_stamp = None
 
     def run_realtime(self) -> int:
         """Contract 4, real time paced at ``speed``. Returns the exit status."""

@@ -16,7 +16,7 @@ from pathlib import Path
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-__all__ = ["write_scenario", "PlantProcess", "Client", "free_port_block", "PX4_OFFBOARD", "PX4_HOLD"]
+__all__ = ["write_scenario", "PlantProcess", "Client", "Driver", "free_port_block", "PX4_OFFBOARD", "PX4_HOLD"]
 
 PX4_OFFBOARD = 393216
 PX4_HOLD = 50593792
@@ -123,6 +123,8 @@ class Client:
             f"udpin:127.0.0.1:{port}", source_system=source_system, source_component=source_component
         )
         self.port = port
+        self.texts: list[str] = []
+        """Every STATUSTEXT seen by :meth:`recv`."""
 
     @property
     def mav(self):
@@ -135,8 +137,12 @@ class Client:
             left = deadline - time.monotonic()
             if left <= 0:
                 return None
-            msg = self.m.recv_match(type=types, blocking=True, timeout=min(left, 0.2))
+            msg = self.m.recv_match(blocking=True, timeout=min(left, 0.2))
             if msg is None:
+                continue
+            if msg.get_type() == "STATUSTEXT":
+                self.texts.append(msg.text)
+            if types is not None and msg.get_type() not in types:
                 continue
             if cond is None or cond(msg):
                 return msg
@@ -176,3 +182,68 @@ class Client:
 
 def isclose(a: float, b: float, tol: float) -> bool:
     return math.isfinite(a) and abs(a - b) <= tol
+
+
+class Driver:
+    """A scripted multi-vehicle client: engages every vehicle, then answers every ATTITUDE_QUATERNION.
+
+    Parameters
+    ----------
+    clients : list of Client
+        One per vehicle (index = vehicle id).
+    dialect : str
+        'px4' or 'ardupilot'.
+    command : callable
+        ``command(i, stamp_ms, lpn) -> (vx, vy, vz, frame)`` or None (do not answer).
+    """
+
+    def __init__(self, clients: list[Client], dialect: str, command):
+        self.clients = clients
+        self.dialect = dialect
+        self.command = command
+        self.log: list[list] = [[] for _ in clients]
+        """Per vehicle: every message received after engage (in arrival order)."""
+        self.lpn: list = [None] * len(clients)
+
+    def engage(self) -> None:
+        """Heartbeat, proof-of-life stream (PX4), arm, OFFBOARD/GUIDED on every vehicle."""
+        for c in self.clients:
+            c.heartbeat()
+        for c in self.clients:
+            if self.dialect == "px4":
+                c.stream_setpoints(0.6)
+            ack = c.command(400, 1)
+            assert ack is not None and ack.result == 0, ack
+            ack = c.command(176, 1, 6, 0) if self.dialect == "px4" else c.command(176, 1, 4)
+            assert ack is not None and ack.result == 0, ack
+
+    def run(self, until, timeout: float = 60.0) -> None:
+        """Serve until ``until(self)`` is true (checked after every message); raise on timeout."""
+        import select
+
+        deadline = time.monotonic() + timeout
+        socks = {c.m.port.fileno(): i for i, c in enumerate(self.clients)}
+        while time.monotonic() < deadline:
+            ready, _, _ = select.select(list(socks), [], [], 0.1)
+            for fd in ready:
+                i = socks[fd]
+                c = self.clients[i]
+                while True:
+                    msg = c.m.recv_match(blocking=False)
+                    if msg is None:
+                        break
+                    self.log[i].append(msg)
+                    t = msg.get_type()
+                    if t == "LOCAL_POSITION_NED":
+                        self.lpn[i] = msg
+                    elif t == "ATTITUDE_QUATERNION":
+                        cmd = self.command(i, msg.time_boot_ms, self.lpn[i])
+                        if cmd is not None:
+                            vx, vy, vz, frame = cmd
+                            c.setpoint(msg.time_boot_ms, vx, vy, vz, frame=frame)
+                    if until(self):
+                        return
+        raise TimeoutError("driver: condition not reached")
+
+    def of_type(self, i: int, t: str) -> list:
+        return [m for m in self.log[i] if m.get_type() == t]

@@ -1,0 +1,178 @@
+"""Unit tests of the plant's protocol state machine and telemetry math (no sockets)."""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+from loadshare.bridge.frames import quat_from_euler_zyx, mavlink_quat_to_paper  # noqa: E402
+from loadshare.plant import telemetry  # noqa: E402
+from loadshare.plant.vehicle import (  # noqa: E402
+    AP_GUIDED,
+    PX4_HOLD,
+    PX4_OFFBOARD,
+    MessageSchedule,
+    SetpointError,
+    Vehicle,
+    setpoint_to_body,
+)
+
+ml = mavutil.mavlink
+IDENT = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+def _client():
+    return ml.MAVLink(None, srcSystem=250, srcComponent=190)
+
+
+def _decode(msg):
+    """Round-trip through the wire format (as a client would see it)."""
+    mav = ml.MAVLink(None, 250, 190)
+    return mav.decode(bytearray(msg.pack(mav)))
+
+
+def _veh(dialect="px4"):
+    return Vehicle(0, dialect, ml.MAVLink(None, srcSystem=1, srcComponent=1), 50.0)
+
+
+def _cmd(cmd, *p, ts=1, tc=1):
+    p = list(p) + [0.0] * (7 - len(p))
+    m = _client().command_long_encode(ts, tc, cmd, 0, *p)
+    return _decode(m)
+
+
+def _sp(vx, vy, vz, frame=1, mask=1479, stamp=0):
+    return _decode(_client().set_position_target_local_ned_encode(stamp, 1, 1, frame, mask, 0, 0, 0, vx, vy, vz, 0, 0, 0, 0, 0))
+
+
+def _acks(out):
+    return [m for m in out if m.get_type() == "COMMAND_ACK"]
+
+
+def test_setpoint_mapping_ned_body_heading_frd():
+    # yaw +90 deg (facing east) in MAVLink = paper q about -z
+    q_east = mavlink_quat_to_paper(quat_from_euler_zyx(0.0, 0.0, math.pi / 2))
+    # frame 1: north velocity expressed in body FLU of an east-facing payload -> body right = -y_FLU
+    u = setpoint_to_body(1, 1479, (1.0, 0.0, 0.0), q_east, "px4", 50.0)
+    np.testing.assert_allclose(u, [0.0, 1.0, 0.0], atol=1e-12)  # north = left of an east-facing body
+    # frame 8: forward -> body +x whatever the heading
+    u = setpoint_to_body(8, 1479, (1.0, 0.0, 0.0), q_east, "px4", 50.0)
+    np.testing.assert_allclose(u, [1.0, 0.0, 0.0], atol=1e-12)
+    # frame 8 keeps vz down (world), frame 12 is full attitude FRD
+    q_roll = mavlink_quat_to_paper(quat_from_euler_zyx(math.radians(30), 0.0, 0.0))
+    u8 = setpoint_to_body(8, 1479, (0.0, 0.0, 1.0), q_roll, "px4", 50.0)
+    np.testing.assert_allclose(u8, [0.0, -math.sin(math.radians(30)), -math.cos(math.radians(30))], atol=1e-12)
+    u12 = setpoint_to_body(12, 1479, (0.0, 0.0, 1.0), q_roll, "px4", 50.0)
+    np.testing.assert_allclose(u12, [0.0, 0.0, -1.0], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "frame,mask,vel,dialect",
+    [
+        (1, 1479, (math.nan, 0, 0), "px4"),
+        (1, 1479, (math.inf, 0, 0), "px4"),
+        (1, 1479, (1e6, 0, 0), "ardupilot"),
+        (1, 0b110111111000, (0, 0, 0), "px4"),  # position setpoint
+        (12, 1479, (1, 0, 0), "ardupilot"),
+        (20, 1479, (1, 0, 0), "px4"),
+    ],
+)
+def test_setpoint_refusals(frame, mask, vel, dialect):
+    with pytest.raises(SetpointError):
+        setpoint_to_body(frame, mask, vel, IDENT, dialect, 50.0)
+
+
+def test_force_bit_tolerated_when_accels_ignored():
+    u = setpoint_to_body(8, 4039, (1.0, 0.0, 0.0), IDENT, "ardupilot", 50.0)
+    np.testing.assert_allclose(u, [1.0, 0.0, 0.0])
+
+
+def test_px4_offboard_needs_stream_and_loss_goes_to_hold():
+    v = _veh("px4")
+    out = v.handle(_cmd(176, 1, 6, 0), 0.0, 0.0, IDENT)
+    assert _acks(out)[0].result == 1 and v.custom_mode == PX4_HOLD
+    assert any(m.get_type() == "STATUSTEXT" for m in out)
+    v.handle(_sp(1, 0, 0), 0.0, 0.0, IDENT)
+    v.handle(_sp(1, 0, 0), 0.05, 0.05, IDENT)
+    assert _acks(v.handle(_cmd(176, 129, 6, 0), 0.05, 0.1, IDENT))[0].result == 0
+    assert v.custom_mode == PX4_OFFBOARD
+    v.handle(_cmd(400, 1, math.nan, math.nan), 0.05, 0.1, IDENT)
+    assert v.active
+    np.testing.assert_allclose(v.u_applied(), [1.0, 0.0, 0.0])
+    assert v.tick(1.04, 0.2) == [] and v.offboard
+    out = v.tick(1.06, 0.2)
+    assert v.custom_mode == PX4_HOLD and out and out[0].get_type() == "STATUSTEXT"
+    np.testing.assert_allclose(v.u_applied(), 0.0)
+
+
+def test_ardupilot_guided_timeout_stops_and_stays_guided():
+    v = _veh("ardupilot")
+    assert _acks(v.handle(_cmd(176, 1, 4), 0.0, 0.0, IDENT))[0].result == 0
+    v.handle(_cmd(400, 1), 0.0, 0.0, IDENT)
+    v.handle(_sp(0, 1, 0), 1.0, 1.0, IDENT)
+    np.testing.assert_allclose(v.u_applied(), [0.0, -1.0, 0.0])  # east = -y body FLU at identity
+    v.tick(3.99, 4.0)
+    assert np.any(v.u_applied())
+    v.tick(4.01, 4.0)
+    assert v.custom_mode == AP_GUIDED and not np.any(v.u_applied())
+
+
+def test_commands_results_and_targets():
+    v = _veh("ardupilot")
+    assert _acks(v.handle(_cmd(22, 0, 0, 0, 0, 0, 0, 10), 0, 0, IDENT))[0].result == 4
+    assert _acks(v.handle(_cmd(21), 0, 0, IDENT))[0].result == 2
+    assert _acks(v.handle(_cmd(176, 1, 17), 0, 0, IDENT))[0].result == 0 and v.custom_mode == 17
+    assert _acks(v.handle(_cmd(31337), 0, 0, IDENT))[0].result == 3
+    ack = _acks(v.handle(_cmd(400, 1, 2989), 0, 0, IDENT))[0]
+    assert ack.result == 0 and (ack.target_system, ack.target_component) == (250, 190)
+    assert v.handle(_cmd(400, 0, ts=7), 0, 0, IDENT) == [] and v.armed
+    assert v.handle(_cmd(400, 0, tc=5), 0, 0, IDENT) == [] and v.counters["wrong_target"] == 2
+    p = _veh("px4")
+    out = p.handle(_cmd(22, math.nan, 0, 0, math.nan, math.nan, math.nan, math.nan), 0, 0, IDENT)
+    assert _acks(out)[0].result == 0 and p.custom_mode == PX4_HOLD
+    texts = [_decode(m).text for m in out if m.get_type() == "STATUSTEXT"]
+    assert any("Already higher" in t for t in texts), texts
+
+
+def test_params_px4_int_bytewise_and_readonly():
+    v = _veh("px4")
+    vals = [_decode(m) for m in v.handle(_decode(_client().param_request_list_encode(1, 1)), 0, 0, IDENT)]
+    names = {m.param_id: m for m in vals}
+    assert names["COM_OF_LOSS_T"].param_value == pytest.approx(1.0)
+    sysid = names["MAV_SYS_ID"]
+    import struct
+
+    assert struct.unpack("<i", struct.pack("<f", sysid.param_value))[0] == 1
+    out = v.handle(_decode(_client().param_set_encode(1, 1, b"COM_OF_LOSS_T", 0.3, 9)), 0, 0, IDENT)
+    assert v.params["COM_OF_LOSS_T"].value == pytest.approx(0.3) and out[-1].get_type() == "PARAM_VALUE"
+    v.handle(_decode(_client().param_set_encode(1, 1, b"MAV_SYS_ID", 5.0, 6)), 0, 0, IDENT)
+    assert v.params["MAV_SYS_ID"].value == 1 and v.counters["param_readonly"] == 1
+
+
+def test_schedule_interval_default_and_stop():
+    s = MessageSchedule({31: 100.0})
+    assert sum(len(s.due(k * 0.01)) for k in range(100)) == 100
+    s.set_interval(31, 50_000, 1.0)
+    assert sum(len(s.due(1.0 + k * 0.01)) for k in range(100)) == 20
+    s.set_interval(31, -1, 2.0)
+    assert sum(len(s.due(2.0 + k * 0.01)) for k in range(100)) == 0
+    s.set_interval(31, 0, 3.0)
+    assert sum(len(s.due(3.0 + k * 0.01)) for k in range(100)) == 100
+
+
+def test_telemetry_views_signs():
+    # 30 deg roll about body x: quaternion [cos15, sin15, 0, 0] in both conventions, roll +30 deg
+    q = np.array([math.cos(math.radians(15)), math.sin(math.radians(15)), 0.0, 0.0])
+    r = np.array([[1.0, 2.0, 0.0]])
+    views = telemetry.am_views(q, np.array([0.1, 0.2, 0.3]), r, np.zeros((1, 3)), np.array([0.0, 0.0, -10.0]), 0)
+    assert views.euler[0] == pytest.approx(math.radians(30))
+    np.testing.assert_allclose(views.rates, [0.1, -0.2, -0.3])
+    c, s = math.cos(math.radians(30)), math.sin(math.radians(30))
+    # body left 2 m rolled right-wing-down by 30 deg: NED y = -2 cos30, z = -10 - 2 sin30
+    np.testing.assert_allclose(views.pos[0], [1.0, -2.0 * c, -10.0 - 2.0 * s], atol=1e-12)
