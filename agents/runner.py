@@ -46,7 +46,7 @@ __all__ = ["add_arguments", "run", "Agent"]
 STREAM_PERIOD_S = 0.05  # lifecycle setpoint stream: 20 Hz (PX4 needs >= 2 Hz, we promise >= 10)
 CLIMB_SPEED_MPS = 1.0
 KEEPALIVE_S = 0.25  # realtime only: re-send the last setpoint when telemetry pauses this long
-STOP_ZERO_S = 0.1
+VEHICLE_GONE_S = 3.0  # while leaving to hold: no heartbeat this long = the vehicle is gone
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -117,6 +117,8 @@ class Agent:
             "wait_late": 0, "wait_missed": 0, "no_position": 0, "position_stamp_mismatch": 0,
         }
         self._seq = 0
+        self._last_published: int | None = None
+        self._bus = None
         self._last_stamp: int | None = None
         self._first_stamp: int | None = None
         self._z_start: float | None = None
@@ -211,16 +213,21 @@ class Agent:
 
     def _fly(self, link: MavlinkLink, bus, dialect: str) -> int:
         ag = self.sc.agent
+        self._bus = bus
         self._request_rates(link)
         if self.lockstep and self.neighbours:
             ok = bus.wait_ready(5.0)
             self.log.event("neighbours_ready" if ok else "neighbours_missing", missing=bus.missing())
         lc = Lifecycle(dialect, takeoff_alt_m=ag.takeoff_alt_m, arm_timeout_s=ag.arm_timeout_s)
         next_stream = 0.0
+        pending = False
         exit_code = 0
         while True:
             timeout = 0.02 if not lc.active else 0.05
             new_att = link.poll(timeout)
+            # a sample that arrived before the lifecycle handed over control is answered
+            # as soon as it does (lockstep: the gate opens on activation and sends step 0 at once)
+            pending = pending or new_att
             now = time.monotonic()
             if link.view.attitude is not None:
                 self.log.sim_time_s = link.view.attitude.time_boot_ms / 1000.0
@@ -233,6 +240,9 @@ class Agent:
             while texts:
                 sev, text = texts.popleft()
                 self.log.event("statustext", severity=sev, text=text)
+            if lc.phase in ("stop_zero", "hold") and now - link.view.heartbeat_wall > VEHICLE_GONE_S:
+                self.log.warning("vehicle_gone", seconds=round(now - link.view.heartbeat_wall, 1), phase=lc.phase)
+                break  # e.g. the plant ended the scenario and exited: nothing left to command
             if now - link.view.heartbeat_wall > self.hb_timeout:
                 self.log.warning("heartbeat_lost", seconds=round(now - link.view.heartbeat_wall, 1))
                 if lc.phase in ("stop_zero", "hold"):
@@ -248,13 +258,16 @@ class Agent:
                 c = step.command
                 link.command(c.name, c.command, c.params, now)
                 self.log.event("command", name=c.name, command=c.command, params=list(c.params))
+            if new_att and not lc.active:
+                self._publish_only(link)  # neighbours see this AM from connect on (lockstep gate)
             if step.stream in ("zero", "climb") and now >= next_stream:
                 v = np.zeros(3) if step.stream == "zero" else np.array([0.0, 0.0, -CLIMB_SPEED_MPS])
                 link.send_velocity(NOT_A_SAMPLE_MS, v)
                 self.counters["lifecycle_setpoints"] += 1
                 next_stream = now + STREAM_PERIOD_S
             elif step.stream == "control":
-                if new_att:
+                if pending:
+                    pending = False
                     self._sample(link, bus)
                     if self.stop_reason == "end_of_scenario":
                         lc.request_stop()
@@ -283,6 +296,17 @@ class Agent:
             **{f"link_{k}": v for k, v in link.counters.items()},
             **{f"bus_{k}": v for k, v in bus.counters.items() if v},
         )
+
+    def _publish_only(self, link: MavlinkLink) -> None:
+        """Publish own position for a telemetry sample outside the control phase (no setpoint)."""
+        stamp = link.view.attitude.time_boot_ms
+        if stamp == self._last_published and stamp != 0:
+            return
+        pos = self.position_ned(link.view)
+        if pos is not None:
+            self._seq += 1
+            self._last_published = stamp
+            self._bus.publish(self._seq, stamp, pos)
 
     # ---- one control sample (the hot path)
 
@@ -314,6 +338,7 @@ class Agent:
             if (self.sc.agent.position_source == "local" and view.local.time_boot_ms != stamp):
                 self.counters["position_stamp_mismatch"] += 1
             self._seq += 1
+            self._last_published = stamp
             bus.publish(self._seq, stamp, pos)
         rel: dict[int, np.ndarray] = {}
         if self.neighbours:

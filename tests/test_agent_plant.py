@@ -1,0 +1,129 @@
+"""Agents against the real plant process over UDP, in both dialects (lockstep).
+
+Three free-flying AMs (no payload, every AM a follower): only the formation law acts, so
+each AM's commanded direction is known from the initial positions. The payload attitude is
+tilted and turned (frozen without a payload) so that a frame mistake anywhere in
+q → rel → u → v_ned → plant shows up as a wrong direction. Each run is plant + 3 agent
+processes, Zenoh on loopback, MAVLink on non-default UDP ports.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from loadshare.agents.control import AgentController, Observation
+from loadshare.bridge.scenario import load_scenario
+from loadshare.tools.records import load_truth
+from loadshare.tools.reference import run_reference
+
+pytestmark = pytest.mark.integration
+
+Q_TILTED = [0.8, 0.1, -0.2, 0.55]
+
+
+def write_scenario(tmp: Path, name: str, dialect: str, base: int, position_source: str) -> Path:
+    text = f"""
+[scenario]
+name = "{name}"
+duration_s = 1.0
+seed = 3
+[payload]
+present = false
+initial_attitude = {Q_TILTED}
+[formation]
+n = 3
+z_ref_m = 4.0
+com_estimate_m = [0.0, 0.0]
+radius_min_m = 1.0
+radius_max_m = 5.0
+[control]
+rate_hz = 50.0
+k_form = 1.0
+[plant]
+dt_s = 0.002
+[roles]
+default = "follower"
+[network]
+offboard_base_port = {base}
+local_base_port = {base + 40}
+zenoh_base_port = {base - 93}
+gcs_port = 0
+dialect = "{dialect}"
+[agent]
+position_source = "{position_source}"
+"""
+    path = tmp / f"{name}.toml"
+    path.write_text(text)
+    return path
+
+
+def run_swarm(tmp: Path, scenario: Path, n: int) -> tuple[Path, list[str]]:
+    out = tmp / "out"
+    cli = [sys.executable, "-m", "loadshare.tools.cli"]
+    plant = subprocess.Popen([*cli, "plant", str(scenario), "--lockstep", "--out", str(out)],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    agents = [subprocess.Popen([*cli, "agent", "--id", str(i), "--scenario", str(scenario), "--lockstep",
+                                "--mavlink", f"udpin:127.0.0.1:{load_scenario(scenario).network.offboard_base_port + i}"],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+              for i in range(n)]
+    errs = []
+    try:
+        _, perr = plant.communicate(timeout=60)
+        for a in agents:
+            errs.append(a.communicate(timeout=30)[1])
+    finally:
+        for p in [plant, *agents]:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+    assert plant.returncode == 0, perr
+    for i, (a, e) in enumerate(zip(agents, errs)):
+        assert a.returncode == 0, f"agent {i}:\n{e}"
+    return out / "truth.csv", errs
+
+
+@pytest.mark.parametrize("dialect, position_source, base", [("px4", "local", 25600), ("ardupilot", "global", 25610)])
+def test_agents_fly_the_formation_on_the_plant(tmp_path, dialect, position_source, base):
+    path = write_scenario(tmp_path, f"agent-plant-{dialect}", dialect, base, position_source)
+    sc = load_scenario(path)
+    truth_path, errs = run_swarm(tmp_path, path, sc.n)
+    tr = load_truth(truth_path)
+    assert len(tr.t) == sc.steps + 1
+
+    # the lifecycle of the dialect ran, one setpoint per sample, no sample without neighbours
+    want = "prestream,arm,offboard,active" if dialect == "px4" else "guided,arm,landed_check,active"
+    for i, e in enumerate(errs):
+        summary = [ln for ln in e.splitlines() if ln.startswith("event=summary")]
+        assert len(summary) == 1, e
+        assert f"phases={want},stop_zero,hold" in summary[0], summary[0]
+        assert f"vehicle={i}" in summary[0] and "stop=end_of_scenario" in summary[0], summary[0]
+        fields = dict(kv.split("=", 1) for kv in summary[0].split() if "=" in kv)
+        # exactly one setpoint per sample; every lockstep step answered (stamp-0 gate samples on top)
+        assert int(fields["samples"]) == int(fields["setpoints"]) >= sc.steps, summary[0]
+        assert "wait_missed=0" in summary[0], summary[0]
+
+    # sign and frame: the first step moves every AM along its formation command (body frame)
+    r0 = sc.initial_positions()
+    np.testing.assert_allclose(tr.r[0], r0, atol=1e-9)
+    q = np.asarray(Q_TILTED) / np.linalg.norm(Q_TILTED)
+    for i in range(sc.n):
+        c = AgentController(sc, i)
+        u = c.step(Observation(t=0.0, q=q, omega=np.zeros(3), rel={j: r0[j] - r0[i] for j in c.neighbours}))
+        step = tr.r[1, i] - tr.r[0, i]
+        assert np.linalg.norm(u) > 0.5
+        cos = step @ u / (np.linalg.norm(step) * np.linalg.norm(u))
+        assert cos > 0.999, f"AM {i} moved along {step}, commanded {u * sc.control_period_s}"
+        assert np.linalg.norm(step) == pytest.approx(np.linalg.norm(u) * sc.control_period_s, rel=0.02)
+
+    # the whole lockstep run follows the in-process reference (float32 telemetry; GPS: degE7 ~ 1 cm)
+    ref = run_reference(sc)
+    tol = 1e-3 if position_source == "local" else 0.05
+    np.testing.assert_allclose(tr.r, ref.r, atol=tol)
+    err0 = np.linalg.norm(np.diff(tr.r[0, :, :2], axis=0) - sc.z_ref(), axis=1).max()
+    err1 = np.linalg.norm(np.diff(tr.r[-1, :, :2], axis=0) - sc.z_ref(), axis=1).max()
+    assert err1 < 0.5 * err0, (err0, err1)
