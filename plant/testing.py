@@ -225,6 +225,8 @@ class Driver:
         socks = {c.m.port.fileno(): i for i, c in enumerate(self.clients)}
         while time.monotonic() < deadline:
             ready, _, _ = select.select(list(socks), [], [], 0.1)
+            if not ready and until(self):
+                return
             for fd in ready:
                 i = socks[fd]
                 c = self.clients[i]

@@ -1,0 +1,223 @@
+"""The plant in lockstep: telemetry signs, setpoint motion, failsafes in sim time, records, repeatability.
+
+Real ``loadshare plant`` subprocesses; a scripted pymavlink client (``Driver``) answers every
+ATTITUDE_QUATERNION with a setpoint stamped with its time_boot_ms. All assertions on motion
+and timing use simulated time (time_boot_ms).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from loadshare.bridge.scenario import load_scenario
+from loadshare.plant.testing import PX4_HOLD, Client, Driver, PlantProcess, write_scenario
+from loadshare.tools.records import load_truth
+
+pytestmark = pytest.mark.integration
+
+C15, S15 = math.cos(math.radians(15)), math.sin(math.radians(15))
+EAST = (math.cos(math.pi / 4), 0.0, 0.0, -math.sin(math.pi / 4))  # paper q_IB: heading east (MAVLink yaw +90°)
+
+
+def _start(tmp_path, *args, n=3, **kw):
+    path, off, loc = write_scenario(tmp_path / "s.toml", n=n, **kw)
+    proc = PlantProcess(path, "--lockstep", *args, log_path=tmp_path / "plant.log")
+    clients = [Client(off + i) for i in range(n)]
+    return path, proc, clients
+
+
+def _stop(proc, clients):
+    for c in clients:
+        c.close()
+    return proc.stop()
+
+
+@pytest.mark.parametrize(
+    "q_paper,roll,pitch,q_mav",
+    [
+        ((C15, S15, 0.0, 0.0), math.radians(30), 0.0, (C15, S15, 0.0, 0.0)),
+        # +30° about the paper's y (left) axis tilts the nose down: MAVLink pitch -30°, q_y flips sign
+        ((C15, 0.0, S15, 0.0), 0.0, -math.radians(30), (C15, 0.0, -S15, 0.0)),
+        ((1.0, 0.0, 0.0, 0.0), 0.0, 0.0, (1.0, 0.0, 0.0, 0.0)),
+    ],
+)
+def test_attitude_and_position_signs(tmp_path, q_paper, roll, pitch, q_mav):
+    path, proc, clients = _start(tmp_path, attitude=q_paper)
+    try:
+        c = clients[2]
+        att = c.recv(["ATTITUDE"], timeout=20)
+        aq = c.recv(["ATTITUDE_QUATERNION"])
+        lpn = c.recv(["LOCAL_POSITION_NED"])
+        assert att.roll == pytest.approx(roll, abs=1e-6) and att.pitch == pytest.approx(pitch, abs=1e-6)
+        assert att.yaw == pytest.approx(0.0, abs=1e-6)
+        assert [aq.q1, aq.q2, aq.q3, aq.q4] == pytest.approx(list(q_mav), abs=1e-7)
+        assert aq.time_boot_ms == 0 and lpn.time_boot_ms == 0  # gate: sim time frozen
+        r = load_scenario(path).initial_positions()[2]  # body FLU
+        th_r, th_p = roll, -pitch  # rotation angle about body x / paper y
+        if q_paper[0] == 1.0:
+            expected = [r[0], -r[1], -10.0 - r[2]]
+        elif roll:
+            # rotate FLU about x by +30°, then NWU -> NED
+            y = r[1] * math.cos(th_r) - r[2] * math.sin(th_r)
+            z = r[1] * math.sin(th_r) + r[2] * math.cos(th_r)
+            expected = [r[0], -y, -10.0 - z]
+        else:
+            x = r[0] * math.cos(th_p) + r[2] * math.sin(th_p)
+            z = -r[0] * math.sin(th_p) + r[2] * math.cos(th_p)
+            expected = [x, -r[1], -10.0 - z]
+        assert [lpn.x, lpn.y, lpn.z] == pytest.approx(expected, abs=1e-5)
+    finally:
+        _stop(proc, clients)
+
+
+@pytest.mark.parametrize(
+    "frame,attitude,axis",
+    [(1, (1.0, 0.0, 0.0, 0.0), 0), (8, EAST, 1), (12, EAST, 1)],
+)
+def test_setpoint_moves_the_right_way(tmp_path, frame, attitude, axis):
+    _, proc, clients = _start(tmp_path, "--duration", "1.0", present=False, attitude=attitude)
+    try:
+        d = Driver(clients, "px4", lambda i, s, l: (1.0, 0.0, 0.0, frame))
+        d.engage()
+        d.run(lambda d: any(m.time_boot_ms >= 1000 for m in d.of_type(0, "LOCAL_POSITION_NED")), timeout=60)
+        lp = {m.time_boot_ms: m for m in d.of_type(0, "LOCAL_POSITION_NED")}
+        a, b = lp[0], lp[1000]
+        p0, p1 = np.array([a.x, a.y, a.z]), np.array([b.x, b.y, b.z])
+        delta = p1 - p0
+        # 1 m/s for 1 s of sim time, along north (axis 0) or east (axis 1)
+        assert delta[axis] == pytest.approx(1.0, abs=1e-4)
+        assert np.abs(np.delete(delta, axis)).max() < 1e-4
+        assert proc.wait(30) == 0  # stops by itself at --duration
+    finally:
+        _stop(proc, clients)
+
+
+def _last_aq_before(log, pred):
+    last = None
+    for m in log:
+        if m.get_type() == "ATTITUDE_QUATERNION":
+            last = m.time_boot_ms
+        elif pred(m):
+            return last
+    return None
+
+
+@pytest.mark.parametrize("dialect", ["px4", "ardupilot"])
+def test_setpoint_loss_in_sim_time(tmp_path, dialect):
+    _, proc, clients = _start(
+        tmp_path, "--lockstep-timeout", "0.3", "--duration", "4.0", present=False, dialect=dialect
+    )
+    try:
+        def cmd(i, stamp, lpn):
+            if i == 0 and stamp > 500:
+                return None  # vehicle 0's agent goes silent after t = 0.5 s
+            return (1.0, 0.0, 0.0, 1)
+
+        d = Driver(clients, dialect, cmd)
+        d.engage()
+        d.run(lambda d: any(m.time_boot_ms >= 3990 for m in d.of_type(1, "ATTITUDE_QUATERNION")), timeout=60)
+        lpn = d.of_type(0, "LOCAL_POSITION_NED")
+        stopped = next(m.time_boot_ms for m in lpn if m.time_boot_ms > 0 and abs(m.vx) < 1e-9)
+        moving = [m.time_boot_ms for m in lpn if m.vx == pytest.approx(1.0)]
+        loss_t = 1.0 if dialect == "px4" else 3.0
+        # last setpoint at 0.5 s; held until the timeout, zero from the step after it
+        assert 500 + loss_t * 1000 <= max(moving) < stopped <= 500 + loss_t * 1000 + 30
+        # vehicle 1 kept answering and kept moving
+        assert d.of_type(1, "LOCAL_POSITION_NED")[-1].vx == pytest.approx(1.0)
+        if dialect == "px4":
+            t_text = _last_aq_before(d.log[0], lambda m: m.get_type() == "STATUSTEXT" and "offboard lost" in m.text)
+            assert t_text is not None and 1500 <= t_text < 1520
+            hbs = [m for m in d.log[0] if m.get_type() == "HEARTBEAT"]
+            assert hbs[-1].custom_mode == PX4_HOLD
+        else:
+            hbs = [m for m in d.log[0] if m.get_type() == "HEARTBEAT"]
+            assert hbs[-1].custom_mode == 4  # stays GUIDED
+    finally:
+        _stop(proc, clients)
+    assert "event=watchdog vehicle=0" in proc.log_text()
+
+
+def test_invalid_setpoints_refused_vehicle_holds(tmp_path):
+    _, proc, clients = _start(tmp_path, "--lockstep-timeout", "0.3", "--duration", "1.0", present=False)
+    try:
+        def cmd(i, stamp, lpn):
+            if i == 0 and stamp >= 300:
+                return ((math.nan, 0.0, 0.0), (math.inf, 0, 0), (1e6, 0, 0))[(stamp // 100) % 3] + (1,)
+            return (1.0, 0.0, 0.0, 1)
+
+        d = Driver(clients, "px4", cmd)
+        d.engage()
+        d.run(lambda d: any(m.time_boot_ms >= 1000 for m in d.of_type(1, "LOCAL_POSITION_NED")), timeout=60)
+        lpn = {m.time_boot_ms: m for m in d.of_type(0, "LOCAL_POSITION_NED")}
+        assert lpn[300].vx == pytest.approx(1.0)
+        assert all(abs(lpn[t].vx) < 1e-9 for t in range(310, 1001, 10))
+        texts = [m.text for m in d.log[0] if m.get_type() == "STATUSTEXT"]
+        assert any("Setpoint refused" in t for t in texts), texts
+        assert proc.wait(30) == 0
+    finally:
+        _stop(proc, clients)
+    line = next(ln for ln in proc.log_text().splitlines() if "event=counters vehicle=0" in ln)
+    assert int(re.search(r"setpoint_rejected=(\d+)", line).group(1)) >= 60
+
+
+def _scripted_run(tmp_path: Path, tag: str) -> Path:
+    out = tmp_path / tag
+    (tmp_path / tag).mkdir()
+    _, proc, clients = _start(tmp_path / tag, "--duration", "1.5", "--out", str(out / "rec"), n=4)
+    try:
+        d = Driver(clients, "px4", lambda i, s, l: (0.1 * i, 0.2 - 0.05 * i, -0.1, 1 if i % 2 else 8))
+        d.engage()
+        d.run(lambda d: proc.proc.poll() is not None, timeout=90)
+        assert proc.wait(30) == 0
+    finally:
+        _stop(proc, clients)
+    return out / "rec"
+
+
+def test_lockstep_repeatable_and_records(tmp_path):
+    a = _scripted_run(tmp_path, "a")
+    b = _scripted_run(tmp_path, "b")
+    ta, tb = (a / "truth.csv").read_bytes(), (b / "truth.csv").read_bytes()
+    assert ta == tb
+    traj = load_truth(a / "truth.csv")
+    assert len(traj.t) == 151 and traj.t[-1] == pytest.approx(1.5)
+    assert np.ptp(traj.omega[:, 1]) > 0  # the payload really moved (not a trivial constant file)
+    dump = Path(sys.executable).with_name("mavlogdump.py")
+    res = subprocess.run(
+        [sys.executable, str(dump), "--types", "ATTITUDE_QUATERNION,SET_POSITION_TARGET_LOCAL_NED", str(a / "vehicle0.tlog")],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert res.returncode == 0
+    assert res.stdout.count("ATTITUDE_QUATERNION") >= 151
+    assert res.stdout.count("SET_POSITION_TARGET_LOCAL_NED") >= 150  # both directions recorded
+
+
+def test_records_survive_sigkill(tmp_path):
+    out = tmp_path / "rec"
+    _, proc, clients = _start(tmp_path, "--duration", "30", "--out", str(out))
+    try:
+        d = Driver(clients, "px4", lambda i, s, l: (0.0, 0.0, 0.0, 1))
+        d.engage()
+        d.run(lambda d: any(m.time_boot_ms >= 300 for m in d.of_type(0, "LOCAL_POSITION_NED")), timeout=60)
+        os.kill(proc.proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        _stop(proc, clients)
+    traj = load_truth(out / "truth.csv")
+    assert len(traj.t) >= 30
+    from pymavlink import mavutil
+
+    mlog = mavutil.mavlink_connection(str(out / "vehicle1.tlog"))
+    count = 0
+    while mlog.recv_match(type="ATTITUDE_QUATERNION") is not None:
+        count += 1
+    assert count >= 30
