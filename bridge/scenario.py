@@ -33,6 +33,9 @@ __all__ = [
     "AgentConfig",
     "load_scenario",
     "parse_scenario",
+    "apply_overrides",
+    "add_override_arguments",
+    "scenario_from_args",
     "ROLES",
 ]
 
@@ -571,3 +574,31 @@ def load_scenario(path: str | Path) -> Scenario:
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"scenario error: {p} is not valid TOML: {exc}") from None
     return parse_scenario(doc, source=str(p))
+
+
+def apply_overrides(sc: Scenario, n: int | None = None, duration_s: float | None = None) -> Scenario:
+    """The scenario with the command-line overrides ``--n`` and ``--duration`` applied.
+
+    Raises
+    ------
+    ScenarioError
+        If a value is out of range (one line, naming the option).
+    """
+    if n is not None:
+        sc = sc.with_n(n)
+    if duration_s is not None:
+        if not (math.isfinite(duration_s) and 0 < duration_s <= 86400):
+            raise ScenarioError(f"scenario error: --duration {duration_s!r} is out of range (allowed: > 0 and <= 86400)")
+        sc = dataclasses.replace(sc, duration_s=float(duration_s))
+    return sc
+
+
+def add_override_arguments(parser: Any) -> None:
+    """Add ``--n N`` and ``--duration S`` to an argparse parser (plant, agent, run, reference)."""
+    parser.add_argument("--n", type=int, default=None, help="number of AMs (formation and roles scaled to n)")
+    parser.add_argument("--duration", type=float, default=None, metavar="S", help="simulated duration [s] (default: the scenario's)")
+
+
+def scenario_from_args(path: str | Path, args: Any) -> Scenario:
+    """Load a scenario file and apply ``args.n`` / ``args.duration`` (see :func:`add_override_arguments`)."""
+    return apply_overrides(load_scenario(path), getattr(args, "n", None), getattr(args, "duration", None))

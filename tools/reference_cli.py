@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from loadshare.bridge.scenario import Scenario, load_scenario
+from loadshare.bridge.scenario import Scenario, add_override_arguments, scenario_from_args
 from loadshare.tools.metrics import summarize
 from loadshare.tools.plots import render_all
 from loadshare.tools.records import Trajectory
@@ -22,8 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """Arguments of ``loadshare reference``."""
     p.add_argument("scenario", help="scenario TOML file")
     p.add_argument("--out", help="output directory (default runs/<scenario>-reference-<timestamp>)")
-    p.add_argument("--n", type=int, help="override the number of AMs (formation scaled to n)")
-    p.add_argument("--duration", type=float, help="override the simulated duration [s]")
+    add_override_arguments(p)
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
 
 
@@ -61,17 +60,7 @@ def write_summary(out: Path, sc: Scenario, tr: Trajectory, extra: dict[str, Any]
 
 def run(args: argparse.Namespace) -> int:
     """Run the reference and write summary.json, truth.csv and the figures."""
-    import dataclasses
-
-    sc = load_scenario(args.scenario)
-    if args.n is not None:
-        sc = sc.with_n(args.n)
-    if args.duration is not None:
-        if not 0 < args.duration <= 86400:
-            from loadshare.tools.cli import CliError
-
-            raise CliError(f"--duration {args.duration} is out of range (allowed: > 0 and <= 86400)")
-        sc = dataclasses.replace(sc, duration_s=args.duration)
+    sc = scenario_from_args(args.scenario, args)
     out = Path(args.out or f"runs/{sc.name}-reference-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

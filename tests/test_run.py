@@ -1,0 +1,160 @@
+"""End-to-end: ``loadshare run`` with a real plant, real agents, real UDP and real Zenoh (lockstep)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import SCENARIOS, isolated_scenario
+from loadshare.tools.records import load_truth
+
+CLI = [sys.executable, "-m", "loadshare.tools.cli"]
+pytestmark = pytest.mark.integration
+
+
+def _run(scenario: Path, out: Path, *extra: str, timeout: float = 420) -> subprocess.CompletedProcess:
+    return subprocess.run(CLI + ["run", str(scenario), "--out", str(out), "--quiet", *extra], capture_output=True, text=True, timeout=timeout)
+
+
+def _children_of_run_gone(out: Path) -> list[int]:
+    """PIDs of processes whose command line mentions this run's output dir or scenario copy (should be none)."""
+    alive = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if str(out.parent) in cmd and ("loadshare.tools.cli" in cmd) and int(pid) != os.getpid():
+            alive.append(int(pid))
+    return alive
+
+
+@pytest.fixture(scope="module")
+def nominal_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("nominal")
+    sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", d)
+    out = d / "out"
+    proc = _run(sc, out, "--duration", "8")
+    return proc, out
+
+
+def test_nominal_lockstep_matches_reference_and_converges(nominal_run):
+    proc, out = nominal_run
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["mode"] == "lockstep" and s["interrupted"] is False and s["n"] == 8
+    dev = s["deviation_from_reference"]
+    # fidelity bar: the MAVLink + Zenoh path changes nothing beyond float32 on the wire
+    assert dev["max_abs_dq"] <= 1e-4, dev
+    assert dev["max_abs_dr_m"] <= 1e-3, dev
+    assert dev["samples_compared"] == 801
+    assert s["converged"] is True and s["centroid_to_com_final_m"] < 1e-3
+    assert s["attitude_settle_s"] == pytest.approx(s["reference_metrics"]["attitude_settle_s"], abs=0.02)
+    assert set(s["exit_codes"].values()) == {0}
+
+
+def test_nominal_run_writes_every_record(nominal_run):
+    proc, out = nominal_run
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    tr = load_truth(out / "truth.csv")
+    assert len(tr.t) == 801 and tr.t[-1] == pytest.approx(8.0)
+    for name in ["states.png", "trajectories.png", "report.md", "plant.log"] + [f"agent{i}.log" for i in range(8)]:
+        assert (out / name).stat().st_size > 0, name
+    # each tlog is readable by pymavlink's mavlogdump
+    dump = subprocess.run([sys.executable, "-m", "pymavlink.tools.mavlogdump", "--types", "HEARTBEAT", str(out / "vehicle3.tlog")], capture_output=True, text=True, timeout=120)
+    if dump.returncode != 0 and "No module named" in dump.stderr:
+        from pymavlink import mavutil
+
+        log = mavutil.mavlink_connection(str(out / "vehicle3.tlog"))
+        msg = log.recv_match(type="HEARTBEAT")
+        assert msg is not None and msg.get_srcSystem() == 4
+    else:
+        assert dump.returncode == 0, dump.stderr
+        assert "HEARTBEAT" in dump.stdout
+    report = (out / "report.md").read_text()
+    assert "reference" in report and "paper" in report and "states.png" in report
+
+
+def test_leader_follower_run(tmp_path):
+    sc = isolated_scenario(SCENARIOS / "paper-leader-follower.toml", tmp_path)
+    proc = _run(sc, tmp_path / "out", "--duration", "7")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    s = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert s["deviation_from_reference"]["max_abs_dq"] <= 1e-4
+    assert s["deviation_from_reference"]["max_abs_dr_m"] <= 1e-3
+    assert s["attitude_settle_s"] is not None and s["centroid_to_com_final_m"] < 1e-3
+
+
+def test_failure_run_oscillates(tmp_path):
+    sc = isolated_scenario(SCENARIOS / "paper-failure.toml", tmp_path)
+    proc = _run(sc, tmp_path / "out", "--duration", "6")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    s = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert s["converged"] is False and s["attitude_settle_s"] is None
+    assert s["max_abs_omega_y"] > 1.0  # Fig. 8: large oscillation
+    assert s["deviation_from_reference"]["max_abs_dq"] <= 1e-3
+
+
+def test_ctrl_c_stops_everything_and_marks_interrupted(tmp_path):
+    sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", tmp_path)
+    out = tmp_path / "out"
+    proc = subprocess.Popen(CLI + ["run", str(sc), "--out", str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:  # wait until simulated time runs
+        try:
+            if len((out / "truth.csv").read_text().splitlines()) > 50:
+                break
+        except OSError:
+            pass
+        time.sleep(0.2)
+    else:
+        proc.kill()
+        pytest.fail("the run never started")
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["interrupted"] is True
+    tr = load_truth(out / "truth.csv")
+    assert 0 < tr.t[-1] < 20.0
+    from pymavlink import mavutil
+
+    for i in range(8):
+        log = mavutil.mavlink_connection(str(out / f"vehicle{i}.tlog"))
+        assert log.recv_match(type="HEARTBEAT") is not None
+    time.sleep(0.5)
+    assert _children_of_run_gone(out) == []
+
+
+def test_failing_agent_makes_run_fail_cleanly(tmp_path):
+    sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", tmp_path)
+    out = tmp_path / "out"
+    proc = _run(sc, out, "--agent-arg=--mavlink=udpin:300.1.2.3:1", timeout=180)
+    assert proc.returncode == 1
+    last = proc.stderr.strip().splitlines()
+    assert any(line.startswith("loadshare: error: run failed: agent") for line in last), proc.stderr[-2000:]
+    time.sleep(0.5)
+    assert _children_of_run_gone(out) == []
+
+
+def test_bad_cli_values_start_nothing(tmp_path):
+    sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", tmp_path)
+    for args, msg in (
+        (["--n", "2"], "formation.n = 2 is out of range"),
+        (["--duration", "-1"], "--duration -1.0 is out of range"),
+        (["--speed", "0"], "--speed 0.0 is out of range"),
+    ):
+        out = tmp_path / ("out" + args[0])
+        proc = subprocess.run(CLI + ["run", str(sc), "--out", str(out), *args], capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2, proc.stderr
+        assert msg in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+        assert not out.exists()

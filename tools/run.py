@@ -1,0 +1,460 @@
+"""``loadshare run SCENARIO``: plant, n agents and their Zenoh sessions, recorded and reported.
+
+The run starts ``loadshare plant`` and one ``loadshare agent`` per AM as real
+subprocesses (each agent with its own Zenoh peer session), waits until every
+vehicle is armed in offboard/guided (the plant's start gate), follows the run,
+stops everything it started (and only that), then writes into ``--out DIR``:
+
+* ``summary.json`` — the reference run's metric keys plus ``mode``, ``wall_s``,
+  ``realtime_factor``, ``vehicles`` (per-vehicle setpoint counts and losses),
+  ``deviation_from_reference`` and ``reference_metrics`` (the in-process
+  reference of the same scenario, computed in the same invocation), ``interrupted``;
+* ``truth.csv`` (the plant's ground truth), ``vehicle{i}.tlog`` (one per vehicle
+  link), ``plant.log`` and ``agent{i}.log``;
+* ``states.png``, ``trajectories.png`` and ``report.md``.
+
+A process that fails makes the run exit with status 1 and a message naming the
+process and its last log lines. Ctrl-C (SIGINT) or SIGTERM stops the swarm in
+order (agents first, so they leave offboard while the plant still answers), and
+the summary is still written, marked ``"interrupted": true``; the exit status is 130.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import dataclasses
+import json
+import math
+import os
+import re
+import shlex
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, IO
+
+import numpy as np
+
+from loadshare.bridge.ports import layout
+from loadshare.bridge.scenario import Scenario, add_override_arguments, scenario_from_args
+from loadshare.tools.cli import CliError
+
+__all__ = ["add_arguments", "run", "Swarm"]
+
+_EVENT = re.compile(r"event=(\w+)")
+_FIELD = re.compile(r"(\w+)=(\"[^\"]*\"|\S+)")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``loadshare run``."""
+    p.add_argument("scenario", help="scenario TOML file")
+    p.add_argument("--out", help="output directory (default runs/<scenario>-<timestamp>)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", dest="lockstep", action="store_true", default=True,
+                      help="simulated time advances when every agent has answered (default)")
+    mode.add_argument("--realtime", dest="lockstep", action="store_false", help="simulated time follows the wall clock")
+    add_override_arguments(p)
+    p.add_argument("--speed", type=float, default=1.0, help="real-time pace factor X (real time only), default 1")
+    p.add_argument("--dialect", choices=("px4", "ardupilot"), help="autopilot the plant imitates (default: scenario)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("--startup-timeout", type=float, default=90.0, metavar="S",
+                   help="wall-clock bound for all vehicles to become active (default 90)")
+    p.add_argument("--stall-timeout", type=float, default=60.0, metavar="S",
+                   help="fail when simulated time does not advance for S wall seconds (default 60)")
+    p.add_argument("--no-reference", action="store_true", help="skip the in-process reference comparison")
+    p.add_argument("--agent-arg", action="append", default=[], metavar="ARG",
+                   help="extra argument for every agent (repeatable; e.g. --agent-arg=--mavlink=...)")
+
+
+def _check_ports_free(sc: Scenario) -> None:
+    """Refuse to start when a port of the layout is taken (before anything starts)."""
+    lay = layout(sc)
+    udp = [(lay.local_port(i), "plant vehicle") for i in range(sc.n)]
+    udp += [(lay.offboard_port(i), "agent MAVLink") for i in range(sc.n)]
+    for port, what in udp:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            s.bind((sc.network.host if what == "plant vehicle" else "0.0.0.0", port))
+        except OSError:
+            raise CliError(f"UDP port {port} ({what}) is in use: is another swarm running?") from None
+        finally:
+            s.close()
+    for i in range(sc.n):
+        port = lay.zenoh_port(i)
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        try:
+            s.bind((sc.network.host, port))
+        except OSError:
+            raise CliError(f"TCP port {port} (agent {i} Zenoh) is in use: is another swarm running?") from None
+        finally:
+            s.close()
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
+    """Linux: the child gets SIGTERM if ``loadshare run`` dies (no orphans even on SIGKILL)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+@dataclasses.dataclass
+class Child:
+    """One started process and its log."""
+
+    name: str
+    proc: subprocess.Popen
+    log_path: Path
+    log: IO[str]
+
+    def tail(self, lines: int = 8) -> str:
+        """The last lines of its log."""
+        try:
+            text = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join("    " + t for t in text[-lines:])
+
+
+class Progress:
+    """One refreshed line on a terminal, plain periodic lines otherwise."""
+
+    def __init__(self, quiet: bool, stream: IO[str] = sys.stderr, period_s: float = 2.0):
+        self.quiet = quiet
+        self.stream = stream
+        self.tty = stream.isatty()
+        self.period = 0.2 if self.tty else period_s
+        self._last = 0.0
+
+    def show(self, text: str, force: bool = False) -> None:
+        """Show a status line (rate-limited)."""
+        if self.quiet:
+            return
+        now = time.monotonic()
+        if not force and now - self._last < self.period:
+            return
+        self._last = now
+        if self.tty:
+            self.stream.write("\r\033[K" + text)
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def done(self) -> None:
+        """End the refreshed line."""
+        if self.tty and not self.quiet:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+class TruthTail:
+    """Follows a growing truth.csv and decodes its last complete row."""
+
+    def __init__(self, path: Path, sc: Scenario):
+        self.path, self.sc = path, sc
+        self._f: IO[str] | None = None
+        self._buf = ""
+        self.last: np.ndarray | None = None
+        self.rows = 0
+
+    def poll(self) -> None:
+        """Read what was appended since the last call."""
+        if self._f is None:
+            if not self.path.exists():
+                return
+            self._f = open(self.path, encoding="ascii", errors="replace")
+            self._f.readline()  # header
+        chunk = self._f.read()
+        if not chunk:
+            return
+        self._buf += chunk
+        *lines, self._buf = self._buf.split("\n")
+        for line in lines[-1:]:
+            try:
+                self.last = np.array([float(x) for x in line.split(",")])
+            except ValueError:
+                continue
+        self.rows += len(lines)
+
+    def status(self) -> tuple[float, float, float] | None:
+        """(sim time [s], attitude error [rad], max edge error [m]) of the last row."""
+        if self.last is None:
+            return None
+        from loadshare.tools.metrics import attitude_errors, edge_errors
+        from loadshare.tools.records import Trajectory
+
+        tr = Trajectory.from_rows(self.last[None, :], self.sc.n)
+        theta = float(attitude_errors(tr, self.sc)[0])
+        emax = float(np.linalg.norm(edge_errors(tr, self.sc), axis=2).max())
+        return float(self.last[0]), theta, emax
+
+    def close(self) -> None:
+        """Close the file."""
+        if self._f:
+            self._f.close()
+
+
+class Swarm:
+    """The processes of one run."""
+
+    def __init__(self, sc: Scenario, scenario_file: str, out: Path, args: argparse.Namespace):
+        self.sc, self.file, self.out, self.args = sc, scenario_file, out, args
+        self.plant: Child | None = None
+        self.agents: list[Child] = []
+        self.gate_wall: float | None = None
+        self.end_seen = False
+
+    def _overrides(self) -> list[str]:
+        a = self.args
+        extra = []
+        if a.n is not None:
+            extra += ["--n", str(a.n)]
+        if a.duration is not None:
+            extra += ["--duration", repr(float(a.duration))]
+        return extra
+
+    def _spawn(self, name: str, argv: list[str]) -> Child:
+        log_path = self.out / f"{name}.log"
+        log = open(log_path, "w", encoding="utf-8", buffering=1)
+        log.write("# " + shlex.join(argv) + "\n")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen(
+            argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
+            start_new_session=True, preexec_fn=_die_with_parent,
+        )
+        return Child(name, proc, log_path, log)
+
+    def start(self) -> None:
+        """Start the plant, then every agent."""
+        base = [sys.executable, "-m", "loadshare.tools.cli"]
+        mode = "--lockstep" if self.args.lockstep else "--realtime"
+        plant_argv = base + ["plant", self.file, mode, "--out", str(self.out)] + self._overrides()
+        if not self.args.lockstep:
+            plant_argv += ["--speed", repr(self.args.speed)]
+        if self.args.dialect:
+            plant_argv += ["--dialect", self.args.dialect]
+        self.plant = self._spawn("plant", plant_argv)
+        for i in range(self.sc.n):
+            argv = base + ["agent", "--id", str(i), "--scenario", self.file, mode] + self._overrides() + list(self.args.agent_arg)
+            self.agents.append(self._spawn(f"agent{i}", argv))
+
+    @property
+    def children(self) -> list[Child]:
+        """Every started process."""
+        return ([self.plant] if self.plant else []) + self.agents
+
+    def plant_events(self) -> list[tuple[str, dict[str, str]]]:
+        """Structured events from plant.log."""
+        out = []
+        if not self.plant:
+            return out
+        try:
+            text = self.plant.log_path.read_text(errors="replace")
+        except OSError:
+            return out
+        for line in text.splitlines():
+            m = _EVENT.search(line)
+            if m:
+                fields = {k: v.strip('"') for k, v in _FIELD.findall(line)}
+                out.append((m.group(1), fields))
+        return out
+
+    def stop(self, grace_s: float = 8.0) -> None:
+        """Stop agents (SIGTERM), then the plant, then SIGKILL whatever is left."""
+        for group in (self.agents, [self.plant] if self.plant else []):
+            for c in group:
+                if c.proc.poll() is None:
+                    try:
+                        c.proc.send_signal(signal.SIGTERM)
+                    except ProcessLookupError:
+                        pass
+            deadline = time.monotonic() + grace_s
+            for c in group:
+                try:
+                    c.proc.wait(max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    c.proc.kill()
+                    c.proc.wait()
+        for c in self.children:
+            c.log.close()
+
+    def wait_end(self, timeout_s: float) -> None:
+        """Wait for every process to end by itself (bounded)."""
+        deadline = time.monotonic() + timeout_s
+        for c in self.agents + ([self.plant] if self.plant else []):
+            try:
+                c.proc.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                return
+
+
+class _Interrupted(Exception):
+    pass
+
+
+def _vehicle_counters(events: list[tuple[str, dict[str, str]]]) -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {}
+    for name, f in events:
+        if name == "counters" and "vehicle" in f:
+            vals: dict[str, Any] = {}
+            for k, v in f.items():
+                if k in ("vehicle", "event", "t"):
+                    continue
+                try:
+                    vals[k] = int(v)
+                except ValueError:
+                    vals[k] = v
+            out[f["vehicle"]] = vals
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run a scenario through real processes and report it."""
+    sc = scenario_from_args(args.scenario, args)
+    if args.dialect:
+        sc = dataclasses.replace(sc, network=dataclasses.replace(sc.network, dialect=args.dialect))
+    if not (math.isfinite(args.speed) and 0 < args.speed <= 1000):
+        raise CliError(f"--speed {args.speed} is out of range (allowed: > 0 and <= 1000)")
+    for name in ("startup_timeout", "stall_timeout"):
+        if not getattr(args, name) > 0:
+            raise CliError(f"--{name.replace('_', '-')} must be > 0")
+    _check_ports_free(sc)
+    out = Path(args.out or f"runs/{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+    out.mkdir(parents=True, exist_ok=True)
+    from loadshare.tools.report import save_scenario
+
+    save_scenario(out, sc)
+    swarm = Swarm(sc, args.scenario, out, args)
+    progress = Progress(args.quiet)
+    interrupted = False
+    failure: str | None = None
+
+    def on_signal(signum, frame):  # noqa: ARG001
+        raise _Interrupted()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    tail = TruthTail(out / "truth.csv", sc)
+    t_start = time.monotonic()
+    try:
+        try:
+            swarm.start()
+            failure = _follow(swarm, tail, progress, args, t_start)
+            if failure is None:
+                swarm.wait_end(15.0)
+        except _Interrupted:
+            interrupted = True
+            progress.show("interrupted: stopping the swarm", force=True)
+        finally:
+            for s in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(s, signal.SIG_IGN)
+            swarm.stop()
+            progress.done()
+            tail.close()
+        wall = time.monotonic() - (swarm.gate_wall or t_start)
+        if failure is None and not interrupted:
+            bad = [c for c in swarm.children if c.proc.returncode not in (0,)]
+            if bad:
+                c = bad[0]
+                failure = f"{c.name} exited with status {c.proc.returncode}; last log lines:\n{c.tail()}"
+        summary = _report(sc, out, swarm, args, wall, interrupted, failure)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    if not args.quiet:
+        from loadshare.tools.report import metrics_table
+
+        if summary is not None:
+            print(metrics_table(summary, summary.get("reference_metrics")))
+            dev = summary.get("deviation_from_reference")
+            if dev:
+                print("deviation from reference: " + ", ".join(f"{k} = {v:.3g}" for k, v in dev.items() if k != "samples_compared"))
+        print(f"wrote {out}")
+    if failure:
+        print(f"loadshare: error: run failed: {failure}", file=sys.stderr)
+        return 1
+    if interrupted:
+        print("loadshare: run interrupted; records are in " + str(out), file=sys.stderr)
+        return 130
+    return 0
+
+
+def _follow(swarm: Swarm, tail: TruthTail, progress: Progress, args: argparse.Namespace, t_start: float) -> str | None:
+    """Watch the run until the plant ends; returns a failure message or None."""
+    sc = swarm.sc
+    last_t, last_advance = -1.0, time.monotonic()
+    while True:
+        time.sleep(0.05)
+        now = time.monotonic()
+        for c in swarm.children:
+            code = c.proc.poll()
+            if code is not None and code != 0:
+                return f"{c.name} exited with status {code}; last log lines:\n{c.tail()}"
+        if swarm.gate_wall is None:
+            events = swarm.plant_events()
+            if any(e == "gate_open" for e, _ in events):
+                swarm.gate_wall = now
+                last_advance = now
+            elif now - t_start > args.startup_timeout:
+                return (f"not every vehicle became active within {args.startup_timeout:g} s "
+                        f"(plant log: {swarm.plant.log_path if swarm.plant else '?'}); plant log tail:\n"
+                        + (swarm.plant.tail() if swarm.plant else ""))
+            else:
+                progress.show(f"[{now - t_start:5.1f} s] waiting for {sc.n} vehicles to become active …")
+        tail.poll()
+        st = tail.status()
+        if st is not None and swarm.gate_wall is not None:
+            t, theta, emax = st
+            if t > last_t:
+                last_t, last_advance = t, now
+            rtf = t / max(1e-9, now - swarm.gate_wall)
+            progress.show(f"t = {t:6.2f}/{sc.duration_s:g} s  rtf {rtf:5.1f}x  attitude err {theta:.4f} rad  max formation err {emax:.4f} m")
+        if swarm.plant is not None and swarm.plant.proc.poll() == 0:
+            return None
+        if swarm.gate_wall is not None and now - last_advance > args.stall_timeout:
+            return f"simulated time stopped at t = {last_t:.3f} s for {args.stall_timeout:g} s; plant log tail:\n" + (swarm.plant.tail() if swarm.plant else "")
+
+
+def _report(sc: Scenario, out: Path, swarm: Swarm, args: argparse.Namespace, wall: float, interrupted: bool, failure: str | None) -> dict[str, Any] | None:
+    """Summary, figures and report from whatever the run left."""
+    from loadshare.tools.metrics import deviation, summarize
+    from loadshare.tools.plots import render_all
+    from loadshare.tools.records import load_truth
+    from loadshare.tools.reference import run_reference
+    from loadshare.tools.reference_cli import write_summary
+    from loadshare.tools.report import write_report
+
+    try:
+        tr = load_truth(out / "truth.csv")
+    except (OSError, ValueError):
+        tr = None
+    if tr is None or len(tr.t) < 2:
+        (out / "summary.json").write_text(json.dumps({
+            "scenario": sc.name, "n": sc.n, "mode": "lockstep" if args.lockstep else "realtime",
+            "interrupted": interrupted, "failure": failure, "samples": 0 if tr is None else len(tr.t),
+        }, indent=2) + "\n")
+        return None
+    extra: dict[str, Any] = {
+        "mode": "lockstep" if args.lockstep else "realtime",
+        "wall_s": wall,
+        "realtime_factor": float(tr.t[-1]) / wall if wall > 0 else None,
+        "interrupted": interrupted,
+        "failure": failure,
+        "overrides": {k: v for k, v in (("n", args.n), ("duration_s", args.duration)) if v is not None},
+        "vehicles": _vehicle_counters(swarm.plant_events()),
+        "exit_codes": {c.name: c.proc.returncode for c in swarm.children},
+    }
+    ref_metrics = None
+    if not args.no_reference:
+        ref = run_reference(sc)
+        extra["deviation_from_reference"] = deviation(tr, ref)
+        ref_metrics = summarize(ref, sc)
+        extra["reference_metrics"] = ref_metrics
+    summary = write_summary(out, sc, tr, extra)
+    render_all(tr, sc, out)
+    write_report(out, summary, ref_metrics)
+    return summary
