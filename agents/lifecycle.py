@@ -292,7 +292,7 @@ class Lifecycle:
                 else:
                     self._tries += 1
                     self._outstanding = "takeoff"
-                    cmd = Command("takeoff", CMD_NAV_TAKEOFF, (0, 0, 0, float("nan"), 0, 0, self.takeoff_alt_m))
+                    cmd = Command("takeoff", CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, self.takeoff_alt_m))
         elif p in ("airborne_wait", "climb"):
             if self._airborne(st):
                 self._enter("active", now, log)

@@ -19,11 +19,11 @@ flying on the remaining edges. See docs/agents.md.
 from __future__ import annotations
 
 import argparse
-import logging
 import signal
 import time
 
 import numpy as np
+import zenoh
 
 from loadshare.agents.control import AgentController, Observation
 from loadshare.agents.lifecycle import Lifecycle, Status
@@ -173,10 +173,17 @@ class Agent:
                                autopilot=link.view.autopilot, custom_mode=link.view.custom_mode)
                 if dialect != self.sc.network.dialect:
                     self.log.warning("dialect_differs", scenario=self.sc.network.dialect, vehicle=dialect)
-                with NeighbourBus(self.sc.swarm, self.id, self.neighbours, range(self.sc.n),
-                                  config=self.zenoh_config, staleness_s=self.sc.control.staleness_s,
-                                  logger=self.log.child("neighbours")) as bus:
+                bus = NeighbourBus(self.sc.swarm, self.id, self.neighbours, range(self.sc.n),
+                                   config=self.zenoh_config, staleness_s=self.sc.control.staleness_s,
+                                   logger=self.log.child("neighbours"))
+                try:
+                    bus.open()
+                except zenoh.ZError as exc:
+                    raise CliError(f"cannot open the Zenoh neighbour bus: {exc}") from None
+                try:
                     return self._fly(link, bus, dialect)
+                finally:
+                    bus.close()
             finally:
                 link.close()
         finally:

@@ -196,9 +196,9 @@ class FakeVehicle(threading.Thread):
             return [e for e in self.events if e[0] == "cmd" and e[2] != ml.MAV_CMD_SET_MESSAGE_INTERVAL]
 
 
-def start_agent(scenario: Path, *extra: str) -> subprocess.Popen:
+def start_agent(scenario: Path, *extra: str, clock: str = "--realtime") -> subprocess.Popen:
     cmd = [sys.executable, "-m", "loadshare.tools.cli", "agent", "--id", "0", "--scenario", str(scenario),
-           "--realtime", *extra]
+           clock, *extra]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -211,8 +211,8 @@ def wait_until(pred, timeout: float, what: str):
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def stop_agent(proc: subprocess.Popen) -> tuple[int, str]:
-    proc.send_signal(signal.SIGTERM)
+def stop_agent(proc: subprocess.Popen, sig: int = signal.SIGTERM) -> tuple[int, str]:
+    proc.send_signal(sig)
     try:
         _, err = proc.communicate(timeout=20)
     except subprocess.TimeoutExpired:
@@ -262,6 +262,31 @@ def test_px4_streams_setpoints_before_offboard_then_holds(tmp_path):
     assert hbs and all(e[2:] == (ml.MAV_TYPE_ONBOARD_CONTROLLER, ml.MAV_AUTOPILOT_INVALID, 1) for e in hbs)
     summary = [ln for ln in err.splitlines() if ln.startswith("event=summary")]
     assert len(summary) == 1 and "vehicle=0" in summary[0] and "stop=SIGTERM" in summary[0], err
+    # neighbour 1 never runs: its edge is dropped with a warning and the agent keeps flying
+    assert "event=neighbours_missing vehicle=0" in err and "missing=[1]" in err, err
+
+
+def test_lockstep_agent_without_neighbours_waits_once_then_keeps_the_rate(tmp_path):
+    base = 25565
+    sc = write_scenario(tmp_path, "wire-lockstep", "px4", base)
+    veh = FakeVehicle("px4", base)
+    veh.start()
+    agent = start_agent(sc, "--mavlink", f"udpin:127.0.0.1:{base}", clock="--lockstep")
+    try:
+        wait_until(lambda: veh.custom_mode == PX4_OFFBOARD, 30, "OFFBOARD")
+        t_active = time.monotonic() - veh.t0
+        time.sleep(4.0)
+        rc, err = stop_agent(agent)
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+        veh.stop()
+    assert rc == 0, err
+    answered = [s for s in veh.setpoints if s["t"] > t_active + 2.5 and s["stamp"] != 2**32 - 1]
+    # after the first bounded wait (2 s) the missing neighbour no longer stalls each sample:
+    # the fake streams at 50 Hz, the agent answers well above half of that
+    assert len(answered) >= 25, f"{len(answered)} setpoints in the last 1.5 s"
+    assert "event=neighbours_missing" in err and "wait_missed=" in err
 
 
 def test_ardupilot_landed_guided_arm_retry_takeoff_then_velocity(tmp_path):
@@ -273,7 +298,7 @@ def test_ardupilot_landed_guided_arm_retry_takeoff_then_velocity(tmp_path):
     try:
         wait_until(lambda: len([s for s in veh.setpoints if s["landed"] == ml.MAV_LANDED_STATE_IN_AIR]) > 30,
                    40, "velocity setpoints in the air")
-        rc, err = stop_agent(agent)
+        rc, err = stop_agent(agent, signal.SIGINT)  # Ctrl-C
         wait_until(lambda: veh.custom_mode == 5, 5, "LOITER after SIGTERM")
     finally:
         if agent.poll() is None:
