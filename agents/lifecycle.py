@@ -7,7 +7,8 @@ command to send, and what to stream meanwhile. The runner executes it.
 PX4 (spec §7, §9):
   PRESTREAM (zero velocity setpoints ≥ 10 Hz for ``prestream_s``) → ARM (COMMAND 400 p1 = 1,
   retried with back-off while refused; armed confirmed by HEARTBEAT bit 128) →
-  OFFBOARD (DO_SET_MODE(1|128, 6, 0); confirmed by custom_mode 393216) →
+  OFFBOARD (DO_SET_MODE(1|128, 6, 0); control starts on ACK ACCEPTED as with MAVSDK, and
+  the heartbeat must show custom_mode 393216 within ``confirm_s`` or the command is re-sent) →
   [CLIMB if landed: vz = −climb speed until ``takeoff_alt_m`` above the start] → ACTIVE.
 ArduPilot (spec §7, §9, §11):
   GUIDED (DO_SET_MODE(1, 4, 0); confirmed custom_mode 4) → ARM (retried with back-off: a real
@@ -148,6 +149,9 @@ class Lifecycle:
         self._tries = 0
         self._awaiting_confirm = False
         self._stop_requested = False
+        self._verify: tuple | None = None
+        self._held_mode: int | None = None
+        self._mode_lost = False
         self.arm_refusals = 0
         self.history: list[str] = []
         """Phases entered, in order."""
@@ -237,10 +241,22 @@ class Lifecycle:
             which, PX4_HOLD if self.dialect == "px4" else APM_LOITER
         )
 
-    def _mode_phase(self, which: str, st: Status, log: list, next_phase) -> Command | None:
-        """Send the mode command, wait for the heartbeat to show it, retry up to mode_tries."""
-        if st.custom_mode == self._mode_target(which) and (self._awaiting_confirm or self._tries == 0):
+    def _mode_phase(self, which: str, st: Status, log: list, next_phase, early: bool = False) -> Command | None:
+        """Send the mode command, wait for the heartbeat to show it, retry up to mode_tries.
+
+        ``early``: go on as soon as the ACK is ACCEPTED (as MAVSDK's offboard.start() does) and
+        verify the mode in the heartbeats of the next ``confirm_s`` (:meth:`_verify_mode`).
+        """
+        target = self._mode_target(which)
+        if st.custom_mode == target and (self._awaiting_confirm or self._tries == 0):
             next_phase()
+            if which != "hold":
+                self._held_mode = target
+            return None
+        if early and self._awaiting_confirm:
+            tries = self._tries
+            next_phase()
+            self._verify = (which, target, st.now + self.confirm_s, tries)
             return None
         if self._outstanding is not None:
             return None
@@ -256,10 +272,33 @@ class Lifecycle:
         self._outstanding = which
         return self._mode_command(which)
 
+    def _verify_mode(self, st: Status, log: list) -> None:
+        """After an early hand-over: the heartbeat must show the mode within confirm_s, else re-send.
+
+        Once confirmed (or for modes confirmed before), a later change of mode — a pilot or a
+        failsafe taking over — is reported once and respected (no automatic re-entry).
+        """
+        if self._verify is not None:
+            which, target, deadline, tries = self._verify
+            if st.custom_mode == target:
+                self._verify = None
+                self._held_mode = target
+                log.append(("mode_confirmed", {"mode": which}))
+            elif st.now > deadline:
+                self._verify = None
+                log.append(("mode_not_confirmed", {"mode": which, "custom_mode": st.custom_mode}))
+                self._enter(which, st.now, log)
+                self._tries = tries
+        elif self._held_mode is not None and st.custom_mode != self._held_mode and not self._mode_lost:
+            self._mode_lost = True
+            log.append(("mode_lost", {"custom_mode": st.custom_mode, "armed": st.armed}))
+
     def update(self, st: Status) -> Step:
         """Advance the machine with the latest status; returns what to do now."""
         log: list = []
         now = st.now
+        if self.phase in ("active", "climb", "airborne_wait"):
+            self._verify_mode(st, log)
         if self._t0 is None:
             self._t0 = now
         if self._stop_requested and self.phase not in ("stop_zero", "hold", "done", "failed"):
@@ -280,7 +319,7 @@ class Lifecycle:
         elif p == "arm":
             cmd = self._arm_step(st, log)
         elif p == "offboard":
-            cmd = self._mode_phase("offboard", st, log, lambda: self._after_offboard(st, log))
+            cmd = self._mode_phase("offboard", st, log, lambda: self._after_offboard(st, log), early=True)
         elif p == "landed_check":
             self._landed_check(st, log)
         elif p == "takeoff":

@@ -106,7 +106,7 @@ def test_px4_offboard_refused_too_often_fails_with_reason():
     assert [s[1] for s in sim.sent].count("offboard") == 3
 
 
-def test_accepted_mode_not_shown_in_heartbeat_is_resent():
+def test_offboard_hands_over_on_ack_and_is_resent_if_the_heartbeat_never_shows_it():
     lc = Lifecycle("px4", prestream_s=0.0, confirm_s=1.0)
     sim = Sim(lc)
     shown = [False]
@@ -118,9 +118,34 @@ def test_accepted_mode_not_shown_in_heartbeat_is_resent():
             sim.answer(cmd, ACCEPTED, custom_mode=PX4_OFFBOARD if shown[0] else PX4_HOLD)
             shown[0] = True  # the second try sticks
 
+    sim.run_until(lambda: lc.active, respond=respond)  # control starts on the ACK
+    t_first = sim.t
+    sim.run_until(lambda: lc.phase == "offboard", respond=respond, limit=30)
+    assert sim.t - t_first >= 1.0  # heartbeats showed HOLD for confirm_s
     sim.run_until(lambda: lc.active, respond=respond)
-    offb = [t for t, name, _ in sim.sent if name == "offboard"]
-    assert len(offb) == 2 and offb[1] - offb[0] >= 1.0
+    for _ in range(40):
+        sim.step()
+    assert lc.active
+    assert [s[1] for s in sim.sent].count("offboard") == 2
+    assert lc.history == ["prestream", "arm", "offboard", "active", "offboard", "active"]
+
+
+def test_mode_taken_over_after_confirmation_is_reported_not_fought():
+    lc = Lifecycle("px4", prestream_s=0.0)
+    sim = Sim(lc)
+
+    def respond(cmd):
+        sim.answer(cmd, ACCEPTED, armed=True, custom_mode=PX4_OFFBOARD if cmd.name == "offboard" else 0)
+
+    sim.run_until(lambda: lc.active, respond=respond)
+    sim.step()
+    sim.st.update(custom_mode=PX4_HOLD)  # e.g. the pilot switched to HOLD
+    logs = []
+    for _ in range(100):
+        logs += sim.lc.update(Status(now=sim.t, **sim.st)).log
+        sim.t += 0.05
+    assert [ev for ev, _ in logs] == ["mode_lost"]
+    assert lc.active and [s[1] for s in sim.sent] == ["arm", "offboard"]
 
 
 def test_ardupilot_landed_guided_arm_retry_takeoff_airborne():
