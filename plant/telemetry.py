@@ -167,7 +167,10 @@ def build(mav, msg_id: int, veh, views: AmViews, i: int, wall_unix_us: int):
         (roll, pitch, yaw), w = views.euler, views.rates
         return mav.attitude_encode(t_ms, roll, pitch, yaw, float(w[0]), float(w[1]), float(w[2]))
     if msg_id == 1:
-        return mav.sys_status_encode(SENSORS, SENSORS, SENSORS, 100, 16000, -1, 100, 0, 0, 0, 0, 0, 0)
+        # ArduPilot reports the geofence healthy (not breached) even when no fence is enabled;
+        # MAVProxy announces "fence breach" otherwise
+        health = SENSORS | (0x100000 if veh.dialect == "ardupilot" else 0)
+        return mav.sys_status_encode(SENSORS, SENSORS, health, 100, 16000, -1, 100, 0, 0, 0, 0, 0, 0)
     if msg_id == 2:
         return mav.system_time_encode(wall_unix_us, t_ms)
     if msg_id == 245:

@@ -202,3 +202,31 @@ def test_garbage_and_wrong_targets_counted(tmp_path):
     counts = {k: int(v) for k, v in re.findall(r"(\w+)=(\d+)", line.split("vehicle=1", 1)[1])}
     assert counts.get("wrong_target") == 2
     assert counts.get("bad_data", 0) + counts.get("truncated", 0) >= 3
+
+
+def test_cli_errors_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    path, off, loc = write_scenario(tmp_path / "s.toml", n=3)
+    blocker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    blocker.bind(("127.0.0.1", loc + 1))
+    errs = []
+    try:
+        for args in (["--realtime"], ["--speed", "0"], ["--duration", "-1"]):
+            res = subprocess.run(
+                [sys.executable, "-m", "loadshare.tools.cli", "plant", str(path), *args],
+                capture_output=True, text=True, timeout=30,
+            )
+            err = [ln for ln in res.stderr.splitlines() if ln.startswith("loadshare: error")]
+            assert res.returncode == 2 and len(err) == 1, res.stderr
+            errs.append(err[0])
+        assert "cannot bind" in errs[0] and str(loc + 1) in errs[0]
+        assert "--speed" in errs[1] and "--duration" in errs[2]
+    finally:
+        blocker.close()
+    res = subprocess.run(
+        [sys.executable, "-m", "loadshare.tools.cli", "plant", str(tmp_path / "missing.toml")],
+        capture_output=True, text=True, timeout=30,
+    )
+    assert res.returncode == 2 and res.stderr.count("\n") == 1
