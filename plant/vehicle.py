@@ -224,6 +224,8 @@ class Vehicle:
         self.requested: list[int] = []
         """One-shot messages to send (MAV_CMD_REQUEST_MESSAGE), drained by the caller."""
         self._text_wall: dict[str, float] = {}
+        self._t_now = 0.0  # sim time [s] of the message being handled
+        self._sched_now = 0.0  # value [s] of the clock the streams are scheduled on
         if dialect == "px4":
             plist = [
                 _Param("COM_OF_LOSS_T", 1.0, "real", 0.0, 60.0),
@@ -485,8 +487,6 @@ class Vehicle:
 
     # ---- commands
 
-    _t_now = 0.0
-
     def _on_command(self, msg, t: float, wall: float, out: list) -> None:
         if msg.get_type() == "COMMAND_LONG":
             p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
@@ -549,8 +549,6 @@ class Vehicle:
             pre.append(self.text(SEV_CRITICAL, f"{what} denied: AM carries a shared payload"))
             return DENIED
         return UNSUPPORTED
-
-    _sched_now = 0.0
 
     def set_schedule_clock(self, now: float) -> None:
         """Tell the vehicle the current value [s] of the clock its streams are scheduled on."""

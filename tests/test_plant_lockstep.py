@@ -156,7 +156,7 @@ def test_invalid_setpoints_refused_vehicle_holds(tmp_path):
 
         d = Driver(clients, "px4", cmd)
         d.engage()
-        d.run(lambda d: any(m.time_boot_ms >= 1000 for m in d.of_type(1, "LOCAL_POSITION_NED")), timeout=60)
+        d.run(lambda d: any(m.time_boot_ms >= 1000 for m in d.of_type(0, "LOCAL_POSITION_NED")), timeout=60)
         lpn = {m.time_boot_ms: m for m in d.of_type(0, "LOCAL_POSITION_NED")}
         assert lpn[300].vx == pytest.approx(1.0)
         assert all(abs(lpn[t].vx) < 1e-9 for t in range(310, 1001, 10))
