@@ -303,7 +303,7 @@ class Vehicle:
 
     def _reject(self, counter: str, out: list, text: str | None, wall: float, severity: int = SEV_WARNING):
         self.counters[counter] += 1
-        self._log("reject", vehicle=self.index, what=counter, reason=text or "")
+        self._log("reject", vehicle=self.index, t=f"{self._t_now:.3f}", what=counter, reason=repr(text or ""))
         if text:
             m = self.text(severity, text, wall, key=counter)
             if m is not None:
@@ -528,6 +528,14 @@ class Vehicle:
                 return DENIED
             ok = self.schedule.set_interval(int(mid), num(p[1], math.nan), self._sched_now)
             return ACCEPTED if ok else DENIED
+        if cmd == 510:  # GET_MESSAGE_INTERVAL -> MESSAGE_INTERVAL after the ack
+            mid = num(p[0], -1.0)
+            if mid not in telemetry.DEFAULT_RATES_HZ:
+                return DENIED
+            period = self.schedule.interval[int(mid)]
+            us = -1 if period is None else int(round(period * 1e6))
+            post.append(self.mav.message_interval_encode(int(mid), us))
+            return ACCEPTED
         if cmd == 512:  # REQUEST_MESSAGE
             mid = num(p[0], -1.0)
             if mid not in telemetry.DEFAULT_RATES_HZ and mid not in telemetry.ONE_SHOT:

@@ -118,8 +118,8 @@ def test_setpoint_loss_in_sim_time(tmp_path, dialect):
     )
     try:
         def cmd(i, stamp, lpn):
-            if i == 0 and stamp > 500:
-                return None  # vehicle 0's agent goes silent after t = 0.5 s
+            if i == 0 and 500 < stamp < 3700:
+                return None  # vehicle 0's agent is silent from t = 0.5 s to 3.7 s
             return (1.0, 0.0, 0.0, 1)
 
         d = Driver(clients, dialect, cmd)
@@ -127,7 +127,7 @@ def test_setpoint_loss_in_sim_time(tmp_path, dialect):
         d.run(lambda d: any(m.time_boot_ms >= 3990 for m in d.of_type(1, "ATTITUDE_QUATERNION")), timeout=60)
         lpn = d.of_type(0, "LOCAL_POSITION_NED")
         stopped = next(m.time_boot_ms for m in lpn if m.time_boot_ms > 0 and abs(m.vx) < 1e-9)
-        moving = [m.time_boot_ms for m in lpn if m.vx == pytest.approx(1.0)]
+        moving = [m.time_boot_ms for m in lpn if m.vx == pytest.approx(1.0) and m.time_boot_ms < 3700]
         loss_t = 1.0 if dialect == "px4" else 3.0
         # last setpoint at 0.5 s; held until the timeout, zero from the step after it
         assert 500 + loss_t * 1000 <= max(moving) < stopped <= 500 + loss_t * 1000 + 30
@@ -138,12 +138,16 @@ def test_setpoint_loss_in_sim_time(tmp_path, dialect):
             assert t_text is not None and 1500 <= t_text < 1520
             hbs = [m for m in d.log[0] if m.get_type() == "HEARTBEAT"]
             assert hbs[-1].custom_mode == PX4_HOLD
+            # answering again does not bring PX4 back into OFFBOARD by itself: it keeps holding
+            assert abs(lpn[-1].vx) < 1e-9
         else:
             hbs = [m for m in d.log[0] if m.get_type() == "HEARTBEAT"]
             assert hbs[-1].custom_mode == 4  # stays GUIDED
+            assert lpn[-1].vx == pytest.approx(1.0)  # and follows setpoints again once they return
     finally:
         _stop(proc, clients)
-    assert "event=watchdog vehicle=0" in proc.log_text()
+    log = proc.log_text()
+    assert "event=watchdog vehicle=0" in log and "event=rejoin vehicle=0" in log
 
 
 def test_invalid_setpoints_refused_vehicle_holds(tmp_path):

@@ -95,6 +95,9 @@ def test_commands_acked_once_per_try(plant):
     assert ack(21) == 2
     assert ack(511, 245, 1_000_000) == 0
     assert ack(511, 9999, 1_000_000) == 2
+    assert ack(510, 245) == 0
+    mi = c.recv(["MESSAGE_INTERVAL"], timeout=3)
+    assert mi is not None and mi.message_id == 245 and mi.interval_us == 1_000_000
     assert ack(512, 148) == 0
     av = c.recv(["AUTOPILOT_VERSION"], timeout=3)
     assert av is not None and av.capabilities & 8192
