@@ -186,6 +186,9 @@ class Agent:
                     self.log.warning("dialect_differs", scenario=self.sc.network.dialect, vehicle=dialect)
                 bus = NeighbourBus(self.sc.swarm, self.id, self.neighbours, range(self.sc.n),
                                    config=self.zenoh_config, staleness_s=self.sc.control.staleness_s,
+                                   # real time: vehicles' time_boot_ms are not one clock (real
+                                   # autopilots count from their own boot), so age by receipt
+                                   clock="sim" if self.lockstep else "wall",
                                    logger=self.log.child("neighbours"))
                 try:
                     bus.open()
@@ -234,7 +237,7 @@ class Agent:
         self._bus = bus
         self._request_rates(link)
         if self.lockstep and self.neighbours:
-            ok = bus.wait_ready(5.0)
+            ok = bus.wait_ready(2.5 * ag.lockstep_wait_s)
             self.log.event("neighbours_ready" if ok else "neighbours_missing", missing=bus.missing())
         lc = Lifecycle(dialect, takeoff_alt_m=ag.takeoff_alt_m, arm_timeout_s=ag.arm_timeout_s)
         next_stream = 0.0

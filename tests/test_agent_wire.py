@@ -30,7 +30,8 @@ PX4_OFFBOARD = 6 << 16
 pytestmark = pytest.mark.integration
 
 
-def write_scenario(tmp: Path, name: str, dialect: str, base: int, *, n: int = 3, duration: float = 600.0) -> Path:
+def write_scenario(tmp: Path, name: str, dialect: str, base: int, *, n: int = 3, duration: float = 600.0,
+                   lockstep_wait_s: float = 2.0) -> Path:
     """Free-flying followers (formation only) on non-default ports."""
     text = f"""
 [scenario]
@@ -54,6 +55,7 @@ gcs_port = 0
 dialect = "{dialect}"
 [agent]
 takeoff_alt_m = 3.0
+lockstep_wait_s = {lockstep_wait_s}
 """
     path = tmp / f"{name}.toml"
     path.write_text(text)
@@ -268,24 +270,24 @@ def test_px4_streams_setpoints_before_offboard_then_holds(tmp_path):
 
 def test_lockstep_agent_without_neighbours_waits_once_then_keeps_the_rate(tmp_path):
     base = 25565
-    sc = write_scenario(tmp_path, "wire-lockstep", "px4", base)
+    sc = write_scenario(tmp_path, "wire-lockstep", "px4", base, lockstep_wait_s=0.5)
     veh = FakeVehicle("px4", base)
     veh.start()
     agent = start_agent(sc, "--mavlink", f"udpin:127.0.0.1:{base}", clock="--lockstep")
     try:
         wait_until(lambda: veh.custom_mode == PX4_OFFBOARD, 30, "OFFBOARD")
         t_active = time.monotonic() - veh.t0
-        time.sleep(4.0)
+        time.sleep(2.5)
         rc, err = stop_agent(agent)
     finally:
         if agent.poll() is None:
             agent.kill()
         veh.stop()
     assert rc == 0, err
-    answered = [s for s in veh.setpoints if s["t"] > t_active + 2.5 and s["stamp"] != 2**32 - 1]
-    # after the first bounded wait (2 s) the missing neighbour no longer stalls each sample:
-    # the fake streams at 50 Hz, the agent answers well above half of that
-    assert len(answered) >= 25, f"{len(answered)} setpoints in the last 1.5 s"
+    answered = [s for s in veh.setpoints if t_active + 1.0 < s["t"] < t_active + 2.5 and s["stamp"] != 2**32 - 1]
+    # after the first bounded wait (0.5 s) the missing neighbour no longer stalls each sample:
+    # the fake streams at 50 Hz (75 samples in 1.5 s); stalled, the agent would answer 3
+    assert len(answered) >= 25, f"{len(answered)} setpoints in 1.5 s"
     assert "event=neighbours_missing" in err and "wait_missed=" in err
 
 
@@ -342,13 +344,13 @@ def test_heartbeat_timeout_is_one_clear_line(tmp_path):
         (["--id", "3", "--n", "3"], "--id 3 is out of range"),
     ],
 )
-def test_bad_arguments_are_one_clear_line(tmp_path, args, needle):
+def test_bad_arguments_are_one_clear_line(tmp_path, capsys, args, needle):
+    from loadshare.tools.cli import main
+
     sc = write_scenario(tmp_path, "wire-bad", "px4", 25555)
-    proc = subprocess.run([sys.executable, "-m", "loadshare.tools.cli", "agent", "--scenario", str(sc), *args],
-                          capture_output=True, text=True, timeout=30)
-    assert proc.returncode != 0
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and needle in lines[0], proc.stderr
+    assert main(["agent", "--scenario", str(sc), *args]) != 0
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], lines
 
 
 def test_unknown_autopilot_is_refused(tmp_path):
