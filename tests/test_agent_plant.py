@@ -26,7 +26,8 @@ pytestmark = pytest.mark.integration
 Q_TILTED = [0.8, 0.1, -0.2, 0.55]
 
 
-def write_scenario(tmp: Path, name: str, dialect: str, base: int, position_source: str) -> Path:
+def write_scenario(tmp: Path, name: str, dialect: str, base: int, position_source: str,
+                   attitude_source: str = "telemetry") -> Path:
     text = f"""
 [scenario]
 name = "{name}"
@@ -56,6 +57,7 @@ gcs_port = 0
 dialect = "{dialect}"
 [agent]
 position_source = "{position_source}"
+attitude_source = "{attitude_source}"
 """
     path = tmp / f"{name}.toml"
     path.write_text(text)
@@ -87,9 +89,12 @@ def run_swarm(tmp: Path, scenario: Path, n: int) -> tuple[Path, list[str]]:
     return out / "truth.csv", errs
 
 
-@pytest.mark.parametrize("dialect, position_source, base", [("px4", "local", 25600), ("ardupilot", "global", 25610)])
-def test_agents_fly_the_formation_on_the_plant(tmp_path, dialect, position_source, base):
-    path = write_scenario(tmp_path, f"agent-plant-{dialect}", dialect, base, position_source)
+@pytest.mark.parametrize(
+    "dialect, position_source, attitude_source, base",
+    [("px4", "local", "telemetry", 25600), ("ardupilot", "global", "scenario", 25610)],
+)
+def test_agents_fly_the_formation_on_the_plant(tmp_path, dialect, position_source, attitude_source, base):
+    path = write_scenario(tmp_path, f"agent-plant-{dialect}", dialect, base, position_source, attitude_source)
     sc = load_scenario(path)
     truth_path, errs = run_swarm(tmp_path, path, sc.n)
     tr = load_truth(truth_path)
