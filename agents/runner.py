@@ -19,8 +19,6 @@ flying on the remaining edges. See docs/agents.md.
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import math
 import signal
 import time
 
@@ -40,7 +38,7 @@ from loadshare.bridge.mavlink_link import (
     result_name,
 )
 from loadshare.bridge.ports import layout
-from loadshare.bridge.scenario import Scenario, load_scenario
+from loadshare.bridge.scenario import Scenario, add_override_arguments, scenario_from_args
 from loadshare.tools.cli import CliError
 
 __all__ = ["add_arguments", "run", "Agent"]
@@ -67,22 +65,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="wait at most 0.3 control periods for neighbours, then use the fresh ones")
     parser.add_argument("--heartbeat-timeout", type=float, default=10.0, metavar="S",
                         help="give up when the vehicle sends no HEARTBEAT for S seconds (default 10)")
-    parser.add_argument("--duration", type=float, default=None, metavar="S",
-                        help="scenario seconds to control (default: scenario duration_s; as loadshare plant)")
-    parser.add_argument("--n", type=int, default=None, help="override the number of AMs (as loadshare plant)")
+    add_override_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run one agent until the scenario ends or a signal arrives; 0 on a clean stop."""
     from loadshare.bridge.zenoh_config import config_from_args
 
-    sc = load_scenario(args.scenario)
-    if getattr(args, "n", None) is not None:
-        sc = sc.with_n(args.n)
-    if getattr(args, "duration", None) is not None:
-        if not (math.isfinite(args.duration) and args.duration > 0):
-            raise CliError(f"--duration {args.duration} must be > 0")
-        sc = dataclasses.replace(sc, duration_s=float(args.duration))
+    sc = scenario_from_args(args.scenario, args)
     if not 0 <= args.id < sc.n:
         raise CliError(f"--id {args.id} is out of range for scenario {sc.name!r} (allowed: 0..{sc.n - 1})")
     if not args.heartbeat_timeout > 0:

@@ -27,7 +27,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from loadshare.bridge.ports import layout  # noqa: E402
-from loadshare.bridge.scenario import Scenario, load_scenario  # noqa: E402
+from loadshare.bridge.scenario import Scenario, add_override_arguments, scenario_from_args  # noqa: E402
 from loadshare.plant import telemetry  # noqa: E402
 from loadshare.plant.dynamics import Plant  # noqa: E402
 from loadshare.plant.vehicle import Vehicle  # noqa: E402
@@ -124,6 +124,7 @@ class PlantServer:
         self.lockstep = lockstep
         self.speed = speed
         self.timeout = lockstep_timeout_s
+        self.linger_s = 5.0
         self.steps = steps
         self.ts = sc.control_period_s
         self.plant = Plant.from_scenario(sc)
@@ -339,7 +340,30 @@ class PlantServer:
             self.plant.advance(u, self.sc.substeps)
         if not self.stop:
             _event("end", t=f"{self.t:.3f}", steps=self.steps)
+            self._linger()
         return 0
+
+    def _linger(self) -> None:
+        """After the last step: time frozen, keep serving until every vehicle left offboard/guided.
+
+        Agents stop at the end of the scenario by switching their vehicle to a hold, which
+        needs an ACK and a heartbeat showing the new mode; a vehicle that vanished at the
+        end would make each agent wait for its heartbeat timeout instead. Bounded by
+        ``linger_s`` of wall time; once no vehicle is active a last heartbeat goes out.
+        """
+        stamp = int(round(self.t * 1000))
+        views = self._views(stamp)
+        deadline = self.wall() + self.linger_s
+        while not self.stop and self.wall() < deadline and any(v.active for v in self.vehicles):
+            self.poll(0.02, stamp)
+            for i in range(self.sc.n):
+                if self.wall() - self.last_hb_wall[i] >= _HEARTBEAT_WALL_S:
+                    self._emit(i, 0, views)
+            self.flush()
+        for i in range(self.sc.n):
+            self._emit(i, 0, views)
+        self.flush()
+        _event("linger_done", t=f"{self.t:.3f}", active=sum(v.active for v in self.vehicles))
 
     def _wait_step(self, stamp: int, views: telemetry.AmViews, answered: list[bool] | None) -> None:
         self.expect_stamp = stamp
@@ -399,6 +423,7 @@ class PlantServer:
             if start_k is not None:
                 if k - start_k >= self.steps:
                     _event("end", t=f"{self.t:.3f}", steps=self.steps)
+                    self._linger()
                     break
                 u = np.array([v.u_applied() for v in self.vehicles])
                 self.plant.advance(u, self.sc.substeps)
@@ -436,8 +461,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
                    help="wall-clock seconds before a silent vehicle is no longer waited for (default 5)")
     p.add_argument("--host", default=None, help="address to bind and send to (default: scenario network.host)")
-    p.add_argument("--duration", type=float, default=None, metavar="S", help="simulated seconds after the start gate")
-    p.add_argument("--n", type=int, default=None, help="override the number of AMs")
+    add_override_arguments(p)
+    p.add_argument("--linger", type=float, default=5.0, metavar="S",
+                   help="after the end, keep serving up to S wall seconds until every vehicle left offboard (default 5)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
 
 
@@ -455,9 +481,7 @@ def run(args: argparse.Namespace) -> int:
     from loadshare.tools.cli import CliError
 
     _setup_logging(args.log_level)
-    sc = load_scenario(args.scenario)
-    if args.n is not None:
-        sc = sc.with_n(args.n)
+    sc = scenario_from_args(args.scenario, args)
     net = sc.network
     if args.dialect:
         net = dataclasses.replace(net, dialect=args.dialect)
@@ -468,14 +492,13 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--speed {args.speed} must be > 0")
     if not (math.isfinite(args.lockstep_timeout) and args.lockstep_timeout > 0):
         raise CliError(f"--lockstep-timeout {args.lockstep_timeout} must be > 0")
-    duration = sc.duration_s if args.duration is None else args.duration
-    if not (math.isfinite(duration) and duration > 0):
-        raise CliError(f"--duration {args.duration} must be > 0")
-    steps = int(round(duration / sc.control_period_s))
+    if not (math.isfinite(args.linger) and args.linger >= 0):
+        raise CliError(f"--linger {args.linger} must be >= 0")
     try:
-        server = PlantServer(sc, args.lockstep, args.speed, args.out, args.lockstep_timeout, steps)
+        server = PlantServer(sc, args.lockstep, args.speed, args.out, args.lockstep_timeout, sc.steps)
     except OSError as exc:
         raise CliError(str(exc)) from None
+    server.linger_s = args.linger
 
     def _stop(signum, _frame):
         server.stop = True
