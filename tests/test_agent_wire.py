@@ -340,7 +340,7 @@ def test_heartbeat_timeout_is_one_clear_line(tmp_path):
         (["--id", "7"], "--id 7 is out of range"),
         (["--id", "0", "--mavlink", "bogus:nothing"], "cannot open MAVLink connection"),
         (["--id", "0", "--heartbeat-timeout", "-1"], "--heartbeat-timeout"),
-        (["--id", "0", "--duration", "-1"], "--duration -1.0 must be > 0"),
+        (["--id", "0", "--duration", "-1"], "--duration -1.0 is out of range (allowed: > 0 and <= 86400)"),
         (["--id", "3", "--n", "3"], "--id 3 is out of range"),
     ],
 )
