@@ -29,10 +29,15 @@ def plot_states(tr: Trajectory, sc: Scenario, path: str | Path, title: str = "")
     err = np.linalg.norm(edge_errors(tr, sc), axis=2)
     fig, axes = plt.subplots(3, 1, figsize=(8, 9), sharex=True)
     ax = axes[0]
-    for k, name in enumerate(("q_w", "q_x", "q_y", "q_z")):
-        ax.plot(tr.t, tr.q[:, k], label=f"${name}$")
-    ax.set_ylabel("attitude $q_{IB}$ [-]")
-    ax.legend(loc="right", ncol=4, fontsize=8)
+    for k, name in enumerate(("q_x", "q_y", "q_z"), start=1):
+        ax.plot(tr.t, tr.q[:, k], color=f"C{k}", label=f"${name}$")
+    ax.set_ylabel("$q_x, q_y, q_z$ [-]")
+    right = ax.twinx()  # q_w stays near 1: its own scale keeps the others readable
+    right.plot(tr.t, tr.q[:, 0], color="C0", label="$q_w$ (right axis)")
+    right.set_ylabel("$q_w$ [-]", color="C0")
+    lines = ax.get_legend_handles_labels()
+    more = right.get_legend_handles_labels()
+    ax.legend(lines[0] + more[0], lines[1] + more[1], loc="right", ncol=2, fontsize=8)
     ax.set_title(title or f"{sc.name}: state evolution in $F_B$")
     ax = axes[1]
     for k, (name, colour) in enumerate(zip("xyz", ("C0", "C1", "C2"))):
