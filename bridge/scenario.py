@@ -31,11 +31,14 @@ __all__ = [
     "PlantConfig",
     "NetworkConfig",
     "AgentConfig",
+    "FaultsConfig",
+    "SecurityConfig",
     "load_scenario",
     "parse_scenario",
     "apply_overrides",
     "add_override_arguments",
     "scenario_from_args",
+    "apply_fault_overrides",
     "ROLES",
 ]
 
@@ -180,6 +183,57 @@ class AgentConfig:
     """Lockstep: wall-clock bound of the wait for the neighbours' messages of one sample [s]."""
 
 
+@dataclass(frozen=True)
+class FaultsConfig:
+    """Injected faults (docs/faults.md); every default is "no fault". Times are sim time [s]."""
+
+    seed: int = 1
+    """Seed of every loss/jitter draw (decisions are keyed by (seed, vehicle or edge, stamp))."""
+    link_vehicles: tuple[int, ...] = ()
+    """Vehicle ids whose MAVLink link gets the link_* faults (empty = all)."""
+    link_loss_pct: float = 0.0
+    """Setpoints dropped at the plant's endpoint [% of control steps]."""
+    link_latency_s: float = 0.0
+    """Delay of each setpoint until it takes effect [s of sim time, rounded to control steps]."""
+    link_jitter_s: float = 0.0
+    """Extra uniform random delay 0..jitter [s of sim time], delivery kept in order."""
+    link_cut_s: tuple[float, float] = (0.0, 0.0)
+    """[t1, t2): nothing passes the link in either direction (equal values = no cut)."""
+    zenoh_edges: tuple[tuple[int, int], ...] = ()
+    """Graph edges [[a, b], ...] (both directions) that get the zenoh_* faults (empty = all)."""
+    zenoh_loss_pct: float = 0.0
+    """Neighbour messages dropped at the receiver [%]."""
+    zenoh_latency_s: float = 0.0
+    """Neighbour messages become visible this much later [s of sim time]."""
+    zenoh_partition_s: tuple[float, float] = (0.0, 0.0)
+    """[t1, t2): messages stamped in this window are dropped on the selected edges."""
+    kill_agent: int = -1
+    """Agent that ``loadshare run`` kills with SIGKILL at ``kill_at_s`` (-1 = none)."""
+    kill_at_s: float = 0.0
+    """Sim time of the kill [s]."""
+    restart_at_s: float = -1.0
+    """Sim time at which the killed agent is started again [s] (< 0 = never)."""
+    stop_setpoints_agent: int = -1
+    """Agent that stops sending setpoints at ``stop_setpoints_at_s`` (-1 = none)."""
+    stop_setpoints_at_s: float = 0.0
+    """Sim time from which that agent sends no setpoints [s]."""
+
+    @property
+    def any(self) -> bool:
+        """True when some fault is configured."""
+        return self != FaultsConfig(seed=self.seed)
+
+
+@dataclass(frozen=True)
+class SecurityConfig:
+    """MAVLink 2 signing (docs/faults.md)."""
+
+    mavlink_key_file: str = ""
+    """Secret key file (32 raw bytes, or 64 hex digits, or base64 text); '' = no signing.
+    ``{i}`` in the name is replaced by the vehicle id (one key per vehicle). A relative
+    path is relative to the scenario file's folder."""
+
+
 # --------------------------------------------------------------------------- scenario
 
 
@@ -201,6 +255,8 @@ class Scenario:
     plant: PlantConfig = field(default_factory=PlantConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
     agent: AgentConfig = field(default_factory=AgentConfig)
+    faults: FaultsConfig = field(default_factory=FaultsConfig)
+    security: SecurityConfig = field(default_factory=SecurityConfig)
     paper: dict[str, Any] = field(default_factory=dict)
     """The paper's reported figures for this scenario (for reports only)."""
     source: str = ""
@@ -312,6 +368,8 @@ _SECTIONS = {
     "plant": PlantConfig,
     "network": NetworkConfig,
     "agent": AgentConfig,
+    "faults": FaultsConfig,
+    "security": SecurityConfig,
 }
 
 # (predicate, description of what is allowed) per key
@@ -355,7 +413,24 @@ _RULES: dict[str, tuple[Any, str]] = {
     "agent.attitude_source": (lambda v: v in ("telemetry", "scenario"), "'telemetry' or 'scenario'"),
     "agent.arm_timeout_s": (lambda v: 0 < v <= 3600, "> 0 and <= 3600"),
     "agent.lockstep_wait_s": (lambda v: 0 < v <= 60, "> 0 and <= 60"),
+    "faults.seed": (lambda v: 0 <= v < 2**63, ">= 0"),
+    "faults.link_vehicles": (lambda v: all(0 <= x < 250 for x in v), "vehicle ids 0..n-1"),
+    "faults.link_loss_pct": (lambda v: 0 <= v <= 100, "0..100"),
+    "faults.link_latency_s": (lambda v: 0 <= v <= 10, "0..10"),
+    "faults.link_jitter_s": (lambda v: 0 <= v <= 10, "0..10"),
+    "faults.link_cut_s": (lambda v: 0 <= v[0] <= v[1], "[t1, t2] with 0 <= t1 <= t2"),
+    "faults.zenoh_loss_pct": (lambda v: 0 <= v <= 100, "0..100"),
+    "faults.zenoh_latency_s": (lambda v: 0 <= v <= 10, "0..10"),
+    "faults.zenoh_partition_s": (lambda v: 0 <= v[0] <= v[1], "[t1, t2] with 0 <= t1 <= t2"),
+    "faults.kill_agent": (lambda v: -1 <= v < 250, "-1 (none) or an agent id"),
+    "faults.kill_at_s": _NONNEG,
+    "faults.restart_at_s": (lambda v: v < 0 or v >= 0, "any number"),
+    "faults.stop_setpoints_agent": (lambda v: -1 <= v < 250, "-1 (none) or an agent id"),
+    "faults.stop_setpoints_at_s": _NONNEG,
 }
+
+_INT_LISTS = {"faults.link_vehicles"}
+_EDGE_LISTS = {"formation.edges", "faults.zenoh_edges"}
 
 
 def _err(key: str, value: Any, allowed: str) -> ScenarioError:
@@ -385,7 +460,11 @@ def _coerce(key: str, value: Any, default: Any) -> Any:
     if isinstance(default, tuple):
         if not isinstance(value, (list, tuple)):
             raise ScenarioError(f"scenario error: {key} = {value!r} must be an array")
-        if key == "formation.edges":
+        if key in _INT_LISTS:
+            if not all(isinstance(x, int) and not isinstance(x, bool) for x in value):
+                raise ScenarioError(f"scenario error: {key} = {value!r} must be a list of integers")
+            return tuple(int(x) for x in value)
+        if key in _EDGE_LISTS:
             out = []
             for e in value:
                 if (
@@ -531,9 +610,27 @@ def _check_cross(sc: Scenario) -> None:
         raise ScenarioError(
             "scenario error: roles: with a payload at least one AM must be 'nominal' or 'leader'"
         )
+    _check_faults(sc)
     top = sc.network.offboard_base_port + (f.n - 1) * sc.network.port_stride
     if top > 65535:
         raise _err("network.offboard_base_port", sc.network.offboard_base_port, f"ports up to 65535 for n = {f.n}")
+
+
+def _check_faults(sc: Scenario) -> None:
+    """Fault options that depend on n and the graph."""
+    fa, n = sc.faults, sc.formation.n
+    for i in fa.link_vehicles:
+        if not 0 <= i < n:
+            raise _err("faults.link_vehicles", list(fa.link_vehicles), f"vehicle ids 0..{n - 1}")
+    edges = {frozenset(e) for e in sc.edges()}
+    for e in fa.zenoh_edges:
+        if frozenset(e) not in edges:
+            raise _err("faults.zenoh_edges", [list(x) for x in fa.zenoh_edges], "edges of the communication graph")
+    for key in ("kill_agent", "stop_setpoints_agent"):
+        if getattr(fa, key) >= n:
+            raise _err(f"faults.{key}", getattr(fa, key), f"-1 (none) or 0..{n - 1}")
+    if fa.kill_agent >= 0 and 0 <= fa.restart_at_s <= fa.kill_at_s:
+        raise _err("faults.restart_at_s", fa.restart_at_s, f"> faults.kill_at_s = {fa.kill_at_s!r}, or < 0 (never)")
 
 
 def _check_tree(edges: tuple[tuple[int, int], ...], n: int) -> None:
@@ -593,12 +690,50 @@ def apply_overrides(sc: Scenario, n: int | None = None, duration_s: float | None
     return sc
 
 
+def apply_fault_overrides(sc: Scenario, items: list[str] | None = None, mavlink_key: str | None = None) -> Scenario:
+    """The scenario with ``--fault KEY=VALUE`` (a ``[faults]`` key, VALUE a TOML literal) and
+    ``--mavlink-key FILE`` applied, validated exactly like the file.
+
+    Raises
+    ------
+    ScenarioError
+        One line naming the option or key.
+    """
+    if items:
+        table = dataclasses.asdict(sc.faults)
+        for item in items:
+            key, sep, raw = item.partition("=")
+            key = key.strip()
+            if not sep or not key:
+                raise ScenarioError(f"scenario error: --fault {item!r} must be KEY=VALUE (a [faults] key)")
+            if key not in table:
+                raise ScenarioError(f"scenario error: --fault {key}: unknown key faults.{key} "
+                                    f"(known: {', '.join(sorted(table))})")
+            try:
+                value = tomllib.loads(f"v = {raw.strip()}")["v"]
+            except tomllib.TOMLDecodeError:
+                raise ScenarioError(f"scenario error: --fault {key}={raw!r}: value is not a number, list or string") from None
+            table[key] = value
+        faults = _section("faults", FaultsConfig, table)
+        sc = dataclasses.replace(sc, faults=faults)
+    _check_faults(sc)  # also after --n
+    if mavlink_key is not None:
+        sc = dataclasses.replace(sc, security=dataclasses.replace(sc.security, mavlink_key_file=str(Path(mavlink_key).resolve())))
+    return sc
+
+
 def add_override_arguments(parser: Any) -> None:
-    """Add ``--n N`` and ``--duration S`` to an argparse parser (plant, agent, run, reference)."""
+    """Add ``--n N``, ``--duration S``, ``--fault KEY=VALUE`` and ``--mavlink-key FILE`` to a parser
+    (plant, agent, run, reference)."""
     parser.add_argument("--n", type=int, default=None, help="number of AMs (formation and roles scaled to n)")
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="simulated duration [s] (default: the scenario's)")
+    parser.add_argument("--fault", action="append", default=None, metavar="KEY=VALUE",
+                        help="set a [faults] key (repeatable), e.g. --fault zenoh_loss_pct=10 (docs/faults.md)")
+    parser.add_argument("--mavlink-key", default=None, metavar="FILE",
+                        help="MAVLink 2 signing key file (as [security] mavlink_key_file)")
 
 
 def scenario_from_args(path: str | Path, args: Any) -> Scenario:
-    """Load a scenario file and apply ``args.n`` / ``args.duration`` (see :func:`add_override_arguments`)."""
-    return apply_overrides(load_scenario(path), getattr(args, "n", None), getattr(args, "duration", None))
+    """Load a scenario file and apply ``args.n`` / ``args.duration`` / ``args.fault`` / ``args.mavlink_key``."""
+    sc = apply_overrides(load_scenario(path), getattr(args, "n", None), getattr(args, "duration", None))
+    return apply_fault_overrides(sc, getattr(args, "fault", None), getattr(args, "mavlink_key", None))
