@@ -28,8 +28,10 @@ from pymavlink import mavutil  # noqa: E402
 
 from loadshare.bridge.ports import layout  # noqa: E402
 from loadshare.bridge.scenario import Scenario, add_override_arguments, scenario_from_args  # noqa: E402
+from loadshare.bridge import signing  # noqa: E402
 from loadshare.plant import telemetry  # noqa: E402
 from loadshare.plant.dynamics import Plant  # noqa: E402
+from loadshare.plant.faults import LinkFaults  # noqa: E402
 from loadshare.plant.vehicle import Vehicle  # noqa: E402
 from loadshare.tools.records import TruthRecorder  # noqa: E402
 
@@ -63,9 +65,29 @@ class _Link:
         self.tlog = open(tlog_path, "wb") if tlog_path else None
         self.send_errors = 0
         self.mav = _mavlink.MAVLink(self, srcSystem=i + 1, srcComponent=1)
+        self.signing = None  # shared pymavlink signing state when a key is set (bridge/signing.py)
+        self.blocked = False  # link cut (plant/faults.py): nothing sent or accepted
+
+    def sign_with(self, key: bytes) -> None:
+        """Sign everything sent and accept only correctly signed frames (one state for all parsers)."""
+        self.signing = signing.new_state(key)
+        signing.attach(self.mav, self.signing)
+        self.rejections = signing.Rejections(self.signing)
+        for p in self.peers.values():
+            signing.attach(p, self.signing)
+
+    def new_parser(self):
+        """A robust parser for one peer address (sharing the link's signing state)."""
+        p = _mavlink.MAVLink(None, srcSystem=self.i + 1, srcComponent=1)
+        p.robust_parsing = True
+        if self.signing is not None:
+            signing.attach(p, self.signing)
+        return p
 
     def write(self, buf: bytes) -> None:
         """File interface used by ``MAVLink.send``: one frame to every destination (+ tlog)."""
+        if self.blocked:
+            return
         for addr in self.dests:
             try:
                 self.sock.sendto(buf, addr)
@@ -81,8 +103,7 @@ class _Link:
     def parser(self, addr: tuple[str, int]):
         p = self.peers.get(addr)
         if p is None:
-            p = _mavlink.MAVLink(None, srcSystem=self.i + 1, srcComponent=1)
-            p.robust_parsing = True
+            p = self.new_parser()
         return p
 
     def add_peer(self, addr: tuple[str, int], parser) -> None:
@@ -151,6 +172,9 @@ class PlantServer:
                 sock.setblocking(False)
                 fixed = [(host, lay.offboard_port(i))] + ([(host, lay.gcs_port)] if lay.gcs_port else [])
                 link = _Link(i, sock, fixed, out_dir / f"vehicle{i}.tlog" if out_dir else None)
+                key = signing.key_for(sc, i)
+                if key is not None:
+                    link.sign_with(key)
                 self.links.append(link)
                 self.vehicles.append(Vehicle(i, sc.network.dialect, link.mav, limit, log=self._vlog))
                 self.sel.register(sock, selectors.EVENT_READ, i)
@@ -164,6 +188,9 @@ class PlantServer:
         """Lockstep: the stamp every active vehicle must answer (None outside the stepping phase)."""
         self.answered = [False] * sc.n
         self.gating = False
+        self.faults = LinkFaults(sc) if sc.faults.any else None
+        self.step_k = 0
+        self._sig_text_wall = [-math.inf] * sc.n
         _event("start", n=sc.n, dialect=sc.network.dialect, clock="lockstep" if lockstep else "realtime",
                local=f"{host}:{lay.local_port(0)}", offboard=f"{host}:{lay.offboard_port(0)}", gcs=lay.gcs_port)
 
@@ -217,6 +244,9 @@ class PlantServer:
                 except OSError:
                     veh.counters["recv_error"] += 1
                     break
+                if link.blocked:
+                    veh.counters["fault_cut_rx"] += 1
+                    continue
                 self._datagram(i, link, veh, data, addr, stamp_ms)
 
     def _datagram(self, i: int, link: _Link, veh: Vehicle, data: bytes, addr, stamp_ms: int) -> None:
@@ -229,10 +259,11 @@ class PlantServer:
             msgs = []
         if parser.buf_len() > 0:  # a datagram holds whole frames: drop a torn tail
             veh.counters["truncated"] += 1
-            parser = _mavlink.MAVLink(None, srcSystem=i + 1, srcComponent=1)
-            parser.robust_parsing = True
+            parser = link.new_parser()
             if addr in link.peers:
                 link.peers[addr] = parser
+        if link.signing is not None:
+            self._count_signing(i, link, veh)
         good = False
         views = None
         for m in msgs:
@@ -250,6 +281,8 @@ class PlantServer:
                         veh.counters["stale_setpoint"] += 1
                         continue
                     self.answered[i] = True
+                    if self.faults is not None and not self.gating and self._fault_setpoint(i, veh, m):
+                        continue
             was_active = veh.active
             try:
                 replies = veh.handle(m, self.t, self.wall(), self.plant.state.q)
@@ -272,6 +305,43 @@ class PlantServer:
             link.add_peer(addr, parser)
         elif msgs:
             veh.counters["garbage_datagram"] += 1
+
+    def _fault_setpoint(self, i: int, veh: Vehicle, m) -> bool:
+        """Link loss/latency of a lockstep setpoint (plant/faults.py); True = not handled now."""
+        f = self.faults
+        stamp = int(m.time_boot_ms)
+        if f.dropped(i, stamp):
+            veh.counters["fault_setpoint_dropped"] += 1
+            return True
+        if f.delays():
+            f.queue(i, self.step_k, stamp, m)
+            return True
+        return False
+
+    def _deliver_delayed(self, k: int) -> None:
+        """Hand the setpoints delayed to step ``k`` to their vehicles (converted at this step)."""
+        for i, m in self.faults.due(k):
+            for r in self.vehicles[i].handle(m, self.t, self.wall(), self.plant.state.q):
+                self._send(i, r)
+
+    def _apply_cuts(self, t: float) -> None:
+        for i, link in enumerate(self.links):
+            cut = self.faults.cut(i, t)
+            if cut != link.blocked:
+                link.blocked = cut
+                _event("fault_cut" if cut else "fault_cut_end", vehicle=i, t=f"{t:.3f}")
+
+    def _count_signing(self, i: int, link: _Link, veh: Vehicle) -> None:
+        """Count frames pymavlink's signing refused; one STATUSTEXT per second at most."""
+        unsigned, bad = link.rejections.take()
+        if unsigned or bad:
+            veh.counters["unsigned_rejected"] += unsigned
+            veh.counters["bad_signature"] += bad
+            now = self.wall()
+            if now - self._sig_text_wall[i] >= 1.0:
+                self._sig_text_wall[i] = now
+                _event("signature_reject", vehicle=i, t=f"{self.t:.3f}", unsigned=unsigned, bad=bad)
+                self._send(i, veh.text(4, f"Rejected {unsigned} unsigned, {bad} badly signed MAVLink frames"))
 
     def flush(self) -> None:
         for link in self.links:
@@ -323,6 +393,9 @@ class PlantServer:
             if self.stop:
                 break
             self.t = k * self.ts
+            self.step_k = k
+            if self.faults is not None:
+                self._apply_cuts(self.t)
             stamp = int(round(self.t * 1000))
             self._truth_row(self.t)
             views = self._views(stamp)
@@ -336,6 +409,8 @@ class PlantServer:
             if k == self.steps:
                 break
             self._wait_step(stamp, views, answered0 if k == 0 else None)
+            if self.faults is not None and self.faults.delays():
+                self._deliver_delayed(k)
             u = np.array([v.u_applied() for v in self.vehicles])
             self.plant.advance(u, self.sc.substeps)
         if not self.stop:
@@ -372,7 +447,7 @@ class PlantServer:
         while not self.stop:
             waiting = [
                 i for i, v in enumerate(self.vehicles)
-                if v.active and not self.unresponsive[i] and not self.answered[i]
+                if v.active and not self.unresponsive[i] and not self.answered[i] and not self.links[i].blocked
             ]
             now = self.wall()
             if not waiting:
@@ -408,6 +483,8 @@ class PlantServer:
                 _event("overrun", t=f"{self.t:.3f}", behind_s=f"{now - target:.3f}")
                 base_wall = now - (k * self.ts) / self.speed
             self.t = k * self.ts
+            if self.faults is not None:
+                self._apply_cuts(self.t)
             if start_k is None and self._all_active():
                 start_k = k
                 _event("gate_open", t=f"{self.t:.3f}", wall=f"{now:.3f}")
@@ -494,6 +571,11 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--lockstep-timeout {args.lockstep_timeout} must be > 0")
     if not (math.isfinite(args.linger) and args.linger >= 0):
         raise CliError(f"--linger {args.linger} must be >= 0")
+    try:
+        for i in range(sc.n):
+            signing.key_for(sc, i)
+    except signing.SigningKeyError as exc:
+        raise CliError(str(exc)) from None
     try:
         server = PlantServer(sc, args.lockstep, args.speed, args.out, args.lockstep_timeout, sc.steps)
     except OSError as exc:
