@@ -61,37 +61,42 @@ __all__ = [
 #: Half turn about x: maps NWU <-> NED and FLU <-> FRD (its own inverse).
 C_FLIP = np.diag([1.0, -1.0, -1.0])
 _FLIP = np.array([1.0, -1.0, -1.0])
+_CONJ = np.array([1.0, -1.0, -1.0, -1.0])
 
 
 def quat_multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Hamilton product ``p ⊗ q`` of two quaternions ``[w, x, y, z]``.
+    """Hamilton product ``p ⊗ q`` of quaternions ``[w, x, y, z]``.
 
     Parameters
     ----------
-    p, q : array_like, shape (4,)
-        Quaternions, scalar first (need not be unit).
+    p, q : array_like, shape (4,) or (..., 4)
+        Quaternions, scalar first (need not be unit); stacks broadcast.
 
     Returns
     -------
-    numpy.ndarray, shape (4,)
+    numpy.ndarray, shape (4,) or (..., 4)
         ``p ⊗ q``; for unit quaternions ``R(p ⊗ q) = R(p) R(q)``.
     """
-    pw, px, py, pz = p
-    qw, qx, qy, qz = q
-    return np.array(
-        [
-            pw * qw - px * qx - py * qy - pz * qz,
-            pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx,
-            pw * qz + px * qy - py * qx + pz * qw,
-        ]
+    p = np.asarray(p, dtype=float)
+    q = np.asarray(q, dtype=float)
+    if p.ndim == 1 and q.ndim == 1:  # the controllers' hot path: scalar arithmetic is ~6x faster
+        return np.array(_hamilton(*p, *q))
+    return np.stack(_hamilton(*np.moveaxis(p, -1, 0), *np.moveaxis(q, -1, 0)), axis=-1)
+
+
+def _hamilton(pw, px, py, pz, qw, qx, qy, qz):
+    """Components of the Hamilton product (scalars or arrays)."""
+    return (
+        pw * qw - px * qx - py * qy - pz * qz,
+        pw * qx + px * qw + py * qz - pz * qy,
+        pw * qy - px * qz + py * qw + pz * qx,
+        pw * qz + px * qy - py * qx + pz * qw,
     )
 
 
 def quat_conjugate(q: np.ndarray) -> np.ndarray:
-    """Conjugate ``[w, -x, -y, -z]``; the inverse of a unit quaternion."""
-    q = np.asarray(q, dtype=float)
-    return np.array([q[0], -q[1], -q[2], -q[3]])
+    """Conjugate ``[w, -x, -y, -z]`` (shape (4,) or (..., 4)); the inverse of a unit quaternion."""
+    return np.asarray(q, dtype=float) * _CONJ
 
 
 def quat_normalize(q: np.ndarray) -> np.ndarray:

@@ -22,19 +22,21 @@ PX4_OFFBOARD = 393216
 PX4_HOLD = 50593792
 
 
-def free_port_block(count: int, lo: int = 24000, hi: int = 30000) -> int:
-    """A base port such that ``count`` consecutive UDP ports are free on 127.0.0.1 (best effort)."""
+def free_port_block(count: int, lo: int = 24000, hi: int = 30000, tcp: bool = False) -> int:
+    """A base port such that ``count`` consecutive UDP (and with ``tcp``, TCP) ports are free on 127.0.0.1 (best effort)."""
     import random
 
     rng = random.Random(os.getpid() ^ int(time.time() * 1e6))
+    kinds = (socket.SOCK_DGRAM, socket.SOCK_STREAM) if tcp else (socket.SOCK_DGRAM,)
     for _ in range(200):
         base = rng.randrange(lo, hi - count)
         socks = []
         try:
             for p in range(base, base + count):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", p))
+                for kind in kinds:
+                    s = socket.socket(socket.AF_INET, kind)
+                    socks.append(s)
+                    s.bind(("127.0.0.1", p))
             return base
         except OSError:
             continue

@@ -16,32 +16,6 @@ def scenario_dir() -> Path:
     return SCENARIOS
 
 
-def _free_block(count: int, lo: int = 30000, hi: int = 60000) -> int:
-    """A base port with ``count`` consecutive ports free for UDP and TCP on 127.0.0.1."""
-    import os
-    import random
-    import socket
-    import time
-
-    rng = random.Random(os.getpid() ^ int(time.time() * 1e6))
-    for _ in range(500):
-        base = rng.randrange(lo, hi - count)
-        socks = []
-        try:
-            for p in range(base, base + count):
-                for kind in (socket.SOCK_DGRAM, socket.SOCK_STREAM):
-                    s = socket.socket(socket.AF_INET, kind)
-                    socks.append(s)
-                    s.bind(("127.0.0.1", p))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port block")
-
-
 def isolated_scenario(src: Path, dst_dir: Path, **overrides: str) -> Path:
     """Copy a scenario file and give it a private block of ports (UDP vehicles, TCP Zenoh, no GCS).
 
@@ -51,7 +25,9 @@ def isolated_scenario(src: Path, dst_dir: Path, **overrides: str) -> Path:
 
     n = tomllib.loads(src.read_text())["formation"]["n"]
     n = max(n, 16)
-    base = _free_block(3 * n + 3)
+    from loadshare.plant.testing import free_port_block
+
+    base = free_port_block(3 * n + 3, lo=30000, hi=60000, tcp=True)
     lines = [
         "",
         "[network]",

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from loadshare.bridge.frames import quat_conjugate, quat_multiply
 from loadshare.bridge.scenario import Scenario
 from loadshare.tools.records import Trajectory
 
@@ -55,17 +56,7 @@ CENTROID_TOL_M = 1e-3
 
 def _q_error(q: np.ndarray, q_d: np.ndarray) -> np.ndarray:
     """q_e = q⁻¹ ⊗ q_d for a stack of q (T, 4)."""
-    w, x, y, z = q[:, 0], -q[:, 1], -q[:, 2], -q[:, 3]
-    dw, dx, dy, dz = q_d
-    return np.stack(
-        [
-            w * dw - x * dx - y * dy - z * dz,
-            w * dx + x * dw + y * dz - z * dy,
-            w * dy - x * dz + y * dw + z * dx,
-            w * dz + x * dy - y * dx + z * dw,
-        ],
-        axis=1,
-    )
+    return quat_multiply(quat_conjugate(q), q_d)
 
 
 def desired_rates(tr: Trajectory, sc: Scenario) -> np.ndarray:

@@ -19,6 +19,7 @@ from loadshare.tools.metrics import METRIC_KEYS
 
 __all__ = [
     "metrics_table",
+    "format_value",
     "save_scenario",
     "load_run_scenario",
     "write_report",
@@ -35,7 +36,8 @@ _UNITS = {
 }
 
 
-def _fmt(v: Any) -> str:
+def format_value(v: Any) -> str:
+    """A metric value for a table: 4 significant digits, None → 'never', bools → yes/no."""
     if v is None:
         return "never"
     if isinstance(v, bool):
@@ -51,10 +53,10 @@ def metrics_table(summary: dict[str, Any], reference: dict[str, Any] | None = No
     cols = ["metric", "unit", "this run"] + (["reference"] if reference else []) + ["paper"]
     rows = []
     for k in METRIC_KEYS:
-        row = [k, _UNITS[k], _fmt(summary.get(k))]
+        row = [k, _UNITS[k], format_value(summary.get(k))]
         if reference:
-            row.append(_fmt(reference.get(k)))
-        row.append(_fmt(paper[k]) if k in paper else "–")
+            row.append(format_value(reference.get(k)))
+        row.append(format_value(paper[k]) if k in paper else "–")
         rows.append(row)
     if markdown:
         lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
@@ -62,7 +64,7 @@ def metrics_table(summary: dict[str, Any], reference: dict[str, Any] | None = No
         return "\n".join(lines)
     widths = [max(len(str(x)) for x in col) for col in zip(cols, *rows)]
     fmt = "  ".join(f"{{:<{w}}}" for w in widths)
-    head = f"{summary.get('scenario', '?')} (n = {summary.get('n', '?')}, {summary.get('mode', '?')}, {_fmt(summary.get('duration_s'))} s)"
+    head = f"{summary.get('scenario', '?')} (n = {summary.get('n', '?')}, {summary.get('mode', '?')}, {format_value(summary.get('duration_s'))} s)"
     return "\n".join([head, fmt.format(*cols)] + [fmt.format(*r) for r in rows])
 
 
@@ -100,11 +102,11 @@ def write_report(run_dir: Path, summary: dict[str, Any], reference: dict[str, An
     dev = summary.get("deviation_from_reference")
     if dev:
         lines += ["## Deviation from the in-process reference", ""]
-        lines += [f"- {k}: {_fmt(v)}" for k, v in dev.items()]
+        lines += [f"- {k}: {format_value(v)}" for k, v in dev.items()]
         lines.append("")
     extra = {k: summary[k] for k in ("mode", "wall_s", "realtime_factor", "interrupted") if k in summary}
     if extra:
-        lines += ["## Run", ""] + [f"- {k}: {_fmt(v)}" for k, v in extra.items()] + [""]
+        lines += ["## Run", ""] + [f"- {k}: {format_value(v)}" for k, v in extra.items()] + [""]
     lines += ["## Figures", "", "![state evolution](states.png)", "", "![AM trajectories](trajectories.png)", ""]
     path = run_dir / "report.md"
     path.write_text("\n".join(lines))

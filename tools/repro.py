@@ -16,19 +16,10 @@ from loadshare.bridge.scenario import Scenario, load_scenario
 from loadshare.tools import analysis
 from loadshare.tools.metrics import summarize
 from loadshare.tools.reference import run_reference
+from loadshare.tools.report import format_value as _fmt
 
 ROOT = Path(__file__).resolve().parent.parent
 KEYS = ("max_abs_omega_y", "omega_track_10pct_s", "attitude_settle_s", "formation_settle_s", "centroid_to_com_final_m", "max_am_speed_mps", "converged")
-
-
-def _fmt(v) -> str:
-    if v is None:
-        return "never"
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    if isinstance(v, float):
-        return f"{v:.3g}"
-    return str(v)
 
 
 def _row(label: str, sc: Scenario) -> str:
