@@ -65,6 +65,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="wait at most 0.3 control periods for neighbours, then use the fresh ones")
     parser.add_argument("--heartbeat-timeout", type=float, default=10.0, metavar="S",
                         help="give up when the vehicle sends no HEARTBEAT for S seconds (default 10)")
+    parser.add_argument("--stop-setpoints-at", type=float, default=None, metavar="T",
+                        help="fault injection: send no setpoints from sim time T [s] on (docs/faults.md)")
     add_override_arguments(parser)
 
 
@@ -79,7 +81,11 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--heartbeat-timeout {args.heartbeat_timeout} must be > 0")
     url = args.mavlink or layout(sc).agent_url(args.id)
     zcfg = config_from_args(sc, args.id, args)
+    from loadshare.agents.faults import agent_fault_options
+
+    key, stop_at = agent_fault_options(sc, args.id, args.stop_setpoints_at)
     agent = Agent(sc, args.id, url, zcfg, lockstep=args.lockstep, heartbeat_timeout_s=args.heartbeat_timeout)
+    agent.mavlink_key, agent.stop_setpoints_at_s = key, stop_at
     return agent.run()
 
 
@@ -128,6 +134,11 @@ class Agent:
         self._last_send = 0.0
         self._hot_s = 0.0
         self._hot_max_s = 0.0
+        self.mavlink_key: bytes | None = None
+        """MAVLink 2 signing key (None = unsigned), bridge/signing.py."""
+        self.stop_setpoints_at_s: float | None = None
+        """Fault injection: no setpoints from this sim time [s] on."""
+        self._sig_rejections = None
         ag = sc.agent
         self._ref = (ag.reference_lat_deg, ag.reference_lon_deg, ag.reference_alt_m)
         if ag.attitude_source == "scenario":
@@ -165,6 +176,10 @@ class Agent:
             except LinkError as exc:
                 raise CliError(str(exc)) from None
             try:
+                if self.mavlink_key is not None:
+                    from loadshare.bridge.signing import sign_connection
+
+                    self._sig_rejections = sign_connection(link.conn, self.mavlink_key)
                 link.start_heartbeat()
                 try:
                     dialect = link.wait_heartbeat(self.hb_timeout)
@@ -174,7 +189,10 @@ class Agent:
                                autopilot=link.view.autopilot, custom_mode=link.view.custom_mode)
                 if dialect != self.sc.network.dialect:
                     self.log.warning("dialect_differs", scenario=self.sc.network.dialect, vehicle=dialect)
-                bus = NeighbourBus(self.sc.swarm, self.id, self.neighbours, range(self.sc.n),
+                from loadshare.agents.faults import bus_class
+
+                bus_cls, bus_kw = bus_class(self.sc, self.id, NeighbourBus)
+                bus = bus_cls(self.sc.swarm, self.id, self.neighbours, range(self.sc.n), **bus_kw,
                                    config=self.zenoh_config, staleness_s=self.sc.control.staleness_s,
                                    # real time: vehicles' time_boot_ms are not one clock (real
                                    # autopilots count from their own boot), so age by receipt
@@ -306,7 +324,22 @@ class Agent:
             hot_path_max_us=round(1e6 * self._hot_max_s, 1),
             **{f"link_{k}": v for k, v in link.counters.items()},
             **{f"bus_{k}": v for k, v in bus.counters.items() if v},
+            **self._fault_counters(),
         )
+
+    def _fault_counters(self) -> dict:
+        out = {}
+        if self._sig_rejections is not None:
+            st = self._sig_rejections.state
+            out["sig_rejected_unsigned"] = max(0, st.reject_count - st.badsig_count)
+            out["sig_bad_signature"] = st.badsig_count
+        return out
+
+    def _next_seq(self, stamp: int) -> int:
+        """Bus seq: (stamp << 8) or more, strictly increasing, so a restarted agent continues above its
+        predecessor (the bus drops lower seqs); stamps up to 2**24 ms (4.6 h)."""
+        self._seq = max(self._seq + 1, (int(stamp) & 0xFFFFFF) << 8)
+        return self._seq
 
     def _publish_only(self, link: MavlinkLink) -> None:
         """Publish own position for a telemetry sample outside the control phase (no setpoint)."""
@@ -315,9 +348,8 @@ class Agent:
             return
         pos = self.position_ned(link.view)
         if pos is not None:
-            self._seq += 1
             self._last_published = stamp
-            self._bus.publish(self._seq, stamp, pos)
+            self._bus.publish(self._next_seq(stamp), stamp, pos)
 
     # ---- one control sample (the hot path)
 
@@ -348,9 +380,8 @@ class Agent:
         else:
             if (self.sc.agent.position_source == "local" and view.local.time_boot_ms != stamp):
                 self.counters["position_stamp_mismatch"] += 1
-            self._seq += 1
             self._last_published = stamp
-            bus.publish(self._seq, stamp, pos)
+            bus.publish(self._next_seq(stamp), stamp, pos)
         rel: dict[int, np.ndarray] = {}
         if self.neighbours:
             t_wait = time.perf_counter()
@@ -376,6 +407,12 @@ class Agent:
                     rel[j] = (ned_to_paper_world(st.position_ned_m) - p_i) @ R
         u = self.ctrl.step(Observation(t=stamp / 1000.0, q=q, omega=omega, rel=rel))
         v_ned = C_FLIP @ (R @ u)
+        if self.stop_setpoints_at_s is not None and stamp / 1000.0 >= self.stop_setpoints_at_s - 1e-9:
+            if "setpoints_withheld" not in self.counters:
+                self.counters["setpoints_withheld"] = 0
+                self.log.warning("fault_stop_setpoints", stamp_ms=stamp)
+            self.counters["setpoints_withheld"] += 1
+            return
         link.send_velocity(stamp, v_ned)
         self._last_v = v_ned
         self._last_send = time.monotonic()

@@ -28,7 +28,7 @@ from pathlib import Path
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-__all__ = ["SigningKeyError", "load_key", "key_path", "key_for", "new_state", "attach", "Rejections", "EPOCH_OFFSET_S"]
+__all__ = ["SigningKeyError", "load_key", "key_path", "key_for", "new_state", "attach", "Rejections", "EPOCH_OFFSET_S", "sign_connection"]
 
 _mavlink = mavutil.mavlink
 EPOCH_OFFSET_S = 1420070400  # MAVLink signing epoch 2015-01-01 [s UNIX]
@@ -131,3 +131,14 @@ class Rejections:
         rej = st.reject_count - self._rej
         self._bad, self._rej = st.badsig_count, st.reject_count
         return max(0, rej - bad), bad
+
+
+def sign_connection(conn, key: bytes) -> Rejections:
+    """Sign a pymavlink ``mavutil`` connection's traffic and reject unsigned frames (agents).
+
+    Uses ``mavfile.setup_signing`` (link id auto, timestamp = now) plus the forged-timestamp
+    guard of :func:`attach`; returns a rejection counter.
+    """
+    conn.setup_signing(bytes(key), sign_outgoing=True, allow_unsigned_callback=lambda _mav, _msg_id: False)
+    attach(conn.mav, conn.mav.signing)
+    return Rejections(conn.mav.signing)

@@ -276,13 +276,17 @@ class PlantServer:
                     _event("rejoin", vehicle=i, t=f"{self.t:.3f}")
                 if self.expect_stamp is not None:
                     if int(m.time_boot_ms) != self.expect_stamp:
-                        # lockstep: an answer to an earlier sample is late; applying it would
-                        # make the run depend on timing, so it is dropped
-                        veh.counters["stale_setpoint"] += 1
-                        continue
-                    self.answered[i] = True
-                    if self.faults is not None and not self.gating and self._fault_setpoint(i, veh, m):
-                        continue
+                        if veh.active:
+                            # lockstep: an answer to an earlier sample is late; applying it would
+                            # make the run depend on timing, so it is dropped
+                            veh.counters["stale_setpoint"] += 1
+                            continue
+                        # an inactive vehicle (u = 0) takes its client's lifecycle stream, so a
+                        # restarted agent can prove its stream and re-enter offboard mid-run
+                    else:
+                        self.answered[i] = True
+                        if self.faults is not None and not self.gating and self._fault_setpoint(i, veh, m):
+                            continue
             was_active = veh.active
             try:
                 replies = veh.handle(m, self.t, self.wall(), self.plant.state.q)

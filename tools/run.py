@@ -208,6 +208,10 @@ class Swarm:
         self.agents: list[Child] = []
         self.gate_wall: float | None = None
         self.end_seen = False
+        from loadshare.tools.faults import FaultDirector
+
+        self.director = FaultDirector(self)
+        """Kill/restart faults (tools/faults.py)."""
 
     def _overrides(self) -> list[str]:
         a = self.args
@@ -216,7 +220,17 @@ class Swarm:
             extra += ["--n", str(a.n)]
         if a.duration is not None:
             extra += ["--duration", repr(float(a.duration))]
+        for item in getattr(a, "fault", None) or []:
+            extra += ["--fault", item]
+        if getattr(a, "mavlink_key", None):
+            extra += ["--mavlink-key", str(Path(a.mavlink_key).resolve())]
         return extra
+
+    def agent_argv(self, i: int) -> list[str]:
+        """Command line of agent ``i``."""
+        mode = "--lockstep" if self.args.lockstep else "--realtime"
+        return ([sys.executable, "-m", "loadshare.tools.cli", "agent", "--id", str(i), "--scenario", self.file, mode]
+                + self._overrides() + list(self.args.agent_arg))
 
     def _spawn(self, name: str, argv: list[str]) -> Child:
         log_path = self.out / f"{name}.log"
@@ -240,8 +254,7 @@ class Swarm:
             plant_argv += ["--dialect", self.args.dialect]
         self.plant = self._spawn("plant", plant_argv)
         for i in range(self.sc.n):
-            argv = base + ["agent", "--id", str(i), "--scenario", self.file, mode] + self._overrides() + list(self.args.agent_arg)
-            self.agents.append(self._spawn(f"agent{i}", argv))
+            self.agents.append(self._spawn(f"agent{i}", self.agent_argv(i)))
 
     @property
     def children(self) -> list[Child]:
@@ -407,6 +420,7 @@ def _follow(swarm: Swarm, tail: TruthTail, progress: Progress, args: argparse.Na
                 progress.show(f"[{now - t_start:5.1f} s] waiting for {sc.n} vehicles to become active …")
         tail.poll()
         st = tail.status()
+        swarm.director.poll(None if st is None or swarm.gate_wall is None else st[0])
         if st is not None and swarm.gate_wall is not None:
             t, theta, emax = st
             if t > last_t:
@@ -448,6 +462,8 @@ def _report(sc: Scenario, out: Path, swarm: Swarm, args: argparse.Namespace, wal
         "vehicles": _vehicle_counters(swarm.plant_events()),
         "exit_codes": {c.name: c.proc.returncode for c in swarm.children},
     }
+    if swarm.director.active:
+        extra["faults"] = swarm.director.summary(tr, sc, swarm.plant_events())
     ref_metrics = None
     if not args.no_reference:
         ref = run_reference(sc)
