@@ -86,6 +86,8 @@ def _check_ports_free(sc: Scenario) -> None:
     for i in range(sc.n):
         port = lay.zenoh_port(i)
         s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        # as Zenoh's listener does: connections of a previous run in TIME_WAIT do not block it
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((sc.network.host, port))
         except OSError:
