@@ -31,6 +31,7 @@ from loadshare.bridge.scenario import Scenario, add_override_arguments, scenario
 from loadshare.bridge import signing  # noqa: E402
 from loadshare.plant import telemetry  # noqa: E402
 from loadshare.plant.dynamics import Plant  # noqa: E402
+from loadshare.plant.stats import LoopStats  # noqa: E402
 from loadshare.plant.faults import LinkFaults  # noqa: E402
 from loadshare.plant.vehicle import Vehicle  # noqa: E402
 from loadshare.tools.records import TruthRecorder  # noqa: E402
@@ -153,6 +154,8 @@ class PlantServer:
         self.stop = False
         self.t = 0.0  # simulation time since boot [s]
         self.wall0 = time.monotonic()
+        self.stats = LoopStats(sc.n)
+        self.stats_path = out_dir / "plant_stats.json" if out_dir is not None else None
         lay = layout(sc)
         host = sc.network.host
         self.sel = selectors.DefaultSelector()
@@ -216,6 +219,8 @@ class PlantServer:
             self._send(i, m)
             if msg_id == 0:
                 self.last_hb_wall[i] = self.wall()
+            elif msg_id == 31:
+                self.stats.on_attitude(i, views.time_boot_ms, self.vehicles[i].active)
 
     def _serve_due(self, i: int, views: telemetry.AmViews, sched_now: float, skip: tuple[int, ...] = ()) -> None:
         v = self.vehicles[i]
@@ -271,6 +276,7 @@ class PlantServer:
                 good = True
                 link.log_rx(m.get_msgbuf())
             if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and veh.accepts_target(m):
+                self.stats.on_setpoint(i, int(m.time_boot_ms))
                 if self.unresponsive[i]:
                     self.unresponsive[i] = False
                     _event("rejoin", vehicle=i, t=f"{self.t:.3f}")
@@ -389,6 +395,7 @@ class PlantServer:
         if self.stop:
             return 0
         _event("gate_open", t="0.000", wall=f"{self.wall():.3f}")
+        self.stats.mark("gate_open")
         answered0 = [a and v.active for a, v in zip(self.answered, self.vehicles)]
         self.expect_stamp = 0
         for v in self.vehicles:
@@ -419,6 +426,7 @@ class PlantServer:
             self.plant.advance(u, self.sc.substeps)
         if not self.stop:
             _event("end", t=f"{self.t:.3f}", steps=self.steps)
+            self.stats.mark("end")
             self._linger()
         return 0
 
@@ -492,6 +500,7 @@ class PlantServer:
             if start_k is None and self._all_active():
                 start_k = k
                 _event("gate_open", t=f"{self.t:.3f}", wall=f"{now:.3f}")
+                self.stats.mark("gate_open")
             stamp = int(round(self.t * 1000))
             views = self._views(stamp)
             if start_k is not None:
@@ -504,6 +513,7 @@ class PlantServer:
             if start_k is not None:
                 if k - start_k >= self.steps:
                     _event("end", t=f"{self.t:.3f}", steps=self.steps)
+                    self.stats.mark("end")
                     self._linger()
                     break
                 u = np.array([v.u_applied() for v in self.vehicles])
@@ -515,6 +525,8 @@ class PlantServer:
         """Flush records and release the sockets."""
         if getattr(self, "truth", None):
             self.truth.close()
+        if getattr(self, "stats_path", None) is not None:
+            self.stats.write(self.stats_path, self.ts, self.steps)
         for link in self.links:
             try:
                 self.sel.unregister(link.sock)

@@ -1,0 +1,95 @@
+"""Cheap always-on loop-timing counters of the plant (no I/O except :meth:`LoopStats.write`).
+
+For every vehicle the plant notes the wall time at which it sent the ATTITUDE_QUATERNION
+of a control step and the wall time at which the setpoint stamped with that step arrived:
+the difference is the telemetry-to-setpoint latency seen at the plant. A step whose
+setpoint had not arrived when the next step's attitude went out is a missed deadline
+(only counted while the vehicle is active, i.e. armed in OFFBOARD/GUIDED). At exit the
+plant writes the summary to ``plant_stats.json`` in its ``--out`` directory.
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import time
+from array import array
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["LoopStats", "percentiles"]
+
+
+def percentiles(values, qs=(50.0, 99.0)) -> dict[str, float | None]:
+    """``{"p50": …, "p99": …, "max": …, "count": n}`` of ``values`` (None when empty)."""
+    a = np.asarray(values, dtype=float)
+    out: dict[str, float | None] = {f"p{q:g}": (float(np.percentile(a, q)) if a.size else None) for q in qs}
+    out["max"] = float(a.max()) if a.size else None
+    out["count"] = int(a.size)
+    return out
+
+
+class LoopStats:
+    """Per-vehicle attitude-sent / setpoint-received bookkeeping.
+
+    Parameters
+    ----------
+    n : int
+        Number of vehicles.
+    """
+
+    def __init__(self, n: int):
+        self.sent_stamp = [-1] * n
+        self.sent_wall = [0.0] * n
+        self.pending = [False] * n
+        self.latency_s = array("d")
+        """Telemetry-to-setpoint latencies [s wall] of active vehicles."""
+        self.missed = [0] * n
+        self.late = 0
+        """Setpoints that arrived after the next attitude had gone out (counted in ``missed`` already)."""
+        self.marks: dict[str, float] = {}
+
+    def on_attitude(self, i: int, stamp_ms: int, active: bool, now: float | None = None) -> None:
+        """Vehicle ``i`` sent the ATTITUDE_QUATERNION stamped ``stamp_ms`` [ms]."""
+        if stamp_ms == self.sent_stamp[i] and self.pending[i]:
+            return  # a repeat (lockstep gate: stamp 0 is sent every tick) keeps the first send time
+        if self.pending[i] and active:
+            self.missed[i] += 1
+        self.sent_stamp[i] = stamp_ms
+        self.sent_wall[i] = time.monotonic() if now is None else now
+        self.pending[i] = active
+
+    def on_setpoint(self, i: int, stamp_ms: int, now: float | None = None) -> None:
+        """Vehicle ``i`` received a setpoint stamped ``stamp_ms`` [ms]."""
+        if self.pending[i] and stamp_ms == self.sent_stamp[i]:
+            self.pending[i] = False
+            self.latency_s.append((time.monotonic() if now is None else now) - self.sent_wall[i])
+
+    def mark(self, name: str) -> None:
+        """Remember the wall time [s, monotonic] of an event (``gate_open``, ``end``)."""
+        self.marks[name] = time.monotonic()
+
+    def summary(self, ts: float, steps_done: int) -> dict:
+        """JSON-ready summary; latencies in ms."""
+        lat = percentiles(np.asarray(self.latency_s) * 1e3, (50.0, 90.0, 99.0))
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        out = {
+            "latency_ms": lat,
+            "missed_deadlines": int(sum(self.missed)),
+            "missed_per_vehicle": list(self.missed),
+            "control_period_s": ts,
+            "steps": steps_done,
+            "cpu_user_s": ru.ru_utime,
+            "cpu_system_s": ru.ru_stime,
+            "max_rss_kb": ru.ru_maxrss,
+        }
+        if "gate_open" in self.marks and "end" in self.marks:
+            wall = self.marks["end"] - self.marks["gate_open"]
+            out["stepping_wall_s"] = wall
+            out["realtime_factor"] = steps_done * ts / wall if wall > 0 else None
+        return out
+
+    def write(self, path: Path, ts: float, steps_done: int) -> None:
+        """Write :meth:`summary` as JSON to ``path``."""
+        Path(path).write_text(json.dumps(self.summary(ts, steps_done), indent=2) + "\n")
