@@ -294,6 +294,10 @@ class MavlinkLink:
         self._hb_thread: threading.Thread | None = None
         self._fd = self.conn.fd if getattr(self.conn, "fd", None) is not None else None
         self._new_attitude = False
+        # UDP: each datagram holds whole frames and is parsed on its own, so a torn or lying
+        # frame from a stranger cannot swallow the vehicle's next datagram (tests/test_fuzz.py)
+        self._udp = isinstance(self.conn, mavutil.mavudp)
+        self._parser = None
 
     # ---- sending (all sends under one lock: the heartbeat thread shares the encoder)
 
@@ -367,7 +371,9 @@ class MavlinkLink:
                 pass
         now = time.monotonic()
         self._new_attitude = False
-        while True:
+        if self._udp:
+            self._poll_datagrams(now)
+        while not self._udp:
             try:
                 msg = self.conn.recv_msg()
             except (OSError, ValueError) as exc:
@@ -377,6 +383,40 @@ class MavlinkLink:
             self._handle(msg, now)
         self.finished.extend(self.commands.tick(now))
         return self._new_attitude
+
+    def _new_parser(self):
+        p = mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=MAV_COMP_ID_ONBOARD_COMPUTER)
+        p.robust_parsing = True
+        if self.conn.mav.signing.secret_key is not None:
+            from loadshare.bridge.signing import attach
+
+            attach(p, self.conn.mav.signing)  # the connection's signing state (bridge/signing.py)
+        return p
+
+    def _poll_datagrams(self, now: float) -> None:
+        """UDP: parse every queued datagram on its own; a torn tail is dropped (counted rx_bad)."""
+        conn = self.conn
+        if self._parser is None:
+            self._parser = self._new_parser()
+        while True:
+            try:
+                data = conn.recv()
+            except (OSError, ValueError) as exc:
+                raise LinkError(f"MAVLink connection {self.url!r} failed: {exc}") from None
+            if not data:
+                return
+            try:
+                msgs = self._parser.parse_buffer(data) or []
+            except Exception:  # noqa: BLE001 - pymavlink raises many kinds on hostile input
+                msgs = []
+                self.counters["rx_bad"] += 1
+            if self._parser.buf_len() > 0:
+                self.counters["rx_bad"] += 1
+                self._parser = self._new_parser()
+            for m in msgs:
+                if m.get_type() != "BAD_DATA":
+                    conn.post_message(m)
+                self._handle(m, now)
 
     def take_finished(self) -> list[PendingCommand]:
         """Commands that finished since the last call (acked or timed out)."""
