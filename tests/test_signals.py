@@ -1,0 +1,121 @@
+"""Nothing lost: SIGTERM mid-run, a signal during startup (before the start gate), and a plant killed
+with SIGKILL; records flushed and readable, no process left behind."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+from conftest import SCENARIOS, isolated_scenario  # noqa: E402
+from loadshare.tools.records import load_truth  # noqa: E402
+from test_run import _children_of_run_gone  # noqa: E402
+
+pytestmark = pytest.mark.integration
+CLI = [sys.executable, "-m", "loadshare.tools.cli"]
+N = 3
+
+
+def _start(tmp_path: Path, duration: float = 60.0) -> tuple[subprocess.Popen, Path]:
+    sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", tmp_path)
+    out = tmp_path / "out"
+    proc = subprocess.Popen(CLI + ["run", str(sc), "--out", str(out), "--quiet", "--n", str(N), "--duration", str(duration)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return proc, out
+
+
+def _wait(cond, proc, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return
+        if proc.poll() is not None:
+            pytest.fail(f"run ended early: {proc.communicate()[1][-2000:]}")
+        time.sleep(0.05)
+    proc.kill()
+    pytest.fail("condition not reached")
+
+
+def _rows(out: Path) -> int:
+    try:
+        return len((out / "truth.csv").read_text().splitlines())
+    except OSError:
+        return 0
+
+
+def _tlog_stamps(path: Path) -> list[int]:
+    """time_boot_ms of every ATTITUDE_QUATERNION in a tlog (reads to the end; raises on a broken file)."""
+    mlog = mavutil.mavlink_connection(str(path))
+    out = []
+    while (m := mlog.recv_match(type="ATTITUDE_QUATERNION")) is not None:
+        out.append(int(m.time_boot_ms))
+    return out
+
+
+def test_sigterm_mid_run_flushes_everything(tmp_path):
+    proc, out = _start(tmp_path)
+    _wait(lambda: _rows(out) > 100, proc)
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["interrupted"] is True
+    tr = load_truth(out / "truth.csv")
+    assert 0.9 < tr.t[-1] < 60.0
+    for i in range(N):
+        stamps = _tlog_stamps(out / f"vehicle{i}.tlog")
+        assert max(stamps) >= round(tr.t[-1] * 1000)  # the tlog holds every step the truth holds
+    time.sleep(0.5)
+    assert _children_of_run_gone(out) == []
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_during_startup_stops_cleanly(tmp_path, sig):
+    proc, out = _start(tmp_path)
+    # the plant and agents exist, the start gate is not open yet
+    _wait(lambda: (out / "plant.log").exists() and (out / "agent0.log").exists(), proc)
+    time.sleep(0.3)
+    assert "event=gate_open" not in (out / "plant.log").read_text()
+    proc.send_signal(sig)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["interrupted"] is True and s["samples"] == 0
+    assert (out / "plant.log").read_text().strip()
+    time.sleep(0.5)
+    assert _children_of_run_gone(out) == []
+
+
+def test_plant_sigkill_leaves_every_record_readable(tmp_path):
+    proc, out = _start(tmp_path)
+    _wait(lambda: _rows(out) > 100, proc)
+    plant = [p for p in os.listdir("/proc") if p.isdigit() and _is_plant(int(p), out)]
+    assert len(plant) == 1
+    os.kill(int(plant[0]), signal.SIGKILL)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 1
+    assert "run failed: plant exited with status -9" in stderr
+    tr = load_truth(out / "truth.csv")  # every complete row readable
+    assert len(tr.t) > 100
+    for i in range(N):
+        stamps = _tlog_stamps(out / f"vehicle{i}.tlog")  # read to the end without an error
+        assert max(stamps) >= round(tr.t[-1] * 1000) - 10, (i, max(stamps), tr.t[-1])
+    time.sleep(0.5)
+    assert _children_of_run_gone(out) == []
+
+
+def _is_plant(pid: int, out: Path) -> bool:
+    try:
+        cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return False
+    return b"plant" in cmd and str(out).encode() in cmd
