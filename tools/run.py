@@ -338,6 +338,13 @@ def run(args: argparse.Namespace) -> int:
     for name in ("startup_timeout", "stall_timeout"):
         if not getattr(args, name) > 0:
             raise CliError(f"--{name.replace('_', '-')} must be > 0")
+    from loadshare.bridge.signing import SigningKeyError, key_for
+
+    try:
+        for i in range(sc.n):
+            key_for(sc, i)
+    except SigningKeyError as exc:
+        raise CliError(str(exc)) from None
     _check_ports_free(sc)
     out = Path(args.out or f"runs/{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
