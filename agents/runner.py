@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import signal
+from pathlib import Path
 import time
 
 import numpy as np
@@ -65,6 +66,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="wait at most 0.3 control periods for neighbours, then use the fresh ones")
     parser.add_argument("--heartbeat-timeout", type=float, default=10.0, metavar="S",
                         help="give up when the vehicle sends no HEARTBEAT for S seconds (default 10)")
+    parser.add_argument("--stats-dir", type=Path, default=None, metavar="DIR",
+                        help="write agent{id}_stats.json (publish / neighbour receipt wall times) there at exit")
     parser.add_argument("--stop-setpoints-at", type=float, default=None, metavar="T",
                         help="fault injection: send no setpoints from sim time T [s] on (docs/faults.md)")
     add_override_arguments(parser)
@@ -86,6 +89,9 @@ def run(args: argparse.Namespace) -> int:
     key, stop_at = agent_fault_options(sc, args.id, args.stop_setpoints_at)
     agent = Agent(sc, args.id, url, zcfg, lockstep=args.lockstep, heartbeat_timeout_s=args.heartbeat_timeout)
     agent.mavlink_key, agent.stop_setpoints_at_s = key, stop_at
+    if args.stats_dir is not None:
+        agent.stats = {"publish": [], "receive": {str(j): [] for j in agent.neighbours}}
+        agent.stats_path = args.stats_dir / f"agent{args.id}_stats.json"
     return agent.run()
 
 
@@ -134,6 +140,9 @@ class Agent:
         self._last_send = 0.0
         self._hot_s = 0.0
         self._hot_max_s = 0.0
+        self.stats: dict | None = None
+        """Benchmark records (``--stats-dir``): [stamp, time.monotonic()] of own publishes and neighbour receipts."""
+        self.stats_path: Path | None = None
         self.mavlink_key: bytes | None = None
         """MAVLink 2 signing key (None = unsigned), bridge/signing.py."""
         self.stop_setpoints_at_s: float | None = None
@@ -216,17 +225,23 @@ class Agent:
     def _request_rates(self, link: MavlinkLink) -> None:
         rate = self.sc.control.rate_hz
         wanted = [(mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, rate), (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate),
-                  (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0)]
+                  (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0),
+                  # ATTITUDE (Euler) duplicates ATTITUDE_QUATERNION: stopping it saves a third
+                  # of the vehicle's per-step sends (None = stop, interval -1)
+                  (mavlink.MAVLINK_MSG_ID_ATTITUDE, None)]
         if self.sc.agent.position_source == "global":
             wanted.append((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, rate))
         for msg_id, hz in wanted:
-            pc = link.request_interval(msg_id, hz)
+            if hz is None:
+                pc = link.command(f"interval_{msg_id}", mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, -1, 0, 0, 0, 0, 0))
+            else:
+                pc = link.request_interval(msg_id, hz)
             while not pc.done and self.stop_reason is None:
                 link.poll(0.05)
             link.take_finished()
             name = mavlink.mavlink_map[msg_id].msgname if msg_id in mavlink.mavlink_map else str(msg_id)
             if pc.accepted:
-                self.log.event("message_interval", message=name, rate_hz=hz, result="ACCEPTED")
+                self.log.event("message_interval", message=name, rate_hz="stop" if hz is None else hz, result="ACCEPTED")
             elif pc.done:
                 self.log.warning("message_interval_refused", message=name, rate_hz=hz, result=result_name(pc.result))
 
@@ -317,6 +332,14 @@ class Agent:
         return 0
 
     def _summary(self, link: MavlinkLink, bus, lc: Lifecycle) -> None:
+        if self.stats is not None and self.stats_path is not None:
+            import json
+            import resource
+
+            ru = resource.getrusage(resource.RUSAGE_SELF)
+            self.stats.update(cpu_user_s=ru.ru_utime, cpu_system_s=ru.ru_stime, max_rss_kb=ru.ru_maxrss,
+                              samples=self.counters["samples"])
+            self.stats_path.write_text(json.dumps(self.stats))
         n = max(self.counters["samples"], 1)
         self.log.event(
             "summary", stop=self.stop_reason or lc.phase, phases=",".join(lc.history), **self.counters,
@@ -381,6 +404,8 @@ class Agent:
             if (self.sc.agent.position_source == "local" and view.local.time_boot_ms != stamp):
                 self.counters["position_stamp_mismatch"] += 1
             self._last_published = stamp
+            if self.stats is not None:
+                self.stats["publish"].append([stamp, time.monotonic()])
             bus.publish(self._next_seq(stamp), stamp, pos)
         rel: dict[int, np.ndarray] = {}
         if self.neighbours:
@@ -392,6 +417,10 @@ class Agent:
             got = bus.wait_for(stamp, wait_s)
             t0 += time.perf_counter() - t_wait  # the wait is not compute time
             arrived = [j for j in self.neighbours if j in got and got[j].time_boot_ms >= stamp]
+            if self.stats is not None:
+                for j in arrived:
+                    if got[j].time_boot_ms == stamp:
+                        self.stats["receive"][str(j)].append([stamp, got[j].receive_wall_time])
             if len(arrived) < len(self.neighbours):
                 self.counters["wait_missed" if self.lockstep else "wait_late"] += 1
                 if not self._degraded:

@@ -120,9 +120,24 @@ def quat_canonical(q: np.ndarray) -> np.ndarray:
     return -q if q[0] < 0 else q
 
 
+_ROTMAT_LAST: dict[bytes, np.ndarray] = {}
+
+
 def quat_rotmat(q_ab: np.ndarray) -> np.ndarray:
-    """Rotation matrix ``R_A<-B`` (3×3) of the unit quaternion ``q_AB = [w, x, y, z]``."""
-    return Rotation.from_quat(np.asarray(q_ab, dtype=float), scalar_first=True).as_matrix()
+    """Rotation matrix ``R_A<-B`` (3×3) of the unit quaternion ``q_AB = [w, x, y, z]``.
+
+    The matrix of the last quaternion is kept: the plant converts every vehicle's setpoint
+    with the same payload attitude within a control step (one scipy ``Rotation`` instead of n).
+    A fresh copy is returned, so callers may modify it.
+    """
+    q = np.asarray(q_ab, dtype=float)
+    key = q.tobytes()
+    m = _ROTMAT_LAST.get(key)
+    if m is None:
+        m = Rotation.from_quat(q, scalar_first=True).as_matrix()
+        _ROTMAT_LAST.clear()
+        _ROTMAT_LAST[key] = m
+    return m.copy()
 
 
 def rotate(q_ab: np.ndarray, v_b: np.ndarray) -> np.ndarray:

@@ -1,0 +1,95 @@
+"""Unit tests of the benchmark's own pure functions (no benchmark is run here)."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from loadshare.bridge.scenario import load_scenario
+from loadshare.plant.stats import LoopStats, percentiles
+from loadshare.tools.bench import (
+    largest_holding,
+    markdown_table,
+    neighbour_latencies_ms,
+    parse_proc_stat,
+    parse_proc_status,
+    scenario_text_with_rate,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_percentiles_of_known_values_and_empty():
+    p = percentiles(range(1, 101))
+    assert p["p50"] == pytest.approx(50.5)
+    assert p["p99"] == pytest.approx(99.01)
+    assert p["max"] == 100 and p["count"] == 100
+    assert percentiles([]) == {"p50": None, "p99": None, "max": None, "count": 0}
+
+
+def test_proc_stat_with_spaces_and_parentheses_in_the_name():
+    fields = ["S"] + [str(k) for k in range(4, 14)] + ["1234", "56"] + ["0"] * 30
+    text = "4242 (python (my bench)) " + " ".join(fields)
+    assert parse_proc_stat(text) == (1234, 56)
+
+
+def test_proc_status_rss_and_missing():
+    assert parse_proc_status("Name:\tpython\nVmPeak:\t 900 kB\nVmRSS:\t   61234 kB\nThreads:\t9\n") == 61234
+    assert parse_proc_status("Name:\tzombie\n") == 0
+
+
+def test_neighbour_latency_joins_publish_and_receipt_by_stamp():
+    stats = {
+        0: {"publish": [[10, 1.000], [20, 2.000]], "receive": {"1": [[10, 1.0105], [20, 2.0004]]}},
+        1: {"publish": [[10, 1.010], [20, 2.000]], "receive": {"0": [[10, 1.0003], [30, 9.0]]}},
+    }
+    got = sorted(round(x, 3) for x in neighbour_latencies_ms(stats))
+    assert got == [0.3, 0.4, 0.5]  # stamp 30 was never published by 0: not counted
+
+
+def test_largest_holding_per_rate():
+    rows = [{"n": 8, "rate_hz": 50.0, "holds": True}, {"n": 16, "rate_hz": 50.0, "holds": True},
+            {"n": 32, "rate_hz": 50.0, "holds": False}, {"n": 8, "rate_hz": 100.0, "holds": False}]
+    assert largest_holding(rows, 50.0) == 16
+    assert largest_holding(rows, 100.0) is None
+
+
+def test_rate_override_keeps_the_scenario_valid(tmp_path):
+    src = (ROOT / "scenarios" / "paper-nominal.toml").read_text()
+    p = tmp_path / "s.toml"
+    p.write_text(scenario_text_with_rate(src, 50.0))
+    sc = load_scenario(p)
+    assert sc.control.rate_hz == 50.0
+    assert sc.control.kp == load_scenario(ROOT / "scenarios" / "paper-nominal.toml").control.kp
+    assert "rate_hz = 50.0" in scenario_text_with_rate("[scenario]\nname = 'x'\n", 50.0)
+
+
+def test_loop_stats_latency_and_missed_deadline():
+    s = LoopStats(2)
+    s.on_attitude(0, 10, active=True, now=1.000)
+    s.on_attitude(0, 10, active=True, now=1.005)  # repeat of the same stamp keeps the first send time
+    s.on_setpoint(0, 10, now=1.002)
+    s.on_setpoint(0, 10, now=1.003)  # duplicate answer: counted once
+    s.on_attitude(1, 10, active=True, now=1.000)
+    s.on_attitude(1, 20, active=True, now=1.010)  # vehicle 1 never answered 10
+    s.on_setpoint(1, 10, now=1.011)  # too late: not a latency of stamp 20
+    s.on_attitude(0, 20, active=False, now=1.010)
+    s.on_attitude(0, 30, active=False, now=1.020)  # inactive: no deadline
+    assert [round(x, 6) for x in s.latency_s] == [0.002]
+    assert s.missed == [0, 1]
+
+
+def test_markdown_table_has_every_row():
+    bench = {"machine": {"cpu": "X", "cores": 2}, "floor": {"udp_rtt_us": {"p50": 20.0, "p99": 50.0}, "reference": {"8": {"realtime_factor": 19.0}}},
+             "lockstep": [{"n": 8, "realtime_factor": 5.0, "ratio_to_floor": 0.26, "floor_realtime_factor": 19.0}],
+             "realtime": [{"n": 8, "rate_hz": 100.0, "latency_p99_ms": 1.5, "missed_deadlines": 0, "holds": True}],
+             "largest_realtime_n": {"100": 8}}
+    md = markdown_table(bench)
+    assert "| 8 | 5.00 | 0.260 | 19.00 |" in md
+    assert "| 8 | 100 |" in md and "Largest n holding real time at 100 Hz: 8." in md
+
+
+def test_bench_help():
+    r = subprocess.run([sys.executable, "-m", "loadshare.tools.cli", "bench", "--help"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "--quick" in r.stdout

@@ -1,0 +1,502 @@
+"""``loadshare bench``: how fast the loop closes and how far the swarm scales, against the floor.
+
+One invocation measures, on the machine it runs on:
+
+1. **floor** — the in-process reference run (:func:`loadshare.tools.reference.run_reference`)
+   of the scenario for every n (sim/wall ratio) and a raw UDP loopback round trip between
+   two Python processes (p50/p99);
+2. **lockstep** — ``loadshare run --lockstep`` for every n: sim/wall ratio of the stepping
+   phase (the plant's ``plant_stats.json``; the run's own ``realtime_factor`` includes the
+   stop) and its ratio to the in-process floor of the same n, CPU per control step;
+3. **realtime** — ``loadshare run --realtime`` at each control rate for every n: the plant's
+   telemetry-to-setpoint latency (p50/p99/max) and missed deadlines, the Zenoh neighbour
+   message latency (agents' ``--stats-dir`` records: publish → subscriber receipt), CPU and
+   RSS of the plant and the agents (``/proc/<pid>/stat`` and ``status`` while running);
+4. the largest n that holds real time at each rate (p99 below one control period, no
+   missed deadline, no overrun).
+
+Everything goes into ``--out DIR``: ``bench.json``, ``bench.md`` and one run directory per
+measurement. Benchmarks are not tests: nothing here asserts a figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import socket
+import subprocess
+import sys
+import threading
+import time
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from loadshare.bridge.scenario import load_scenario
+from loadshare.plant.stats import percentiles
+from loadshare.tools.cli import CliError
+
+__all__ = [
+    "add_arguments", "run", "parse_proc_stat", "parse_proc_status", "neighbour_latencies_ms",
+    "largest_holding", "markdown_table", "scenario_text_with_rate",
+]
+
+FULL = {"lockstep_n": [3, 8, 16, 32, 64], "lockstep_s": 10.0, "realtime_n": [3, 8, 16, 32, 64],
+        "rates_hz": [50.0, 100.0], "window_s": 60.0, "udp_pings": 5000}
+QUICK = {"lockstep_n": [3, 8], "lockstep_s": 3.0, "realtime_n": [8], "rates_hz": [50.0, 100.0],
+         "window_s": 5.0, "udp_pings": 1000}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``loadshare bench``."""
+    p.add_argument("--quick", action="store_true", help="reduced set (n = 3, 8; 5 s windows), under two minutes")
+    p.add_argument("--out", type=Path, default=None, help="output directory (default runs/bench-<timestamp>)")
+    p.add_argument("--scenario", default="scenarios/paper-nominal.toml", help="scenario (default paper-nominal)")
+    p.add_argument("--n", type=int, action="append", default=None, metavar="N",
+                   help="swarm size to measure (repeatable; default 3 8 16 32 64, --quick 3 8)")
+    p.add_argument("--window", type=float, default=None, metavar="S",
+                   help="real-time window in simulated seconds (default 60, --quick 5)")
+    p.add_argument("--skip", action="append", default=[], choices=("floor", "lockstep", "realtime"),
+                   help="leave a part out (repeatable)")
+
+
+# ---------------------------------------------------------------------- pure helpers
+
+
+def parse_proc_stat(text: str) -> tuple[int, int]:
+    """(utime, stime) [clock ticks] from the text of ``/proc/<pid>/stat``.
+
+    The command name (field 2) may contain spaces and parentheses, so the fields are
+    counted after its last ``)``.
+    """
+    rest = text.rsplit(")", 1)[1].split()
+    return int(rest[11]), int(rest[12])
+
+
+def parse_proc_status(text: str) -> int:
+    """Resident set size [kB] (``VmRSS``) from the text of ``/proc/<pid>/status`` (0 if absent)."""
+    m = re.search(r"^VmRSS:\s+(\d+)\s+kB", text, re.MULTILINE)
+    return int(m.group(1)) if m else 0
+
+
+def neighbour_latencies_ms(stats: dict[int, dict]) -> list[float]:
+    """One-way neighbour-bus latencies [ms]: receipt at i of j's stamp k minus j's publish of k.
+
+    ``stats[i]`` is agent i's ``--stats-dir`` record: ``{"publish": [[stamp, t], …],
+    "receive": {"j": [[stamp, t], …]}}`` with t = ``time.monotonic()`` (one clock per host).
+    """
+    published = {i: {int(k): t for k, t in s.get("publish", [])} for i, s in stats.items()}
+    out: list[float] = []
+    for s in stats.values():
+        for j, rows in s.get("receive", {}).items():
+            pub = published.get(int(j))
+            if not pub:
+                continue
+            for k, t in rows:
+                t0 = pub.get(int(k))
+                if t0 is not None:
+                    out.append(1e3 * (t - t0))
+    return out
+
+
+def largest_holding(rows: list[dict], rate_hz: float) -> int | None:
+    """Largest n whose real-time row at ``rate_hz`` holds (``row["holds"]``); None if none does."""
+    ok = [r["n"] for r in rows if r["rate_hz"] == rate_hz and r.get("holds")]
+    return max(ok) if ok else None
+
+
+def scenario_text_with_rate(text: str, rate_hz: float) -> str:
+    """The scenario TOML ``text`` with ``[control] rate_hz`` set to ``rate_hz``."""
+    out, section, done = [], None, False
+    for line in text.splitlines():
+        m = re.match(r"\s*\[([^\]]+)\]", line)
+        if m:
+            if section == "control" and not done:
+                out.append(f"rate_hz = {rate_hz!r}")
+                done = True
+            section = m.group(1).strip()
+        elif section == "control" and re.match(r"\s*rate_hz\s*=", line):
+            line, done = f"rate_hz = {rate_hz!r}", True
+        out.append(line)
+    if not done:
+        if section != "control":
+            out.append("[control]")
+        out.append(f"rate_hz = {rate_hz!r}")
+    return "\n".join(out) + "\n"
+
+
+def _fmt(v: Any, nd: int = 2) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, bool):
+        return "yes" if v else "**no**"
+    if isinstance(v, float):
+        return f"{v:.{nd}f}"
+    return str(v)
+
+
+def markdown_table(bench: dict) -> str:
+    """The benchmark as markdown (machine, floor, lockstep and real-time tables)."""
+    m = bench.get("machine", {})
+    lines = [f"Machine: {m.get('cpu', '?')}, {m.get('cores', '?')} cores, {m.get('mem_gb', '?')} GB, "
+             f"{m.get('platform', '?')}, Python {m.get('python', '?')}; load average at start "
+             f"{m.get('loadavg_start', '?')}, at end {m.get('loadavg_end', '?')}.", ""]
+    fl = bench.get("floor", {})
+    if fl:
+        u = fl.get("udp_rtt_us", {})
+        lines += ["| floor | value |", "|---|---|",
+                  f"| UDP loopback round trip, two processes, p50 / p99 [µs] | {_fmt(u.get('p50'), 0)} / {_fmt(u.get('p99'), 0)} |"]
+        for n, r in sorted(fl.get("reference", {}).items(), key=lambda kv: int(kv[0])):
+            lines.append(f"| in-process reference n = {n}: sim/wall | {_fmt(r.get('realtime_factor'))} |")
+        lines.append("")
+    if bench.get("lockstep"):
+        lines += ["| n | lockstep sim/wall | ratio to floor | floor sim/wall | CPU per step [ms, all processes] | run realtime_factor |",
+                  "|---|---|---|---|---|---|"]
+        for r in bench["lockstep"]:
+            lines.append(f"| {r['n']} | {_fmt(r.get('realtime_factor'))} | {_fmt(r.get('ratio_to_floor'), 3)} | "
+                         f"{_fmt(r.get('floor_realtime_factor'))} | {_fmt(r.get('cpu_ms_per_step'))} | "
+                         f"{_fmt(r.get('run_realtime_factor'))} |")
+        lines.append("")
+    if bench.get("realtime"):
+        lines += ["| n | rate [Hz] | window [s] | latency p50 / p99 / max [ms] | missed deadlines | overruns | "
+                  "Zenoh p50 / p99 [ms] | plant CPU [%] / RSS [MB] | agent CPU mean / max [%] / RSS [MB] | holds |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in bench["realtime"]:
+            lines.append(
+                f"| {r['n']} | {r['rate_hz']:g} | {_fmt(r.get('window_s'), 0)} | {_fmt(r.get('latency_p50_ms'))} / "
+                f"{_fmt(r.get('latency_p99_ms'))} / {_fmt(r.get('latency_max_ms'))} | {_fmt(r.get('missed_deadlines'))} | "
+                f"{_fmt(r.get('overruns'))} | {_fmt(r.get('neighbour_latency_p50_ms'))} / {_fmt(r.get('neighbour_latency_p99_ms'))} | "
+                f"{_fmt(r.get('plant_cpu_pct'), 0)} / {_fmt(r.get('plant_rss_mb'), 0)} | {_fmt(r.get('agent_cpu_pct_mean'), 0)} / "
+                f"{_fmt(r.get('agent_cpu_pct_max'), 0)} / {_fmt(r.get('agent_rss_mb_mean'), 0)} | {_fmt(r.get('holds'))} |")
+        lines.append("")
+        for rate, n in sorted(bench.get("largest_realtime_n", {}).items()):
+            lines.append(f"Largest n holding real time at {rate} Hz: {_fmt(n)}.")
+        lines.append("")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------- machine and /proc
+
+
+def _loadavg() -> str:
+    try:
+        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    except OSError:
+        return "?"
+
+
+def machine() -> dict[str, Any]:
+    """Description of this machine and the software versions that matter."""
+    cpu = "?"
+    try:
+        m = re.search(r"^model name\s*:\s*(.+)$", Path("/proc/cpuinfo").read_text(), re.MULTILINE)
+        cpu = m.group(1).strip() if m else platform.processor() or "?"
+    except OSError:
+        pass
+    mem = None
+    try:
+        m = re.search(r"^MemTotal:\s+(\d+)", Path("/proc/meminfo").read_text(), re.MULTILINE)
+        mem = round(int(m.group(1)) / 2**20, 1) if m else None
+    except OSError:
+        pass
+    versions = {}
+    for pkg in ("numpy", "scipy", "pymavlink", "eclipse-zenoh", "fastcrc"):
+        try:
+            versions[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            versions[pkg] = None
+    return {"host": platform.node(), "platform": platform.platform(), "cpu": cpu, "cores": os.cpu_count(),
+            "mem_gb": mem, "python": platform.python_version(), "versions": versions, "loadavg_start": _loadavg()}
+
+
+def _children_of(root: int) -> list[int]:
+    """Every live descendant of process ``root``."""
+    parents: dict[int, int] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                parents[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+    out, frontier = [], {root}
+    while frontier:
+        nxt = {p for p, pp in parents.items() if pp in frontier}
+        out += sorted(nxt)
+        frontier = nxt
+    return out
+
+
+def _role(pid: int) -> str | None:
+    try:
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return None
+    args = [a.decode(errors="replace") for a in argv]
+    if "plant" in args:
+        return "plant"
+    if "agent" in args and "--id" in args:
+        return f"agent{args[args.index('--id') + 1]}"
+    return None
+
+
+class ProcSampler:
+    """Samples CPU time and RSS of the plant and agents below ``root`` from /proc every ``period_s``.
+
+    CPU is counted from the first sample taken after ``started()`` returns True (the gate).
+    """
+
+    def __init__(self, root: int, started, period_s: float = 0.25):
+        self.root, self.started, self.period = root, started, period_s
+        self.first: dict[int, tuple[float, int]] = {}
+        self.last: dict[int, tuple[float, int]] = {}
+        self.rss_kb: dict[int, int] = {}
+        self.roles: dict[int, str] = {}
+        self._stop = threading.Event()
+        self._tick = os.sysconf("SC_CLK_TCK")
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+
+    def __enter__(self) -> ProcSampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.period):
+            if not self.started():
+                continue
+            now = time.monotonic()
+            for pid in _children_of(self.root):
+                role = self.roles.get(pid) or _role(pid)
+                if role is None:
+                    continue
+                self.roles[pid] = role
+                try:
+                    ut, st = parse_proc_stat(Path(f"/proc/{pid}/stat").read_text())
+                    rss = parse_proc_status(Path(f"/proc/{pid}/status").read_text())
+                except (OSError, IndexError, ValueError):
+                    continue
+                self.first.setdefault(pid, (now, ut + st))
+                self.last[pid] = (now, ut + st)
+                self.rss_kb[pid] = max(self.rss_kb.get(pid, 0), rss)
+
+    def usage(self) -> dict[str, dict[str, float]]:
+        """role -> {"cpu_pct", "cpu_s", "rss_mb"} over the sampled window."""
+        out = {}
+        for pid, role in self.roles.items():
+            if pid not in self.first or pid not in self.last:
+                continue
+            (t0, c0), (t1, c1) = self.first[pid], self.last[pid]
+            cpu_s = (c1 - c0) / self._tick
+            out[role] = {"cpu_s": cpu_s, "cpu_pct": 100.0 * cpu_s / (t1 - t0) if t1 > t0 else None,
+                         "rss_mb": self.rss_kb.get(pid, 0) / 1024.0, "wall_s": t1 - t0}
+        return out
+
+
+# ---------------------------------------------------------------------- measurements
+
+_ECHO = r"""
+import socket, sys
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM); s.bind(("127.0.0.1", 0))
+print(s.getsockname()[1], flush=True)
+while True:
+    data, addr = s.recvfrom(2048)
+    if data == b"q":
+        break
+    s.sendto(data, addr)
+"""
+
+
+def udp_rtt_us(pings: int) -> dict[str, float | None]:
+    """Round trip [µs] of a 60-byte datagram to an echo process on 127.0.0.1 (blocking sockets)."""
+    child = subprocess.Popen([sys.executable, "-c", _ECHO], stdout=subprocess.PIPE, text=True)
+    try:
+        port = int(child.stdout.readline())
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.settimeout(2.0)
+        s.bind(("127.0.0.1", 0))
+        buf = b"x" * 60
+        rtt = []
+        for k in range(pings + 50):
+            t0 = time.perf_counter()
+            s.sendto(buf, ("127.0.0.1", port))
+            s.recvfrom(2048)
+            if k >= 50:  # warm-up
+                rtt.append(1e6 * (time.perf_counter() - t0))
+        s.sendto(b"q", ("127.0.0.1", port))
+        s.close()
+        return percentiles(rtt)
+    finally:
+        try:
+            child.wait(5)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+
+
+def reference_floor(scenario: str, n: int, duration_s: float) -> dict[str, float]:
+    """Wall time and sim/wall ratio of the in-process reference run of ``scenario`` with n AMs."""
+    from loadshare.bridge.scenario import Scenario  # noqa: F401 - type only
+    from loadshare.tools.reference import run_reference
+    import dataclasses
+
+    sc = load_scenario(scenario).with_n(n)
+    sc = dataclasses.replace(sc, duration_s=duration_s)
+    t0 = time.perf_counter()
+    tr = run_reference(sc)
+    wall = time.perf_counter() - t0
+    return {"duration_s": float(tr.t[-1]), "wall_s": wall, "realtime_factor": float(tr.t[-1]) / wall}
+
+
+def _swarm(scenario: str, out: Path, n: int, duration_s: float, lockstep: bool, log) -> dict[str, Any]:
+    """One ``loadshare run`` in a subprocess, sampled from /proc; its records and usage."""
+    out.mkdir(parents=True, exist_ok=True)
+    argv = [sys.executable, "-m", "loadshare.tools.cli", "run", scenario, "--n", str(n), "--duration", f"{duration_s:g}",
+            "--quiet", "--no-reference", "--out", str(out), "--lockstep" if lockstep else "--realtime",
+            "--startup-timeout", "400", f"--agent-arg=--stats-dir={out}"]
+    log(f"  {'lockstep' if lockstep else 'realtime'} n={n} {duration_s:g} s -> {out}")
+    plant_log = out / "plant.log"
+
+    def gate_open() -> bool:
+        try:
+            return "event=gate_open" in plant_log.read_text(errors="replace")
+        except OSError:
+            return False
+
+    t0 = time.monotonic()
+    with open(out / "run.log", "w") as rlog:
+        proc = subprocess.Popen(argv, stdout=rlog, stderr=subprocess.STDOUT)
+        with ProcSampler(proc.pid, gate_open) as sampler:
+            try:
+                code = proc.wait(timeout=1800)
+            except subprocess.TimeoutExpired:
+                proc.terminate()
+                code = proc.wait(30)
+    res: dict[str, Any] = {"exit_code": code, "wall_total_s": time.monotonic() - t0, "usage": sampler.usage()}
+    for name in ("plant_stats", "summary"):
+        try:
+            res[name] = json.loads((out / f"{name}.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            res[name] = None
+    agents = {}
+    for i in range(n):
+        try:
+            agents[i] = json.loads((out / f"agent{i}_stats.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            pass
+    res["agent_stats"] = agents
+    try:
+        res["overruns"] = plant_log.read_text(errors="replace").count("event=overrun")
+    except OSError:
+        res["overruns"] = None
+    if code != 0:
+        log(f"    run exited {code}: see {out / 'run.log'}")
+    return res
+
+
+def _lockstep_row(n: int, res: dict, floor: dict | None) -> dict[str, Any]:
+    ps = res.get("plant_stats") or {}
+    rtf = ps.get("realtime_factor")
+    row = {"n": n, "exit_code": res["exit_code"], "realtime_factor": rtf,
+           "run_realtime_factor": (res.get("summary") or {}).get("realtime_factor"),
+           "floor_realtime_factor": floor["realtime_factor"] if floor else None}
+    row["ratio_to_floor"] = rtf / floor["realtime_factor"] if (rtf and floor) else None
+    usage = res.get("usage") or {}
+    steps = ps.get("steps")
+    wall = ps.get("stepping_wall_s")
+    if usage and steps and wall:
+        # CPU rate over the sampled window × stepping wall time / steps
+        cpu_rate = sum(u["cpu_s"] / u["wall_s"] for u in usage.values() if u.get("wall_s"))
+        row["cpu_ms_per_step"] = 1e3 * cpu_rate * wall / steps
+    return row
+
+
+def _realtime_row(n: int, rate: float, window: float, res: dict) -> dict[str, Any]:
+    ps = res.get("plant_stats") or {}
+    lat = ps.get("latency_ms") or {}
+    nb = percentiles(neighbour_latencies_ms(res.get("agent_stats") or {}))
+    usage = res.get("usage") or {}
+    agents = [u for r, u in usage.items() if r.startswith("agent")]
+    plant = usage.get("plant", {})
+    row = {
+        "n": n, "rate_hz": rate, "window_s": window, "exit_code": res["exit_code"],
+        "latency_p50_ms": lat.get("p50"), "latency_p99_ms": lat.get("p99"), "latency_max_ms": lat.get("max"),
+        "samples": lat.get("count"), "missed_deadlines": ps.get("missed_deadlines"), "overruns": res.get("overruns"),
+        "neighbour_latency_p50_ms": nb["p50"], "neighbour_latency_p99_ms": nb["p99"],
+        "neighbour_latency_max_ms": nb["max"],
+        "plant_cpu_pct": plant.get("cpu_pct"), "plant_rss_mb": plant.get("rss_mb"),
+        "agent_cpu_pct_mean": float(np.mean([a["cpu_pct"] for a in agents if a["cpu_pct"] is not None])) if agents else None,
+        "agent_cpu_pct_max": max((a["cpu_pct"] for a in agents if a["cpu_pct"] is not None), default=None),
+        "agent_rss_mb_mean": float(np.mean([a["rss_mb"] for a in agents])) if agents else None,
+    }
+    period_ms = 1e3 / rate
+    row["holds"] = bool(res["exit_code"] == 0 and row["latency_p99_ms"] is not None and row["latency_p99_ms"] < period_ms
+                        and row["missed_deadlines"] == 0 and not row["overruns"])
+    return row
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``loadshare bench``."""
+    cfg = dict(QUICK if args.quick else FULL)
+    if args.n:
+        if any(n < 1 for n in args.n):
+            raise CliError("--n must be >= 1")
+        cfg["lockstep_n"] = cfg["realtime_n"] = sorted(set(args.n))
+    if args.window is not None:
+        if not args.window > 0:
+            raise CliError(f"--window {args.window} must be > 0")
+        cfg["window_s"] = args.window
+    try:
+        src = Path(args.scenario).read_text()
+    except OSError as exc:
+        raise CliError(f"cannot read scenario {args.scenario}: {exc.strerror}") from None
+    load_scenario(args.scenario)  # validates (ScenarioError: one line)
+    out = args.out or Path(f"runs/bench-{time.strftime('%Y%m%d-%H%M%S')}")
+    out.mkdir(parents=True, exist_ok=True)
+
+    def log(msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    bench: dict[str, Any] = {"machine": machine(), "command": "loadshare bench " + " ".join(sys.argv[2:]),
+                             "scenario": args.scenario, "config": cfg}
+    t_start = time.monotonic()
+    floors: dict[int, dict] = {}
+    if "floor" not in args.skip:
+        log("floor: UDP round trip, in-process reference")
+        bench["floor"] = {"udp_rtt_us": udp_rtt_us(cfg["udp_pings"]), "reference": {}}
+        for n in sorted(set(cfg["lockstep_n"])):
+            floors[n] = reference_floor(args.scenario, n, cfg["lockstep_s"])
+            bench["floor"]["reference"][str(n)] = floors[n]
+    if "lockstep" not in args.skip:
+        log("lockstep")
+        bench["lockstep"] = []
+        for n in cfg["lockstep_n"]:
+            res = _swarm(args.scenario, out / f"lockstep-n{n}", n, cfg["lockstep_s"], True, log)
+            bench["lockstep"].append(_lockstep_row(n, res, floors.get(n)))
+    if "realtime" not in args.skip:
+        log("real time")
+        bench["realtime"] = []
+        for rate in cfg["rates_hz"]:
+            scen = out / f"scenario-{rate:g}hz.toml"
+            scen.write_text(scenario_text_with_rate(src, rate))
+            if load_scenario(scen).control.rate_hz != rate:
+                raise CliError(f"could not set control.rate_hz = {rate:g} in {args.scenario}")
+            for n in cfg["realtime_n"]:
+                res = _swarm(str(scen), out / f"realtime-{rate:g}hz-n{n}", n, cfg["window_s"], False, log)
+                bench["realtime"].append(_realtime_row(n, rate, cfg["window_s"], res))
+        bench["largest_realtime_n"] = {f"{r:g}": largest_holding(bench["realtime"], r) for r in cfg["rates_hz"]}
+    bench["machine"]["loadavg_end"] = _loadavg()
+    bench["bench_wall_s"] = time.monotonic() - t_start
+    (out / "bench.json").write_text(json.dumps(bench, indent=2) + "\n")
+    table = markdown_table(bench)
+    (out / "bench.md").write_text(table)
+    print(table)
+    print(f"wrote {out / 'bench.json'} and {out / 'bench.md'}")
+    return 0
