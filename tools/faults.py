@@ -48,6 +48,20 @@ def recovery_time(tr, sc, t_from: float, formation_m: float = FORMATION_THRESHOL
     return float(tr.t[first_ok] - t_from)
 
 
+def _outage_errors(tr, sc, t_kill: float, t_back: float) -> dict[str, float]:
+    """Largest formation / attitude errors between the kill and the return, and after the return."""
+    from loadshare.tools.metrics import attitude_errors, edge_errors
+
+    theta = attitude_errors(tr, sc)
+    emax = np.linalg.norm(edge_errors(tr, sc), axis=2).max(axis=1)
+    out = {}
+    for name, sel in (("outage", (tr.t >= t_kill) & (tr.t < t_back)), ("after_rejoin", tr.t >= t_back)):
+        if sel.any():
+            out[f"max_formation_error_{name}_m"] = float(emax[sel].max())
+            out[f"max_attitude_error_{name}_rad"] = float(theta[sel].max())
+    return out
+
+
 class FaultDirector:
     """Kill / restart of one agent during ``loadshare run`` (see the module notes).
 
@@ -110,6 +124,7 @@ class FaultDirector:
             # silent vehicle), so recovery is counted from the vehicle's return to offboard/guided
             out["rejoined_at_s"] = min(back)
             if tr is not None:
+                out.update(_outage_errors(tr, sc, self.events.get("killed_at_s", 0.0), min(back)))
                 out["recovery_s"] = recovery_time(tr, sc, min(back))
                 out["recovery_thresholds"] = {"formation_m": FORMATION_THRESHOLD_M, "attitude_rad": ATTITUDE_THRESHOLD_RAD}
         return out
