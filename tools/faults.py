@@ -25,9 +25,9 @@ import numpy as np
 
 __all__ = ["FaultDirector", "recovery_time", "FORMATION_THRESHOLD_M", "ATTITUDE_THRESHOLD_RAD", "main"]
 
-FORMATION_THRESHOLD_M = 0.05
+FORMATION_THRESHOLD_M = 0.01
 """Recovery threshold of the max edge (formation) error [m]."""
-ATTITUDE_THRESHOLD_RAD = 0.02
+ATTITUDE_THRESHOLD_RAD = 0.01
 """Recovery threshold of the attitude error angle [rad]."""
 
 
