@@ -66,6 +66,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="wait at most 0.3 control periods for neighbours, then use the fresh ones")
     parser.add_argument("--heartbeat-timeout", type=float, default=10.0, metavar="S",
                         help="give up when the vehicle sends no HEARTBEAT for S seconds (default 10)")
+    parser.add_argument("--realtime-wait", type=float, default=0.3, metavar="F",
+                        help="real time: wait at most F control periods for the neighbours' same-step messages "
+                             "(default 0.3; 0 = use the latest received at once)")
     parser.add_argument("--stats-dir", type=Path, default=None, metavar="DIR",
                         help="write agent{id}_stats.json (publish / neighbour receipt wall times) there at exit")
     parser.add_argument("--stop-setpoints-at", type=float, default=None, metavar="T",
@@ -89,6 +92,9 @@ def run(args: argparse.Namespace) -> int:
     key, stop_at = agent_fault_options(sc, args.id, args.stop_setpoints_at)
     agent = Agent(sc, args.id, url, zcfg, lockstep=args.lockstep, heartbeat_timeout_s=args.heartbeat_timeout)
     agent.mavlink_key, agent.stop_setpoints_at_s = key, stop_at
+    if not 0.0 <= args.realtime_wait <= 1.0:
+        raise CliError(f"--realtime-wait {args.realtime_wait} must be within 0..1 control periods")
+    agent.realtime_wait = args.realtime_wait
     if args.stats_dir is not None:
         agent.stats = {"publish": [], "receive": {str(j): [] for j in agent.neighbours}}
         agent.stats_path = args.stats_dir / f"agent{args.id}_stats.json"
@@ -140,6 +146,8 @@ class Agent:
         self._last_send = 0.0
         self._hot_s = 0.0
         self._hot_max_s = 0.0
+        self.realtime_wait = 0.3
+        """Real time: bound on the neighbour wait [control periods]."""
         self.stats: dict | None = None
         """Benchmark records (``--stats-dir``): [stamp, time.monotonic()] of own publishes and neighbour receipts."""
         self.stats_path: Path | None = None
@@ -413,7 +421,7 @@ class Agent:
             if self.lockstep:
                 wait_s = 0.3 * self.sc.control_period_s if (self._degraded and stamp != 0) else self.sc.agent.lockstep_wait_s
             else:
-                wait_s = 0.3 * self.sc.control_period_s
+                wait_s = self.realtime_wait * self.sc.control_period_s
             got = bus.wait_for(stamp, wait_s)
             t0 += time.perf_counter() - t_wait  # the wait is not compute time
             arrived = [j for j in self.neighbours if j in got and got[j].time_boot_ms >= stamp]

@@ -49,12 +49,14 @@ class LoopStats:
         self.late = 0
         """Setpoints that arrived after the next attitude had gone out (counted in ``missed`` already)."""
         self.marks: dict[str, float] = {}
+        self.counting = False
+        """Latencies and deadlines count only between the ``gate_open`` and ``end`` marks."""
 
     def on_attitude(self, i: int, stamp_ms: int, active: bool, now: float | None = None) -> None:
         """Vehicle ``i`` sent the ATTITUDE_QUATERNION stamped ``stamp_ms`` [ms]."""
         if stamp_ms == self.sent_stamp[i] and self.pending[i]:
             return  # a repeat (lockstep gate: stamp 0 is sent every tick) keeps the first send time
-        if self.pending[i] and active:
+        if self.pending[i] and active and self.counting:
             self.missed[i] += 1
         self.sent_stamp[i] = stamp_ms
         self.sent_wall[i] = time.monotonic() if now is None else now
@@ -64,11 +66,16 @@ class LoopStats:
         """Vehicle ``i`` received a setpoint stamped ``stamp_ms`` [ms]."""
         if self.pending[i] and stamp_ms == self.sent_stamp[i]:
             self.pending[i] = False
-            self.latency_s.append((time.monotonic() if now is None else now) - self.sent_wall[i])
+            if self.counting:
+                self.latency_s.append((time.monotonic() if now is None else now) - self.sent_wall[i])
 
     def mark(self, name: str) -> None:
         """Remember the wall time [s, monotonic] of an event (``gate_open``, ``end``)."""
         self.marks[name] = time.monotonic()
+        if name == "gate_open":
+            self.counting = True
+        elif name == "end":
+            self.counting = False
 
     def summary(self, ts: float, steps_done: int) -> dict:
         """JSON-ready summary; latencies in ms."""

@@ -10,6 +10,7 @@ from loadshare.bridge.scenario import load_scenario
 from loadshare.plant.stats import LoopStats, percentiles
 from loadshare.tools.bench import (
     largest_holding,
+    machine_busy_ticks,
     markdown_table,
     neighbour_latencies_ms,
     parse_proc_stat,
@@ -37,6 +38,10 @@ def test_proc_stat_with_spaces_and_parentheses_in_the_name():
 def test_proc_status_rss_and_missing():
     assert parse_proc_status("Name:\tpython\nVmPeak:\t 900 kB\nVmRSS:\t   61234 kB\nThreads:\t9\n") == 61234
     assert parse_proc_status("Name:\tzombie\n") == 0
+
+
+def test_machine_busy_ticks_leave_idle_and_iowait_out():
+    assert machine_busy_ticks("cpu  100 5 50 1000 20 3 2 0 0 0\ncpu0 1 2 3 4\n") == 160
 
 
 def test_neighbour_latency_joins_publish_and_receipt_by_stamp():
@@ -67,6 +72,10 @@ def test_rate_override_keeps_the_scenario_valid(tmp_path):
 
 def test_loop_stats_latency_and_missed_deadline():
     s = LoopStats(2)
+    s.on_attitude(0, 0, active=True, now=0.5)
+    s.on_attitude(0, 5, active=True, now=0.6)  # missed before the gate: not counted
+    s.on_setpoint(0, 5, now=0.601)  # before the gate: no latency recorded
+    s.mark("gate_open")
     s.on_attitude(0, 10, active=True, now=1.000)
     s.on_attitude(0, 10, active=True, now=1.005)  # repeat of the same stamp keeps the first send time
     s.on_setpoint(0, 10, now=1.002)

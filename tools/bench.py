@@ -61,6 +61,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="swarm size to measure (repeatable; default 3 8 16 32 64, --quick 3 8)")
     p.add_argument("--window", type=float, default=None, metavar="S",
                    help="real-time window in simulated seconds (default 60, --quick 5)")
+    p.add_argument("--agent-arg", action="append", default=[], metavar="ARG",
+                   help="extra argument for every agent of the real-time runs (e.g. --agent-arg=--realtime-wait=0)")
     p.add_argument("--skip", action="append", default=[], choices=("floor", "lockstep", "realtime"),
                    help="leave a part out (repeatable)")
 
@@ -76,6 +78,12 @@ def parse_proc_stat(text: str) -> tuple[int, int]:
     """
     rest = text.rsplit(")", 1)[1].split()
     return int(rest[11]), int(rest[12])
+
+
+def machine_busy_ticks(proc_stat: str) -> int:
+    """Busy clock ticks of all CPUs (everything but idle and iowait) from the text of ``/proc/stat``."""
+    f = [int(x) for x in proc_stat.splitlines()[0].split()[1:]]
+    return sum(f) - f[3] - (f[4] if len(f) > 4 else 0)
 
 
 def parse_proc_status(text: str) -> int:
@@ -155,24 +163,25 @@ def markdown_table(bench: dict) -> str:
             lines.append(f"| in-process reference n = {n}: sim/wall | {_fmt(r.get('realtime_factor'))} |")
         lines.append("")
     if bench.get("lockstep"):
-        lines += ["| n | lockstep sim/wall | ratio to floor | floor sim/wall | CPU per step [ms, all processes] | run realtime_factor |",
-                  "|---|---|---|---|---|---|"]
+        lines += ["| n | lockstep sim/wall | ratio to floor | floor sim/wall | CPU per step [ms, all processes] | run realtime_factor | other load [% CPU] |",
+                  "|---|---|---|---|---|---|---|"]
         for r in bench["lockstep"]:
             lines.append(f"| {r['n']} | {_fmt(r.get('realtime_factor'))} | {_fmt(r.get('ratio_to_floor'), 3)} | "
                          f"{_fmt(r.get('floor_realtime_factor'))} | {_fmt(r.get('cpu_ms_per_step'))} | "
-                         f"{_fmt(r.get('run_realtime_factor'))} |")
+                         f"{_fmt(r.get('run_realtime_factor'))} | {_fmt(r.get('other_cpu_pct'), 0)} |")
         lines.append("")
     if bench.get("realtime"):
         lines += ["| n | rate [Hz] | window [s] | latency p50 / p99 / max [ms] | missed deadlines | overruns | "
-                  "Zenoh p50 / p99 [ms] | plant CPU [%] / RSS [MB] | agent CPU mean / max [%] / RSS [MB] | holds |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+                  "Zenoh p50 / p99 [ms] | plant CPU [%] / RSS [MB] | agent CPU mean / max [%] / RSS [MB] | other load [% CPU] | holds |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in bench["realtime"]:
             lines.append(
                 f"| {r['n']} | {r['rate_hz']:g} | {_fmt(r.get('window_s'), 0)} | {_fmt(r.get('latency_p50_ms'))} / "
                 f"{_fmt(r.get('latency_p99_ms'))} / {_fmt(r.get('latency_max_ms'))} | {_fmt(r.get('missed_deadlines'))} | "
                 f"{_fmt(r.get('overruns'))} | {_fmt(r.get('neighbour_latency_p50_ms'))} / {_fmt(r.get('neighbour_latency_p99_ms'))} | "
                 f"{_fmt(r.get('plant_cpu_pct'), 0)} / {_fmt(r.get('plant_rss_mb'), 0)} | {_fmt(r.get('agent_cpu_pct_mean'), 0)} / "
-                f"{_fmt(r.get('agent_cpu_pct_max'), 0)} / {_fmt(r.get('agent_rss_mb_mean'), 0)} | {_fmt(r.get('holds'))} |")
+                f"{_fmt(r.get('agent_cpu_pct_max'), 0)} / {_fmt(r.get('agent_rss_mb_mean'), 0)} | {_fmt(r.get('other_cpu_pct'), 0)} | "
+                f"{_fmt(r.get('holds'))} |")
         lines.append("")
         for rate, n in sorted(bench.get("largest_realtime_n", {}).items()):
             lines.append(f"Largest n holding real time at {rate} Hz: {_fmt(n)}.")
@@ -256,6 +265,8 @@ class ProcSampler:
         self.last: dict[int, tuple[float, int]] = {}
         self.rss_kb: dict[int, int] = {}
         self.roles: dict[int, str] = {}
+        self.machine_busy: list[tuple[float, int]] = []
+        """(time, busy ticks of all CPUs from /proc/stat) at the first and the latest sample."""
         self._stop = threading.Event()
         self._tick = os.sysconf("SC_CLK_TCK")
         self._thread = threading.Thread(target=self._loop, daemon=True)
@@ -273,6 +284,11 @@ class ProcSampler:
             if not self.started():
                 continue
             now = time.monotonic()
+            try:
+                busy = (now, machine_busy_ticks(Path("/proc/stat").read_text()))
+                self.machine_busy = [self.machine_busy[0] if self.machine_busy else busy, busy]
+            except (OSError, ValueError):
+                pass
             for pid in _children_of(self.root):
                 role = self.roles.get(pid) or _role(pid)
                 if role is None:
@@ -290,6 +306,10 @@ class ProcSampler:
     def usage(self) -> dict[str, dict[str, float]]:
         """role -> {"cpu_pct", "cpu_s", "rss_mb"} over the sampled window."""
         out = {}
+        if len(self.machine_busy) == 2 and self.machine_busy[1][0] > self.machine_busy[0][0]:
+            (t0, b0), (t1, b1) = self.machine_busy
+            out["machine"] = {"cpu_s": (b1 - b0) / self._tick, "wall_s": t1 - t0,
+                              "cpu_pct": 100.0 * (b1 - b0) / self._tick / (t1 - t0), "rss_mb": 0.0}
         for pid, role in self.roles.items():
             if pid not in self.first or pid not in self.last:
                 continue
@@ -355,20 +375,28 @@ def reference_floor(scenario: str, n: int, duration_s: float) -> dict[str, float
     return {"duration_s": float(tr.t[-1]), "wall_s": wall, "realtime_factor": float(tr.t[-1]) / wall}
 
 
-def _swarm(scenario: str, out: Path, n: int, duration_s: float, lockstep: bool, log) -> dict[str, Any]:
+def _swarm(scenario: str, out: Path, n: int, duration_s: float, lockstep: bool, log,
+           agent_args: list[str] = ()) -> dict[str, Any]:
     """One ``loadshare run`` in a subprocess, sampled from /proc; its records and usage."""
     out.mkdir(parents=True, exist_ok=True)
     argv = [sys.executable, "-m", "loadshare.tools.cli", "run", scenario, "--n", str(n), "--duration", f"{duration_s:g}",
             "--quiet", "--no-reference", "--out", str(out), "--lockstep" if lockstep else "--realtime",
             "--startup-timeout", "400", f"--agent-arg=--stats-dir={out}"]
+    if not lockstep:
+        # an agent counts its duration from its own first sample, before the last one activated
+        # and the plant's clock started: let the agents outlive the plant's window, so that the
+        # window's last steps are not 'missed' by agents that already left
+        argv.append(f"--agent-arg=--duration={duration_s + 10:g}")
+    argv += [f"--agent-arg={a}" for a in agent_args]
     log(f"  {'lockstep' if lockstep else 'realtime'} n={n} {duration_s:g} s -> {out}")
     plant_log = out / "plant.log"
 
-    def gate_open() -> bool:
+    def gate_open() -> bool:  # the stepping window: from the gate to the end of the scenario
         try:
-            return "event=gate_open" in plant_log.read_text(errors="replace")
+            text = plant_log.read_text(errors="replace")
         except OSError:
             return False
+        return "event=gate_open" in text and "event=end" not in text
 
     t0 = time.monotonic()
     with open(out / "run.log", "w") as rlog:
@@ -413,8 +441,10 @@ def _lockstep_row(n: int, res: dict, floor: dict | None) -> dict[str, Any]:
     wall = ps.get("stepping_wall_s")
     if usage and steps and wall:
         # CPU rate over the sampled window × stepping wall time / steps
-        cpu_rate = sum(u["cpu_s"] / u["wall_s"] for u in usage.values() if u.get("wall_s"))
+        cpu_rate = sum(u["cpu_s"] / u["wall_s"] for r, u in usage.items() if r != "machine" and u.get("wall_s"))
         row["cpu_ms_per_step"] = 1e3 * cpu_rate * wall / steps
+        if "machine" in usage:
+            row["other_cpu_pct"] = usage["machine"]["cpu_pct"] - 100.0 * cpu_rate
     return row
 
 
@@ -437,6 +467,9 @@ def _realtime_row(n: int, rate: float, window: float, res: dict) -> dict[str, An
         "agent_rss_mb_mean": float(np.mean([a["rss_mb"] for a in agents])) if agents else None,
     }
     period_ms = 1e3 / rate
+    row["machine_cpu_pct"] = usage.get("machine", {}).get("cpu_pct")
+    ours = sum(u["cpu_s"] / u["wall_s"] for r, u in usage.items() if r != "machine" and u.get("wall_s"))
+    row["other_cpu_pct"] = row["machine_cpu_pct"] - 100.0 * ours if row["machine_cpu_pct"] is not None else None
     row["holds"] = bool(res["exit_code"] == 0 and row["latency_p99_ms"] is not None and row["latency_p99_ms"] < period_ms
                         and row["missed_deadlines"] == 0 and not row["overruns"])
     return row
@@ -489,7 +522,8 @@ def run(args: argparse.Namespace) -> int:
             if load_scenario(scen).control.rate_hz != rate:
                 raise CliError(f"could not set control.rate_hz = {rate:g} in {args.scenario}")
             for n in cfg["realtime_n"]:
-                res = _swarm(str(scen), out / f"realtime-{rate:g}hz-n{n}", n, cfg["window_s"], False, log)
+                res = _swarm(str(scen), out / f"realtime-{rate:g}hz-n{n}", n, cfg["window_s"], False, log,
+                             args.agent_arg)
                 bench["realtime"].append(_realtime_row(n, rate, cfg["window_s"], res))
         bench["largest_realtime_n"] = {f"{r:g}": largest_holding(bench["realtime"], r) for r in cfg["rates_hz"]}
     bench["machine"]["loadavg_end"] = _loadavg()
