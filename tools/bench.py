@@ -475,6 +475,12 @@ def _realtime_row(n: int, rate: float, window: float, res: dict) -> dict[str, An
     return row
 
 
+def _save(out: Path, bench: dict) -> None:
+    """Write bench.json and bench.md (after every measurement: an interrupted bench keeps what it has)."""
+    (out / "bench.json").write_text(json.dumps(bench, indent=2) + "\n")
+    (out / "bench.md").write_text(markdown_table(bench))
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``loadshare bench``."""
     cfg = dict(QUICK if args.quick else FULL)
@@ -513,6 +519,7 @@ def run(args: argparse.Namespace) -> int:
         for n in cfg["lockstep_n"]:
             res = _swarm(args.scenario, out / f"lockstep-n{n}", n, cfg["lockstep_s"], True, log)
             bench["lockstep"].append(_lockstep_row(n, res, floors.get(n)))
+            _save(out, bench)
     if "realtime" not in args.skip:
         log("real time")
         bench["realtime"] = []
@@ -525,12 +532,12 @@ def run(args: argparse.Namespace) -> int:
                 res = _swarm(str(scen), out / f"realtime-{rate:g}hz-n{n}", n, cfg["window_s"], False, log,
                              args.agent_arg)
                 bench["realtime"].append(_realtime_row(n, rate, cfg["window_s"], res))
+                _save(out, bench)
         bench["largest_realtime_n"] = {f"{r:g}": largest_holding(bench["realtime"], r) for r in cfg["rates_hz"]}
     bench["machine"]["loadavg_end"] = _loadavg()
     bench["bench_wall_s"] = time.monotonic() - t_start
-    (out / "bench.json").write_text(json.dumps(bench, indent=2) + "\n")
+    _save(out, bench)
     table = markdown_table(bench)
-    (out / "bench.md").write_text(table)
     print(table)
     print(f"wrote {out / 'bench.json'} and {out / 'bench.md'}")
     return 0
