@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from loadshare.bridge.mavlink_link import NOT_A_SAMPLE_MS
+
 __all__ = ["LoopStats", "percentiles"]
 
 
@@ -46,6 +48,8 @@ class LoopStats:
         self.latency_s = array("d")
         """Telemetry-to-setpoint latencies [s wall] of active vehicles."""
         self.missed = [0] * n
+        self.in_loop = [False] * n
+        """Vehicle answered a sample inside the measured window."""
         self.late = 0
         """Setpoints that arrived after the next attitude had gone out (counted in ``missed`` already)."""
         self.marks: dict[str, float] = {}
@@ -64,17 +68,22 @@ class LoopStats:
 
     def on_setpoint(self, i: int, stamp_ms: int, now: float | None = None) -> None:
         """Vehicle ``i`` received a setpoint stamped ``stamp_ms`` [ms]."""
+        if stamp_ms == NOT_A_SAMPLE_MS and self.counting and self.in_loop[i]:
+            # a client that answered samples in the window went back to its lifecycle stream
+            # (stamp NOT_A_SAMPLE_MS): the swarm is leaving, the measured window ends here
+            self.mark("leaving")
         if self.pending[i] and stamp_ms == self.sent_stamp[i]:
             self.pending[i] = False
             if self.counting:
                 self.latency_s.append((time.monotonic() if now is None else now) - self.sent_wall[i])
+                self.in_loop[i] = True
 
     def mark(self, name: str) -> None:
         """Remember the wall time [s, monotonic] of an event (``gate_open``, ``end``)."""
         self.marks[name] = time.monotonic()
         if name == "gate_open":
             self.counting = True
-        elif name == "end":
+        elif name in ("end", "leaving"):
             self.counting = False
 
     def summary(self, ts: float, steps_done: int) -> dict:
@@ -91,6 +100,9 @@ class LoopStats:
             "cpu_system_s": ru.ru_stime,
             "max_rss_kb": ru.ru_maxrss,
         }
+        if "gate_open" in self.marks:
+            last = self.marks.get("leaving", self.marks.get("end"))
+            out["measured_wall_s"] = (last if last is not None else time.monotonic()) - self.marks["gate_open"]
         if "gate_open" in self.marks and "end" in self.marks:
             wall = self.marks["end"] - self.marks["gate_open"]
             out["stepping_wall_s"] = wall

@@ -87,6 +87,12 @@ def test_loop_stats_latency_and_missed_deadline():
     s.on_attitude(0, 30, active=False, now=1.020)  # inactive: no deadline
     assert [round(x, 6) for x in s.latency_s] == [0.002]
     assert s.missed == [0, 1]
+    s.on_setpoint(1, 2**32 - 1, now=1.015)  # lifecycle stream of a client not yet in the loop: ignored
+    assert s.counting
+    s.on_setpoint(0, 2**32 - 1, now=1.02)  # a client that was in the loop left it: the window ends
+    s.on_attitude(1, 30, active=True, now=1.03)
+    s.on_attitude(1, 40, active=True, now=1.04)
+    assert s.missed == [0, 1] and "leaving" in s.marks
 
 
 def test_markdown_table_has_every_row():

@@ -382,11 +382,6 @@ def _swarm(scenario: str, out: Path, n: int, duration_s: float, lockstep: bool, 
     argv = [sys.executable, "-m", "loadshare.tools.cli", "run", scenario, "--n", str(n), "--duration", f"{duration_s:g}",
             "--quiet", "--no-reference", "--out", str(out), "--lockstep" if lockstep else "--realtime",
             "--startup-timeout", "400", f"--agent-arg=--stats-dir={out}"]
-    if not lockstep:
-        # an agent counts its duration from its own first sample, before the last one activated
-        # and the plant's clock started: let the agents outlive the plant's window, so that the
-        # window's last steps are not 'missed' by agents that already left
-        argv.append(f"--agent-arg=--duration={duration_s + 10:g}")
     argv += [f"--agent-arg={a}" for a in agent_args]
     log(f"  {'lockstep' if lockstep else 'realtime'} n={n} {duration_s:g} s -> {out}")
     plant_log = out / "plant.log"
