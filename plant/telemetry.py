@@ -127,6 +127,11 @@ def _latlon(north_m: float, east_m: float) -> tuple[int, int]:
     return int(round(lat * 1e7)), int(round(lon * 1e7))
 
 
+def _int16(x: float) -> int:
+    """``round(x)`` saturated to int16 (a diverging run must not stop the plant's telemetry)."""
+    return max(-32768, min(32767, int(round(x))))
+
+
 def build(mav, msg_id: int, veh, views: AmViews, i: int, wall_unix_us: int):
     """Encode message ``msg_id`` of vehicle ``i``.
 
@@ -181,12 +186,12 @@ def build(mav, msg_id: int, veh, views: AmViews, i: int, wall_unix_us: int):
         hdg = int(round(math.degrees(views.euler[2]) * 100)) % 36000
         return mav.global_position_int_encode(
             t_ms, lat, lon, int(round((HOME_ALT_M - p[2]) * 1000)), int(round(-p[2] * 1000)),
-            int(round(u[0] * 100)), int(round(u[1] * 100)), int(round(u[2] * 100)), hdg,
+            _int16(u[0] * 100), _int16(u[1] * 100), _int16(u[2] * 100), hdg,
         )
     if msg_id == 24:
         p, u = views.pos[i], views.vel[i]
         lat, lon = _latlon(float(p[0]), float(p[1]))
-        speed = int(round(math.hypot(u[0], u[1]) * 100))
+        speed = min(int(round(math.hypot(u[0], u[1]) * 100)), 65534)  # uint16, 65535 = unknown
         cog = int(round(math.degrees(math.atan2(u[1], u[0])) * 100)) % 36000
         return mav.gps_raw_int_encode(
             wall_unix_us, 3, lat, lon, int(round((HOME_ALT_M - p[2]) * 1000)), 80, 120, speed, cog, 12

@@ -1,0 +1,24 @@
+"""Telemetry packing stays valid when the simulated swarm diverges (no exception, saturated fields)."""
+
+import os
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+from loadshare.plant import telemetry  # noqa: E402
+from loadshare.plant.vehicle import Vehicle  # noqa: E402
+
+
+def test_diverged_velocity_saturates_instead_of_stopping_the_plant():
+    mav = mavutil.mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    veh = Vehicle(0, "px4", mav, 50.0)
+    v = np.array([[1e4, -1e4, 5e3]])  # [m/s, body FLU]: far beyond int16 cm/s
+    views = telemetry.am_views(np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros((1, 3)), v, np.array([0, 0, -10.0]), 1000)
+    gpi = telemetry.build(mav, 33, veh, views, 0, 0)
+    buf = gpi.pack(mav)
+    back = mavutil.mavlink.MAVLink(None).parse_char(buf)
+    assert (back.vx, back.vy) == (32767, 32767) and back.vz == -32768  # NED: y and z flip sign (C_FLIP)
+    gps = telemetry.build(mav, 24, veh, views, 0, 0)
+    assert mavutil.mavlink.MAVLink(None).parse_char(gps.pack(mav)).vel == 65534
