@@ -173,6 +173,9 @@ class PlantServer:
                     sock.close()
                     raise OSError(f"cannot bind {host}:{lay.local_port(i)} (vehicle {i}): {exc.strerror}") from None
                 sock.setblocking(False)
+                # a burst of datagrams (a flood, or every client answering at once) must not be
+                # dropped by the kernel while the loop steps: ask for 4 MB (capped at rmem_max)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
                 fixed = [(host, lay.offboard_port(i))] + ([(host, lay.gcs_port)] if lay.gcs_port else [])
                 link = _Link(i, sock, fixed, out_dir / f"vehicle{i}.tlog" if out_dir else None)
                 key = signing.key_for(sc, i)

@@ -29,7 +29,7 @@ N = 3
 PLANT_FRAMES = 100_000
 AGENT_FRAMES = 15_000
 ZENOH_MESSAGES = 3_000
-DURATION_S = 40  # long enough that every frame arrives while the swarm flies
+DURATION_S = 30  # long enough that every frame arrives while the swarm flies
 STEPS = int(DURATION_S * 100)
 
 
@@ -38,17 +38,44 @@ def _summary_fields(log: Path) -> dict[str, str]:
     return dict(re.findall(r"(\w+)=(\S+)", lines[-1])) if lines else {}
 
 
-def _blast(ports: list[int], frames: int, fuzzer: FrameFuzzer, rate_hz: float, sent: list[int]) -> None:
+class _Progress:
+    """Counts the rows of a growing truth.csv (control steps done), reading only what was appended."""
+
+    def __init__(self, path: Path):
+        self.path, self.rows, self._f, self._lock = path, 0, None, threading.Lock()
+
+    def steps(self) -> int:
+        with self._lock:
+            if self._f is None:
+                try:
+                    self._f = open(self.path, "rb")
+                except OSError:
+                    return 0
+            self.rows += self._f.read().count(b"\n")
+            return self.rows
+
+    def close(self) -> None:
+        if self._f:
+            self._f.close()
+
+
+def _blast(ports: list[int], frames: int, fuzzer: FrameFuzzer, per_step: float, progress: _Progress,
+           sent: list[int]) -> None:
+    """Send ``frames`` hostile datagrams, paced to ``per_step`` per control step the plant completed
+    (so the flood follows the plant's speed on any machine and is spread over the run)."""
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    t0 = time.monotonic()
+    deadline = time.monotonic() + 240
     try:
-        for k in range(frames):
-            s.sendto(fuzzer.frame(), ("127.0.0.1", ports[k % len(ports)]))
-            sent[0] += 1
-            if k % 200 == 0:
-                ahead = k / rate_hz - (time.monotonic() - t0)
-                if ahead > 0:
-                    time.sleep(ahead)
+        k = 0
+        while k < frames and time.monotonic() < deadline:
+            allowed = min(frames, int((progress.steps() + 20) * per_step))
+            if k >= allowed:
+                time.sleep(0.005)
+                continue
+            for _ in range(min(allowed - k, 20)):
+                s.sendto(fuzzer.frame(), ("127.0.0.1", ports[k % len(ports)]))
+                k += 1
+            sent[0] = k
     finally:
         s.close()
 
@@ -73,11 +100,13 @@ def fuzzed_run(tmp_path_factory):
         proc.kill()
         pytest.fail("the swarm did not start")
     plant_sent, agent_sent = [0], [0]
+    progress = _Progress(out / "truth.csv")
+    # everything is sent by 80 % of the run
     threads = [
         threading.Thread(target=_blast, args=([lay.local_port(i) for i in range(N)], PLANT_FRAMES,
-                                              FrameFuzzer(1, N), 9_000.0, plant_sent)),
+                                              FrameFuzzer(1, N), PLANT_FRAMES / (0.8 * STEPS), progress, plant_sent)),
         threading.Thread(target=_blast, args=([lay.offboard_port(i) for i in range(N)], AGENT_FRAMES,
-                                              FrameFuzzer(2, N), 1_500.0, agent_sent)),
+                                              FrameFuzzer(2, N), AGENT_FRAMES / (0.8 * STEPS), progress, agent_sent)),
     ]
     for t in threads:
         t.start()
@@ -102,6 +131,7 @@ def fuzzed_run(tmp_path_factory):
             t.join()
         running_at_end = proc.poll() is None
     stdout, stderr = proc.communicate(timeout=300)
+    progress.close()
     return {"proc": proc, "out": out, "stderr": stderr, "plant_sent": plant_sent[0], "agent_sent": agent_sent[0],
             "zenoh_sent": zenoh_sent, "running_at_end": running_at_end, "sc": sc}
 
