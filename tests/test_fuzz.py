@@ -161,8 +161,9 @@ def test_agents_survive_garbage_on_their_mavlink_input(fuzzed_run):
     for i in range(N):
         f = _summary_fields(r["out"] / f"agent{i}.log")
         assert f.get("stop") == "end_of_scenario", f
-        # every step answered (stamp 0 may be answered more than once: the gate repeats it)
-        assert int(f["samples"]) >= STEPS + 1 and int(f["setpoints"]) == int(f["samples"]), f
+        # every step answered: at least one sample per step (stamp 0 may be answered more than
+        # once, the gate repeats it, but how often depends on who became active last)
+        assert int(f["samples"]) >= STEPS and int(f["setpoints"]) == int(f["samples"]), f
         assert int(f["wait_missed"]) == 0, f
         assert int(f["link_rx_bad"]) > 0.3 * AGENT_FRAMES / N, f
 
@@ -172,4 +173,4 @@ def test_agents_drop_garbage_on_their_zenoh_keys(fuzzed_run):
     f = _summary_fields(r["out"] / "agent1.log")  # the stranger is connected to agent 1 (neighbours 0 and 2)
     dropped = sum(int(v) for k, v in f.items() if k.startswith("bus_dropped_"))
     assert dropped >= 0.5 * ZENOH_MESSAGES * 2 / N, f
-    assert int(f["samples"]) >= STEPS + 1 and int(f["wait_missed"]) == 0, f
+    assert int(f["samples"]) >= STEPS and int(f["wait_missed"]) == 0, f
