@@ -26,7 +26,7 @@ import struct
 import threading
 import time
 
-from loadshare.bridge.neighbours import DecodeError, NeighbourBus, decode_state
+from loadshare.bridge.neighbours import DecodeError, NeighbourBus, decode_state, pick_stamp
 
 __all__ = ["uniform", "EdgeFaults", "FaultyNeighbourBus"]
 
@@ -193,15 +193,8 @@ class FaultyNeighbourBus(NeighbourBus):
         out = {}
         with self._cond:
             for j, h in self._history.items():
-                if not h:
-                    continue
-                target = need.get(j, time_boot_ms - ef.delay_ms(j))
-                pick = h[-1]
-                for st in reversed(h):
-                    if st.time_boot_ms == target:
-                        pick = st
-                        break
-                out[j] = pick
+                if h:
+                    out[j] = pick_stamp(h, need.get(j, time_boot_ms - ef.delay_ms(j)))
         return out
 
     def fresh(self, now_ms: int):

@@ -216,6 +216,14 @@ def decode_state(payload: bytes, receive_wall_time: float = 0.0) -> NeighbourSta
     return NeighbourState(aid, seq, stamp, np.array((px, py, pz)), receive_wall_time, vel)
 
 
+def pick_stamp(history, time_boot_ms: int) -> "NeighbourState":
+    """The message of ``history`` (oldest first, non-empty) with exactly that stamp, else the latest."""
+    for st in reversed(history):
+        if st.time_boot_ms == time_boot_ms:
+            return st
+    return history[-1]
+
+
 class NeighbourBus:
     """Publish this agent's state and receive its graph neighbours' over Zenoh.
 
@@ -496,18 +504,7 @@ class NeighbourBus:
                 self._cond.wait(remaining)
             self._pending = set()
             self._wait_stamp = -1
-            out = {}
-            for j, hist in self._history.items():
-                if not hist:
-                    continue
-                pick = hist[-1]
-                if pick.time_boot_ms != time_boot_ms:
-                    for st in reversed(hist):
-                        if st.time_boot_ms == time_boot_ms:
-                            pick = st
-                            break
-                out[j] = pick
-            return out
+            return {j: pick_stamp(hist, time_boot_ms) for j, hist in self._history.items() if hist}
 
     def latest(self) -> dict[int, NeighbourState]:
         """Latest accepted state of every neighbour heard from."""
