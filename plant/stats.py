@@ -1,4 +1,4 @@
-"""Cheap always-on loop-timing counters of the plant (no I/O except :meth:`LoopStats.write`).
+"""Cheap always-on loop-timing counters of the plant (no I/O but in :meth:`LoopStats.write`).
 
 For every vehicle the plant notes the wall time at which it sent the ATTITUDE_QUATERNION
 of a control step and the wall time at which the setpoint stamped with that step arrived:
