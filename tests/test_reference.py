@@ -28,7 +28,7 @@ def test_nominal_converges_and_finds_true_com(nominal_run):
     assert m["attitude_settle_s"] is not None and m["attitude_settle_s"] < sc.duration_s
     assert m["formation_error_final_m"] < 1e-3
     # the initial offset r̃_com = (−1.5, 0.5) gives torque (0.5, 1.5)·nF: ω_y is the big one
-    assert m["max_abs_omega_y"] > 2 * np.abs(tr.omega[:, 0]).max() / 2
+    assert m["max_abs_omega_y"] > 2 * np.abs(tr.omega[:, 0]).max()
     assert m["max_abs_omega_z"] == 0.0  # no torque about z (Sec. III-A)
 
 

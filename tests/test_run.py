@@ -23,8 +23,8 @@ def _run(scenario: Path, out: Path, *extra: str, timeout: float = 420) -> subpro
     return subprocess.run(CLI + ["run", str(scenario), "--out", str(out), "--quiet", *extra], capture_output=True, text=True, timeout=timeout)
 
 
-def _children_of_run_gone(out: Path) -> list[int]:
-    """PIDs of processes whose command line mentions this run's output dir or scenario copy (should be none)."""
+def _leftover_processes(out: Path) -> list[int]:
+    """PIDs of loadshare processes still alive whose command line mentions this run (should be none)."""
     alive = []
     for pid in os.listdir("/proc"):
         if not pid.isdigit():
@@ -132,7 +132,7 @@ def test_ctrl_c_stops_everything_and_marks_interrupted(tmp_path):
         log = mavutil.mavlink_connection(str(out / f"vehicle{i}.tlog"))
         assert log.recv_match(type="HEARTBEAT") is not None
     time.sleep(0.5)
-    assert _children_of_run_gone(out) == []
+    assert _leftover_processes(out) == []
 
 
 def test_failing_agent_makes_run_fail_cleanly(tmp_path):
@@ -143,7 +143,7 @@ def test_failing_agent_makes_run_fail_cleanly(tmp_path):
     last = proc.stderr.strip().splitlines()
     assert any(line.startswith("loadshare: error: run failed: agent") for line in last), proc.stderr[-2000:]
     time.sleep(0.5)
-    assert _children_of_run_gone(out) == []
+    assert _leftover_processes(out) == []
 
 
 def test_bad_cli_values_start_nothing(tmp_path):

@@ -18,7 +18,7 @@ from pymavlink import mavutil  # noqa: E402
 
 from conftest import SCENARIOS, isolated_scenario  # noqa: E402
 from loadshare.tools.records import load_truth  # noqa: E402
-from test_run import _children_of_run_gone  # noqa: E402
+from test_run import _leftover_processes  # noqa: E402
 
 pytestmark = pytest.mark.integration
 CLI = [sys.executable, "-m", "loadshare.tools.cli"]
@@ -75,7 +75,7 @@ def test_sigterm_mid_run_flushes_everything(tmp_path):
         stamps = _tlog_stamps(out / f"vehicle{i}.tlog")
         assert max(stamps) >= round(tr.t[-1] * 1000)  # the tlog holds every step the truth holds
     time.sleep(0.5)
-    assert _children_of_run_gone(out) == []
+    assert _leftover_processes(out) == []
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
@@ -92,7 +92,7 @@ def test_signal_during_startup_stops_cleanly(tmp_path, sig):
     assert s["interrupted"] is True and s["samples"] == 0
     assert (out / "plant.log").read_text().strip()
     time.sleep(0.5)
-    assert _children_of_run_gone(out) == []
+    assert _leftover_processes(out) == []
 
 
 def test_plant_sigkill_leaves_every_record_readable(tmp_path):
@@ -110,7 +110,7 @@ def test_plant_sigkill_leaves_every_record_readable(tmp_path):
         stamps = _tlog_stamps(out / f"vehicle{i}.tlog")  # read to the end without an error
         assert max(stamps) >= round(tr.t[-1] * 1000) - 10, (i, max(stamps), tr.t[-1])
     time.sleep(0.5)
-    assert _children_of_run_gone(out) == []
+    assert _leftover_processes(out) == []
 
 
 def _is_plant(pid: int, out: Path) -> bool:
