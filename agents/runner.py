@@ -19,28 +19,28 @@ flying on the remaining edges. See docs/agents.md.
 from __future__ import annotations
 
 import argparse
+import json
+import resource
 import signal
-from pathlib import Path
 import time
+from pathlib import Path
 
 import numpy as np
 import zenoh
 
 from loadshare.agents.control import AgentController, Observation
+from loadshare.agents.faults import agent_fault_options, bus_class
 from loadshare.agents.lifecycle import Lifecycle, Status
 from loadshare.agents.logs import EventLog
+from loadshare.bridge.errors import UserError
 from loadshare.bridge.frames import C_FLIP, frd_to_paper_body, mavlink_quat_to_paper, ned_to_paper_world, quat_rotmat
-from loadshare.bridge.mavlink_link import (
-    NOT_A_SAMPLE_MS,
-    LinkError,
-    MavlinkLink,
-    geodetic_to_ned,
-    mavlink,
-    result_name,
-)
+from loadshare.bridge.mav import NOT_A_SAMPLE_MS, mavlink, msg_name, result_name
+from loadshare.bridge.mavlink_link import LinkError, MavlinkLink, geodetic_to_ned
+from loadshare.bridge.neighbours import NeighbourBus
 from loadshare.bridge.ports import layout
 from loadshare.bridge.scenario import Scenario, add_override_arguments, scenario_from_args
-from loadshare.tools.cli import CliError
+from loadshare.bridge.signing import sign_connection
+from loadshare.bridge.zenoh_config import add_zenoh_arguments, config_from_args
 
 __all__ = ["add_arguments", "run", "Agent"]
 
@@ -52,8 +52,6 @@ VEHICLE_GONE_S = 3.0  # while leaving to hold: no heartbeat this long = the vehi
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``loadshare agent``."""
-    from loadshare.bridge.zenoh_config import add_zenoh_arguments
-
     parser.add_argument("--id", type=int, required=True, help="AM id, 0-based (vehicle system id = id + 1)")
     parser.add_argument("--scenario", required=True, metavar="FILE", help="scenario TOML file")
     parser.add_argument("--mavlink", metavar="URL", default=None,
@@ -78,22 +76,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run one agent until the scenario ends or a signal arrives; 0 on a clean stop."""
-    from loadshare.bridge.zenoh_config import config_from_args
-
     sc = scenario_from_args(args.scenario, args)
     if not 0 <= args.id < sc.n:
-        raise CliError(f"--id {args.id} is out of range for scenario {sc.name!r} (allowed: 0..{sc.n - 1})")
+        raise UserError(f"--id {args.id} is out of range for scenario {sc.name!r} (allowed: 0..{sc.n - 1})")
     if not args.heartbeat_timeout > 0:
-        raise CliError(f"--heartbeat-timeout {args.heartbeat_timeout} must be > 0")
+        raise UserError(f"--heartbeat-timeout {args.heartbeat_timeout} must be > 0")
     url = args.mavlink or layout(sc).agent_url(args.id)
     zcfg = config_from_args(sc, args.id, args)
-    from loadshare.agents.faults import agent_fault_options
-
     key, stop_at = agent_fault_options(sc, args.id, args.stop_setpoints_at)
     agent = Agent(sc, args.id, url, zcfg, lockstep=args.lockstep, heartbeat_timeout_s=args.heartbeat_timeout)
     agent.mavlink_key, agent.stop_setpoints_at_s = key, stop_at
     if not 0.0 <= args.realtime_wait <= 1.0:
-        raise CliError(f"--realtime-wait {args.realtime_wait} must be within 0..1 control periods")
+        raise UserError(f"--realtime-wait {args.realtime_wait} must be within 0..1 control periods")
     agent.realtime_wait = args.realtime_wait
     if args.stats_dir is not None:
         agent.stats = {"publish": [], "receive": {str(j): [] for j in agent.neighbours}}
@@ -184,30 +178,24 @@ class Agent:
 
     def run(self) -> int:
         """Connect, fly the lifecycle and the control loop, leave to hold; returns the exit status."""
-        from loadshare.bridge.neighbours import NeighbourBus
-
         old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
             try:
                 link = MavlinkLink(self.url, self.id + 1)
             except LinkError as exc:
-                raise CliError(str(exc)) from None
+                raise UserError(str(exc)) from None
             try:
                 if self.mavlink_key is not None:
-                    from loadshare.bridge.signing import sign_connection
-
                     self._sig_rejections = sign_connection(link.conn, self.mavlink_key)
                 link.start_heartbeat()
                 try:
                     dialect = link.wait_heartbeat(self.hb_timeout)
                 except LinkError as exc:
-                    raise CliError(str(exc)) from None
+                    raise UserError(str(exc)) from None
                 self.log.event("connected", url=self.url, sysid=self.id + 1, dialect=dialect,
                                autopilot=link.view.autopilot, custom_mode=link.view.custom_mode)
                 if dialect != self.sc.network.dialect:
                     self.log.warning("dialect_differs", scenario=self.sc.network.dialect, vehicle=dialect)
-                from loadshare.agents.faults import bus_class
-
                 bus_cls, bus_kw = bus_class(self.sc, self.id, NeighbourBus)
                 bus = bus_cls(self.sc.swarm, self.id, self.neighbours, range(self.sc.n), **bus_kw,
                                    config=self.zenoh_config, staleness_s=self.sc.control.staleness_s,
@@ -218,7 +206,7 @@ class Agent:
                 try:
                     bus.open()
                 except zenoh.ZError as exc:
-                    raise CliError(f"cannot open the Zenoh neighbour bus: {exc}") from None
+                    raise UserError(f"cannot open the Zenoh neighbour bus: {exc}") from None
                 try:
                     return self._fly(link, bus, dialect)
                 finally:
@@ -247,7 +235,7 @@ class Agent:
             while not pc.done and self.stop_reason is None:
                 link.poll(0.05)
             link.take_finished()
-            name = mavlink.mavlink_map[msg_id].msgname if msg_id in mavlink.mavlink_map else str(msg_id)
+            name = msg_name(msg_id)
             if pc.accepted:
                 self.log.event("message_interval", message=name, rate_hz="stop" if hz is None else hz, result="ACCEPTED")
             elif pc.done:
@@ -300,7 +288,7 @@ class Agent:
                 if lc.phase in ("stop_zero", "hold"):
                     break  # the vehicle went away while we were leaving: nothing left to command
                 self._summary(link, bus, lc)
-                raise CliError(f"vehicle sysid {self.id + 1} on {self.url}: no HEARTBEAT for {self.hb_timeout:g} s")
+                raise UserError(f"vehicle sysid {self.id + 1} on {self.url}: no HEARTBEAT for {self.hb_timeout:g} s")
             if self.stop_reason is not None:
                 lc.request_stop()
             step = lc.update(self._status(link, now))
@@ -336,13 +324,11 @@ class Agent:
                 break
         self._summary(link, bus, lc)
         if exit_code:
-            raise CliError(f"vehicle sysid {self.id + 1}: {lc.reason}")
+            raise UserError(f"vehicle sysid {self.id + 1}: {lc.reason}")
         return 0
 
     def _summary(self, link: MavlinkLink, bus, lc: Lifecycle) -> None:
         if self.stats is not None and self.stats_path is not None:
-            import json
-            import resource
 
             ru = resource.getrusage(resource.RUSAGE_SELF)
             self.stats.update(cpu_user_s=ru.ru_utime, cpu_system_s=ru.ru_stime, max_rss_kb=ru.ru_maxrss,

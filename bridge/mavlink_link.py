@@ -20,7 +20,6 @@ and source (sysid, 1).
 from __future__ import annotations
 
 import math
-import os
 import select
 import threading
 import time
@@ -29,13 +28,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-os.environ.setdefault("MAVLINK20", "1")  # before pymavlink picks its wire protocol
-from pymavlink import mavutil  # noqa: E402
-
-mavlink = mavutil.mavlink
+from loadshare.bridge import signing
+from loadshare.bridge.autopilots import DIALECTS
+from loadshare.bridge.mav import (
+    MAV_COMP_ID_AUTOPILOT,
+    MAV_COMP_ID_ONBOARD_COMPUTER,
+    VELOCITY_TYPE_MASK,
+    mavlink,
+    mavutil,
+    new_parser,
+    parse_datagram,
+)
 
 __all__ = [
     "LinkError",
+    "DIALECTS",
     "AttitudeSample",
     "LocalPosition",
     "GlobalPosition",
@@ -43,20 +50,9 @@ __all__ = [
     "PendingCommand",
     "CommandSender",
     "MavlinkLink",
-    "DIALECTS",
-    "VELOCITY_TYPE_MASK",
-    "MAV_COMP_ID_ONBOARD_COMPUTER",
-    "NOT_A_SAMPLE_MS",
     "geodetic_to_ned",
 ]
 
-#: HEARTBEAT.autopilot -> dialect name
-DIALECTS = {mavlink.MAV_AUTOPILOT_PX4: "px4", mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot"}
-#: velocity + yaw_rate used; position, acceleration and yaw ignored (0x05C7, contract 3)
-VELOCITY_TYPE_MASK = 1479
-MAV_COMP_ID_ONBOARD_COMPUTER = 191
-#: time_boot_ms of setpoints that answer no telemetry sample (lifecycle streams): never a sample stamp
-NOT_A_SAMPLE_MS = 2**32 - 1
 
 COMMAND_TRY_S = 0.5
 COMMAND_RETRIES = 3
@@ -191,16 +187,6 @@ class PendingCommand:
         return self.result == mavlink.MAV_RESULT_ACCEPTED
 
 
-def result_name(result: int | None) -> str:
-    """Readable name of a MAV_RESULT (or 'TIMEOUT' / 'PENDING')."""
-    if result is None:
-        return "PENDING"
-    if result == -1:
-        return "TIMEOUT"
-    entry = mavlink.enums["MAV_RESULT"].get(result)
-    return entry.name.removeprefix("MAV_RESULT_") if entry else str(result)
-
-
 class CommandSender:
     """Retransmission and ack matching of COMMAND_LONG for one target (no I/O of its own).
 
@@ -282,7 +268,7 @@ class MavlinkLink:
             )
         except (OSError, ValueError) as exc:
             raise LinkError(f"cannot open MAVLink connection {url!r}: {exc}") from None
-        except Exception as exc:  # pymavlink raises bare Exception for unknown schemes/devices
+        except Exception as exc:  # noqa: BLE001 - pymavlink raises bare Exception for unknown schemes/devices
             raise LinkError(f"cannot open MAVLink connection {url!r}: {exc}") from None
         self.view = VehicleView()
         self.commands = CommandSender(self._send_command_long)
@@ -385,12 +371,10 @@ class MavlinkLink:
         return self._new_attitude
 
     def _new_parser(self):
-        p = mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=MAV_COMP_ID_ONBOARD_COMPUTER)
-        p.robust_parsing = True
+        p = new_parser(self.sysid, MAV_COMP_ID_ONBOARD_COMPUTER)
         if self.conn.mav.signing.secret_key is not None:
-            from loadshare.bridge.signing import attach
-
-            attach(p, self.conn.mav.signing)  # the connection's signing state (bridge/signing.py)
+            # the connection's signing state, shared so replay checks see every frame
+            signing.attach(p, self.conn.mav.signing)
         return p
 
     def _poll_datagrams(self, now: float) -> None:
@@ -405,12 +389,11 @@ class MavlinkLink:
                 raise LinkError(f"MAVLink connection {self.url!r} failed: {exc}") from None
             if not data:
                 return
-            try:
-                msgs = self._parser.parse_buffer(data) or []
-            except Exception:  # noqa: BLE001 - pymavlink raises many kinds on hostile input
-                msgs = []
+            dg = parse_datagram(self._parser, data)
+            msgs = dg.messages
+            if dg.error is not None:
                 self.counters["rx_bad"] += 1
-            if self._parser.buf_len() > 0:
+            if dg.torn:
                 self.counters["rx_bad"] += 1
                 self._parser = self._new_parser()
             for m in msgs:
@@ -428,7 +411,7 @@ class MavlinkLink:
         if mtype == "BAD_DATA":
             self.counters["rx_bad"] += 1
             return
-        if msg.get_srcSystem() != self.sysid or msg.get_srcComponent() != 1:
+        if msg.get_srcSystem() != self.sysid or msg.get_srcComponent() != MAV_COMP_ID_AUTOPILOT:
             return
         self.counters["rx"] += 1
         v = self.view

@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from loadshare.bridge.errors import UserError
+
 __all__ = [
     "ScenarioError",
     "Scenario",
@@ -45,7 +47,7 @@ __all__ = [
 ROLES = ("nominal", "leader", "follower")
 
 
-class ScenarioError(ValueError):
+class ScenarioError(UserError, ValueError):
     """A scenario value is missing, unknown, of the wrong type or out of range."""
 
 
@@ -300,6 +302,10 @@ class Scenario:
             return [(k, k + 1) for k in range(self.n - 1)]
         return [tuple(e) for e in self.formation.edges]
 
+    def neighbours(self, agent: int) -> list[int]:
+        """Sorted ids of the agents that share an edge of the communication graph with ``agent``."""
+        return sorted({j for e in self.edges() if agent in e for j in e if j != agent})
+
     def initial_positions(self) -> np.ndarray:
         """r_i(0) [m, body FLU], shape (n, 3), from eq. 22 with the scenario's seed.
 
@@ -479,7 +485,7 @@ def _coerce(key: str, value: Any, default: Any) -> Any:
             raise ScenarioError(
                 f"scenario error: {key} = {value!r} must have {len(default)} elements"
             )
-        return tuple(_coerce(f"{key}[{i}]", v, d) for i, (v, d) in enumerate(zip(value, default)))
+        return tuple(_coerce(f"{key}[{i}]", v, d) for i, (v, d) in enumerate(zip(value, default, strict=False)))
     raise AssertionError(f"no coercion for {key}")  # pragma: no cover - schema bug
 
 

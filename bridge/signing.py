@@ -21,12 +21,10 @@ from __future__ import annotations
 
 import base64
 import binascii
-import os
 import time
 from pathlib import Path
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
+from loadshare.bridge.mav import mavutil
 
 __all__ = ["SigningKeyError", "load_key", "key_path", "key_for", "new_state", "attach", "Rejections", "EPOCH_OFFSET_S", "sign_connection"]
 

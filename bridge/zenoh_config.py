@@ -28,6 +28,7 @@ from pathlib import Path
 
 import zenoh
 
+from loadshare.bridge.errors import UserError
 from loadshare.bridge.ports import layout
 from loadshare.bridge.scenario import Scenario
 
@@ -38,9 +39,7 @@ _MODES = ("peer", "client", "router")
 
 def graph_neighbours(sc: Scenario, agent_id: int) -> list[int]:
     """Sorted graph neighbour ids of ``agent_id`` (the ids whose state its controller uses)."""
-    from loadshare.agents.control import incident_edges
-
-    return sorted({e.neighbour for e in incident_edges(sc, agent_id)})
+    return sc.neighbours(agent_id)
 
 
 def session_config(
@@ -153,12 +152,10 @@ def add_zenoh_arguments(parser) -> None:
 def config_from_args(sc: Scenario, agent_id: int, args) -> zenoh.Config:
     """:func:`zenoh_config_for_agent` from parsed :func:`add_zenoh_arguments` options.
 
-    Raises ``loadshare.tools.cli.CliError`` (one line) on bad input.
+    Raises ``loadshare.bridge.errors.UserError`` (one line) on bad input.
     """
-    from loadshare.tools.cli import CliError
-
     try:
         return zenoh_config_for_agent(sc, agent_id, getattr(args, "zenoh_config", None),
                                       getattr(args, "zenoh_connect", None))
     except ValueError as exc:
-        raise CliError(str(exc)) from None
+        raise UserError(str(exc)) from None

@@ -15,7 +15,9 @@ connect_private_key, connect_certificate, enable_mtls}``, ``access_control``).
 
 from __future__ import annotations
 
+import argparse
 import json
+import sys
 
 import zenoh
 
@@ -75,8 +77,6 @@ def client_config(connect: str, ca: str, cert: str, key: str, timeout_ms: int = 
 
 def main(argv: list[str] | None = None) -> int:
     """Print a router or client configuration as JSON (a valid json5 file for ``--config`` / ``--zenoh-config``)."""
-    import argparse
-    import sys
 
     p = argparse.ArgumentParser(prog="python -m loadshare.bridge.zenoh_security")
     sub = p.add_subparsers(dest="role", required=True)

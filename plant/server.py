@@ -12,7 +12,6 @@ import argparse
 import dataclasses
 import logging
 import math
-import os
 import selectors
 import signal
 import socket
@@ -23,26 +22,22 @@ from pathlib import Path
 
 import numpy as np
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
-
-from loadshare.bridge.ports import layout  # noqa: E402
-from loadshare.bridge.scenario import Scenario, add_override_arguments, scenario_from_args  # noqa: E402
-from loadshare.bridge import signing  # noqa: E402
-from loadshare.plant import telemetry  # noqa: E402
-from loadshare.plant.dynamics import Plant  # noqa: E402
-from loadshare.plant.stats import LoopStats  # noqa: E402
-from loadshare.plant.faults import LinkFaults  # noqa: E402
-from loadshare.plant.vehicle import Vehicle  # noqa: E402
-from loadshare.tools.records import TruthRecorder  # noqa: E402
+from loadshare.bridge import signing
+from loadshare.bridge.errors import UserError
+from loadshare.bridge.mav import MAV_COMP_ID_AUTOPILOT, mavlink, new_parser, parse_datagram
+from loadshare.bridge.ports import layout
+from loadshare.bridge.records import TruthRecorder
+from loadshare.bridge.scenario import Scenario, add_override_arguments, scenario_from_args
+from loadshare.plant import telemetry
+from loadshare.plant.dynamics import Plant
+from loadshare.plant.faults import LinkFaults
+from loadshare.plant.stats import LoopStats
+from loadshare.plant.vehicle import Vehicle
 
 __all__ = ["add_arguments", "run", "PlantServer"]
 
 log = logging.getLogger("loadshare.plant")
 
-if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # imported earlier without MAVLINK20
-    mavutil.set_dialect(mavutil.current_dialect)
-_mavlink = mavutil.mavlink
 
 _MAX_PEERS = 8
 _HEARTBEAT_WALL_S = 1.0
@@ -65,7 +60,7 @@ class _Link:
         self.dests = list(self.fixed)
         self.tlog = open(tlog_path, "wb") if tlog_path else None
         self.send_errors = 0
-        self.mav = _mavlink.MAVLink(self, srcSystem=i + 1, srcComponent=1)
+        self.mav = mavlink.MAVLink(self, srcSystem=i + 1, srcComponent=MAV_COMP_ID_AUTOPILOT)
         self.signing = None  # shared pymavlink signing state when a key is set (bridge/signing.py)
         self.blocked = False  # link cut (plant/faults.py): nothing sent or accepted
 
@@ -79,8 +74,7 @@ class _Link:
 
     def new_parser(self):
         """A robust parser for one peer address (sharing the link's signing state)."""
-        p = _mavlink.MAVLink(None, srcSystem=self.i + 1, srcComponent=1)
-        p.robust_parsing = True
+        p = new_parser(self.i + 1, MAV_COMP_ID_AUTOPILOT)
         if self.signing is not None:
             signing.attach(p, self.signing)
         return p
@@ -259,13 +253,12 @@ class PlantServer:
 
     def _datagram(self, i: int, link: _Link, veh: Vehicle, data: bytes, addr, stamp_ms: int) -> None:
         parser = link.parser(addr)
-        try:
-            msgs = parser.parse_buffer(data) or []
-        except Exception as exc:  # noqa: BLE001 - pymavlink raises many kinds on hostile input
+        dg = parse_datagram(parser, data)
+        msgs = dg.messages
+        if dg.error is not None:
             veh.counters["parse_error"] += 1
-            _event("parse_error", vehicle=i, error=type(exc).__name__)
-            msgs = []
-        if parser.buf_len() > 0:  # a datagram holds whole frames: drop a torn tail
+            _event("parse_error", vehicle=i, error=dg.error)
+        if dg.torn:  # a datagram holds whole frames: drop a torn tail
             veh.counters["truncated"] += 1
             parser = link.new_parser()
             if addr in link.peers:
@@ -399,7 +392,7 @@ class PlantServer:
             return 0
         _event("gate_open", t="0.000", wall=f"{self.wall():.3f}")
         self.stats.mark("gate_open")
-        answered0 = [a and v.active for a, v in zip(self.answered, self.vehicles)]
+        answered0 = [a and v.active for a, v in zip(self.answered, self.vehicles, strict=False)]
         self.expect_stamp = 0
         for v in self.vehicles:
             v.schedule.reset(0.0)
@@ -574,8 +567,6 @@ def _setup_logging(level: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``loadshare plant``."""
-    from loadshare.tools.cli import CliError
-
     _setup_logging(args.log_level)
     sc = scenario_from_args(args.scenario, args)
     net = sc.network
@@ -585,20 +576,20 @@ def run(args: argparse.Namespace) -> int:
         net = dataclasses.replace(net, host=args.host)
     sc = dataclasses.replace(sc, network=net)
     if not (math.isfinite(args.speed) and args.speed > 0):
-        raise CliError(f"--speed {args.speed} must be > 0")
+        raise UserError(f"--speed {args.speed} must be > 0")
     if not (math.isfinite(args.lockstep_timeout) and args.lockstep_timeout > 0):
-        raise CliError(f"--lockstep-timeout {args.lockstep_timeout} must be > 0")
+        raise UserError(f"--lockstep-timeout {args.lockstep_timeout} must be > 0")
     if not (math.isfinite(args.linger) and args.linger >= 0):
-        raise CliError(f"--linger {args.linger} must be >= 0")
+        raise UserError(f"--linger {args.linger} must be >= 0")
     try:
         for i in range(sc.n):
             signing.key_for(sc, i)
     except signing.SigningKeyError as exc:
-        raise CliError(str(exc)) from None
+        raise UserError(str(exc)) from None
     try:
         server = PlantServer(sc, args.lockstep, args.speed, args.out, args.lockstep_timeout, sc.steps)
     except OSError as exc:
-        raise CliError(str(exc)) from None
+        raise UserError(str(exc)) from None
     server.linger_s = args.linger
 
     def _stop(signum, _frame):

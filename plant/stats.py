@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from loadshare.bridge.mavlink_link import NOT_A_SAMPLE_MS
+from loadshare.bridge.mav import NOT_A_SAMPLE_MS
 
 __all__ = ["LoopStats", "percentiles"]
 

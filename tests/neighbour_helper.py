@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import time
 
@@ -90,8 +91,6 @@ def ping_pong(args) -> dict:
 
 def latency(args) -> dict:
     """Run pong in a child process and ping here; one-way and round-trip percentiles [µs]."""
-    import subprocess
-
     child = subprocess.Popen([sys.executable, __file__, "pong", "--steps", str(args.steps),
                               "--base-port", str(args.base_port), "--swarm", args.swarm],
                              stdout=subprocess.PIPE, text=True)
@@ -99,7 +98,7 @@ def latency(args) -> dict:
     a = ping_pong(args)
     b = json.loads(child.communicate(timeout=120)[0].strip().splitlines()[-1])
     n = args.steps
-    one_way = np.array([r - s for s, r in zip(a["sends"][:n], b["recv"][:n])]) * 1e6
+    one_way = np.array([r - s for s, r in zip(a["sends"][:n], b["recv"][:n], strict=False)]) * 1e6
     rtt = np.array(a["rtts"][:n]) * 1e6
     pct = lambda x, q: round(float(np.percentile(x, q)), 1)  # noqa: E731
     return {"messages": n, "one_way_us": {"p50": pct(one_way, 50), "p99": pct(one_way, 99), "max": round(float(one_way.max()), 1)},

@@ -86,7 +86,7 @@ def test_px4_arm_refused_is_retried_with_growing_back_off():
     sim.run_until(lambda: lc.phase == "offboard", respond=respond)
     arm_times = [t for t, name, _ in sim.sent if name == "arm"]
     assert len(arm_times) == 4 and lc.arm_refusals == 3
-    gaps = [b - a for a, b in zip(arm_times, arm_times[1:])]
+    gaps = [b - a for a, b in zip(arm_times, arm_times[1:], strict=False)]
     assert gaps[0] == pytest.approx(0.5, abs=0.06) and gaps[1] == pytest.approx(1.0, abs=0.06)
     assert gaps[2] == pytest.approx(2.0, abs=0.06)  # capped
 

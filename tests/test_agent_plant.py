@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from loadshare.agents.control import AgentController, Observation
+from loadshare.bridge.records import load_truth
 from loadshare.bridge.scenario import load_scenario
-from loadshare.tools.records import load_truth
 from loadshare.tools.reference import run_reference
 
 pytestmark = pytest.mark.integration
@@ -84,7 +84,7 @@ def run_swarm(tmp: Path, scenario: Path, n: int) -> tuple[Path, list[str]]:
                 p.kill()
                 p.communicate()
     assert plant.returncode == 0, perr
-    for i, (a, e) in enumerate(zip(agents, errs)):
+    for i, (a, e) in enumerate(zip(agents, errs, strict=False)):
         assert a.returncode == 0, f"agent {i}:\n{e}"
     return out / "truth.csv", errs
 

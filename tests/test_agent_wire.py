@@ -10,7 +10,6 @@ agent sent. The agent runs as a real subprocess (``python -m loadshare.tools.cli
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -20,8 +19,8 @@ from pathlib import Path
 
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
+from loadshare.bridge.mav import mavutil
+from loadshare.tools.cli import main
 
 ml = mavutil.mavlink
 PX4_HOLD = (4 << 16) | (3 << 24)
@@ -220,7 +219,7 @@ def stop_agent(proc: subprocess.Popen, sig: int = signal.SIGTERM) -> tuple[int, 
     except subprocess.TimeoutExpired:
         proc.kill()
         _, err = proc.communicate()
-        raise AssertionError(f"agent did not stop on SIGTERM:\n{err}")
+        raise AssertionError(f"agent did not stop on SIGTERM:\n{err}") from None
     return proc.returncode, err
 
 
@@ -345,8 +344,6 @@ def test_heartbeat_timeout_is_one_clear_line(tmp_path):
     ],
 )
 def test_bad_arguments_are_one_clear_line(tmp_path, capsys, args, needle):
-    from loadshare.tools.cli import main
-
     sc = write_scenario(tmp_path, "wire-bad", "px4", 25555)
     assert main(["agent", "--scenario", str(sc), *args]) != 0
     lines = capsys.readouterr().err.strip().splitlines()

@@ -15,6 +15,7 @@ from loadshare.agents.control import (
 )
 from loadshare.bridge.frames import quat_normalize
 from loadshare.bridge.scenario import load_scenario, parse_scenario
+from loadshare.plant.dynamics import _q_dot
 from loadshare.tools import analysis
 from loadshare.tools.reference import run_reference
 
@@ -108,8 +109,6 @@ def test_attitude_law_points_back_and_takes_short_way():
 
 
 def test_omega_d_dot_matches_finite_difference():
-    from loadshare.plant.dynamics import _q_dot
-
     q = quat_normalize(np.array([0.9, 0.2, -0.3, 0.1]))
     w = np.array([0.4, -0.2, 0.7])
     q_d = quat_normalize(np.array([1.0, 0.1, 0.0, 0.0]))

@@ -10,8 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
-
-from conftest import SCENARIOS, isolated_scenario
+from plant_helpers import SCENARIOS, isolated_scenario
 
 pytestmark = pytest.mark.integration
 CLI = [sys.executable, "-m", "loadshare.tools.cli"]

@@ -10,9 +10,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from plant_helpers import SCENARIOS, isolated_scenario
 
-from conftest import SCENARIOS, isolated_scenario
-from loadshare.tools.records import load_truth
+from loadshare.bridge.records import load_truth
 
 pytestmark = pytest.mark.integration
 CLI = [sys.executable, "-m", "loadshare.tools.cli"]

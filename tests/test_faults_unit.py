@@ -4,20 +4,17 @@ edge fault decisions, key files, pymavlink signing with the forged-timestamp gua
 from __future__ import annotations
 
 import base64
-import os
 import subprocess
 import sys
 
 import pytest
+from plant_helpers import SCENARIOS, isolated_scenario
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
-
-from conftest import SCENARIOS, isolated_scenario  # noqa: E402
-from loadshare.bridge import signing  # noqa: E402
-from loadshare.bridge.faults import EdgeFaults, uniform  # noqa: E402
-from loadshare.bridge.scenario import ScenarioError, apply_fault_overrides, load_scenario, parse_scenario  # noqa: E402
-from loadshare.plant.faults import LinkFaults  # noqa: E402
+from loadshare.bridge import signing
+from loadshare.bridge.faults import EdgeFaults, uniform
+from loadshare.bridge.mav import mavutil
+from loadshare.bridge.scenario import ScenarioError, apply_fault_overrides, load_scenario, parse_scenario
+from loadshare.plant.faults import LinkFaults
 
 CLI = [sys.executable, "-m", "loadshare.tools.cli"]
 mavlink = mavutil.mavlink

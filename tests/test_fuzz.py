@@ -16,12 +16,12 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from fuzz import FrameFuzzer, garbage_states
+from plant_helpers import SCENARIOS, isolated_scenario
 
-from conftest import SCENARIOS, isolated_scenario
 from loadshare.bridge.neighbours import state_key
 from loadshare.bridge.ports import layout
 from loadshare.bridge.scenario import load_scenario
-from loadshare.tools.fuzz import FrameFuzzer, garbage_states
 
 pytestmark = pytest.mark.integration
 CLI = [sys.executable, "-m", "loadshare.tools.cli"]

@@ -3,22 +3,18 @@
 from __future__ import annotations
 
 import math
-import os
 import time
 
 import numpy as np
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
-
-from loadshare.bridge.mavlink_link import (  # noqa: E402
+from loadshare.bridge.mav import mavutil, result_name
+from loadshare.bridge.mavlink_link import (
     COMMAND_RETRIES,
     CommandSender,
     LinkError,
     MavlinkLink,
     geodetic_to_ned,
-    result_name,
 )
 
 ml = mavutil.mavlink

@@ -64,7 +64,7 @@ def test_path_graph_three_processes_deliver_every_stamp_in_order():
         _spawn("lockstep", "--id", "2", "--neighbours", "1", "--steps", str(steps), "--base-port", str(base)),
     ]
     res = _collect(procs)
-    for r, degree in zip(res, (1, 2, 1)):
+    for r, degree in zip(res, (1, 2, 1), strict=False):
         assert r["ready"], r
         assert r["n_errors"] == 0, r["errors"]
         # every message (steps + the closing one) of every neighbour, none dropped

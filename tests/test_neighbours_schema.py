@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import struct
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from loadshare.bridge.errors import UserError
 from loadshare.bridge.neighbours import (
     MAGIC,
     MESSAGE_SIZE,
@@ -19,7 +23,7 @@ from loadshare.bridge.neighbours import (
 )
 from loadshare.bridge.ports import layout
 from loadshare.bridge.scenario import load_scenario
-from loadshare.bridge.zenoh_config import session_config, zenoh_config_for_agent
+from loadshare.bridge.zenoh_config import add_zenoh_arguments, config_from_args, session_config, zenoh_config_for_agent
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -134,18 +138,13 @@ def test_zenoh_config_for_agent_three_cases(tmp_path):
 
 
 def test_cli_glue_reports_one_line_errors(tmp_path):
-    import argparse
-    import subprocess
-    import sys
 
-    from loadshare.bridge.zenoh_config import add_zenoh_arguments, config_from_args
-    from loadshare.tools.cli import CliError
 
     sc = load_scenario(ROOT / "scenarios" / "paper-nominal.toml")
     parser = argparse.ArgumentParser()
     add_zenoh_arguments(parser)
     args = parser.parse_args(["--zenoh-config", str(tmp_path / "nope.json5")])
-    with pytest.raises(CliError, match="not found"):
+    with pytest.raises(UserError, match="not found"):
         config_from_args(sc, 0, args)
     cfg = config_from_args(sc, 0, parser.parse_args(["--zenoh-connect", "tcp/127.0.0.1:7447"]))
     assert json.loads(cfg.get_json("mode")) == "client"

@@ -17,10 +17,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from plant_helpers import Client, Driver, PlantProcess, write_scenario
+from pymavlink import mavutil
 
+from loadshare.bridge.autopilots import Px4Mode
+from loadshare.bridge.records import load_truth
 from loadshare.bridge.scenario import load_scenario
-from loadshare.plant.testing import PX4_HOLD, Client, Driver, PlantProcess, write_scenario
-from loadshare.tools.records import load_truth
 
 pytestmark = pytest.mark.integration
 
@@ -137,7 +139,7 @@ def test_setpoint_loss_in_sim_time(tmp_path, dialect):
             t_text = _last_aq_before(d.log[0], lambda m: m.get_type() == "STATUSTEXT" and "offboard lost" in m.text)
             assert t_text is not None and 1500 <= t_text < 1520
             hbs = [m for m in d.log[0] if m.get_type() == "HEARTBEAT"]
-            assert hbs[-1].custom_mode == PX4_HOLD
+            assert hbs[-1].custom_mode == Px4Mode.HOLD
             # answering again does not bring PX4 back into OFFBOARD by itself: it keeps holding
             assert abs(lpn[-1].vx) < 1e-9
         else:
@@ -218,8 +220,6 @@ def test_records_survive_sigkill(tmp_path):
         _stop(proc, clients)
     traj = load_truth(out / "truth.csv")
     assert len(traj.t) >= 30
-    from pymavlink import mavutil
-
     mlog = mavutil.mavlink_connection(str(out / "vehicle1.tlog"))
     count = 0
     while mlog.recv_match(type="ATTITUDE_QUATERNION") is not None:

@@ -15,8 +15,7 @@ import threading
 import time
 
 import pytest
-
-from loadshare.plant.testing import Client, PlantProcess, write_scenario
+from plant_helpers import Client, PlantProcess, write_scenario
 
 pytestmark = pytest.mark.integration
 
@@ -128,8 +127,8 @@ def test_mavsdk_offboard_velocity(tmp_path):
     assert r["found"] and r["sysid"] == 1 and r["armed"] is True
     assert r["yaw_deg"] == pytest.approx(90.0, abs=0.1) and abs(r["roll_deg"]) < 0.1
     assert r["offboard_active"] is True
-    d1 = [b - a for a, b in zip(r["p0"], r["p1"])]
-    d2 = [b - a for a, b in zip(r["p1"], r["p2"])]
+    d1 = [b - a for a, b in zip(r["p0"], r["p1"], strict=False)]
+    d2 = [b - a for a, b in zip(r["p1"], r["p2"], strict=False)]
     assert d1[0] > 0.5 and abs(d1[1]) < 0.2  # NED velocity north -> north
     assert d2[1] > 0.5 and abs(d2[0]) < 0.3  # body forward of an east-facing AM -> east
     assert r["v2"][1] == pytest.approx(1.0, abs=0.05)

@@ -8,11 +8,14 @@ from __future__ import annotations
 import math
 import re
 import socket
+import subprocess
+import sys
 import time
 
 import pytest
+from plant_helpers import Client, PlantProcess, write_scenario
 
-from loadshare.plant.testing import PX4_HOLD, PX4_OFFBOARD, Client, PlantProcess, write_scenario
+from loadshare.bridge.autopilots import Px4Mode
 
 pytestmark = pytest.mark.integration
 
@@ -49,7 +52,7 @@ def test_identity_one_system_per_port(plant):
         assert hb.type == 2 and hb.autopilot == (12 if dialect == "px4" else 3)
         assert hb.base_mode & 1 and hb.mavlink_version == 3
         assert hb.get_header().mlen is not None and c.m.WIRE_PROTOCOL_VERSION == "2.0"
-        expected_mode = PX4_HOLD if dialect == "px4" else 5
+        expected_mode = Px4Mode.HOLD if dialect == "px4" else 5
         assert hb.custom_mode == expected_mode and hb.system_status == 3
     # for a while every message on port i comes from system i+1 only
     c = clients[3]
@@ -86,7 +89,7 @@ def test_commands_acked_once_per_try(plant):
         nan = math.nan
         assert ack(22, nan, nan, nan, nan, nan, nan, nan) == 0  # PX4 accepts, stays in hold
         hb = c.recv(["HEARTBEAT"])
-        assert hb.custom_mode == PX4_HOLD and hb.base_mode == 157
+        assert hb.custom_mode == Px4Mode.HOLD and hb.base_mode == 157
     else:
         assert ack(176, 1, 17) == 0
         assert c.recv(["HEARTBEAT"], cond=lambda h: h.custom_mode == 17) is not None
@@ -128,10 +131,10 @@ def test_legacy_set_mode(plant):
     c.heartbeat()
     if dialect == "px4":
         c.stream_setpoints(0.6)
-        c.mav.set_mode_send(3, 1, PX4_OFFBOARD)
-        assert c.recv(["HEARTBEAT"], cond=lambda h: h.custom_mode == PX4_OFFBOARD, timeout=3) is not None
-        c.mav.set_mode_send(3, 1, PX4_HOLD)
-        assert c.recv(["HEARTBEAT"], cond=lambda h: h.custom_mode == PX4_HOLD, timeout=3) is not None
+        c.mav.set_mode_send(3, 1, Px4Mode.OFFBOARD)
+        assert c.recv(["HEARTBEAT"], cond=lambda h: h.custom_mode == Px4Mode.OFFBOARD, timeout=3) is not None
+        c.mav.set_mode_send(3, 1, Px4Mode.HOLD)
+        assert c.recv(["HEARTBEAT"], cond=lambda h: h.custom_mode == Px4Mode.HOLD, timeout=3) is not None
     else:
         c.mav.set_mode_send(3, 1, 4)
         a = c.recv(["COMMAND_ACK"], cond=lambda a: a.command == 11)
@@ -146,10 +149,10 @@ def test_offboard_entry_needs_stream_px4(plant):
     if dialect == "px4":
         a = c.command(176, 1, 6, 0)
         assert a.result == 1  # TEMPORARILY_REJECTED without a setpoint stream
-        assert c.recv(["HEARTBEAT"]).custom_mode == PX4_HOLD
+        assert c.recv(["HEARTBEAT"]).custom_mode == Px4Mode.HOLD
         c.stream_setpoints(0.6)
         assert c.command(176, 1, 6, 0).result == 0
-        assert c.recv(["HEARTBEAT"], cond=lambda h: h.custom_mode == PX4_OFFBOARD) is not None
+        assert c.recv(["HEARTBEAT"], cond=lambda h: h.custom_mode == Px4Mode.OFFBOARD) is not None
     else:
         assert c.command(176, 1, 4).result == 0  # ArduPilot: GUIDED needs no stream
         assert c.recv(["HEARTBEAT"], cond=lambda h: h.custom_mode == 4) is not None
@@ -208,8 +211,6 @@ def test_garbage_and_wrong_targets_counted(tmp_path):
 
 
 def test_cli_errors_one_line(tmp_path):
-    import subprocess
-    import sys
 
     path, off, loc = write_scenario(tmp_path / "s.toml", n=3)
     blocker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

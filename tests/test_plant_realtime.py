@@ -6,8 +6,7 @@ import signal
 import time
 
 import pytest
-
-from loadshare.plant.testing import Client, PlantProcess, write_scenario
+from plant_helpers import Client, PlantProcess, write_scenario
 
 pytestmark = pytest.mark.integration
 

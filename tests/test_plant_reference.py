@@ -13,12 +13,12 @@ import time
 
 import numpy as np
 import pytest
+from plant_helpers import Client, PlantProcess, write_scenario
 
 from loadshare.agents.control import AgentController, Observation
 from loadshare.bridge.frames import C_FLIP, frd_to_paper_body, mavlink_quat_to_paper, rotate, rotate_inverse
+from loadshare.bridge.records import load_truth
 from loadshare.bridge.scenario import load_scenario
-from loadshare.plant.testing import Client, PlantProcess, write_scenario
-from loadshare.tools.records import load_truth
 from loadshare.tools.reference import run_reference
 
 pytestmark = pytest.mark.integration

@@ -1,14 +1,11 @@
 """Telemetry packing stays valid when the simulated swarm diverges (no exception, saturated fields)."""
 
-import os
 
 import numpy as np
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
-
-from loadshare.plant import telemetry  # noqa: E402
-from loadshare.plant.vehicle import Vehicle  # noqa: E402
+from loadshare.bridge.mav import mavutil
+from loadshare.plant import telemetry
+from loadshare.plant.vehicle import Vehicle
 
 
 def test_diverged_velocity_saturates_instead_of_stopping_the_plant():

@@ -3,17 +3,15 @@
 from __future__ import annotations
 
 import math
-import os
+import struct
 
 import numpy as np
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
-
-from loadshare.bridge.frames import quat_from_euler_zyx, mavlink_quat_to_paper  # noqa: E402
-from loadshare.plant import telemetry  # noqa: E402
-from loadshare.plant.vehicle import (  # noqa: E402
+from loadshare.bridge.frames import mavlink_quat_to_paper, quat_from_euler_zyx
+from loadshare.bridge.mav import mavutil
+from loadshare.plant import telemetry
+from loadshare.plant.vehicle import (
     AP_GUIDED,
     PX4_HOLD,
     PX4_OFFBOARD,
@@ -146,8 +144,6 @@ def test_params_px4_int_bytewise_and_readonly():
     names = {m.param_id: m for m in vals}
     assert names["COM_OF_LOSS_T"].param_value == pytest.approx(1.0)
     sysid = names["MAV_SYS_ID"]
-    import struct
-
     assert struct.unpack("<i", struct.pack("<f", sysid.param_value))[0] == 1
     out = v.handle(_decode(_client().param_set_encode(1, 1, b"COM_OF_LOSS_T", 0.3, 9)), 0, 0, IDENT)
     assert v.params["COM_OF_LOSS_T"].value == pytest.approx(0.3) and out[-1].get_type() == "PARAM_VALUE"

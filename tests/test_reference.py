@@ -8,9 +8,9 @@ import sys
 import numpy as np
 import pytest
 
+from loadshare.bridge.records import TruthRecorder, load_truth
 from loadshare.bridge.scenario import load_scenario
 from loadshare.tools.metrics import METRIC_KEYS, deviation, settle_time, summarize
-from loadshare.tools.records import load_truth
 from loadshare.tools.reference import run_reference
 
 
@@ -94,8 +94,6 @@ def test_reference_cli_writes_the_contract(tmp_path, scenario_dir):
 
 
 def test_truth_file_round_trip_and_torn_row(tmp_path, nominal_run):
-    from loadshare.tools.records import TruthRecorder
-
     sc, tr = nominal_run
     path = tmp_path / "truth.csv"
     with TruthRecorder(path, sc.n) as rec:

@@ -11,9 +11,10 @@ import time
 from pathlib import Path
 
 import pytest
+from plant_helpers import SCENARIOS, isolated_scenario
+from pymavlink import mavutil
 
-from conftest import SCENARIOS, isolated_scenario
-from loadshare.tools.records import load_truth
+from loadshare.bridge.records import load_truth
 
 CLI = [sys.executable, "-m", "loadshare.tools.cli"]
 pytestmark = pytest.mark.integration
@@ -72,8 +73,6 @@ def test_nominal_run_writes_every_record(nominal_run):
     # each tlog is readable by pymavlink's mavlogdump
     dump = subprocess.run([sys.executable, "-m", "pymavlink.tools.mavlogdump", "--types", "HEARTBEAT", str(out / "vehicle3.tlog")], capture_output=True, text=True, timeout=120)
     if dump.returncode != 0 and "No module named" in dump.stderr:
-        from pymavlink import mavutil
-
         log = mavutil.mavlink_connection(str(out / "vehicle3.tlog"))
         msg = log.recv_match(type="HEARTBEAT")
         assert msg is not None and msg.get_srcSystem() == 4
@@ -126,8 +125,6 @@ def test_ctrl_c_stops_everything_and_marks_interrupted(tmp_path):
     assert s["interrupted"] is True
     tr = load_truth(out / "truth.csv")
     assert 0 < tr.t[-1] < 20.0
-    from pymavlink import mavutil
-
     for i in range(8):
         log = mavutil.mavlink_connection(str(out / f"vehicle{i}.tlog"))
         assert log.recv_match(type="HEARTBEAT") is not None

@@ -12,13 +12,11 @@ import time
 from pathlib import Path
 
 import pytest
+from plant_helpers import SCENARIOS, isolated_scenario
+from test_run import _leftover_processes
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
-
-from conftest import SCENARIOS, isolated_scenario  # noqa: E402
-from loadshare.tools.records import load_truth  # noqa: E402
-from test_run import _leftover_processes  # noqa: E402
+from loadshare.bridge.mav import mavutil
+from loadshare.bridge.records import load_truth
 
 pytestmark = pytest.mark.integration
 CLI = [sys.executable, "-m", "loadshare.tools.cli"]

@@ -4,19 +4,15 @@ accepts correctly signed ones and signs its telemetry; agents sign and reject an
 from __future__ import annotations
 
 import json
-import os
 import socket
 import subprocess
 import sys
 import time
 
 import pytest
+from plant_helpers import SCENARIOS, Client, PlantProcess, isolated_scenario, write_scenario
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
-
-from conftest import SCENARIOS, isolated_scenario  # noqa: E402
-from loadshare.plant.testing import Client, PlantProcess, write_scenario  # noqa: E402
+from loadshare.bridge.mav import mavutil
 
 pytestmark = pytest.mark.integration
 CLI = [sys.executable, "-m", "loadshare.tools.cli"]

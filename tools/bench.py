@@ -22,6 +22,7 @@ measurement. Benchmarks are not tests: nothing here asserts a figure.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -37,9 +38,10 @@ from typing import Any
 
 import numpy as np
 
+from loadshare.bridge.errors import UserError
 from loadshare.bridge.scenario import load_scenario
 from loadshare.plant.stats import percentiles
-from loadshare.tools.cli import CliError
+from loadshare.tools.reference import run_reference
 
 __all__ = [
     "add_arguments", "run", "parse_proc_stat", "parse_proc_status", "neighbour_latencies_ms",
@@ -363,9 +365,6 @@ def udp_rtt_us(pings: int) -> dict[str, float | None]:
 
 def reference_floor(scenario: str, n: int, duration_s: float) -> dict[str, float]:
     """Wall time and sim/wall ratio of the in-process reference run of ``scenario`` with n AMs."""
-    from loadshare.bridge.scenario import Scenario  # noqa: F401 - type only
-    from loadshare.tools.reference import run_reference
-    import dataclasses
 
     sc = load_scenario(scenario).with_n(n)
     sc = dataclasses.replace(sc, duration_s=duration_s)
@@ -481,16 +480,16 @@ def run(args: argparse.Namespace) -> int:
     cfg = dict(QUICK if args.quick else FULL)
     if args.n:
         if any(n < 1 for n in args.n):
-            raise CliError("--n must be >= 1")
+            raise UserError("--n must be >= 1")
         cfg["lockstep_n"] = cfg["realtime_n"] = sorted(set(args.n))
     if args.window is not None:
         if not args.window > 0:
-            raise CliError(f"--window {args.window} must be > 0")
+            raise UserError(f"--window {args.window} must be > 0")
         cfg["window_s"] = args.window
     try:
         src = Path(args.scenario).read_text()
     except OSError as exc:
-        raise CliError(f"cannot read scenario {args.scenario}: {exc.strerror}") from None
+        raise UserError(f"cannot read scenario {args.scenario}: {exc.strerror}") from None
     load_scenario(args.scenario)  # validates (ScenarioError: one line)
     out = args.out or Path(f"runs/bench-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
@@ -522,7 +521,7 @@ def run(args: argparse.Namespace) -> int:
             scen = out / f"scenario-{rate:g}hz.toml"
             scen.write_text(scenario_text_with_rate(src, rate))
             if load_scenario(scen).control.rate_hz != rate:
-                raise CliError(f"could not set control.rate_hz = {rate:g} in {args.scenario}")
+                raise UserError(f"could not set control.rate_hz = {rate:g} in {args.scenario}")
             for n in cfg["realtime_n"]:
                 res = _swarm(str(scen), out / f"realtime-{rate:g}hz-n{n}", n, cfg["window_s"], False, log,
                              args.agent_arg)

@@ -2,7 +2,7 @@
 
 Each subcommand lives in the module that owns it; that module provides
 ``add_arguments(parser)`` and ``run(args) -> int``. Errors that a user can fix
-(:class:`CliError`, :class:`~loadshare.bridge.scenario.ScenarioError`) end the
+(:class:`UserError`, :class:`~loadshare.bridge.scenario.ScenarioError`) end the
 program with one line on stderr and exit status 2.
 """
 
@@ -12,11 +12,10 @@ import argparse
 import importlib
 import sys
 
-__all__ = ["main", "CliError", "COMMANDS"]
+from loadshare.bridge.errors import UserError
+from loadshare.bridge.scenario import ScenarioError
 
-
-class CliError(Exception):
-    """A user-facing error: printed as one line, exit status 2."""
+__all__ = ["main", "COMMANDS"]
 
 
 #: subcommand -> (module, one-line help)
@@ -59,11 +58,9 @@ def main(argv: list[str] | None = None) -> int:
             adder(p)
             p.set_defaults(_run=runner)
     args = parser.parse_args(argv)
-    from loadshare.bridge.scenario import ScenarioError
-
     try:
         return int(args._run(args) or 0)
-    except (CliError, ScenarioError) as exc:
+    except (UserError, ScenarioError) as exc:
         print(f"loadshare: error: {str(exc).removeprefix('loadshare: error: ')}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -72,9 +69,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    # ``python -m loadshare.tools.cli``: run the imported module's main, so that the
-    # CliError raised by subcommand modules (loadshare.tools.cli.CliError) is the class
-    # main() catches, not a copy defined in __main__.
-    from loadshare.tools.cli import main as _main
-
-    sys.exit(_main())
+    sys.exit(main())

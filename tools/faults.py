@@ -21,7 +21,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
+
+from loadshare.tools.metrics import attitude_errors, edge_errors
 
 __all__ = ["FaultDirector", "recovery_time", "FORMATION_THRESHOLD_M", "ATTITUDE_THRESHOLD_RAD", "main"]
 
@@ -34,8 +38,6 @@ ATTITUDE_THRESHOLD_RAD = 0.01
 def recovery_time(tr, sc, t_from: float, formation_m: float = FORMATION_THRESHOLD_M,
                   attitude_rad: float = ATTITUDE_THRESHOLD_RAD) -> float | None:
     """Sim seconds from ``t_from`` until both errors stay below the thresholds to the end (None: never)."""
-    from loadshare.tools.metrics import attitude_errors, edge_errors
-
     theta = attitude_errors(tr, sc)
     emax = np.linalg.norm(edge_errors(tr, sc), axis=2).max(axis=1)
     ok = (theta <= attitude_rad) & (emax <= formation_m)
@@ -50,8 +52,6 @@ def recovery_time(tr, sc, t_from: float, formation_m: float = FORMATION_THRESHOL
 
 def _outage_errors(tr, sc, t_kill: float, t_back: float) -> dict[str, float]:
     """Largest formation / attitude errors between the kill and the return, and after the return."""
-    from loadshare.tools.metrics import attitude_errors, edge_errors
-
     theta = attitude_errors(tr, sc)
     emax = np.linalg.norm(edge_errors(tr, sc), axis=2).max(axis=1)
     out = {}
@@ -169,17 +169,13 @@ def _sweep(args: argparse.Namespace) -> int:
                      f"| {fmt(r['formation_error_final_m'])} | {fmt(r['centroid_to_com_final_m'])} |")
     print("\n".join(lines))
     if args.plot:
-        import matplotlib
-
         matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
         fig, ax = plt.subplots(figsize=(6, 4))
         for lat in args.latency_ms:
             pts = [(r["loss_pct"], r["formation_error_final_m"]) for r in rows
                    if r["latency_ms"] == lat and r["formation_error_final_m"] is not None]
             if pts:
-                ax.semilogy(*zip(*pts), marker="o", label=f"{lat:g} ms")
+                ax.semilogy(*zip(*pts, strict=False), marker="o", label=f"{lat:g} ms")
         ax.set_xlabel("Zenoh loss [%]")
         ax.set_ylabel("final max formation error [m]")
         ax.legend(title="latency")

@@ -26,8 +26,8 @@ from typing import Any
 import numpy as np
 
 from loadshare.bridge.frames import quat_conjugate, quat_multiply
+from loadshare.bridge.records import Trajectory
 from loadshare.bridge.scenario import Scenario
-from loadshare.tools.records import Trajectory
 
 __all__ = [
     "METRIC_KEYS",

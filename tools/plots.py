@@ -13,12 +13,12 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from loadshare.bridge.scenario import Scenario  # noqa: E402
-from loadshare.tools.metrics import desired_rates, edge_errors  # noqa: E402
-from loadshare.tools.records import Trajectory  # noqa: E402
+from loadshare.bridge.records import Trajectory
+from loadshare.bridge.scenario import Scenario
+from loadshare.tools.metrics import desired_rates, edge_errors
 
 __all__ = ["plot_states", "plot_trajectories", "render_all"]
 
@@ -40,7 +40,7 @@ def plot_states(tr: Trajectory, sc: Scenario, path: str | Path, title: str = "")
     ax.legend(lines[0] + more[0], lines[1] + more[1], loc="right", ncol=2, fontsize=8)
     ax.set_title(title or f"{sc.name}: state evolution in $F_B$")
     ax = axes[1]
-    for k, (name, colour) in enumerate(zip("xyz", ("C0", "C1", "C2"))):
+    for k, (name, colour) in enumerate(zip("xyz", ("C0", "C1", "C2"), strict=False)):
         ax.plot(tr.t, tr.omega[:, k], color=colour, label=rf"$\omega_{name}$")
         ax.plot(tr.t, omega_d[:, k], color=colour, ls="--", label=rf"$\omega_{{d,{name}}}$")
     ax.set_ylabel(r"$_B\omega$ [rad/s]")

@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from loadshare.agents.control import AgentController, Observation
+from loadshare.bridge.records import Trajectory, TruthRecorder
 from loadshare.bridge.scenario import Scenario
 from loadshare.plant.dynamics import Plant
-from loadshare.tools.records import Trajectory, TruthRecorder
 
 __all__ = ["run_reference", "observations"]
 

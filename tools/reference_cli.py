@@ -8,10 +8,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from loadshare.bridge.records import Trajectory
 from loadshare.bridge.scenario import Scenario, add_override_arguments, scenario_from_args
 from loadshare.tools.metrics import summarize
 from loadshare.tools.plots import render_all
-from loadshare.tools.records import Trajectory
 from loadshare.tools.reference import run_reference
 from loadshare.tools.report import metrics_table, save_scenario, write_report
 

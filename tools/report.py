@@ -14,8 +14,11 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from loadshare.bridge.errors import UserError
+from loadshare.bridge.records import load_truth
 from loadshare.bridge.scenario import Scenario, load_scenario
 from loadshare.tools.metrics import METRIC_KEYS
+from loadshare.tools.plots import render_all
 
 __all__ = [
     "metrics_table",
@@ -62,7 +65,7 @@ def metrics_table(summary: dict[str, Any], reference: dict[str, Any] | None = No
         lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
         lines += ["| " + " | ".join(r) + " |" for r in rows]
         return "\n".join(lines)
-    widths = [max(len(str(x)) for x in col) for col in zip(cols, *rows)]
+    widths = [max(len(str(x)) for x in col) for col in zip(cols, *rows, strict=False)]
     fmt = "  ".join(f"{{:<{w}}}" for w in widths)
     head = f"{summary.get('scenario', '?')} (n = {summary.get('n', '?')}, {summary.get('mode', '?')}, {format_value(summary.get('duration_s'))} s)"
     return "\n".join([head, fmt.format(*cols)] + [fmt.format(*r) for r in rows])
@@ -76,15 +79,13 @@ def save_scenario(out: Path, sc: Scenario) -> None:
 
 def load_run_scenario(run_dir: Path) -> tuple[Scenario, dict[str, Any]]:
     """The effective scenario and the summary of a finished run directory."""
-    from loadshare.tools.cli import CliError
-
     summary_path = run_dir / "summary.json"
     if not summary_path.is_file() or not (run_dir / "scenario.toml").is_file():
-        raise CliError(f"{run_dir} is not a run directory (needs summary.json and scenario.toml)")
+        raise UserError(f"{run_dir} is not a run directory (needs summary.json and scenario.toml)")
     try:
         summary = json.loads(summary_path.read_text())
     except json.JSONDecodeError as exc:
-        raise CliError(f"{summary_path} is not valid JSON: {exc}") from None
+        raise UserError(f"{summary_path} is not valid JSON: {exc}") from None
     sc = load_scenario(run_dir / "scenario.toml")
     ov = summary.get("overrides", {}) or {}
     if "n" in ov:
@@ -120,18 +121,15 @@ def add_plot_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_plot(args: argparse.Namespace) -> int:
     """Re-render the figures of a run from its truth.csv."""
-    from loadshare.tools.cli import CliError
-    from loadshare.tools.plots import render_all
-    from loadshare.tools.records import load_truth
 
     run_dir = Path(args.run_dir)
     sc, _ = load_run_scenario(run_dir)
     try:
         tr = load_truth(run_dir / "truth.csv")
     except (OSError, ValueError) as exc:
-        raise CliError(f"cannot read {run_dir / 'truth.csv'}: {exc}") from None
+        raise UserError(f"cannot read {run_dir / 'truth.csv'}: {exc}") from None
     if len(tr.t) < 2:
-        raise CliError(f"{run_dir / 'truth.csv'} has fewer than two samples")
+        raise UserError(f"{run_dir / 'truth.csv'} has fewer than two samples")
     for p in render_all(tr, sc, run_dir):
         print(f"wrote {p}")
     return 0

@@ -35,13 +35,21 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any, IO
+from typing import IO, Any
 
 import numpy as np
 
+from loadshare.bridge.errors import UserError
 from loadshare.bridge.ports import layout
+from loadshare.bridge.records import Trajectory, load_truth
 from loadshare.bridge.scenario import Scenario, add_override_arguments, scenario_from_args
-from loadshare.tools.cli import CliError
+from loadshare.bridge.signing import SigningKeyError, key_for
+from loadshare.tools.faults import FaultDirector
+from loadshare.tools.metrics import attitude_errors, deviation, edge_errors, summarize
+from loadshare.tools.plots import render_all
+from loadshare.tools.reference import run_reference
+from loadshare.tools.reference_cli import write_summary
+from loadshare.tools.report import metrics_table, save_scenario, write_report
 
 __all__ = ["add_arguments", "run", "Swarm"]
 
@@ -80,7 +88,7 @@ def _check_ports_free(sc: Scenario) -> None:
         try:
             s.bind((sc.network.host if what == "plant vehicle" else "0.0.0.0", port))
         except OSError:
-            raise CliError(f"UDP port {port} ({what}) is in use: is another swarm running?") from None
+            raise UserError(f"UDP port {port} ({what}) is in use: is another swarm running?") from None
         finally:
             s.close()
     for i in range(sc.n):
@@ -91,7 +99,7 @@ def _check_ports_free(sc: Scenario) -> None:
         try:
             s.bind((sc.network.host, port))
         except OSError:
-            raise CliError(f"TCP port {port} (agent {i} Zenoh) is in use: is another swarm running?") from None
+            raise UserError(f"TCP port {port} (agent {i} Zenoh) is in use: is another swarm running?") from None
         finally:
             s.close()
 
@@ -187,8 +195,6 @@ class TruthTail:
         """(sim time [s], attitude error [rad], max edge error [m]) of the last row."""
         if self.last is None:
             return None
-        from loadshare.tools.metrics import attitude_errors, edge_errors
-        from loadshare.tools.records import Trajectory
 
         tr = Trajectory.from_rows(self.last[None, :], self.sc.n)
         theta = float(attitude_errors(tr, self.sc)[0])
@@ -210,8 +216,6 @@ class Swarm:
         self.agents: list[Child] = []
         self.gate_wall: float | None = None
         self.end_seen = False
-        from loadshare.tools.faults import FaultDirector
-
         self.director = FaultDirector(self)
         """Kill/restart faults (tools/faults.py)."""
 
@@ -297,6 +301,7 @@ class Swarm:
                     c.proc.wait()
         for c in self.children:
             c.log.close()
+        self.director.close_logs()
 
     def wait_end(self, timeout_s: float) -> None:
         """Wait for every process to end by itself (bounded)."""
@@ -334,29 +339,25 @@ def run(args: argparse.Namespace) -> int:
     if args.dialect:
         sc = dataclasses.replace(sc, network=dataclasses.replace(sc.network, dialect=args.dialect))
     if not (math.isfinite(args.speed) and 0 < args.speed <= 1000):
-        raise CliError(f"--speed {args.speed} is out of range (allowed: > 0 and <= 1000)")
+        raise UserError(f"--speed {args.speed} is out of range (allowed: > 0 and <= 1000)")
     for name in ("startup_timeout", "stall_timeout"):
         if not getattr(args, name) > 0:
-            raise CliError(f"--{name.replace('_', '-')} must be > 0")
-    from loadshare.bridge.signing import SigningKeyError, key_for
-
+            raise UserError(f"--{name.replace('_', '-')} must be > 0")
     try:
         for i in range(sc.n):
             key_for(sc, i)
     except SigningKeyError as exc:
-        raise CliError(str(exc)) from None
+        raise UserError(str(exc)) from None
     _check_ports_free(sc)
     out = Path(args.out or f"runs/{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
-    from loadshare.tools.report import save_scenario
-
     save_scenario(out, sc)
     swarm = Swarm(sc, args.scenario, out, args)
     progress = Progress(args.quiet)
     interrupted = False
     failure: str | None = None
 
-    def on_signal(signum, frame):  # noqa: ARG001
+    def on_signal(signum, frame):
         raise _Interrupted()
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -388,8 +389,6 @@ def run(args: argparse.Namespace) -> int:
         for s, h in old.items():
             signal.signal(s, h)
     if not args.quiet:
-        from loadshare.tools.report import metrics_table
-
         if summary is not None:
             print(metrics_table(summary, summary.get("reference_metrics")))
             dev = summary.get("deviation_from_reference")
@@ -444,12 +443,6 @@ def _follow(swarm: Swarm, tail: TruthTail, progress: Progress, args: argparse.Na
 
 def _report(sc: Scenario, out: Path, swarm: Swarm, args: argparse.Namespace, wall: float, interrupted: bool, failure: str | None) -> dict[str, Any] | None:
     """Summary, figures and report from whatever the run left."""
-    from loadshare.tools.metrics import deviation, summarize
-    from loadshare.tools.plots import render_all
-    from loadshare.tools.records import load_truth
-    from loadshare.tools.reference import run_reference
-    from loadshare.tools.reference_cli import write_summary
-    from loadshare.tools.report import write_report
 
     try:
         tr = load_truth(out / "truth.csv")

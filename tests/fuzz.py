@@ -14,12 +14,11 @@ may command a vehicle), which is what MAVLink 2 signing is for. So every message
 
 from __future__ import annotations
 
-import os
 import random
 import struct
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
+from loadshare.bridge.mav import mavutil
+from loadshare.bridge.neighbours import encode_state
 
 __all__ = ["FrameFuzzer", "garbage_states"]
 
@@ -68,7 +67,7 @@ class FrameFuzzer:
     def _pack(self, msg_id: int) -> bytes | None:
         cls = _mavlink.mavlink_map[msg_id]
         values = {}
-        for name, ftype, alen in zip(cls.fieldnames, cls.fieldtypes, cls.array_lengths):
+        for name, ftype, alen in zip(cls.fieldnames, cls.fieldtypes, cls.array_lengths, strict=False):
             values[name] = self._value(ftype, alen)
         if "target_system" in values:
             values["target_system"] = self.rng.randint(self.n + 1, 255)  # never ours, never broadcast
@@ -111,8 +110,6 @@ class FrameFuzzer:
 
 def garbage_states(rng: random.Random, agent_id: int) -> bytes:
     """A payload that the neighbour bus must drop (bad magic, version, length, flags or non-finite)."""
-    from loadshare.bridge.neighbours import encode_state
-
     good = bytearray(encode_state(agent_id, rng.randint(0, 2**32 - 1), rng.randint(0, 2**32 - 1), (1.0, 2.0, 3.0)))
     k = rng.randrange(6)
     if k == 0:

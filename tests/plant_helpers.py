@@ -5,27 +5,24 @@ Used by ``tests/test_plant_*.py``; real processes and real UDP on loopback.
 
 from __future__ import annotations
 
-import math
 import os
+import random
+import select
 import socket
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
+from loadshare.bridge.mav import mavutil
 
-__all__ = ["write_scenario", "PlantProcess", "Client", "Driver", "free_port_block", "PX4_OFFBOARD", "PX4_HOLD"]
+__all__ = ["write_scenario", "PlantProcess", "Client", "Driver", "free_port_block", "isolated_scenario", "SCENARIOS"]
 
-PX4_OFFBOARD = 393216
-PX4_HOLD = 50593792
 
 
 def free_port_block(count: int, lo: int = 24000, hi: int = 30000, tcp: bool = False) -> int:
     """A base port such that ``count`` consecutive UDP (and with ``tcp``, TCP) ports are free on 127.0.0.1 (best effort)."""
-    import random
-
     rng = random.Random(os.getpid() ^ int(time.time() * 1e6))
     kinds = (socket.SOCK_DGRAM, socket.SOCK_STREAM) if tcp else (socket.SOCK_DGRAM,)
     for _ in range(200):
@@ -182,10 +179,6 @@ class Client:
         self.m.close()
 
 
-def isclose(a: float, b: float, tol: float) -> bool:
-    return math.isfinite(a) and abs(a - b) <= tol
-
-
 class Driver:
     """A scripted multi-vehicle client: engages every vehicle, then answers every ATTITUDE_QUATERNION.
 
@@ -221,8 +214,6 @@ class Driver:
 
     def run(self, until, timeout: float = 60.0) -> None:
         """Serve until ``until(self)`` is true (checked after every message); raise on timeout."""
-        import select
-
         deadline = time.monotonic() + timeout
         socks = {c.m.port.fileno(): i for i, c in enumerate(self.clients)}
         while time.monotonic() < deadline:
@@ -251,3 +242,28 @@ class Driver:
 
     def of_type(self, i: int, t: str) -> list:
         return [m for m in self.log[i] if m.get_type() == t]
+
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIOS = ROOT / "scenarios"
+
+
+def isolated_scenario(src: Path, dst_dir: Path, **overrides: str) -> Path:
+    """Copy a scenario file and give it a private block of ports (UDP vehicles, TCP Zenoh, no GCS).
+
+    ``overrides``: extra ``key = value`` lines (TOML literals) for [network].
+    """
+    n = tomllib.loads(src.read_text())["formation"]["n"]
+    n = max(n, 16)
+    base = free_port_block(3 * n + 3, lo=30000, hi=60000, tcp=True)
+    lines = [
+        "",
+        "[network]",
+        f"offboard_base_port = {base}",
+        f"local_base_port = {base + n + 1}",
+        f"zenoh_base_port = {base + 2 * n + 2}",
+        "gcs_port = 0",
+    ] + [f"{k} = {v}" for k, v in overrides.items()]
+    dst = dst_dir / src.name
+    dst.write_text(src.read_text() + "\n".join(lines) + "\n")
+    return dst
