@@ -4,8 +4,8 @@ Every random decision is a pure function of (seed, the edge or vehicle, the mess
 :func:`uniform`, so a lockstep run with faults is as repeatable as one without: what is lost
 does not depend on timing or on how many messages went before.
 
-:class:`FaultyNeighbourBus` is a :class:`loadshare.bridge.neighbours.NeighbourBus` whose
-subscriber callbacks pass each neighbour message through the edge's faults first
+:class:`FaultyNeighbourBus` is a :class:`loadshare.bridge.neighbours.NeighbourBus` that passes
+each received neighbour message through the edge's faults before it takes it in
 (``[faults] zenoh_*``, docs/faults.md):
 
 * loss: a message is dropped with probability ``zenoh_loss_pct`` (counter ``fault_dropped``);
@@ -23,10 +23,8 @@ from __future__ import annotations
 
 import hashlib
 import struct
-import threading
-import time
 
-from loadshare.bridge.neighbours import DecodeError, NeighbourBus, decode_state, pick_stamp
+from loadshare.bridge.neighbours import DecodeError, NeighbourBus, decode_state
 
 __all__ = ["uniform", "EdgeFaults", "FaultyNeighbourBus"]
 
@@ -84,120 +82,56 @@ class EdgeFaults:
         return self.latency_ms if self.applies(sender) else 0
 
 
-class _Held:
-    """A held sample: the bytes of a Zenoh payload with the accessor the callback uses."""
-
-    __slots__ = ("payload",)
-
-    class _Bytes:
-        __slots__ = ("b",)
-
-        def __init__(self, b: bytes):
-            self.b = b
-
-        def to_bytes(self) -> bytes:
-            return self.b
-
-    def __init__(self, b: bytes):
-        self.payload = self._Bytes(b)
-
-
 class FaultyNeighbourBus(NeighbourBus):
     """A neighbour bus with the receiver-side edge faults of ``faults`` (see the module notes).
 
     Parameters are those of :class:`NeighbourBus` plus ``faults`` (``sc.faults``). With the
-    'wall' clock only loss and partition apply (latency needs the shared sim clock).
+    'wall' clock only loss and partition apply (latency needs the shared sim clock). The
+    faults act where the bus takes a received message in (:meth:`_on_state`, the consumer's
+    thread), so what the receiver sees is decided by the message's stamp alone.
     """
 
     def __init__(self, *args, faults, **kwargs):
         super().__init__(*args, **kwargs)
         self.edge_faults = EdgeFaults(faults, self.agent_id)
-        self._held: list[tuple[int, int, object]] = []  # (visible_at_ms, sender, sample)
-        self._held_lock = threading.Lock()
-        self._inner: dict[int, object] = {}
+        self._held: list[tuple[int, int, bytes, float]] = []  # (visible_at_ms, sender, payload, receipt time)
+        self._delay = {j: (self.edge_faults.delay_ms(j) if self.clock == "sim" else 0) for j in self.neighbours}
         for name in ("fault_dropped", "fault_partitioned", "fault_delayed"):
             self._counters[name] = 0
 
-    def _make_callback(self, key_id: int):
-        inner = super()._make_callback(key_id)
-        self._inner[key_id] = inner
-        ef = self.edge_faults
-        counters, cond = self._counters, self._cond
-        delay = ef.delay_ms(key_id) if self.clock == "sim" else 0
+    def _on_state(self, key_id: int, payload: bytes, t: float) -> None:
+        try:
+            stamp = decode_state(payload, t).time_boot_ms
+        except DecodeError:
+            super()._on_state(key_id, payload, t)  # the bus counts it
+            return
+        reason = self.edge_faults.verdict(key_id, stamp)
+        if reason is not None:
+            self._counters[reason] += 1
+            return
+        delay = self._delay.get(key_id, 0)
+        if delay:
+            self._held.append((stamp + delay, key_id, payload, t))
+            self._counters["fault_delayed"] += 1
+            return
+        super()._on_state(key_id, payload, t)
 
-        def on_sample(sample) -> None:
-            data = sample.payload.to_bytes()
-            try:
-                st = decode_state(data, time.monotonic())
-            except DecodeError:
-                inner(_Held(data))  # the bus counts it
-                return
-            reason = ef.verdict(key_id, st.time_boot_ms)
-            if reason is not None:
-                with cond:
-                    counters[reason] += 1
-                return
-            if delay:
-                with self._held_lock:
-                    self._held.append((st.time_boot_ms + delay, key_id, _Held(data)))
-                with cond:
-                    counters["fault_delayed"] += 1
-                return
-            inner(sample)
+    def _release(self, time_boot_ms: int) -> None:
+        """Hand every held message visible at ``time_boot_ms`` to the bus, in arrival order."""
+        if not self._held:
+            return
+        due = [h for h in self._held if h[0] <= time_boot_ms]
+        if due:
+            self._held = [h for h in self._held if h[0] > time_boot_ms]
+            for _, key_id, payload, t in due:
+                super()._on_state(key_id, payload, t)
 
-        return on_sample
+    def _target(self, j: int, time_boot_ms: int) -> int | None:
+        """The neighbour's message of ``stamp − latency``; None when the fault drops it."""
+        target = time_boot_ms - self._delay[j]
+        if target < 0 or self.edge_faults.verdict(j, target) is not None:
+            return None
+        return target
 
-    def _release(self, now_ms: int) -> None:
-        """Hand every held message visible at ``now_ms`` to the bus, in arrival order."""
-        with self._held_lock:
-            due = [h for h in self._held if h[0] <= now_ms]
-            if due:
-                self._held = [h for h in self._held if h[0] > now_ms]
-        for _, key_id, sample in due:
-            self._inner[key_id](sample)
-
-    def wait_for(self, time_boot_ms: int, timeout_s: float, *, skip_stale: bool = True):
-        """As :meth:`NeighbourBus.wait_for`, for the messages visible at ``time_boot_ms``.
-
-        Waits (bounded) for each neighbour's message stamped ``time_boot_ms − latency`` unless the
-        fault drops it; returns what is visible.
-        """
-        ef = self.edge_faults
-        deadline = time.monotonic() + timeout_s
-        need = {}
-        for j in self.neighbours:
-            target = time_boot_ms - ef.delay_ms(j) if self.clock == "sim" else time_boot_ms
-            if target < 0 or ef.verdict(j, target) is not None:
-                continue
-            need[j] = target
-        while True:
-            self._release(time_boot_ms)
-            with self._cond:
-                hist = self._history
-                missing = []
-                for j, target in need.items():
-                    h = hist[j]
-                    if h and h[-1].time_boot_ms >= target:
-                        continue
-                    if (skip_stale and h and self.clock == "sim"
-                            and time_boot_ms - h[-1].time_boot_ms > self._staleness_ms):
-                        continue
-                    missing.append(j)
-            if not missing:
-                break
-            if time.monotonic() >= deadline or self._session is None:
-                with self._cond:
-                    self._counters["wait_timeouts"] += 1
-                break
-            time.sleep(0.0002)
-        out = {}
-        with self._cond:
-            for j, h in self._history.items():
-                if h:
-                    out[j] = pick_stamp(h, need.get(j, time_boot_ms - ef.delay_ms(j)))
-        return out
-
-    def fresh(self, now_ms: int):
-        """As :meth:`NeighbourBus.fresh`, after releasing the messages visible at ``now_ms``."""
-        self._release(now_ms)
-        return super().fresh(now_ms)
+    def _pick_target(self, j: int, time_boot_ms: int) -> int:
+        return time_boot_ms - self._delay[j]

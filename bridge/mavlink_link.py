@@ -4,12 +4,14 @@ The link owns one pymavlink connection (any connection string, e.g. the
 PX4-style ``udpin:0.0.0.0:14540``), speaks MAVLink 2 as the vehicle's onboard
 computer (source system = the vehicle's system id, component 191
 MAV_COMP_ID_ONBOARD_COMPUTER) and keeps a typed, timestamped view of the
-vehicle's latest telemetry. It is single-threaded except for the 1 Hz heartbeat,
-which a small daemon thread sends under the same lock as every other send.
+vehicle's latest telemetry. It has no thread: the 1 Hz heartbeat and the command
+retransmissions are timers that :meth:`MavlinkLink.tick` serves when they are due
+(:meth:`MavlinkLink.next_deadline` says when), so many links can share one event loop.
 
-Incoming traffic is drained without blocking: :meth:`MavlinkLink.poll` waits on
-the socket with ``select`` up to a timeout, then parses every datagram that is
-queued (measured faster than a reader thread plus a queue, see docs/agents.md).
+Incoming traffic is drained without blocking: an event loop calls
+:meth:`MavlinkLink.read` when :meth:`MavlinkLink.fileno` is readable (it parses every
+queued datagram); :meth:`MavlinkLink.poll` does select + read + tick for a caller with
+no loop of its own (measured faster than a reader thread plus a queue, see docs/agents.md).
 
 Commands (COMMAND_LONG) go through :class:`CommandSender`: 0.5 s per try and 3
 retransmissions with an incremented ``confirmation`` (as pymavlink/MAVSDK do),
@@ -21,7 +23,6 @@ from __future__ import annotations
 
 import math
 import select
-import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -122,8 +123,8 @@ class VehicleView:
     """HEARTBEAT.base_mode flags."""
     custom_mode: int | None = None
     """HEARTBEAT.custom_mode (PX4 main<<16|sub<<24, ArduPilot mode number)."""
-    system_status: int = 0
-    """HEARTBEAT.system_status (MAV_STATE)."""
+    system_status: int | None = None
+    """HEARTBEAT.system_status (MAV_STATE); None before the first heartbeat."""
     heartbeat_wall: float = 0.0
     """Receive time of the last heartbeat [s, monotonic]."""
     landed_state: int | None = None
@@ -214,6 +215,10 @@ class CommandSender:
         pc.sent_at = now
         pc.deadline = now + COMMAND_TRY_S
 
+    def next_deadline(self) -> float:
+        """Earliest retransmission or timeout [s, monotonic] (inf when nothing is pending)."""
+        return min((pc.deadline for pc in self.pending.values()), default=math.inf)
+
     def tick(self, now: float) -> list[PendingCommand]:
         """Retransmit due commands; return the ones that timed out now."""
         out = []
@@ -254,9 +259,11 @@ class MavlinkLink:
         pymavlink connection string (``udpin:0.0.0.0:14540``, ``udpout:…``, ``tcp:…``, a serial device).
     sysid : int
         Target system id (vehicle i → i + 1); also this link's own source system.
+    heartbeat_period_s : float or None
+        Own HEARTBEAT period [s, wall] once :meth:`start_heartbeat` was called (default 1).
     """
 
-    def __init__(self, url: str, sysid: int):
+    def __init__(self, url: str, sysid: int, *, heartbeat_period_s: float = 1.0):
         self.url = url
         self.sysid = int(sysid)
         try:
@@ -275,9 +282,8 @@ class MavlinkLink:
         self.finished: list[PendingCommand] = []
         """Commands finished (acked or timed out) since the last :meth:`take_finished`."""
         self.counters = {"rx": 0, "rx_bad": 0, "tx_setpoints": 0, "tx_commands": 0, "tx_heartbeats": 0}
-        self._lock = threading.Lock()
-        self._hb_stop = threading.Event()
-        self._hb_thread: threading.Thread | None = None
+        self.heartbeat_period_s = float(heartbeat_period_s)
+        self._next_heartbeat = math.inf  # no heartbeat before start_heartbeat()
         self._fd = self.conn.fd if getattr(self.conn, "fd", None) is not None else None
         self._new_attitude = False
         # UDP: each datagram holds whole frames and is parsed on its own, so a torn or lying
@@ -285,90 +291,107 @@ class MavlinkLink:
         self._udp = isinstance(self.conn, mavutil.mavudp)
         self._parser = None
 
-    # ---- sending (all sends under one lock: the heartbeat thread shares the encoder)
+    def fileno(self) -> int | None:
+        """The descriptor to wait on for incoming traffic (None: poll instead, e.g. some serial ports)."""
+        return self._fd
+
+    # ---- sending
 
     def _send_command_long(self, command: int, confirmation: int, params) -> None:
-        with self._lock:
-            self.conn.mav.command_long_send(self.sysid, 1, command, confirmation, *params)
+        self.conn.mav.command_long_send(self.sysid, 1, command, confirmation, *params)
         self.counters["tx_commands"] += 1
 
     def send_heartbeat(self) -> None:
         """One HEARTBEAT as an onboard controller (MAV_TYPE_ONBOARD_CONTROLLER, autopilot INVALID)."""
-        with self._lock:
-            self.conn.mav.heartbeat_send(
-                mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE
-            )
+        self.conn.mav.heartbeat_send(
+            mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE
+        )
         self.counters["tx_heartbeats"] += 1
 
-    def start_heartbeat(self, period_s: float = 1.0) -> None:
-        """Send a heartbeat now and then every ``period_s`` from a daemon thread."""
-        if self._hb_thread is not None:
-            return
-
-        def loop():
-            while not self._hb_stop.is_set():
-                try:
-                    self.send_heartbeat()
-                except OSError:
-                    pass  # transient send error (e.g. no client address yet); next beat retries
-                self._hb_stop.wait(period_s)
-
-        self._hb_thread = threading.Thread(target=loop, name="mavlink-heartbeat", daemon=True)
-        self._hb_thread.start()
+    def start_heartbeat(self, period_s: float | None = None, now: float | None = None) -> None:
+        """Send a heartbeat now and then every ``period_s`` from :meth:`tick` (default: the constructor's)."""
+        if period_s is not None:
+            self.heartbeat_period_s = float(period_s)
+        self._next_heartbeat = time.monotonic() if now is None else now
+        self.tick(self._next_heartbeat)
 
     def send_velocity(self, time_boot_ms: int, v_ned: np.ndarray) -> None:
         """SET_POSITION_TARGET_LOCAL_NED: velocity [m/s, world NED], frame LOCAL_NED, mask 1479, yaw_rate 0."""
-        with self._lock:
-            self.conn.mav.set_position_target_local_ned_send(
-                int(time_boot_ms) & 0xFFFFFFFF,
-                self.sysid,
-                1,
-                mavlink.MAV_FRAME_LOCAL_NED,
-                VELOCITY_TYPE_MASK,
-                0.0, 0.0, 0.0,
-                float(v_ned[0]), float(v_ned[1]), float(v_ned[2]),
-                0.0, 0.0, 0.0,
-                0.0, 0.0,
-            )
+        self.conn.mav.set_position_target_local_ned_send(
+            int(time_boot_ms) & 0xFFFFFFFF,
+            self.sysid,
+            1,
+            mavlink.MAV_FRAME_LOCAL_NED,
+            VELOCITY_TYPE_MASK,
+            0.0, 0.0, 0.0,
+            float(v_ned[0]), float(v_ned[1]), float(v_ned[2]),
+            0.0, 0.0, 0.0,
+            0.0, 0.0,
+        )
         self.counters["tx_setpoints"] += 1
 
     def command(self, name: str, command: int, params, now: float | None = None) -> PendingCommand:
-        """Start a COMMAND_LONG (ack wait and retransmission run in :meth:`poll`)."""
+        """Start a COMMAND_LONG (ack wait and retransmission run in :meth:`tick`)."""
         return self.commands.start(name, command, params, time.monotonic() if now is None else now)
 
-    def request_interval(self, msg_id: int, rate_hz: float) -> PendingCommand:
-        """MAV_CMD_SET_MESSAGE_INTERVAL for ``msg_id`` at ``rate_hz``."""
-        return self.command(
-            f"interval_{msg_id}", mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, 1e6 / rate_hz, 0, 0, 0, 0, 0)
-        )
+    def request_interval(self, msg_id: int, rate_hz: float | None, now: float | None = None) -> PendingCommand:
+        """MAV_CMD_SET_MESSAGE_INTERVAL for ``msg_id`` at ``rate_hz`` (None: stop the message, interval −1)."""
+        interval = -1 if rate_hz is None else 1e6 / rate_hz
+        return self.command(f"interval_{msg_id}", mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                            (msg_id, interval, 0, 0, 0, 0, 0), now)
+
+    # ---- timers
+
+    def next_deadline(self) -> float:
+        """When :meth:`tick` has work next [s, monotonic]: heartbeat or command retransmission/timeout."""
+        return min(self._next_heartbeat, self.commands.next_deadline())
+
+    def tick(self, now: float) -> None:
+        """Send the heartbeat when due; retransmit due commands and finish timed-out ones."""
+        if now >= self._next_heartbeat:
+            try:
+                self.send_heartbeat()
+            except OSError:
+                pass  # transient send error (e.g. no client address yet); the next beat retries
+            # a late beat does not make up for the missed ones: the next is one period on
+            self._next_heartbeat = max(self._next_heartbeat + self.heartbeat_period_s, now)
+        if self.commands.pending:
+            self.finished.extend(self.commands.tick(now))
 
     # ---- receiving
 
+    def read(self, now: float | None = None) -> bool:
+        """Parse everything queued on the connection (no waiting); True if a new ATTITUDE_QUATERNION came."""
+        now = time.monotonic() if now is None else now
+        self._new_attitude = False
+        if self._udp:
+            self._read_datagrams(now)
+        else:
+            while True:
+                try:
+                    msg = self.conn.recv_msg()
+                except (OSError, ValueError) as exc:
+                    raise LinkError(f"MAVLink connection {self.url!r} failed: {exc}") from None
+                if msg is None:
+                    break
+                self._handle(msg, now)
+        return self._new_attitude
+
     def poll(self, timeout_s: float) -> bool:
-        """Wait up to ``timeout_s`` for traffic, then drain and parse all queued messages.
+        """Wait up to ``timeout_s`` for traffic (or the next timer), then :meth:`read` and :meth:`tick`.
 
         Returns True if at least one new ATTITUDE_QUATERNION arrived.
-        Command retransmissions and timeouts are handled here as well.
         """
         if timeout_s > 0 and self._fd is not None:
+            wait = min(timeout_s, max(0.0, self.next_deadline() - time.monotonic()))
             try:
-                select.select([self._fd], [], [], timeout_s)
+                select.select([self._fd], [], [], wait)
             except (OSError, ValueError):
                 pass
         now = time.monotonic()
-        self._new_attitude = False
-        if self._udp:
-            self._poll_datagrams(now)
-        while not self._udp:
-            try:
-                msg = self.conn.recv_msg()
-            except (OSError, ValueError) as exc:
-                raise LinkError(f"MAVLink connection {self.url!r} failed: {exc}") from None
-            if msg is None:
-                break
-            self._handle(msg, now)
-        self.finished.extend(self.commands.tick(now))
-        return self._new_attitude
+        new = self.read(now)
+        self.tick(now)
+        return new
 
     def _new_parser(self):
         p = new_parser(self.sysid, MAV_COMP_ID_ONBOARD_COMPUTER)
@@ -377,7 +400,7 @@ class MavlinkLink:
             signing.attach(p, self.conn.mav.signing)
         return p
 
-    def _poll_datagrams(self, now: float) -> None:
+    def _read_datagrams(self, now: float) -> None:
         """UDP: parse every queued datagram on its own; a torn tail is dropped (counted rx_bad)."""
         conn = self.conn
         if self._parser is None:
@@ -396,9 +419,7 @@ class MavlinkLink:
             if dg.torn:
                 self.counters["rx_bad"] += 1
                 self._parser = self._new_parser()
-            for m in msgs:
-                if m.get_type() != "BAD_DATA":
-                    conn.post_message(m)
+            for m in msgs:  # (no conn.post_message: nothing reads pymavlink's per-type cache)
                 self._handle(m, now)
 
     def take_finished(self) -> list[PendingCommand]:
@@ -448,8 +469,30 @@ class MavlinkLink:
         elif mtype == "STATUSTEXT":
             v.statustexts.append((int(msg.severity), str(msg.text)))
 
+    def dialect(self) -> str | None:
+        """'px4' | 'ardupilot' once a HEARTBEAT from (sysid, 1) arrived, else None.
+
+        Raises
+        ------
+        LinkError
+            The vehicle is an autopilot that is neither PX4 nor ArduPilot.
+        """
+        if self.view.autopilot is None:
+            return None
+        dialect = DIALECTS.get(self.view.autopilot)
+        if dialect is None:
+            raise LinkError(
+                f"vehicle sysid {self.sysid} on {self.url} is autopilot {self.view.autopilot}, "
+                "neither PX4 (12) nor ArduPilot (3)"
+            )
+        return dialect
+
+    def no_heartbeat_error(self, timeout_s: float) -> LinkError:
+        """The error for no HEARTBEAT within ``timeout_s`` (one line)."""
+        return LinkError(f"no HEARTBEAT from vehicle sysid {self.sysid} comp 1 on {self.url} within {timeout_s:g} s")
+
     def wait_heartbeat(self, timeout_s: float) -> str:
-        """Wait for a HEARTBEAT from (sysid, 1); return the dialect ('px4' | 'ardupilot').
+        """Wait (blocking) for a HEARTBEAT from (sysid, 1); return the dialect ('px4' | 'ardupilot').
 
         Raises
         ------
@@ -459,20 +502,12 @@ class MavlinkLink:
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
             self.poll(min(0.1, max(0.0, end - time.monotonic())))
-            if self.view.autopilot is not None:
-                dialect = DIALECTS.get(self.view.autopilot)
-                if dialect is None:
-                    raise LinkError(
-                        f"vehicle sysid {self.sysid} on {self.url} is autopilot {self.view.autopilot}, "
-                        "neither PX4 (12) nor ArduPilot (3)"
-                    )
+            dialect = self.dialect()
+            if dialect is not None:
                 return dialect
-        raise LinkError(f"no HEARTBEAT from vehicle sysid {self.sysid} comp 1 on {self.url} within {timeout_s:g} s")
+        raise self.no_heartbeat_error(timeout_s)
 
     def close(self) -> None:
-        """Stop the heartbeat thread and close the connection."""
-        self._hb_stop.set()
-        if self._hb_thread is not None:
-            self._hb_thread.join(timeout=2.0)
-        with self._lock:
-            self.conn.close()
+        """Close the connection (no more heartbeats)."""
+        self._next_heartbeat = math.inf
+        self.conn.close()

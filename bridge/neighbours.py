@@ -29,11 +29,14 @@ Decoding checks magic, version, exact length, finite floats and reserved flag bi
 Received messages that fail a check are dropped and counted, never raised; see
 :attr:`NeighbourBus.counters` for the counter names and the order of the checks.
 
-Threading: subscriber callbacks are plain Python callables, which zenoh-python runs on
-its own callback thread (the default ``indirect=True``; running them directly on the
-network thread with ``indirect=False`` was not faster here: p99 worse, GIL contention).
-They decode, take one lock, update the latest state and wake
-:meth:`NeighbourBus.wait_for` only when its last missing neighbour arrives.
+Threading: the Zenoh subscriber callbacks run on Zenoh's own threads (``indirect=False``:
+no extra Python callback thread per subscriber). They only append the raw payload to an
+:class:`Inbox` and wake its consumer through one file descriptor (an ``eventfd``, written at
+most once until drained). Decoding, checks and every bus state change happen in the thread
+that drains the inbox: the event loop of ``loadshare agent`` (one inbox for all the agents
+of a host process, :mod:`loadshare.agents.host`), or the caller of the blocking helpers
+:meth:`NeighbourBus.wait_for` / :meth:`NeighbourBus.wait_ready` (a bus without a given
+inbox has its own). No lock is taken on the hot path.
 """
 
 from __future__ import annotations
@@ -41,8 +44,9 @@ from __future__ import annotations
 import collections
 import logging
 import math
+import os
+import select
 import struct
-import threading
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -61,7 +65,9 @@ __all__ = [
     "state_key",
     "alive_key",
     "NeighbourBus",
+    "Inbox",
     "COUNTER_NAMES",
+    "pick_stamp",
 ]
 
 MAGIC = b"LSNB"
@@ -224,6 +230,97 @@ def pick_stamp(history, time_boot_ms: int) -> "NeighbourState":
     return history[-1]
 
 
+class Inbox:
+    """Hands work from Zenoh's threads to one consumer thread, waking it through one descriptor.
+
+    :meth:`post` (any thread) appends ``(handler, a, b, c)`` and writes the descriptor only if
+    it is not signalled already; :meth:`dispatch` (the consumer) clears it and runs every queued
+    ``handler(a, b, c)`` in arrival order. Use :meth:`fileno` in a selector (Linux: an
+    ``eventfd``; elsewhere a pipe).
+
+    Attributes
+    ----------
+    touched : list
+        Buses whose state changed in a dispatch and were not yet taken by the consumer (each at
+        most once until it clears its ``changed`` flag).
+    wakeups : int
+        Descriptor writes so far (≤ the number of posts).
+    """
+
+    def __init__(self):
+        self._event = hasattr(os, "eventfd")
+        if self._event:
+            self._rfd = self._wfd = os.eventfd(0, os.EFD_NONBLOCK | os.EFD_CLOEXEC)
+        else:  # pragma: no cover - non-Linux fallback
+            self._rfd, self._wfd = os.pipe()
+            os.set_blocking(self._rfd, False)
+            os.set_blocking(self._wfd, False)
+        self._q: collections.deque = collections.deque()
+        self._signalled = False
+        self._closed = False
+        self.touched: list = []
+        self.wakeups = 0
+
+    def fileno(self) -> int:
+        """The descriptor that becomes readable when work is queued."""
+        return self._rfd
+
+    @property
+    def queued(self) -> bool:
+        """True when work waits for :meth:`dispatch`."""
+        return bool(self._q)
+
+    def post(self, handler, a, b, c) -> None:
+        """Queue ``handler(a, b, c)`` for the consumer (called from Zenoh's threads)."""
+        self._q.append((handler, a, b, c))
+        if not self._signalled and not self._closed:
+            self._signalled = True
+            self.wakeups += 1
+            try:
+                if self._event:
+                    os.eventfd_write(self._wfd, 1)
+                else:  # pragma: no cover
+                    os.write(self._wfd, b"\0")
+            except OSError:
+                pass  # closed under a late callback: nothing waits any more
+
+    def dispatch(self) -> int:
+        """Clear the descriptor, then run the queued work (consumer thread); returns how many ran."""
+        try:
+            os.read(self._rfd, 8 if self._event else 4096)
+        except (BlockingIOError, OSError):
+            pass
+        # cleared after the read: a post between the read and here writes again (spurious
+        # wake-up at worst); cleared before the read, a post in between would be lost
+        self._signalled = False
+        q = self._q
+        n = 0
+        while q:
+            handler, a, b, c = q.popleft()
+            handler(a, b, c)
+            n += 1
+        return n
+
+    def wait(self, timeout_s: float) -> bool:
+        """Block up to ``timeout_s`` until work is queued; True if it is."""
+        if self._q:
+            return True
+        try:
+            ready, _, _ = select.select([self._rfd], [], [], max(0.0, timeout_s))
+        except (OSError, ValueError):
+            return False
+        return bool(ready)
+
+    def close(self) -> None:
+        """Close the descriptor (idempotent); later posts are queued but wake nobody."""
+        if self._closed:
+            return
+        self._closed = True
+        os.close(self._rfd)
+        if self._wfd != self._rfd:
+            os.close(self._wfd)
+
+
 class NeighbourBus:
     """Publish this agent's state and receive its graph neighbours' over Zenoh.
 
@@ -237,8 +334,15 @@ class NeighbourBus:
         Graph neighbour ids; one subscriber is declared per neighbour key.
     known_ids : iterable of int
         All ids of the swarm (``range(sc.n)``); others are counted as unknown.
-    config : zenoh.Config
-        Session configuration (``loadshare.bridge.zenoh_config``).
+    config : zenoh.Config, optional
+        Configuration of a session of this bus's own (``loadshare.bridge.zenoh_config``).
+    session : zenoh.Session, optional
+        An open session to declare this bus's publisher, subscribers and token on instead
+        (shared by the agents of one host process; not closed by the bus). Give exactly one
+        of ``config`` and ``session``.
+    inbox : Inbox, optional
+        Where the subscriber callbacks queue received messages (one per host process);
+        default: one of this bus's own.
     staleness_s : float
         A neighbour whose latest stamp is older than this [s of sim time] is not fresh.
     clock : {'sim', 'wall'}
@@ -246,6 +350,9 @@ class NeighbourBus:
         (``time.monotonic()``), ``now_ms`` ignored.
     logger : logging.Logger, optional
         Default: this module's logger.
+    record_receipts : bool
+        Keep ``[time_boot_ms, receive_wall_time]`` of every accepted message per neighbour in
+        :attr:`receipts` (benchmarks).
 
     Notes
     -----
@@ -256,8 +363,13 @@ class NeighbourBus:
     neighbour), ``dropped_id_mismatch`` (payload id ≠ id in the key), ``dropped_duplicate``
     (seq equal to the last accepted), ``dropped_out_of_order`` (seq lower), else
     ``received``. ``stale_edges`` / ``recovered_edges`` count edge transitions seen by
-    :meth:`fresh`, ``wait_timeouts`` the :meth:`wait_for` calls that timed out.
+    :meth:`fresh`, ``wait_timeouts`` the waits for a stamp that timed out.
     A publisher that restarts must continue its seq (use the control step index).
+
+    Event-driven use (no blocking): after :meth:`open`, the owner of the inbox calls
+    :meth:`Inbox.dispatch` when its descriptor is readable; a bus whose state changed sets
+    :attr:`changed` and appears in ``inbox.touched``. :meth:`pending` / :meth:`still_pending`
+    / :meth:`pick` are the parts of :meth:`wait_for`.
     """
 
     def __init__(
@@ -267,15 +379,20 @@ class NeighbourBus:
         neighbours: Iterable[int],
         known_ids: Iterable[int],
         *,
-        config: zenoh.Config,
+        config: zenoh.Config | None = None,
+        session: zenoh.Session | None = None,
+        inbox: Inbox | None = None,
         staleness_s: float,
         clock: str = "sim",
         logger: logging.Logger | None = None,
+        record_receipts: bool = False,
     ):
         if clock not in ("sim", "wall"):
             raise ValueError(f"clock must be 'sim' or 'wall', got {clock!r}")
         if not staleness_s > 0:
             raise ValueError(f"staleness_s must be > 0, got {staleness_s}")
+        if (config is None) == (session is None):
+            raise ValueError("give exactly one of config (own session) and session (shared)")
         self.swarm = _check_swarm(swarm)
         self.agent_id = int(agent_id)
         self.neighbours = tuple(sorted({int(j) for j in neighbours}))
@@ -289,26 +406,29 @@ class NeighbourBus:
         self.clock = clock
         self.log = logger or logging.getLogger(__name__)
         self._config = config
+        self._shared_session = session
+        self._own_inbox = inbox is None
+        self.inbox = Inbox() if inbox is None else inbox
         self._neighbour_set = frozenset(self.neighbours)
-        self._cond = threading.Condition(threading.Lock())
         self._counters = dict.fromkeys(COUNTER_NAMES, 0)
         self._last_seq: dict[int, int] = {}
         self._history: dict[int, collections.deque] = {j: collections.deque(maxlen=_HISTORY) for j in self.neighbours}
         self._edge_fresh: dict[int, bool | None] = dict.fromkeys(self.neighbours)
-        self._wait_stamp = -1
-        self._pending: set[int] = set()
         self._alive: set[int] = set()
         self._session: zenoh.Session | None = None
         self._publisher = None
         self._entities: list = []
+        self.changed = False
+        """Set when a message or a liveliness change was accepted; the consumer clears it."""
+        self.receipts: dict[int, list] | None = {j: [] for j in self.neighbours} if record_receipts else None
 
     # ------------------------------------------------------------------ lifecycle
 
     def open(self) -> NeighbourBus:
-        """Open the Zenoh session, declare the publisher, subscribers and liveliness token."""
+        """Open the session (or use the shared one), declare the publisher, subscribers and token."""
         if self._session is not None:
             return self
-        self._session = zenoh.open(self._config)
+        self._session = zenoh.open(self._config) if self._config is not None else self._shared_session
         try:
             self._publisher = self._session.declare_publisher(
                 state_key(self.swarm, self.agent_id),
@@ -318,10 +438,10 @@ class NeighbourBus:
             )
             for j in self.neighbours:
                 self._entities.append(self._session.declare_subscriber(
-                    state_key(self.swarm, j), self._make_callback(j)))
+                    state_key(self.swarm, j), zenoh.handlers.Callback(self._make_callback(j), indirect=False)))
                 self._entities.append(self._session.liveliness().declare_subscriber(
                     alive_key(self.swarm, j),
-                    self._make_alive_callback(j), history=True))
+                    zenoh.handlers.Callback(self._make_alive_callback(j), indirect=False), history=True))
             self._entities.append(self._session.liveliness().declare_token(alive_key(self.swarm, self.agent_id)))
         except Exception:
             self.close()
@@ -329,7 +449,7 @@ class NeighbourBus:
         return self
 
     def close(self) -> None:
-        """Undeclare everything and close the session (idempotent)."""
+        """Undeclare everything and close the own session and inbox (idempotent)."""
         session, self._session = self._session, None
         if session is None:
             return
@@ -345,9 +465,10 @@ class NeighbourBus:
             except zenoh.ZError as exc:
                 self.log.debug("undeclare publisher failed: %s", exc)
             self._publisher = None
-        session.close()
-        with self._cond:
-            self._cond.notify_all()
+        if self._config is not None:
+            session.close()
+        if self._own_inbox:
+            self.inbox.close()
 
     def __enter__(self) -> NeighbourBus:
         return self.open()
@@ -360,61 +481,74 @@ class NeighbourBus:
         """The underlying Zenoh session (None when closed)."""
         return self._session
 
-    # ------------------------------------------------------------------ callbacks (Zenoh threads)
+    # ------------------------------------------------------------------ receiving
 
     def _make_callback(self, key_id: int):
-        counters = self._counters
-        cond = self._cond
-        known = self.known_ids
-        nbrs = self._neighbour_set
-        last_seq = self._last_seq
-        history = self._history[key_id]
+        post = self.inbox.post
+        handler = self._on_state
         monotonic = time.monotonic
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            t = monotonic()
-            try:
-                st = decode_state(sample.payload.to_bytes(), t)
-            except DecodeError as exc:
-                with cond:
-                    counters[exc.reason] += 1
-                return
-            aid = st.agent_id
-            if aid not in known:
-                reason = "dropped_unknown_id"
-            elif aid not in nbrs:
-                reason = "dropped_not_neighbour"
-            elif aid != key_id:
-                reason = "dropped_id_mismatch"
-            else:
-                reason = None
-            with cond:
-                if reason is None:
-                    prev = last_seq.get(aid)
-                    if prev is not None and st.seq <= prev:
-                        reason = "dropped_duplicate" if st.seq == prev else "dropped_out_of_order"
-                if reason is not None:
-                    counters[reason] += 1
-                    return
-                last_seq[aid] = st.seq
-                history.append(st)
-                counters["received"] += 1
-                if aid in self._pending and st.time_boot_ms >= self._wait_stamp:
-                    self._pending.discard(aid)
-                    if not self._pending:
-                        cond.notify_all()
+        def on_sample(sample: zenoh.Sample) -> None:  # Zenoh's thread: queue the bytes, nothing else
+            post(handler, key_id, sample.payload.to_bytes(), monotonic())
 
         return on_sample
 
     def _make_alive_callback(self, j: int):
-        def on_alive(sample: zenoh.Sample) -> None:
-            with self._cond:
-                if sample.kind == zenoh.SampleKind.PUT:
-                    self._alive.add(j)
-                    self._cond.notify_all()
-                else:
-                    self._alive.discard(j)
+        post = self.inbox.post
+        handler = self._on_alive
+
+        def on_alive(sample: zenoh.Sample) -> None:  # Zenoh's thread
+            post(handler, j, sample.kind == zenoh.SampleKind.PUT, None)
+
         return on_alive
+
+    def _touch(self) -> None:
+        if not self.changed:
+            self.changed = True
+            self.inbox.touched.append(self)
+
+    def _on_state(self, key_id: int, payload: bytes, t: float) -> None:
+        """Decode, check and store one received message (consumer thread)."""
+        counters = self._counters
+        try:
+            st = decode_state(payload, t)
+        except DecodeError as exc:
+            counters[exc.reason] += 1
+            return
+        aid = st.agent_id
+        if aid not in self.known_ids:
+            reason = "dropped_unknown_id"
+        elif aid not in self._neighbour_set:
+            reason = "dropped_not_neighbour"
+        elif aid != key_id:
+            reason = "dropped_id_mismatch"
+        else:
+            prev = self._last_seq.get(aid)
+            if prev is not None and st.seq <= prev:
+                reason = "dropped_duplicate" if st.seq == prev else "dropped_out_of_order"
+            else:
+                reason = None
+        if reason is not None:
+            counters[reason] += 1
+            return
+        self._last_seq[aid] = st.seq
+        self._history[aid].append(st)
+        counters["received"] += 1
+        if self.receipts is not None:
+            self.receipts[aid].append([st.time_boot_ms, t])
+        self._touch()
+
+    def _on_alive(self, j: int, put: bool, _unused) -> None:
+        if put:
+            self._alive.add(j)
+        else:
+            self._alive.discard(j)
+        self._touch()
+
+    def _sync(self) -> None:
+        """Apply what the callbacks queued so far (any bus of the inbox)."""
+        if self.inbox.queued:
+            self.inbox.dispatch()
 
     # ------------------------------------------------------------------ API
 
@@ -447,69 +581,103 @@ class NeighbourBus:
         if self._publisher is None:
             raise RuntimeError("NeighbourBus is not open")
         self._publisher.put(payload)
-        with self._cond:
-            self._counters["published"] += 1
+        self._counters["published"] += 1
+
+    def ready(self) -> bool:
+        """True when every neighbour's liveliness token is visible (its subscribers exist)."""
+        self._sync()
+        return self._alive.issuperset(self.neighbours)
 
     def wait_ready(self, timeout_s: float) -> bool:
-        """Wait until every neighbour's liveliness token is visible (its subscribers exist).
-
-        Returns True when all neighbours are up, False on timeout.
-        """
+        """Wait until every neighbour's liveliness token is visible; False on timeout."""
         deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while not self._alive.issuperset(self.neighbours):
-                remaining = deadline - time.monotonic()
-                if remaining <= 0 or self._session is None:
-                    return False
-                self._cond.wait(remaining)
-            return True
+        while not self.ready():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0 or self._session is None:
+                return False
+            self.inbox.wait(remaining)
+        return True
 
     def missing(self) -> list[int]:
         """Neighbours whose liveliness token is not visible."""
-        with self._cond:
-            return [j for j in self.neighbours if j not in self._alive]
+        self._sync()
+        return [j for j in self.neighbours if j not in self._alive]
+
+    def _release(self, time_boot_ms: int) -> None:
+        """Hook: make the messages visible at ``time_boot_ms`` visible (the faulty bus holds some)."""
+
+    def _target(self, j: int, time_boot_ms: int) -> int | None:
+        """Hook: least stamp of neighbour j that answers a wait for ``time_boot_ms`` (None: none will)."""
+        return time_boot_ms
+
+    def pending(self, time_boot_ms: int, *, skip_stale: bool = True) -> dict[int, int]:
+        """Start of a wait for stamp ``time_boot_ms``: the neighbours still to be heard from.
+
+        A neighbour counts as arrived once a message with a stamp ≥ ``time_boot_ms`` was
+        accepted (delivery is in order). With ``skip_stale``, neighbours already stale at
+        ``time_boot_ms`` (sim clock; heard from before but older than the staleness bound)
+        are not waited for. Returns id → least stamp that answers (for :meth:`still_pending`).
+        """
+        self._sync()
+        self._release(time_boot_ms)
+        out: dict[int, int] = {}
+        for j, hist in self._history.items():
+            target = self._target(j, time_boot_ms)
+            if target is None or (hist and hist[-1].time_boot_ms >= target):
+                continue
+            if skip_stale and hist and self.clock == "sim" and time_boot_ms - hist[-1].time_boot_ms > self._staleness_ms:
+                continue
+            out[j] = target
+        return out
+
+    def still_pending(self, pending: dict[int, int], time_boot_ms: int) -> dict[int, int]:
+        """The part of a :meth:`pending` result that has not arrived yet."""
+        self._sync()
+        self._release(time_boot_ms)
+        hist = self._history
+        return {j: s for j, s in pending.items() if not (hist[j] and hist[j][-1].time_boot_ms >= s)}
+
+    def count_wait_timeout(self) -> None:
+        """Count one wait for a stamp that ended at its deadline (counter ``wait_timeouts``)."""
+        self._counters["wait_timeouts"] += 1
+
+    def _pick_target(self, j: int, time_boot_ms: int) -> int:
+        return time_boot_ms
+
+    def pick(self, time_boot_ms: int) -> dict[int, NeighbourState]:
+        """id → state for every neighbour heard from: the message with exactly the stamp that
+        answers ``time_boot_ms`` if it is among the recent ones, else the latest."""
+        self._sync()
+        self._release(time_boot_ms)
+        return {j: pick_stamp(h, self._pick_target(j, time_boot_ms)) for j, h in self._history.items() if h}
 
     def wait_for(self, time_boot_ms: int, timeout_s: float, *, skip_stale: bool = True) -> dict[int, NeighbourState]:
-        """Wait (bounded) until every neighbour's message stamped ``time_boot_ms`` arrived.
+        """Wait (bounded, blocking) until every neighbour's message stamped ``time_boot_ms`` arrived.
 
-        A neighbour counts as arrived once any message with a stamp ≥ ``time_boot_ms``
-        was accepted (delivery is in order). With ``skip_stale`` (default), neighbours that
-        are already stale at ``time_boot_ms`` (sim clock; heard from before but older than
-        the staleness bound) are not waited for, so a dead neighbour costs timeouts only
-        until it goes stale; a recovering one then rejoins one step late (its message of
-        that step may still arrive in time). ``skip_stale=False`` waits for every neighbour.
+        :meth:`pending` (who is waited for), :meth:`still_pending` until none is left or the
+        timeout, then :meth:`pick`. A dead neighbour costs timeouts only until it goes stale;
+        a recovering one then rejoins one step late. ``skip_stale=False`` waits for every neighbour.
 
         Returns
         -------
         dict
-            id → state for every neighbour heard from: the message with exactly that stamp
-            if it is among the recent ones, else the latest (use :meth:`fresh` for ages).
+            id → state for every neighbour heard from (see :meth:`pick`; :meth:`fresh` for ages).
         """
         deadline = time.monotonic() + timeout_s
-        with self._cond:
-            pending = set()
-            for j, hist in self._history.items():
-                if hist and hist[-1].time_boot_ms >= time_boot_ms:
-                    continue
-                if skip_stale and hist and self.clock == "sim" and time_boot_ms - hist[-1].time_boot_ms > self._staleness_ms:
-                    continue
-                pending.add(j)
-            self._pending = pending
-            self._wait_stamp = time_boot_ms
-            while self._pending:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0 or self._session is None:
-                    self._counters["wait_timeouts"] += 1
-                    break
-                self._cond.wait(remaining)
-            self._pending = set()
-            self._wait_stamp = -1
-            return {j: pick_stamp(hist, time_boot_ms) for j, hist in self._history.items() if hist}
+        left = self.pending(time_boot_ms, skip_stale=skip_stale)
+        while left:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0 or self._session is None:
+                self.count_wait_timeout()
+                break
+            self.inbox.wait(remaining)
+            left = self.still_pending(left, time_boot_ms)
+        return self.pick(time_boot_ms)
 
     def latest(self) -> dict[int, NeighbourState]:
         """Latest accepted state of every neighbour heard from."""
-        with self._cond:
-            return {j: h[-1] for j, h in self._history.items() if h}
+        self._sync()
+        return {j: h[-1] for j, h in self._history.items() if h}
 
     def fresh(self, now_ms: int) -> dict[int, NeighbourState]:
         """Neighbours whose latest message is not older than the staleness bound.
@@ -518,47 +686,42 @@ class NeighbourBus:
         warning when an edge goes stale (also when a neighbour was never heard from once
         ``now_ms`` exceeds the bound) and one info line when it recovers.
         """
+        self._sync()
+        self._release(now_ms)
         now_wall = time.monotonic()
         out: dict[int, NeighbourState] = {}
-        events = []
-        with self._cond:
-            for j, hist in self._history.items():
-                st = hist[-1] if hist else None
-                if st is None:
-                    ok, age = False, None
-                elif self.clock == "sim":
-                    age = now_ms - st.time_boot_ms
-                    ok = age <= self._staleness_ms
-                else:
-                    age = (now_wall - st.receive_wall_time) * 1000.0
-                    ok = age <= self._staleness_ms
-                if ok:
-                    out[j] = st
-                prev = self._edge_fresh[j]
-                if ok:
-                    if prev is False:
-                        self._counters["recovered_edges"] += 1
-                        events.append((logging.INFO, j, st, age))
-                    self._edge_fresh[j] = True
-                elif st is not None or now_ms > self._staleness_ms:  # grace until the bound at start
-                    if prev is not False:
-                        self._counters["stale_edges"] += 1
-                        events.append((logging.WARNING, j, st, age))
-                    self._edge_fresh[j] = False
-        for level, j, st, age in events:
-            if level == logging.INFO:
-                self.log.info("agent %d: neighbour %d fresh again (age %.0f ms, stamp %d ms)",
-                              self.agent_id, j, age, st.time_boot_ms)
-            elif st is None:
-                self.log.warning("agent %d: neighbour %d never heard from by t = %d ms; dropping its edge",
-                                 self.agent_id, j, now_ms)
+        for j, hist in self._history.items():
+            st = hist[-1] if hist else None
+            if st is None:
+                ok, age = False, None
+            elif self.clock == "sim":
+                age = now_ms - st.time_boot_ms
+                ok = age <= self._staleness_ms
             else:
-                self.log.warning("agent %d: neighbour %d stale (age %.0f ms > %.0f ms); dropping its edge",
-                                 self.agent_id, j, age, self._staleness_ms)
+                age = (now_wall - st.receive_wall_time) * 1000.0
+                ok = age <= self._staleness_ms
+            if ok:
+                out[j] = st
+            prev = self._edge_fresh[j]
+            if ok:
+                if prev is False:
+                    self._counters["recovered_edges"] += 1
+                    self.log.info("agent %d: neighbour %d fresh again (age %.0f ms, stamp %d ms)",
+                                  self.agent_id, j, age, st.time_boot_ms)
+                self._edge_fresh[j] = True
+            elif st is not None or now_ms > self._staleness_ms:  # grace until the bound at start
+                if prev is not False:
+                    self._counters["stale_edges"] += 1
+                    if st is None:
+                        self.log.warning("agent %d: neighbour %d never heard from by t = %d ms; dropping its edge",
+                                         self.agent_id, j, now_ms)
+                    else:
+                        self.log.warning("agent %d: neighbour %d stale (age %.0f ms > %.0f ms); dropping its edge",
+                                         self.agent_id, j, age, self._staleness_ms)
+                self._edge_fresh[j] = False
         return out
 
     @property
     def counters(self) -> dict[str, int]:
         """Snapshot of the counters (names in the class notes)."""
-        with self._cond:
-            return dict(self._counters)
+        return dict(self._counters)

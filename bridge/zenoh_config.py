@@ -1,10 +1,13 @@
 """Zenoh session configurations of the neighbour bus (built with zenoh's own API only).
 
-Three cases, chosen by :func:`zenoh_config_for_agent`:
+Three cases, chosen by :func:`zenoh_config_for_agent` (one agent) or
+:func:`zenoh_config_for_host` (one session for the agents of one ``loadshare agent`` process):
 
 1. **Default (single host, no router)** — peer mode on explicit loopback endpoints.
    Agent i listens on ``tcp/127.0.0.1:<zenoh_port(i)>`` (``loadshare.bridge.ports``)
-   and connects to the endpoints of its graph neighbours. Multicast scouting is off.
+   and connects to the endpoints of its graph neighbours (a session shared by several
+   agents listens on all their endpoints and connects to the neighbours hosted
+   elsewhere). Multicast scouting is off.
    Gossip scouting is off as well: in Zenoh 1.10 gossip is on by default
    (``multihop: false``, peers autoconnect to gossiped peers and routers), so a peer
    that is connected to two neighbours tells each about the other and they connect
@@ -32,7 +35,14 @@ from loadshare.bridge.errors import UserError
 from loadshare.bridge.ports import layout
 from loadshare.bridge.scenario import Scenario
 
-__all__ = ["graph_neighbours", "session_config", "zenoh_config_for_agent", "add_zenoh_arguments", "config_from_args"]
+__all__ = [
+    "graph_neighbours",
+    "session_config",
+    "zenoh_config_for_agent",
+    "zenoh_config_for_host",
+    "add_zenoh_arguments",
+    "config_from_args",
+]
 
 _MODES = ("peer", "client", "router")
 
@@ -123,19 +133,46 @@ def zenoh_config_for_agent(
     ValueError
         Both options given, bad id, bad endpoint or unreadable file.
     """
+    return zenoh_config_for_host(sc, [agent_id], zenoh_config_file, zenoh_connect)
+
+
+def zenoh_config_for_host(
+    sc: Scenario,
+    agent_ids,
+    zenoh_config_file: str | None = None,
+    zenoh_connect: str | None = None,
+) -> zenoh.Config:
+    """Zenoh configuration of one session shared by the agents ``agent_ids`` of one process.
+
+    Default case: peer mode listening on every hosted agent's endpoint (so that the other
+    processes reach each of them where they expect it) and connecting to the endpoints of the
+    graph neighbours that are hosted elsewhere; for one id this is exactly
+    :func:`zenoh_config_for_agent`. With ``zenoh_config_file`` / ``zenoh_connect`` the session
+    is configured as for a single agent.
+
+    Raises
+    ------
+    ValueError
+        Both options given, no or bad ids, bad endpoint or unreadable file.
+    """
+    ids = sorted({int(i) for i in agent_ids})
     if zenoh_config_file is not None and zenoh_connect is not None:
         raise ValueError("give either --zenoh-config or --zenoh-connect, not both")
-    if not 0 <= agent_id < sc.n:
-        raise ValueError(f"agent id {agent_id} out of range 0..{sc.n - 1}")
+    if not ids:
+        raise ValueError("no agent ids")
+    for i in ids:
+        if not 0 <= i < sc.n:
+            raise ValueError(f"agent id {i} out of range 0..{sc.n - 1}")
     if zenoh_config_file is not None:
         return session_config(listen=None, connect=None, config_file=zenoh_config_file)
     if zenoh_connect is not None:
         return session_config(listen=[], connect=[zenoh_connect], mode="client")
     ports = layout(sc)
-    neighbours = graph_neighbours(sc, agent_id)
+    hosted = set(ids)
+    outside = sorted({j for i in ids for j in graph_neighbours(sc, i) if j not in hosted})
     return session_config(
-        listen=[ports.zenoh_endpoint(agent_id)],
-        connect=[ports.zenoh_endpoint(j) for j in neighbours],
+        listen=[ports.zenoh_endpoint(i) for i in ids],
+        connect=[ports.zenoh_endpoint(j) for j in outside],
         mode="peer",
     )
 
@@ -149,13 +186,15 @@ def add_zenoh_arguments(parser) -> None:
                        help="client mode: connect to this router/peer endpoint, e.g. tcp/10.0.0.5:7447")
 
 
-def config_from_args(sc: Scenario, agent_id: int, args) -> zenoh.Config:
-    """:func:`zenoh_config_for_agent` from parsed :func:`add_zenoh_arguments` options.
+def config_from_args(sc: Scenario, agent_ids, args) -> zenoh.Config:
+    """:func:`zenoh_config_for_host` from parsed :func:`add_zenoh_arguments` options.
 
-    Raises ``loadshare.bridge.errors.UserError`` (one line) on bad input.
+    ``agent_ids``: one id (int) or the ids sharing the session. Raises
+    ``loadshare.bridge.errors.UserError`` (one line) on bad input.
     """
+    ids = [agent_ids] if isinstance(agent_ids, int) else list(agent_ids)
     try:
-        return zenoh_config_for_agent(sc, agent_id, getattr(args, "zenoh_config", None),
-                                      getattr(args, "zenoh_connect", None))
+        return zenoh_config_for_host(sc, ids, getattr(args, "zenoh_config", None),
+                                     getattr(args, "zenoh_connect", None))
     except ValueError as exc:
         raise UserError(str(exc)) from None

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pytest
 
+from loadshare.bridge.events import read_events
 from loadshare.bridge.mav import mavutil
 from loadshare.tools.cli import main
 
@@ -322,15 +323,47 @@ def test_ardupilot_landed_guided_arm_retry_takeoff_then_velocity(tmp_path):
     assert err.count("event=arm_refused") == 2 and "Need Position Estimate" in err, err
 
 
-def test_heartbeat_timeout_is_one_clear_line(tmp_path):
+def test_connect_timeout_is_one_clear_line(tmp_path):
     base = 25550
     sc = write_scenario(tmp_path, "wire-silent", "px4", base)
     proc = subprocess.run([sys.executable, "-m", "loadshare.tools.cli", "agent", "--id", "0", "--scenario", str(sc),
-                           "--mavlink", f"udpin:127.0.0.1:{base}", "--heartbeat-timeout", "1"],
+                           "--mavlink", f"udpin:127.0.0.1:{base}", "--connect-timeout", "1"],
                           capture_output=True, text=True, timeout=30)
     assert proc.returncode != 0
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and "no HEARTBEAT from vehicle sysid 1" in lines[0], proc.stderr
+    assert len(lines) == 1 and "no HEARTBEAT from vehicle sysid 1" in lines[0] and "within 1 s" in lines[0], proc.stderr
+
+
+def test_waits_for_the_first_heartbeat_with_progress_then_connects(tmp_path):
+    """No --connect-timeout: the agent waits as long as it takes (a real autopilot may boot for
+    a minute), says so every 5 s, then connects and flies when the vehicle finally appears."""
+    base = 25570
+    sc = write_scenario(tmp_path, "wire-late", "px4", base)
+    events = tmp_path / "agent.events.jsonl"
+    agent = start_agent(sc, "--mavlink", f"udpin:127.0.0.1:{base}", "--heartbeat-timeout", "1",
+                        "--events", str(events))
+    veh = FakeVehicle("px4", base)
+    try:
+        wait_until(lambda: events.exists() and "waiting_heartbeat" in events.read_text(), 30, "a progress line")
+        assert agent.poll() is None, agent.communicate()[1]
+        veh.start()
+        wait_until(lambda: veh.custom_mode == PX4_OFFBOARD, 30, "OFFBOARD after the late vehicle")
+        rc, err = stop_agent(agent)
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+        veh.stop()
+    assert rc == 0, err
+    progress = [ln for ln in err.splitlines() if ln.startswith("event=waiting_heartbeat")]
+    assert len(progress) == 1 and "waiting for HEARTBEAT from sysid 1 on udpin:127.0.0.1:25570: 5 s" in progress[0], err
+    ev = read_events(events)
+    assert {e["source"] for e in ev} == {"agent0"} and all(e["agent"] == 0 for e in ev)
+    names = [e["event"] for e in ev]
+    assert names.index("waiting_heartbeat") < names.index("connected") < names.index("summary") < names.index("exit")
+    connected = next(e for e in ev if e["event"] == "connected")
+    assert connected["neighbours"] == "freshest" and connected["dialect"] == "px4"
+    assert ev[-1]["event"] == "exit" and ev[-1]["code"] == 0
+    assert [e["phase"] for e in ev if e["event"] == "phase"][:4] == ["prestream", "arm", "offboard", "active"]
 
 
 @pytest.mark.parametrize(

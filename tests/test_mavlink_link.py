@@ -85,6 +85,7 @@ def test_link_over_udp_with_a_pymavlink_vehicle():
         got = {}
         end = time.monotonic() + 5
         while len(got) < 3 and time.monotonic() < end:
+            link.poll(0.0)  # the heartbeat is a timer of the link, served by poll (no thread)
             m = veh.recv_match(blocking=True, timeout=0.2)
             if m is not None and m.get_type() in ("SET_POSITION_TARGET_LOCAL_NED", "COMMAND_LONG", "HEARTBEAT"):
                 got[m.get_type()] = m

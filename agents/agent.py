@@ -1,0 +1,755 @@
+"""One AM's agent as an event-driven object: link, lifecycle, neighbour bus and control law.
+
+An :class:`Agent` never blocks. The event loop that hosts it (:mod:`loadshare.agents.host`,
+one loop for every agent of a process) calls
+
+* :meth:`Agent.on_readable` when its MAVLink socket (:meth:`Agent.fileno`) is readable,
+* :meth:`Agent.on_bus` when its neighbour bus took in a message or a liveliness change,
+* :meth:`Agent.on_timer` once :attr:`Agent.deadline` [s, monotonic] has passed,
+
+and each call does what is due and sets the next deadline. A lone agent and a hosted one run
+exactly this code; hosted agents share the loop, the inbox descriptor of the bus callbacks
+and (by default) the Zenoh session, nothing else: each has its own socket, system id,
+lifecycle, command sender, publisher, subscribers, liveliness token and received history,
+and learns its neighbours' states only from its own bus subscriptions.
+
+States of one agent: ``connecting`` (waiting for the first HEARTBEAT, a progress line every
+5 s, bounded only by ``connect_timeout_s``) → ``rates`` (SET_MESSAGE_INTERVAL one by one) →
+``ready_wait`` (lockstep: the neighbours' liveliness tokens, bounded) → ``flying`` (the
+lifecycle; in its control phase one setpoint per ATTITUDE_QUATERNION sample) → ``done``.
+
+One control sample (contract 5) is split in two at the neighbour wait:
+
+1. :meth:`Agent._begin_sample` — q_IB = mavlink_quat_to_paper(q), ω = frd_to_paper_body(rates),
+   own position [m, world NED] (LOCAL_POSITION_NED, or GLOBAL_POSITION_INT about the scenario's
+   reference point) published on the bus *before* waiting;
+2. the neighbour mode: ``same-stamp lockstep`` (the plant in lockstep shares one clock: wait,
+   bounded, until every neighbour's message of this stamp is there — a state of the agent,
+   not a blocking call), ``freshest`` (real time, vehicles with their own clocks: use the
+   freshest neighbour states at once) or ``same-stamp wait`` (real time with
+   ``realtime_wait`` > 0 control periods: a short bounded wait);
+3. :meth:`Agent._finish_sample` — rel_j = R(q_IB)ᵀ (r_j − r_i), u_i = AgentController.step(...)
+   [m/s, body FLU], v_ned = C_FLIP R(q_IB) u_i sent in LOCAL_NED with type_mask 1479 and
+   the sample's time_boot_ms.
+
+A neighbour that has not arrived (or is stale) drops its edge term. See docs/agents.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import resource
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from loadshare.agents import lifecycle as lifecycle_module
+from loadshare.agents.control import AgentController, Observation
+from loadshare.agents.faults import bus_class
+from loadshare.agents.logs import EventLog
+from loadshare.bridge.frames import C_FLIP, frd_to_paper_body, mavlink_quat_to_paper, ned_to_paper_world, quat_rotmat
+from loadshare.bridge.mav import NOT_A_SAMPLE_MS, mavlink, msg_name, result_name
+from loadshare.bridge.mavlink_link import LinkError, MavlinkLink, geodetic_to_ned
+from loadshare.bridge.neighbours import Inbox, NeighbourBus
+from loadshare.bridge.scenario import Scenario
+from loadshare.bridge.signing import sign_connection
+
+__all__ = ["AgentOptions", "Agent", "neighbour_mode"]
+
+STREAM_PERIOD_S = 0.05  # lifecycle setpoint stream: 20 Hz (PX4 needs >= 2 Hz, we promise >= 10)
+CLIMB_SPEED_MPS = 1.0
+KEEPALIVE_S = 0.25  # real time only: re-send the last setpoint when telemetry pauses this long
+VEHICLE_GONE_S = 3.0  # while leaving: no heartbeat this long = the vehicle is gone
+SERVICE_IDLE_S = 0.02  # lifecycle update period without traffic, before control starts
+SERVICE_ACTIVE_S = 0.05  # ... and once the control loop owns the setpoints
+CONNECT_PROGRESS_S = 5.0  # a "waiting for HEARTBEAT" line this often
+POLL_S = 0.005  # links without a descriptor (rare serial setups) are read this often
+
+
+def neighbour_mode(lockstep: bool, realtime_wait: float) -> str:
+    """Name of the neighbour mode: 'same-stamp lockstep', 'freshest' or 'same-stamp wait ≤ F periods'."""
+    if lockstep:
+        return "same-stamp lockstep"
+    if realtime_wait > 0:
+        return f"same-stamp wait ≤ {realtime_wait:g} periods"
+    return "freshest"
+
+
+@dataclass(frozen=True)
+class AgentOptions:
+    """How one agent runs (``loadshare agent`` options, one set per hosted agent)."""
+
+    url: str
+    """pymavlink connection string of the vehicle."""
+    lockstep: bool = True
+    """The plant in lockstep (one shared clock): wait for the neighbours' same-stamp messages."""
+    realtime_wait: float = 0.0
+    """Real time: bound of a same-stamp neighbour wait [control periods]; 0 = freshest states at once."""
+    heartbeat_timeout_s: float = 10.0
+    """Give up when the vehicle sends no HEARTBEAT for this long after connecting [s, wall]."""
+    connect_timeout_s: float | None = None
+    """Bound on the wait for the first HEARTBEAT [s, wall]; None = as long as it takes."""
+    mavlink_key: bytes | None = None
+    """MAVLink 2 signing key (None = unsigned), bridge/signing.py."""
+    stop_setpoints_at_s: float | None = None
+    """Fault injection: no setpoints from this sim time [s] on."""
+    stats_path: Path | None = None
+    """Benchmark record (publish / neighbour receipt wall times, CPU) written here at exit."""
+
+    @property
+    def neighbour_mode(self) -> str:
+        """See :func:`neighbour_mode`."""
+        return neighbour_mode(self.lockstep, self.realtime_wait)
+
+
+@dataclass(frozen=True, slots=True)
+class _Sample:
+    """What one control sample saw when it began (the neighbour wait may come in between)."""
+
+    stamp: int
+    """time_boot_ms of the ATTITUDE_QUATERNION [ms]."""
+    q: np.ndarray
+    """q_IB [w, x, y, z], body FLU → world NWU."""
+    omega: np.ndarray
+    """Body rate [rad/s, body FLU]."""
+    R: np.ndarray
+    """R(q_IB) (3×3)."""
+    pos: np.ndarray | None
+    """Own position [m, world NED], None if not received."""
+
+
+# Transitional (CONTRACTS.md, "Agent lifecycle"): agent-lifecycle replaces Lifecycle(...) with
+# make_lifecycle(dialect, ..., end_state=...) and adds Status.system_status / Status.texts. Until
+# both branches are merged the agent builds whichever this lifecycle module offers.
+_STATUS_FIELDS = frozenset(f.name for f in dataclasses.fields(lifecycle_module.Status))
+
+
+def _make_lifecycle(dialect: str, sc: Scenario):
+    ag = sc.agent
+    make = getattr(lifecycle_module, "make_lifecycle", None)
+    if make is None:
+        return lifecycle_module.Lifecycle(dialect, takeoff_alt_m=ag.takeoff_alt_m, arm_timeout_s=ag.arm_timeout_s)
+    return make(dialect, takeoff_alt_m=ag.takeoff_alt_m, arm_timeout_s=ag.arm_timeout_s,
+                end_state=getattr(ag, "end_state", "hold"))
+
+
+def _make_status(**fields):
+    return lifecycle_module.Status(**{k: v for k, v in fields.items() if k in _STATUS_FIELDS})
+
+
+class Agent:
+    """One agent: its vehicle link, lifecycle, neighbour bus and control loop (event-driven).
+
+    Parameters
+    ----------
+    sc : Scenario
+    agent_id : int
+        0-based id; the vehicle is MAVLink system ``agent_id + 1``.
+    options : AgentOptions
+    log : EventLog
+        This agent's log lines and structured events.
+    inbox : Inbox
+        Where the bus callbacks queue received messages (one per host process).
+    zenoh_session : zenoh.Session, optional
+        The host's session to declare this agent's publisher, subscribers and token on.
+    zenoh_config : zenoh.Config, optional
+        Configuration of a session of this agent's own instead (give exactly one of the two).
+    """
+
+    def __init__(self, sc: Scenario, agent_id: int, options: AgentOptions, *, log: EventLog, inbox: Inbox,
+                 zenoh_session: zenoh.Session | None = None, zenoh_config: zenoh.Config | None = None):
+        if (zenoh_session is None) == (zenoh_config is None):
+            raise ValueError("give exactly one of zenoh_session and zenoh_config")
+        self.sc = sc
+        self.id = int(agent_id)
+        self.opts = options
+        self.log = log
+        self._inbox = inbox
+        self._zenoh_session = zenoh_session
+        self._zenoh_config = zenoh_config
+        self.ctrl = AgentController(sc, agent_id)
+        self.neighbours = self.ctrl.neighbours
+        self.state = "new"
+        """'new', 'connecting', 'rates', 'ready_wait', 'flying' or 'done'."""
+        self.deadline = math.inf
+        """When :meth:`on_timer` has work next [s, monotonic]."""
+        self.exit_code: int | None = None
+        """0 after a clean stop, non-zero after a failure; None while running."""
+        self.error: str | None = None
+        """One-line reason of a failure."""
+        self.stop_reason: str | None = None
+        self.link: MavlinkLink | None = None
+        self.bus: NeighbourBus | None = None
+        self.lc = None
+        self.counters = {
+            "samples": 0, "setpoints": 0, "lifecycle_setpoints": 0, "keepalives": 0, "duplicates": 0,
+            "wait_late": 0, "wait_missed": 0, "not_fresh": 0, "no_position": 0, "position_stamp_mismatch": 0,
+        }
+        self._stats: dict | None = {"publish": []} if options.stats_path is not None else None
+        self._sig_rejections = None
+        self._dialect: str | None = None
+        self._t_connect = 0.0
+        self._next_progress = 0.0
+        self._rates: list[tuple[int, float | None]] = []
+        self._rate_cmd: tuple | None = None  # (pending command, message id, rate [Hz] or None = stop)
+        self._ready_deadline = 0.0
+        self._next_service = 0.0
+        self._next_stream = 0.0
+        self._pending = False  # an unanswered ATTITUDE_QUATERNION sample
+        self._leaving = False
+        self._wait: tuple[_Sample, dict[int, int], float] | None = None  # sample, pending neighbours, deadline
+        self._wait_input = False  # MAVLink input deferred while waiting
+        self._seq = 0
+        self._last_published: int | None = None
+        self._last_stamp: int | None = None
+        self._first_stamp: int | None = None
+        self._z_start: float | None = None
+        self._degraded = False
+        self._last_v = np.zeros(3)
+        self._last_send = 0.0
+        self._hot_s = 0.0
+        self._hot_max_s = 0.0
+        self._hot_part = 0.0
+        ag = sc.agent
+        self._ref = (ag.reference_lat_deg, ag.reference_lon_deg, ag.reference_alt_m)
+        self._global = ag.position_source == "global"
+        self._waits = options.lockstep or options.realtime_wait > 0
+        if ag.attitude_source == "scenario":
+            q0 = np.asarray(sc.payload.initial_attitude, dtype=float)
+            self._fixed_q = q0 / np.linalg.norm(q0)
+            self._fixed_R = quat_rotmat(self._fixed_q)
+        else:
+            self._fixed_q = None
+            self._fixed_R = None
+
+    # ------------------------------------------------------------------ host interface
+
+    @property
+    def done(self) -> bool:
+        """True once the agent finished (link and bus closed)."""
+        return self.state == "done"
+
+    def fileno(self) -> int | None:
+        """The MAVLink descriptor to wait on (None before :meth:`start` or without one)."""
+        return None if self.link is None or self.done else self.link.fileno()
+
+    def start(self, now: float) -> None:
+        """Open the MAVLink link and start waiting for the vehicle's first HEARTBEAT."""
+        try:
+            self.link = MavlinkLink(self.opts.url, self.id + 1)
+        except LinkError as exc:
+            self._finish(2, str(exc))
+            return
+        if self.opts.mavlink_key is not None:
+            self._sig_rejections = sign_connection(self.link.conn, self.opts.mavlink_key)
+        self.link.start_heartbeat(now=now)
+        self.state = "connecting"
+        self._t_connect = now
+        self._next_progress = now + CONNECT_PROGRESS_S
+        self._update_deadline(now)
+
+    def request_stop(self, reason: str) -> None:
+        """Leave (signal): before the vehicle answered at all, stop at once; otherwise via the lifecycle."""
+        self.stop_reason = self.stop_reason or reason
+        if self.state == "connecting":
+            self.log.event("stopped", reason=reason, state="connecting")
+            self._finish(0)
+        elif self.state != "done":
+            self.deadline = 0.0  # act on it at the next timer pass
+
+    def on_readable(self, now: float) -> None:
+        """The MAVLink socket is readable: parse everything queued and act on it."""
+        try:
+            new_att = self.link.read(now)
+        except LinkError as exc:
+            self._fail(str(exc))
+            return
+        self._on_input(now, new_att)
+
+    def on_bus(self, now: float) -> None:
+        """The neighbour bus took something in (a neighbour's state or liveliness)."""
+        if self.state == "flying" and self._wait is not None:
+            sample, pend, deadline = self._wait
+            left = self.bus.still_pending(pend, sample.stamp)
+            if left:
+                self._wait = (sample, left, deadline)
+            else:
+                self._end_wait(now, timed_out=False)
+        elif self.state == "ready_wait" and self.bus.ready():
+            self._neighbours_ready(now, True)
+
+    def on_timer(self, now: float) -> None:
+        """Serve what is due: heartbeat, command retransmissions, lifecycle, the neighbour wait's deadline."""
+        if self.done:
+            return
+        self.link.tick(now)
+        if self.link.fileno() is None:
+            try:
+                new_att = self.link.read(now)
+            except LinkError as exc:
+                self._fail(str(exc))
+                return
+            self._on_input(now, new_att)
+            if self.done:
+                return
+        st = self.state
+        if st == "connecting":
+            self._connecting(now)
+        elif st == "rates":
+            self._rates_step(now)
+        elif st == "ready_wait":
+            if self.stop_reason is not None or now >= self._ready_deadline:
+                self._neighbours_ready(now, self.bus.ready())
+        elif st == "flying":
+            if self._wait is not None:
+                if now >= self._wait[2]:
+                    self._end_wait(now, timed_out=True)
+            elif now >= self._next_service or self.stop_reason is not None:
+                self._service(now, False)
+        if not self.done:
+            self._update_deadline(now)
+
+    # ------------------------------------------------------------------ states
+
+    def _on_input(self, now: float, new_att: bool) -> None:
+        st = self.state
+        if st == "flying":
+            if self._wait is not None:
+                self._wait_input = self._wait_input or new_att  # answered after the sample in hand
+                self._pending = self._pending or new_att
+            else:
+                self._service(now, new_att)
+        elif st == "connecting":
+            self._connecting(now)
+        elif st == "rates":
+            self._rates_step(now)
+        if not self.done:
+            self._update_deadline(now)
+
+    def _connecting(self, now: float) -> None:
+        try:
+            dialect = self.link.dialect()
+        except LinkError as exc:
+            self._finish(2, str(exc))
+            return
+        if dialect is not None:
+            self._connected(now, dialect)
+            return
+        waited = now - self._t_connect
+        limit = self.opts.connect_timeout_s
+        if limit is not None and waited >= limit:
+            self._finish(2, str(self.link.no_heartbeat_error(limit)))
+        elif now >= self._next_progress:
+            self.log.event("waiting_heartbeat", sysid=self.id + 1, url=self.opts.url, waited_s=round(waited),
+                           msg=f"waiting for HEARTBEAT from sysid {self.id + 1} on {self.opts.url}: {waited:.0f} s")
+            self._next_progress += CONNECT_PROGRESS_S
+
+    def _connected(self, now: float, dialect: str) -> None:
+        link = self.link
+        self._dialect = dialect
+        self.log.event("connected", url=self.opts.url, sysid=self.id + 1, dialect=dialect,
+                       autopilot=link.view.autopilot, custom_mode=link.view.custom_mode,
+                       neighbours=self.opts.neighbour_mode)
+        if dialect != self.sc.network.dialect:
+            self.log.warning("dialect_differs", scenario=self.sc.network.dialect, vehicle=dialect)
+        cls, kw = bus_class(self.sc, self.id, NeighbourBus)
+        self.bus = cls(self.sc.swarm, self.id, self.neighbours, range(self.sc.n), **kw,
+                       session=self._zenoh_session, config=self._zenoh_config, inbox=self._inbox,
+                       staleness_s=self.sc.control.staleness_s,
+                       # real time: vehicles' time_boot_ms are not one clock (real
+                       # autopilots count from their own boot), so age by receipt
+                       clock="sim" if self.opts.lockstep else "wall",
+                       logger=self.log.child("neighbours"), record_receipts=self._stats is not None)
+        try:
+            self.bus.open()
+        except zenoh.ZError as exc:
+            self.bus = None
+            self._finish(2, f"cannot open the Zenoh neighbour bus: {exc}")
+            return
+        rate = self.sc.control.rate_hz
+        self._rates = [(mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, rate),
+                       (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate),
+                       (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0),
+                       # ATTITUDE (Euler) duplicates ATTITUDE_QUATERNION: stopping it saves a third
+                       # of the vehicle's per-step sends (None = stop, interval -1)
+                       (mavlink.MAVLINK_MSG_ID_ATTITUDE, None)]
+        if self._global:
+            self._rates.append((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, rate))
+        self.state = "rates"
+        self._rates_step(now)
+
+    def _rates_step(self, now: float) -> None:
+        """Request the message intervals one after the other (they share the command id)."""
+        link = self.link
+        if self._rate_cmd is not None:
+            pc, msg_id, hz = self._rate_cmd
+            if not pc.done and self.stop_reason is None:
+                return
+            link.take_finished()
+            self._rate_cmd = None
+            name = msg_name(msg_id)
+            if pc.accepted:
+                self.log.event("message_interval", message=name, rate_hz="stop" if hz is None else hz, result="ACCEPTED")
+            elif pc.done:
+                self.log.warning("message_interval_refused", message=name, rate_hz=hz, result=result_name(pc.result))
+        if self._rates and self.stop_reason is None:
+            msg_id, hz = self._rates.pop(0)
+            self._rate_cmd = (link.request_interval(msg_id, hz, now), msg_id, hz)
+            return
+        link.take_finished()
+        self._rate_cmd = None
+        if self.opts.lockstep and self.neighbours and self.stop_reason is None:
+            self.state = "ready_wait"
+            self._ready_deadline = now + 2.5 * self.sc.agent.lockstep_wait_s
+            if self.bus.ready():
+                self._neighbours_ready(now, True)
+        else:
+            self._start_flying(now)
+
+    def _neighbours_ready(self, now: float, ok: bool) -> None:
+        self.log.event("neighbours_ready" if ok else "neighbours_missing", missing=self.bus.missing())
+        self._start_flying(now)
+
+    def _start_flying(self, now: float) -> None:
+        self.lc = _make_lifecycle(self._dialect, self.sc)
+        self.state = "flying"
+        self._next_stream = 0.0
+        self._service(now, False)
+
+    # ------------------------------------------------------------------ lifecycle service
+
+    def position_ned(self, view) -> np.ndarray | None:
+        """Own position [m, world NED] from the configured source, None if not received yet."""
+        if self._global:
+            g = view.global_pos
+            return None if g is None else geodetic_to_ned(g.lat_deg, g.lon_deg, g.alt_m, self._ref)
+        return None if view.local is None else view.local.position_ned_m
+
+    def _status(self, now: float, texts: list):
+        v = self.link.view
+        pos = self.position_ned(v)
+        alt = None
+        if pos is not None:
+            if self._z_start is None:
+                self._z_start = float(pos[2])
+            alt = -(float(pos[2]) - self._z_start)
+        return _make_status(now=now, armed=v.armed, custom_mode=v.custom_mode, system_status=v.system_status,
+                            landed_state=v.landed_state, altitude_m=alt, texts=texts)
+
+    def _take_texts(self) -> list[tuple[int, str]]:
+        """STATUSTEXTs received since the last call (each logged)."""
+        q = self.link.view.statustexts
+        out = []
+        while q:
+            sev, text = q.popleft()
+            self.log.event("statustext", severity=sev, text=text)
+            out.append((sev, text))
+        return out
+
+    def _vehicle_silent(self, now: float) -> bool:
+        """Heartbeat checks; True when the agent finished because the vehicle went silent."""
+        silent = now - self.link.view.heartbeat_wall
+        if self._leaving and silent > VEHICLE_GONE_S:
+            self.log.warning("vehicle_gone", seconds=round(silent, 1), phase=self.lc.phase)
+            self._end(0)  # e.g. the plant ended the scenario and exited: nothing left to command
+            return True
+        if silent > self.opts.heartbeat_timeout_s:
+            self.log.warning("heartbeat_lost", seconds=round(silent, 1))
+            if self._leaving:
+                self._end(0)  # the vehicle went away while we were leaving: nothing left to command
+            else:
+                self._end(2, f"vehicle sysid {self.id + 1} on {self.opts.url}: no HEARTBEAT for "
+                             f"{self.opts.heartbeat_timeout_s:g} s")
+            return True
+        return False
+
+    def _service(self, now: float, new_att: bool) -> None:
+        """One pass of the lifecycle: command results, heartbeat checks, update, streams, the sample."""
+        link, lc = self.link, self.lc
+        # a sample that arrived before the lifecycle handed over control is answered
+        # as soon as it does (lockstep: the gate opens on activation and sends step 0 at once)
+        self._pending = self._pending or new_att
+        if link.view.attitude is not None:
+            self.log.sim_time_s = link.view.attitude.time_boot_ms / 1000.0
+        for pc in link.take_finished():
+            for ev, fields in lc.command_result(pc.name, pc.result, now):
+                if "result" in fields:
+                    fields = {**fields, "result": result_name(fields["result"])}
+                self.log.event(ev, **fields)
+        texts = self._take_texts()
+        if self._vehicle_silent(now):
+            return
+        if self.stop_reason is not None:
+            lc.request_stop()
+            self._leaving = True
+        step = lc.update(self._status(now, texts))
+        for ev, fields in step.log:
+            self.log.event(ev, **fields)
+        if step.command is not None:
+            c = step.command
+            link.command(c.name, c.command, c.params, now)
+            self.log.event("command", name=c.name, command=c.command, params=list(c.params))
+        if new_att and not lc.active:
+            self._publish_only()  # neighbours see this AM from connect on (lockstep gate)
+        self._stream(now, step.stream)
+        if self.done or self._wait is not None:
+            return
+        self._after_step(now)
+
+    def _stream(self, now: float, stream: str) -> None:
+        """What the lifecycle step streams: zero/climb setpoints, or the control sample."""
+        link = self.link
+        if stream in ("zero", "climb") and now >= self._next_stream:
+            v = np.zeros(3) if stream == "zero" else np.array([0.0, 0.0, -CLIMB_SPEED_MPS])
+            link.send_velocity(NOT_A_SAMPLE_MS, v)
+            self.counters["lifecycle_setpoints"] += 1
+            self._next_stream = now + STREAM_PERIOD_S
+        elif stream == "control":
+            if self._pending:
+                self._pending = False
+                self._begin_sample(now)
+            elif not self.opts.lockstep and now - self._last_send > KEEPALIVE_S:
+                link.send_velocity(NOT_A_SAMPLE_MS, self._last_v)
+                self._last_send = now
+                self.counters["keepalives"] += 1
+
+    def _after_step(self, now: float) -> None:
+        """After a lifecycle step (and its sample): scenario end, lifecycle end."""
+        lc = self.lc
+        if self.stop_reason == "end_of_scenario" and not self._leaving:
+            lc.request_stop()
+            self._leaving = True
+        if lc.finished:
+            if lc.phase == "failed":
+                stopping = "active" in lc.history or self.stop_reason is not None
+                self.log.warning("lifecycle_failed", reason=lc.reason, history=",".join(lc.history))
+                if not stopping:
+                    self._end(2, f"vehicle sysid {self.id + 1}: {lc.reason}")
+                    return
+            self._end(0)
+            return
+        self._next_service = now + (SERVICE_ACTIVE_S if lc.active else SERVICE_IDLE_S)
+
+    # ------------------------------------------------------------------ the control sample (hot path)
+
+    def _next_seq(self, stamp: int) -> int:
+        """Bus seq: (stamp << 8) or more, strictly increasing, so a restarted agent continues above its
+        predecessor (the bus drops lower seqs); stamps up to 2**24 ms (4.6 h)."""
+        self._seq = max(self._seq + 1, (int(stamp) & 0xFFFFFF) << 8)
+        return self._seq
+
+    def _publish_only(self) -> None:
+        """Publish own position for a telemetry sample outside the control phase (no setpoint)."""
+        view = self.link.view
+        stamp = view.attitude.time_boot_ms
+        if stamp == self._last_published and stamp != 0:
+            return
+        pos = self.position_ned(view)
+        if pos is not None:
+            self._last_published = stamp
+            self.bus.publish(self._next_seq(stamp), stamp, pos)
+
+    def _attitude(self, att) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """q_IB, ω [rad/s, body FLU] and R(q_IB) of a sample (or the scenario's fixed attitude)."""
+        if self._fixed_q is not None:
+            return self._fixed_q, np.zeros(3), self._fixed_R
+        q = mavlink_quat_to_paper(att.q)
+        return q, frd_to_paper_body(att.rates_frd), quat_rotmat(q)  # one matrix per sample, reused below
+
+    def _begin_sample(self, now: float) -> None:
+        """Take a new ATTITUDE_QUATERNION sample: publish own state, then wait for the neighbours or finish."""
+        view = self.link.view
+        att = view.attitude
+        stamp = att.time_boot_ms
+        if stamp == self._last_stamp and stamp != 0:
+            self.counters["duplicates"] += 1  # a repeated stamp is not a new sample (stamp 0: frozen lockstep)
+            return
+        if self._first_stamp is None:
+            self._first_stamp = stamp
+        if (stamp - self._first_stamp) / 1000.0 >= self.sc.duration_s - 1e-9:
+            self.stop_reason = self.stop_reason or "end_of_scenario"
+            return
+        self._last_stamp = stamp
+        self.log.sim_time_s = stamp / 1000.0
+        t0 = time.perf_counter()
+        q, omega, R = self._attitude(att)
+        pos = self.position_ned(view)
+        if pos is None:
+            self.counters["no_position"] += 1
+        else:
+            if not self._global and view.local.time_boot_ms != stamp:
+                self.counters["position_stamp_mismatch"] += 1
+            self._last_published = stamp
+            if self._stats is not None:
+                self._stats["publish"].append([stamp, time.monotonic()])
+            self.bus.publish(self._next_seq(stamp), stamp, pos)
+        sample = _Sample(stamp, q, omega, R, pos)
+        if self.neighbours and self._waits:
+            pend = self.bus.pending(stamp)
+            if pend:
+                self._hot_part = time.perf_counter() - t0  # the wait is not compute time
+                self._wait = (sample, pend, time.monotonic() + self._wait_bound_s(stamp))
+                self.deadline = self._wait[2]
+                return
+        self._hot_part = time.perf_counter() - t0
+        self._finish_sample(sample, timed_out=False)
+
+    def _wait_bound_s(self, stamp: int) -> float:
+        """Wall-clock bound of the neighbour wait of one sample [s]."""
+        period = self.sc.control_period_s
+        if not self.opts.lockstep:
+            return self.opts.realtime_wait * period
+        if self._degraded and stamp != 0:
+            return 0.3 * period  # after a miss: do not stall every sample on a dead neighbour
+        return self.sc.agent.lockstep_wait_s
+
+    def _end_wait(self, now: float, timed_out: bool) -> None:
+        sample = self._wait[0]
+        self._wait = None
+        self._finish_sample(sample, timed_out=timed_out)
+        if self.done:
+            return
+        deferred, self._wait_input = self._wait_input, False
+        if deferred:
+            self._service(now, True)
+        else:
+            self._after_step(now)
+        if not self.done:
+            self._update_deadline(now)
+
+    def _neighbour_edges(self, sample: _Sample, timed_out: bool) -> dict[int, np.ndarray]:
+        """rel_j = R(q)ᵀ (r_j − r_i) [m, body] of the neighbours the sample uses; counts the missing."""
+        bus, stamp = self.bus, sample.stamp
+        if self._waits:
+            if timed_out:
+                bus.count_wait_timeout()
+            got = bus.pick(stamp)
+            arrived = [j for j in self.neighbours if j in got and got[j].time_boot_ms >= stamp]
+            fresh = None
+            counter = "wait_missed" if self.opts.lockstep else "wait_late"
+        else:
+            fresh = bus.fresh(stamp)
+            arrived = [j for j in self.neighbours if j in fresh]
+            counter = "not_fresh"
+        if len(arrived) < len(self.neighbours):
+            self.counters[counter] += 1
+            if not self._degraded:
+                self.log.warning("neighbours_missing", stamp_ms=stamp,
+                                 missing=[j for j in self.neighbours if j not in arrived])
+            self._degraded = True
+        elif self._degraded:
+            self.log.event("neighbours_back", stamp_ms=stamp)
+            self._degraded = False
+        rel: dict[int, np.ndarray] = {}
+        if sample.pos is not None:
+            p_i = ned_to_paper_world(sample.pos)
+            R = sample.R
+            for j, st in (fresh if fresh is not None else bus.fresh(stamp)).items():
+                rel[j] = (ned_to_paper_world(st.position_ned_m) - p_i) @ R
+        return rel
+
+    def _finish_sample(self, sample: _Sample, timed_out: bool) -> None:
+        """Neighbour edges, control law, one setpoint stamped with the sample's time_boot_ms."""
+        t0 = time.perf_counter()
+        stamp = sample.stamp
+        rel = self._neighbour_edges(sample, timed_out) if self.neighbours else {}
+        u = self.ctrl.step(Observation(t=stamp / 1000.0, q=sample.q, omega=sample.omega, rel=rel))
+        v_ned = C_FLIP @ (sample.R @ u)
+        stop_at = self.opts.stop_setpoints_at_s
+        if stop_at is not None and stamp / 1000.0 >= stop_at - 1e-9:
+            if "setpoints_withheld" not in self.counters:
+                self.counters["setpoints_withheld"] = 0
+                self.log.warning("fault_stop_setpoints", stamp_ms=stamp)
+            self.counters["setpoints_withheld"] += 1
+            return
+        self.link.send_velocity(stamp, v_ned)
+        self._last_v = v_ned
+        self._last_send = time.monotonic()
+        self.counters["samples"] += 1
+        self.counters["setpoints"] += 1
+        dt = self._hot_part + time.perf_counter() - t0
+        self._hot_s += dt
+        self._hot_max_s = max(self._hot_max_s, dt)
+
+    # ------------------------------------------------------------------ the end
+
+    def _update_deadline(self, now: float) -> None:
+        d = self.link.next_deadline() if self.link is not None else math.inf
+        st = self.state
+        if st == "connecting":
+            d = min(d, self._next_progress)
+            if self.opts.connect_timeout_s is not None:
+                d = min(d, self._t_connect + self.opts.connect_timeout_s)
+        elif st == "rates":
+            d = min(d, now + SERVICE_ACTIVE_S)
+        elif st == "ready_wait":
+            d = min(d, self._ready_deadline)
+        elif st == "flying":
+            d = min(d, self._wait[2] if self._wait is not None else self._next_service)
+        if self.stop_reason is not None and st != "flying":
+            d = now
+        if self.link is not None and self.link.fileno() is None:
+            d = min(d, now + POLL_S)
+        self.deadline = d
+
+    def _fail(self, error: str) -> None:
+        """A failure of the link in flight: summary (if flying), then finish non-zero."""
+        if self.state == "flying":
+            self._end(2, error)
+        else:
+            self._finish(2, error)
+
+    def _end(self, code: int, error: str | None = None) -> None:
+        """Finish after flying: the summary line, then close."""
+        self._summary()
+        self._finish(code, error)
+
+    def _summary(self) -> None:
+        lc, link, bus = self.lc, self.link, self.bus
+        if self._stats is not None:
+            ru = resource.getrusage(resource.RUSAGE_SELF)  # the whole process (shared by hosted agents)
+            self._stats.update(cpu_user_s=ru.ru_utime, cpu_system_s=ru.ru_stime, max_rss_kb=ru.ru_maxrss,
+                               samples=self.counters["samples"],
+                               receive={str(j): rows for j, rows in (bus.receipts or {}).items()})
+            self.opts.stats_path.write_text(json.dumps(self._stats))
+        n = max(self.counters["samples"], 1)
+        self.log.event(
+            "summary", stop=self.stop_reason or lc.phase, phases=",".join(lc.history), **self.counters,
+            arm_refusals=lc.arm_refusals, hot_path_mean_us=round(1e6 * self._hot_s / n, 1),
+            hot_path_max_us=round(1e6 * self._hot_max_s, 1),
+            **{f"link_{k}": v for k, v in link.counters.items()},
+            **{f"bus_{k}": v for k, v in bus.counters.items() if v},
+            **self._fault_counters(),
+        )
+
+    def _fault_counters(self) -> dict:
+        out = {}
+        if self._sig_rejections is not None:
+            st = self._sig_rejections.state
+            out["sig_rejected_unsigned"] = max(0, st.reject_count - st.badsig_count)
+            out["sig_bad_signature"] = st.badsig_count
+        return out
+
+    def abort(self, error: str) -> None:
+        """Close everything at once (the host loop ended abnormally)."""
+        self._finish(1, error)
+
+    def _finish(self, code: int, error: str | None = None) -> None:
+        """Close the bus and the link; record the exit (structured event ``exit``)."""
+        if self.state == "done":
+            return
+        self.state = "done"
+        self.deadline = math.inf
+        self.exit_code = code
+        self.error = error
+        self._wait = None
+        if self.bus is not None:
+            self.bus.close()
+        if self.link is not None:
+            self.link.close()
+        self.log.emit("exit", code=code, **({"error": error} if error else {}))

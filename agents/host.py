@@ -1,0 +1,182 @@
+"""The event loop of one ``loadshare agent`` process: every hosted agent on one selector.
+
+One :class:`Host` serves N :class:`~loadshare.agents.agent.Agent` objects (N = 1 by default)
+in one thread: a ``selectors`` loop over every agent's MAVLink socket, the one inbox
+descriptor that the Zenoh subscriber callbacks of all hosted buses write to
+(:class:`~loadshare.bridge.neighbours.Inbox`, at most one write until drained) and a
+signal wake-up descriptor. Timers (heartbeats, command retransmissions, lifecycle streams,
+neighbour-wait deadlines, connect progress) are each agent's :attr:`Agent.deadline`; the
+loop sleeps until the earliest one or until a descriptor is readable. Nothing is handed to
+another thread on the hot path: Zenoh's own threads only queue raw bytes.
+
+After every callback into an agent the loop gives the buses that took something in
+(``inbox.touched``) to their agents (:meth:`Agent.on_bus`), so a same-stamp neighbour wait
+ends as soon as its last message has been decoded.
+"""
+
+from __future__ import annotations
+
+import math
+import selectors
+import signal
+import socket
+import time
+
+from loadshare.agents.agent import Agent
+from loadshare.bridge.neighbours import Inbox
+
+__all__ = ["Host"]
+
+_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class Host:
+    """Runs hosted agents until every one of them finished.
+
+    Parameters
+    ----------
+    agents : list of Agent
+        Distinct ids, all built with ``inbox``.
+    inbox : Inbox
+        The inbox of every hosted agent's bus.
+    """
+
+    def __init__(self, agents: list[Agent], inbox: Inbox):
+        ids = [a.id for a in agents]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"agent ids must be distinct: {ids}")
+        self.agents = list(agents)
+        self.inbox = inbox
+        self._by_id = {a.id: a for a in agents}
+        self._sel = selectors.DefaultSelector()
+        self._registered: dict[int, int] = {}  # agent id -> fd
+        self._signal_r: socket.socket | None = None
+        self.signal_name: str | None = None
+        """Name of the first signal that stopped the host, if any."""
+        self.iterations = 0
+        """Loop passes (one select each)."""
+        self._stop_all = False
+
+    # ---- signals: the handler only names the signal; the wake-up fd makes select return
+
+    def _on_signal(self, signum, _frame) -> None:
+        self.signal_name = self.signal_name or signal.Signals(signum).name
+        self._stop_all = True
+
+    def _install_signals(self):
+        r, w = socket.socketpair()
+        r.setblocking(False)
+        w.setblocking(False)
+        self._signal_r, self._signal_w = r, w
+        self._sel.register(r, selectors.EVENT_READ, "signal")
+        old_fd = signal.set_wakeup_fd(w.fileno(), warn_on_full_buffer=False)
+        old = {s: signal.signal(s, self._on_signal) for s in _SIGNALS}
+        return old_fd, old
+
+    def _restore_signals(self, saved) -> None:
+        old_fd, old = saved
+        for s, h in old.items():
+            signal.signal(s, h)
+        signal.set_wakeup_fd(old_fd)
+        self._sel.unregister(self._signal_r)
+        self._signal_r.close()
+        self._signal_w.close()
+
+    # ---- loop
+
+    def run(self) -> None:
+        """Start every agent and serve them until all are done (a signal stops them via their lifecycles)."""
+        self._stop_all = False
+        saved = self._install_signals()
+        self._sel.register(self.inbox.fileno(), selectors.EVENT_READ, "inbox")
+        try:
+            now = time.monotonic()
+            for a in self.agents:
+                a.start(now)
+                self._track(a)
+            self._loop()
+        finally:
+            self._sel.unregister(self.inbox.fileno())
+            self._restore_signals(saved)
+            for a in self.agents:  # an exception escaped: leave nothing open
+                if not a.done:
+                    a.abort("host loop ended early")
+                self._untrack(a)
+            self._sel.close()
+
+    def _loop(self) -> None:
+        sel, agents, by_id = self._sel, self.agents, self._by_id
+        stopped = False
+        while True:
+            alive = [a for a in agents if not a.done]
+            if not alive:
+                return
+            if self._stop_all and not stopped:
+                stopped = True
+                for a in alive:
+                    a.request_stop(self.signal_name)
+                    self._settle(a, time.monotonic())
+                continue
+            deadline = min(a.deadline for a in alive)
+            timeout = max(0.0, deadline - time.monotonic()) if deadline < math.inf else None
+            events = sel.select(timeout)
+            self.iterations += 1
+            now = time.monotonic()
+            for key, _ in events:
+                what = key.data
+                if what == "inbox":
+                    self.inbox.dispatch()
+                elif what == "signal":
+                    self._drain_signal()
+                else:
+                    a = by_id[what]
+                    if not a.done:
+                        a.on_readable(now)
+                        self._track(a)
+                self._notify(now)
+            now = time.monotonic()
+            for a in alive:
+                if not a.done and a.deadline <= now:
+                    a.on_timer(now)
+                    self._settle(a, now)
+
+    def _settle(self, a: Agent, now: float) -> None:
+        self._track(a)
+        self._notify(now)
+
+    def _notify(self, now: float) -> None:
+        """Give every bus that took something in to its agent."""
+        touched = self.inbox.touched
+        while touched:
+            bus = touched.pop(0)
+            bus.changed = False
+            a = self._by_id.get(bus.agent_id)
+            if a is not None and a.bus is bus and not a.done:
+                a.on_bus(now)
+                self._track(a)
+
+    def _drain_signal(self) -> None:
+        try:
+            while self._signal_r.recv(512):
+                pass
+        except (BlockingIOError, InterruptedError):
+            pass
+
+    def _track(self, a: Agent) -> None:
+        """Keep the selector in step with the agent's socket (registered while it is open)."""
+        fd = a.fileno()
+        old = self._registered.get(a.id)
+        if fd == old:
+            return
+        self._untrack(a)
+        if fd is not None:
+            self._sel.register(fd, selectors.EVENT_READ, a.id)
+            self._registered[a.id] = fd
+
+    def _untrack(self, a: Agent) -> None:
+        old = self._registered.pop(a.id, None)
+        if old is not None:
+            try:
+                self._sel.unregister(old)
+            except (KeyError, ValueError, OSError):
+                pass  # already gone with its socket
