@@ -9,6 +9,12 @@ stated otherwise; quaternions are q_IB = [w, x, y, z] (body → world NWU).
 * :func:`formation_law` — eqs. 12–15 evaluated from one agent's incident edges only.
 * :class:`OmegaDotEstimator` — ω̇ from sampled ω (the controller never reads ω̇ from the plant).
 * :class:`AgentController` — one AM's controller: role, gains, estimator; ``step`` → u_i.
+
+The laws are written on scalars (3-vectors as Python floats): one control sample costs a few
+µs instead of ≈ 30 µs of small NumPy calls. Every expression keeps the operations and their
+order of the NumPy form it replaced (IEEE double either way), so the results are bit-identical;
+the one BLAS call whose summation order could differ (the norm in the saturation) is still
+made whenever its result can change the outcome.
 """
 
 from __future__ import annotations
@@ -18,7 +24,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from loadshare.bridge.frames import quat_conjugate, quat_multiply
 from loadshare.bridge.scenario import Scenario
 
 __all__ = [
@@ -32,6 +37,24 @@ __all__ = [
     "AgentController",
     "rate_gain_scale",
 ]
+
+
+def _attitude_terms(qw, qx, qy, qz, wx, wy, wz, dw, dx, dy, dz, kq):
+    """Scalar core of :func:`attitude_law`: (ω_d, ω̇_d) as two 3-tuples of floats.
+
+    q_e = q* ⊗ q_d and q̇_e = (0, ω) ⊗ q_e in the Hamilton product's order of terms
+    (``bridge.frames.quat_multiply``).
+    """
+    px, py, pz = -qx, -qy, -qz  # q* = [w, -x, -y, -z]
+    ew = qw * dw - px * dx - py * dy - pz * dz
+    ex = qw * dx + px * dw + py * dz - pz * dy
+    ey = qw * dy - px * dz + py * dw + pz * dx
+    ez = qw * dz + px * dy - py * dx + pz * dw
+    s = kq * (1.0 if ew >= 0.0 else -1.0)
+    hx = 0.0 * ex + wx * ew + wy * ez - wz * ey
+    hy = 0.0 * ey - wx * ez + wy * ew + wz * ex
+    hz = 0.0 * ez + wx * ey - wy * ex + wz * ew
+    return (s * ex, s * ey, s * ez), (s * (-0.5 * hx), s * (-0.5 * hy), s * (-0.5 * hz))
 
 
 def attitude_law(
@@ -58,10 +81,21 @@ def attitude_law(
     omega_d_dot : numpy.ndarray, shape (3,)
         dω_d/dt [rad/s², body] with q̇_e = −½ (0, ω) ⊗ q_e (q_d constant).
     """
-    q_e = quat_multiply(quat_conjugate(q), q_d)
-    sign = 1.0 if q_e[0] >= 0.0 else -1.0
-    q_e_dot = -0.5 * quat_multiply(np.array([0.0, omega[0], omega[1], omega[2]]), q_e)
-    return kq * sign * q_e[1:], kq * sign * q_e_dot[1:]
+    od, odd = _attitude_terms(*_floats(q, 4), *_floats(omega, 3), *_floats(q_d, 4), float(kq))
+    return np.array(od), np.array(odd)
+
+
+def _floats(v, n: int) -> list[float]:
+    """The n components of a vector as Python floats."""
+    out = np.asarray(v, dtype=float).reshape(n).tolist()
+    return out
+
+
+def _rate_terms(force_n, kp, kd, od, w, odd, wd):
+    """Scalar core of :func:`rate_law` (3-tuples of floats in, (u_x, u_y, u_z) out)."""
+    ax = kp * (od[0] - w[0]) + kd * (odd[0] - wd[0])
+    ay = kp * (od[1] - w[1]) + kd * (odd[1] - wd[1])
+    return force_n * -ay, force_n * ax, force_n * 0.0
 
 
 def rate_law(
@@ -77,8 +111,8 @@ def rate_law(
 
     ``[F]× a = F [−a_y, a_x, 0]``: the result has no z component.
     """
-    a = kp * (omega_d - omega) + kd * (omega_d_dot - omega_dot)
-    return force_n * np.array([-a[1], a[0], 0.0])
+    return np.array(_rate_terms(float(force_n), float(kp), float(kd), _floats(omega_d, 3), _floats(omega, 3),
+                                _floats(omega_d_dot, 3), _floats(omega_dot, 3)))
 
 
 @dataclass(frozen=True)
@@ -94,6 +128,11 @@ class IncidentEdge:
     sign: int
     z_ref: np.ndarray
 
+    @property
+    def z_ref_xy(self) -> tuple[float, float]:
+        """``z_ref`` [m, body xy] as two floats."""
+        return float(self.z_ref[0]), float(self.z_ref[1])
+
 
 def incident_edges(sc: Scenario, agent: int) -> list[IncidentEdge]:
     """The edges of the scenario's graph that touch ``agent``, in column order of D."""
@@ -105,6 +144,22 @@ def incident_edges(sc: Scenario, agent: int) -> list[IncidentEdge]:
         elif agent == head:
             out.append(IncidentEdge(tail, +1, z_ref[k]))
     return out
+
+
+def _formation_terms(k_form: float, edges, rel: dict) -> tuple[float, float, float]:
+    """Scalar core of :func:`formation_law`: (u_x, u_y, u_z) floats."""
+    ux = uy = 0.0
+    for e in edges:
+        d = rel.get(e.neighbour)
+        if d is None:
+            continue
+        # z_k = r_head − r_tail; seen from the tail (sign −1) that is +d, from the head −d.
+        s = e.sign
+        ms = float(-s)
+        zx, zy = e.z_ref_xy
+        ux += s * (zx - ms * float(d[0]))
+        uy += s * (zy - ms * float(d[1]))
+    return k_form * ux, k_form * uy, k_form * 0.0
 
 
 def formation_law(
@@ -129,15 +184,7 @@ def formation_law(
     numpy.ndarray, shape (3,)
         [u_x, u_y, 0].
     """
-    u = np.zeros(3)
-    for e in edges:
-        d = rel.get(e.neighbour)
-        if d is None:
-            continue
-        # z_k = r_head − r_tail; seen from the tail (sign −1) that is +d, from the head −d.
-        z_k = -e.sign * np.asarray(d[:2], dtype=float)
-        u[:2] += e.sign * (e.z_ref - z_k)
-    return k_form * u
+    return np.array(_formation_terms(float(k_form), edges, rel))
 
 
 class OmegaDotEstimator:
@@ -152,31 +199,36 @@ class OmegaDotEstimator:
     def __init__(self, cutoff_hz: float = 0.0):
         self.cutoff_hz = float(cutoff_hz)
         self._t: float | None = None
-        self._omega = np.zeros(3)
-        self._est = np.zeros(3)
+        self._omega = (0.0, 0.0, 0.0)
+        self._est = (0.0, 0.0, 0.0)
 
     def reset(self) -> None:
         """Forget the history (next sample gives 0)."""
         self._t = None
-        self._est = np.zeros(3)
+        self._est = (0.0, 0.0, 0.0)
 
     def update(self, t: float, omega: np.ndarray) -> np.ndarray:
         """Feed a sample ω(t) [rad/s] at time t [s]; returns the estimate [rad/s²]."""
-        omega = np.asarray(omega, dtype=float)
+        return np.array(self.update3(t, *_floats(omega, 3)))
+
+    def update3(self, t: float, wx: float, wy: float, wz: float) -> tuple[float, float, float]:
+        """:meth:`update` on floats; returns the estimate as a 3-tuple [rad/s²]."""
         if self._t is None or t <= self._t:
             if self._t is None:
-                self._est = np.zeros(3)
-            self._t, self._omega = t, omega.copy()
-            return self._est.copy()
+                self._est = (0.0, 0.0, 0.0)
+            self._t, self._omega = t, (wx, wy, wz)
+            return self._est
         dt = t - self._t
-        raw = (omega - self._omega) / dt
+        ox, oy, oz = self._omega
+        raw = ((wx - ox) / dt, (wy - oy) / dt, (wz - oz) / dt)
         if self.cutoff_hz > 0.0:
             alpha = 1.0 - math.exp(-2.0 * math.pi * self.cutoff_hz * dt)
-            self._est = self._est + alpha * (raw - self._est)
+            ex, ey, ez = self._est
+            self._est = (ex + alpha * (raw[0] - ex), ey + alpha * (raw[1] - ey), ez + alpha * (raw[2] - ez))
         else:
             self._est = raw
-        self._t, self._omega = t, omega.copy()
-        return self._est.copy()
+        self._t, self._omega = t, (wx, wy, wz)
+        return self._est
 
 
 @dataclass
@@ -243,26 +295,42 @@ class AgentController:
         self.force_n = sc.force_n
         self.max_speed = c.max_speed_mps
         self.estimator = OmegaDotEstimator(c.omega_dot_cutoff_hz)
-        self.last_omega_d = np.zeros(3)
-        self.last_omega_dot = np.zeros(3)
+        self._q_d = tuple(self.q_d.tolist())
+        self._max_speed_sq = self.max_speed * self.max_speed * (1.0 - 1e-9)
+        self._last_omega_d = (0.0, 0.0, 0.0)
+        self._last_omega_dot = (0.0, 0.0, 0.0)
 
     @property
     def runs_attitude(self) -> bool:
         """True if this AM runs the attitude and rate controllers."""
         return self.kp > 0.0
 
+    @property
+    def last_omega_d(self) -> np.ndarray:
+        """ω_d of the last sample [rad/s, body] (zeros before the first, and without attitude control)."""
+        return np.array(self._last_omega_d)
+
+    @property
+    def last_omega_dot(self) -> np.ndarray:
+        """ω̇ estimate of the last sample [rad/s², body]."""
+        return np.array(self._last_omega_dot)
+
     def step(self, obs: Observation) -> np.ndarray:
         """Command u_i [m/s, body FLU, shape (3,)] for one sample."""
-        omega_dot = self.estimator.update(obs.t, obs.omega)
-        self.last_omega_dot = omega_dot
-        u = formation_law(self.k_form, self.edges, obs.rel)
+        w = _floats(obs.omega, 3)
+        omega_dot = self.estimator.update3(obs.t, *w)
+        self._last_omega_dot = omega_dot
+        ux, uy, uz = _formation_terms(self.k_form, self.edges, obs.rel)
         if self.runs_attitude:
-            omega_d, omega_d_dot = attitude_law(obs.q, obs.omega, self.q_d, self.kq)
-            self.last_omega_d = omega_d
-            u = u + self.alloc * rate_law(
-                self.force_n, self.kp, self.kd, omega_d, obs.omega, omega_d_dot, omega_dot
-            )
-        speed = float(np.linalg.norm(u))
-        if speed > self.max_speed:
-            u = u * (self.max_speed / speed)
+            omega_d, omega_d_dot = _attitude_terms(*_floats(obs.q, 4), *w, *self._q_d, self.kq)
+            self._last_omega_d = omega_d
+            rx, ry, rz = _rate_terms(self.force_n, self.kp, self.kd, omega_d, w, omega_d_dot, omega_dot)
+            a = self.alloc
+            ux, uy, uz = ux + a * rx, uy + a * ry, uz + a * rz
+        u = np.array((ux, uy, uz))
+        # saturation: the exact norm (as before, one BLAS dot) only when it can matter
+        if not ux * ux + uy * uy + uz * uz < self._max_speed_sq:
+            speed = float(np.linalg.norm(u))
+            if speed > self.max_speed:
+                u = u * (self.max_speed / speed)
         return u
