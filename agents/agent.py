@@ -322,6 +322,11 @@ class Agent:
             if self._wait is not None:
                 self._wait_input = self._wait_input or new_att  # answered after the sample in hand
                 self._pending = self._pending or new_att
+            elif self._steady(now):
+                if new_att:  # the control phase between lifecycle passes: the sample only
+                    self._begin_sample(now)
+                    if self._wait is None:
+                        self._after_sample(now)
             else:
                 self._service(now, new_att)
         elif st == "connecting":
@@ -488,6 +493,7 @@ class Agent:
             lc.request_stop()
             self._leaving = True
         step = lc.update(self._status(now, texts))
+        self._next_service = now + (SERVICE_ACTIVE_S if lc.active else SERVICE_IDLE_S)
         for ev, fields in step.log:
             self.log.event(ev, **fields)
         if step.command is not None:
@@ -500,6 +506,14 @@ class Agent:
         if self.done or self._wait is not None:
             return
         self._after_step(now)
+
+    def _steady(self, now: float) -> bool:
+        """In control with nothing for the lifecycle to see: no stop, no command result, no
+        STATUSTEXT, and its last pass less than one service period ago (it still runs at
+        least every ``SERVICE_ACTIVE_S``: mode changes, heartbeat gaps)."""
+        link = self.link
+        return (self.lc.active and now < self._next_service and self.stop_reason is None
+                and not link.finished and not link.view.statustexts and not self._pending)
 
     def _stream(self, now: float, stream: str) -> None:
         """What the lifecycle step streams: zero/climb setpoints, or the control sample."""
@@ -518,6 +532,13 @@ class Agent:
                 self._last_send = now
                 self.counters["keepalives"] += 1
 
+    def _after_sample(self, now: float) -> None:
+        """After a sample outside a lifecycle pass: the scenario's end is the lifecycle's next."""
+        if self.stop_reason == "end_of_scenario" and not self._leaving:
+            self.lc.request_stop()
+            self._leaving = True
+            self._next_service = now
+
     def _after_step(self, now: float) -> None:
         """After a lifecycle step (and its sample): scenario end, lifecycle end."""
         lc = self.lc
@@ -532,8 +553,6 @@ class Agent:
                     self._end(2, f"vehicle sysid {self.id + 1}: {lc.reason}")
                     return
             self._end(0)
-            return
-        self._next_service = now + (SERVICE_ACTIVE_S if lc.active else SERVICE_IDLE_S)
 
     # ------------------------------------------------------------------ the control sample (hot path)
 
@@ -618,7 +637,7 @@ class Agent:
         if deferred:
             self._service(now, True)
         else:
-            self._after_step(now)
+            self._after_sample(now)
         if not self.done:
             self._update_deadline(now)
 

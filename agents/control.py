@@ -87,8 +87,9 @@ def attitude_law(
 
 def _floats(v, n: int) -> list[float]:
     """The n components of a vector as Python floats."""
-    out = np.asarray(v, dtype=float).reshape(n).tolist()
-    return out
+    if type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (n,):
+        return v.tolist()
+    return np.asarray(v, dtype=float).reshape(n).tolist()
 
 
 def _rate_terms(force_n, kp, kd, od, w, odd, wd):

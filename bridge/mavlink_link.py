@@ -217,7 +217,9 @@ class CommandSender:
 
     def next_deadline(self) -> float:
         """Earliest retransmission or timeout [s, monotonic] (inf when nothing is pending)."""
-        return min((pc.deadline for pc in self.pending.values()), default=math.inf)
+        if not self.pending:
+            return math.inf
+        return min(pc.deadline for pc in self.pending.values())
 
     def tick(self, now: float) -> list[PendingCommand]:
         """Retransmit due commands; return the ones that timed out now."""

@@ -178,13 +178,14 @@ def encode_state(
         raise ValueError(f"agent id {agent_id} out of range 0..65535")
     if not 0 <= seq <= _U32 or not 0 <= time_boot_ms <= _U32:
         raise ValueError(f"seq {seq} / time_boot_ms {time_boot_ms} out of u32 range")
-    px, py, pz = (float(v) for v in np.asarray(position_ned_m, dtype=float).reshape(3))
+    px, py, pz = np.asarray(position_ned_m, dtype=float).reshape(3).tolist()
     flags = 0
     vx = vy = vz = 0.0
     if velocity_ned_mps is not None:
-        vx, vy, vz = (float(v) for v in np.asarray(velocity_ned_mps, dtype=float).reshape(3))
+        vx, vy, vz = np.asarray(velocity_ned_mps, dtype=float).reshape(3).tolist()
         flags |= FLAG_VELOCITY
-    if not all(map(math.isfinite, (px, py, pz, vx, vy, vz))):
+    isfinite = math.isfinite
+    if not (isfinite(px) and isfinite(py) and isfinite(pz) and isfinite(vx) and isfinite(vy) and isfinite(vz)):
         raise ValueError("position/velocity must be finite")
     return _STRUCT.pack(MAGIC, SCHEMA_VERSION, flags, agent_id, seq, time_boot_ms, px, py, pz, vx, vy, vz)
 
