@@ -56,6 +56,7 @@ class Host:
         self.iterations = 0
         """Loop passes (one select each)."""
         self._stop_all = False
+        self._alive: list[Agent] = []
 
     # ---- signals: the handler only names the signal; the wake-up fd makes select return
 
@@ -91,6 +92,7 @@ class Host:
         self._sel.register(self.inbox.fileno(), selectors.EVENT_READ, "inbox")
         try:
             now = time.monotonic()
+            self._alive = list(self.agents)
             for a in self.agents:
                 a.start(now)
                 self._track(a)
@@ -105,15 +107,13 @@ class Host:
             self._sel.close()
 
     def _loop(self) -> None:
-        sel, agents, by_id = self._sel, self.agents, self._by_id
+        sel, by_id = self._sel, self._by_id
+        alive = self._alive
         stopped = False
-        while True:
-            alive = [a for a in agents if not a.done]
-            if not alive:
-                return
+        while alive:
             if self._stop_all and not stopped:
                 stopped = True
-                for a in alive:
+                for a in list(alive):
                     a.request_stop(self.signal_name)
                     self._settle(a, time.monotonic())
                 continue
@@ -135,8 +135,8 @@ class Host:
                         self._track(a)
                 self._notify(now)
             now = time.monotonic()
-            for a in alive:
-                if not a.done and a.deadline <= now:
+            for a in [a for a in alive if a.deadline <= now]:
+                if not a.done:
                     a.on_timer(now)
                     self._settle(a, now)
 
@@ -164,6 +164,8 @@ class Host:
 
     def _track(self, a: Agent) -> None:
         """Keep the selector in step with the agent's socket (registered while it is open)."""
+        if a.done and a in self._alive:
+            self._alive.remove(a)
         fd = a.fileno()
         old = self._registered.get(a.id)
         if fd == old:

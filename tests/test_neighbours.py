@@ -2,15 +2,18 @@
 ports, multicast and gossip scouting off), separate processes where the name says so.
 
 Dynamics-free: sim time is driven only through the stamps passed to the bus; wall-clock
-timeouts are failure guards only.
+timeouts are failure guards only. The inbox (one wake-up descriptor for the subscriber
+callbacks) and buses sharing one session (the agents of one host process) are tested too.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import select
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -18,7 +21,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from loadshare.bridge.neighbours import NeighbourBus, encode_state, state_key
+from loadshare.bridge.neighbours import Inbox, NeighbourBus, encode_state, state_key
 from loadshare.bridge.zenoh_config import session_config
 
 pytestmark = pytest.mark.integration
@@ -201,3 +204,63 @@ def test_malformed_payloads_are_dropped_and_counted():
         assert c["dropped_not_neighbour"] == 1
         assert c["dropped_id_mismatch"] == 1
         assert set(bus.latest()) == {0, 2}
+
+
+def test_inbox_wakes_its_consumer_once_until_drained():
+    inbox = Inbox()
+    ran = []
+    try:
+        for k in range(3):
+            inbox.post(lambda a, b, c: ran.append((a, b, c)), k, "x", None)
+        assert inbox.wakeups == 1  # one descriptor write for three posts
+        assert select.select([inbox], [], [], 0)[0], "the descriptor must be readable"
+        assert inbox.dispatch() == 3 and ran == [(0, "x", None), (1, "x", None), (2, "x", None)]
+        assert not select.select([inbox], [], [], 0)[0] and not inbox.queued
+        # a post from another thread wakes a waiting consumer
+        threading.Timer(0.05, inbox.post, args=(lambda a, b, c: ran.append(a), "late", None, None)).start()
+        assert inbox.wait(5.0) and inbox.dispatch() == 1 and ran[-1] == "late"
+        assert inbox.wakeups == 2
+    finally:
+        inbox.close()
+
+
+def test_buses_sharing_one_session_each_receive_their_own_neighbours_only():
+    """Three agents of one process (path 0-1-2) on one session: one inbox, no network in between."""
+    port = 27435
+    session = zenoh.open(session_config(listen=[_ep(port)], connect=[]))
+    inbox = Inbox()
+    buses = [NeighbourBus("host", i, nb, range(3), session=session, inbox=inbox, staleness_s=0.5)
+             for i, nb in ((0, [1]), (1, [0, 2]), (2, [1]))]
+    try:
+        for b in buses:
+            b.open()
+        deadline = time.monotonic() + 10
+        while not all(b.ready() for b in buses):  # local liveliness tokens
+            assert time.monotonic() < deadline, [b.missing() for b in buses]
+            inbox.wait(0.1)
+        inbox.dispatch()
+        inbox.touched.clear()
+        for b in buses:
+            b.changed = False
+        assert buses[0].pending(10) == {1: 10} and buses[1].pending(10) == {0: 10, 2: 10}
+        buses[2].publish(1, 10, np.array([2.0, 0.0, 0.0]))
+        # delivered to bus 1's subscriber only (0 does not subscribe to 2's key), queued, not decoded yet
+        assert inbox.queued and buses[1].counters["received"] == 0
+        inbox.dispatch()
+        assert inbox.touched == [buses[1]] and buses[1].changed and not buses[0].changed
+        assert buses[1].still_pending({0: 10, 2: 10}, 10) == {0: 10}
+        buses[0].publish(1, 10, np.array([0.0, 0.0, 0.0]))
+        assert buses[1].still_pending({0: 10}, 10) == {}  # still_pending applies what was queued
+        got = buses[1].pick(10)
+        assert {j: st.position_ned_m.tolist() for j, st in got.items()} == {0: [0, 0, 0], 2: [2, 0, 0]}
+        assert buses[0].latest() == {} and buses[2].latest() == {}  # 1 has not published
+        assert [b.counters["received"] for b in buses] == [0, 2, 0]
+        assert all(v == 0 for b in buses for k, v in b.counters.items() if k.startswith("dropped_"))
+        # the blocking helper works on the shared inbox too
+        buses[1].publish(1, 10, np.array([1.0, 0.0, 0.0]))
+        assert buses[0].wait_for(10, 5.0)[1].seq == 1 and buses[2].wait_for(10, 5.0)[1].seq == 1
+    finally:
+        for b in buses:
+            b.close()
+        session.close()
+        inbox.close()
