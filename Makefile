@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 SCENARIO ?= scenarios/paper-nominal.toml
 OUT    ?= runs/paper-nominal
 
-.PHONY: setup run reference test lint bench clean
+.PHONY: setup run reference test test-real lint bench clean
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "Python >= 3.11 is needed (found %s)" % sys.version.split()[0])'
@@ -26,6 +26,11 @@ reference: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# opt-in: agents against real SITL autopilots named by LOADSHARE_ARDUCOPTER / LOADSHARE_PX4
+# (docs/real-autopilots.md); skipped with a reason when neither is set
+test-real: $(STAMP)
+	$(BIN)/python -m pytest -q -s -m real_autopilot tests/test_real_autopilots.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
