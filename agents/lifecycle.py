@@ -1,58 +1,77 @@
-"""Offboard lifecycle of one agent, per autopilot dialect. No I/O.
+"""Offboard lifecycle of one agent: the machinery every autopilot shares. No I/O.
 
-A small state machine fed by what the link saw (:class:`Status`) and by the
-results of the commands it asked for; it answers with :class:`Step`: at most one
-command to send, and what to stream meanwhile. The runner executes it.
+A state machine fed by what the link saw (:class:`Status`, once per loop) and by the final
+results of the commands it asked for (:meth:`Lifecycle.command_result`); it answers with a
+:class:`Step`: at most one command to send, what to stream meanwhile, and events to log.
+The runner executes it. Each autopilot's sequence lives in its own module behind
+:func:`make_lifecycle`: :mod:`loadshare.agents.px4`, :mod:`loadshare.agents.ardupilot`
+(a third autopilot is one new module plus its entry in ``_DIALECT_MODULES``).
 
-PX4 (spec §7, §9):
-  PRESTREAM (zero velocity setpoints ≥ 10 Hz for ``prestream_s``) → ARM (COMMAND 400 p1 = 1,
-  retried with back-off while refused; armed confirmed by HEARTBEAT bit 128) →
-  OFFBOARD (DO_SET_MODE(1|128, 6, 0); control starts on ACK ACCEPTED as with MAVSDK, and
-  the heartbeat must show custom_mode 393216 within ``confirm_s`` or the command is re-sent) →
-  [CLIMB if landed: vz = −climb speed until ``takeoff_alt_m`` above the start] → ACTIVE.
-ArduPilot (spec §7, §9, §11):
-  GUIDED (DO_SET_MODE(1, 4, 0); confirmed custom_mode 4) → ARM (retried with back-off: a real
-  ArduPilot answers FAILED for ~45 s until its EKF is ready) → [if landed:
-  TAKEOFF (MAV_CMD_NAV_TAKEOFF p7 = ``takeoff_alt_m``) → AIRBORNE wait: no velocity setpoint
-  until in air and 90 % of the altitude reached — setpoints on the ground cancel the takeoff] → ACTIVE.
-Stop (signal or end of scenario): zero velocity, then HOLD — PX4 DO_SET_MODE(1|128, 4, 3),
-ArduPilot DO_SET_MODE(1|128, 5) LOITER — confirmed in the heartbeat, then DONE.
+Rules every dialect follows (measured on ArduCopter 4.7 and PX4 1.16 SITL,
+``docs/agents.md``):
 
-A command that is denied is retried (arm with back-off, modes up to ``mode_tries`` times);
-when the retries are exhausted the machine goes to FAILED with a reason.
+* **Ready**: nothing is requested before the HEARTBEAT's ``system_status`` is STANDBY or
+  later (``standby`` phase, progress logged every ``report_s``). A real ArduCopter drops a
+  mode set during BOOT when BOOT ends.
+* **Modes**: a mode counts as entered only when the HEARTBEAT shows it (an ACK is not a mode
+  change); accepted but not shown within ``confirm_s`` → asked again; refused → asked again
+  after a back-off; bounded by ``mode_timeout_s``.
+* **Fallback before control**: while preparing, a mode that falls back (the HEARTBEAT shows
+  another one) is requested again (``mode_fell_back``).
+* **Yield in control**: once the agent has handed the vehicle a motion (climb, takeoff,
+  formation), a mode change it did not ask for is a pilot or a failsafe taking over: it logs
+  ``mode_lost`` and goes to ``yielded`` (terminal, stream 'none': nothing more is sent).
+* **Arming**: retried while refused, with back-off, each refusal logged with the autopilot's
+  STATUSTEXT reasons; no give-up before ``arm_timeout_s``. Armed counts when the HEARTBEAT shows
+  it. A HEARTBEAT that shows the vehicle disarmed again before it flies (auto-disarm 10 s after
+  arming on the ground) sends the machine back to arming (``disarmed``), then on to the takeoff.
+* **End** (:meth:`Lifecycle.request_stop`): zero velocity, then the scenario's ``end_state``:
+  'hold' (the dialect's hover mode) or 'land' (the dialect's land mode, done when the vehicle
+  reports itself on the ground or disarmed, bounded by ``land_timeout_s``), confirmed by the
+  HEARTBEAT, then ``done``.
+
+MAVLink numbers come from their one home (:mod:`loadshare.bridge.mav`,
+:mod:`loadshare.bridge.autopilots`): importing them costs ≈ 0.2 s of pymavlink import, which
+every agent process pays anyway for its link; nothing here does I/O.
 """
 
 from __future__ import annotations
 
+import importlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import ClassVar
+
+from loadshare.bridge.autopilots import ARDUPILOT, PX4, mode_name, set_mode_params
+from loadshare.bridge.mav import mavlink, result_name
 
 __all__ = [
     "Status",
     "Command",
     "Step",
+    "Backoff",
+    "Attempt",
     "Lifecycle",
-    "PX4_OFFBOARD",
-    "PX4_HOLD",
-    "APM_GUIDED",
-    "APM_LOITER",
+    "make_lifecycle",
+    "END_STATES",
     "ACCEPTED",
 ]
 
-# MAVLink numbers used here (common.xml); kept literal so this module has no pymavlink import.
-CMD_ARM = 400
-CMD_DO_SET_MODE = 176
-CMD_NAV_TAKEOFF = 22
-ACCEPTED = 0
-TIMEOUT = -1
-LANDED_ON_GROUND = 1
-LANDED_IN_AIR = 2
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+#: Scenario ``[agent] end_state`` values.
+END_STATES = ("hold", "land")
+#: dialect -> module holding its Lifecycle subclass (as ``LIFECYCLE``)
+_DIALECT_MODULES = {PX4: "loadshare.agents.px4", ARDUPILOT: "loadshare.agents.ardupilot"}
 
-PX4_OFFBOARD = 6 << 16  # 393216
-PX4_HOLD = (4 << 16) | (3 << 24)  # 50593792
-APM_GUIDED = 4
-APM_LOITER = 5
-BASE_CUSTOM = 1
-BASE_ARMED = 128
+STOP_ZERO_S = 0.1
+"""Zero velocity streamed before the end-state mode is requested [s] (two 20 Hz setpoints)."""
+
+#: Phases of the stop sequence, and the terminal ones.
+STOP_PHASES = ("stop_zero", "hold", "land", "landing")
+TERMINAL_PHASES = ("done", "failed", "yielded")
+
+_ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND
+_IN_AIR = mavlink.MAV_LANDED_STATE_IN_AIR
 
 
 @dataclass
@@ -62,12 +81,17 @@ class Status:
     now: float
     """Wall time [s, monotonic]."""
     armed: bool = False
+    """HEARTBEAT base_mode bit 128 (MAV_MODE_FLAG_SAFETY_ARMED) of the last HEARTBEAT."""
     custom_mode: int | None = None
-    """HEARTBEAT custom_mode."""
+    """HEARTBEAT custom_mode of the last HEARTBEAT (dialect encoding, bridge.autopilots)."""
+    system_status: int | None = None
+    """HEARTBEAT system_status (MAV_STATE) of the last HEARTBEAT; None before the first."""
     landed_state: int | None = None
-    """EXTENDED_SYS_STATE landed_state; None if never received."""
+    """EXTENDED_SYS_STATE landed_state (MAV_LANDED_STATE); None if never received."""
     altitude_m: float | None = None
-    """Height above the start of the lifecycle [m, up] (from LOCAL_POSITION_NED z), None if unknown."""
+    """Height above where the lifecycle started [m, up], None if unknown."""
+    texts: Sequence[tuple[int, str]] = ()
+    """STATUSTEXTs (severity MAV_SEVERITY, text) received since the previous update, oldest first."""
 
 
 @dataclass(frozen=True)
@@ -75,8 +99,11 @@ class Command:
     """A COMMAND_LONG the runner should send (with ack wait and retransmission)."""
 
     name: str
+    """Name the result comes back under (:meth:`Lifecycle.command_result`): 'arm', 'takeoff', or a mode."""
     command: int
+    """MAV_CMD."""
     params: tuple[float, ...]
+    """param1… (the runner pads to 7 with 0)."""
 
 
 @dataclass
@@ -84,79 +111,215 @@ class Step:
     """What to do now."""
 
     command: Command | None = None
-    """Command to send (only when none is outstanding)."""
+    """Command to send (only ever one outstanding)."""
     stream: str = "none"
-    """'none' (send no setpoint), 'zero' (zero velocity at the stream rate), 'climb' (vz = −climb),
-    'control' (one setpoint per telemetry sample)."""
+    """'none' (send no setpoint), 'zero' (zero velocity at the stream rate), 'climb' (vz = −climb
+    speed), 'control' (one setpoint per telemetry sample: the formation controller)."""
     log: list[tuple[str, dict]] = field(default_factory=list)
     """Events to log: (event, fields)."""
 
 
-class Lifecycle:
-    """The state machine of one agent.
+class Backoff:
+    """A retry delay that doubles after each use, from ``first`` up to ``limit`` [s]."""
+
+    def __init__(self, first: float, limit: float):
+        self.first = first
+        self.limit = limit
+        self._delay = first
+
+    def next(self) -> float:
+        """The delay to wait now [s]; the following one is twice as long (capped)."""
+        d = self._delay
+        self._delay = min(d * 2.0, self.limit)
+        return d
+
+
+class Attempt:
+    """Something the machine keeps asking for until it takes effect.
+
+    One per phase: the command is re-sent after a back-off when refused, and re-sent when it was
+    accepted but did not show in the HEARTBEAT within ``confirm_s``. The autopilot's warnings
+    (STATUSTEXT severity ≤ WARNING) heard since the last send are its reasons.
 
     Parameters
     ----------
-    dialect : {'px4', 'ardupilot'}
-    takeoff_alt_m : float
-        Altitude for MAV_CMD_NAV_TAKEOFF / the PX4 climb when the vehicle is landed [m].
-    prestream_s : float
-        PX4: zero setpoints streamed before the first arm attempt [s].
-    arm_timeout_s : float
-        Give up arming after this long [s].
-    backoff_s : (first, max)
-        Arming back-off after a refusal: doubles from first up to max [s].
+    name : str
+        Command name (as in :class:`Command`).
+    now : float
+        Start of the attempt [s, monotonic].
+    backoff : (first, limit)
+        Retry delay after a refusal [s].
     confirm_s : float
-        How long a mode/arm change may take to show in the heartbeat before the command is re-sent [s].
-    mode_tries : int
-        Attempts for each mode change before FAILED.
-    landed_wait_s : float
-        How long to wait for an EXTENDED_SYS_STATE before assuming "in air" when none arrives [s].
+        How long an accepted command may take to show in the HEARTBEAT [s].
     """
+
+    def __init__(self, name: str, now: float, backoff: tuple[float, float], confirm_s: float):
+        self.name = name
+        self.since = now
+        self.tries = 0
+        self.refusals = 0
+        self.outstanding = False
+        self.accepted_at: float | None = None
+        """When the last send was ACCEPTED [s], None if not (yet)."""
+        self.last_result: int | None = None
+        self.reasons: list[str] = []
+        self.refusal: dict | None = None
+        """A refusal whose reasons are still being collected (see :meth:`take_refusal`)."""
+        self._refused_at = 0.0
+        self._next_try = now
+        self._backoff = Backoff(*backoff)
+        self._confirm_s = confirm_s
+
+    def unconfirmed(self, now: float) -> bool:
+        """Accepted, but the HEARTBEAT has not shown it for ``confirm_s``."""
+        return self.accepted_at is not None and now >= self.accepted_at + self._confirm_s
+
+    def due(self, now: float) -> bool:
+        """Time to (re-)send: nothing outstanding, back-off over, not waiting for a confirmation."""
+        if self.outstanding or now < self._next_try:
+            return False
+        return self.accepted_at is None or self.unconfirmed(now)
+
+    def sent(self) -> None:
+        self.tries += 1
+        self.outstanding = True
+        self.accepted_at = None
+        self.reasons = []
+
+    def answered(self, result: int, now: float) -> None:
+        """Final result of the last send."""
+        self.outstanding = False
+        self.last_result = result
+        if result == ACCEPTED:
+            self.accepted_at = now
+            return
+        self.refusals += 1
+        delay = self._backoff.next()
+        self._next_try = now + delay
+        self._refused_at = now
+        self.refusal = {"result": result_name(result), "tries": self.tries, "retry_in_s": round(delay, 2)}
+
+    def hear(self, texts) -> None:
+        """Collect the autopilot's warnings/errors (its reasons), each once, in order."""
+        for severity, text in texts:
+            if severity <= mavlink.MAV_SEVERITY_WARNING and text not in self.reasons:
+                self.reasons.append(text)
+
+    def take_refusal(self, now: float, wait_s: float, force: bool = False) -> dict | None:
+        """The refusal with its reasons once ``wait_s`` passed since it came (or ``force``), else None.
+
+        The autopilot's STATUSTEXTs and its COMMAND_ACK travel separately (ArduPilot sends the
+        texts first, PX4 may send them after the ACK); a short wait collects both.
+        """
+        if self.refusal is None or (not force and now < self._refused_at + wait_s):
+            return None
+        out, self.refusal = {**self.refusal, "reasons": list(self.reasons)}, None
+        return out
+
+
+class Lifecycle:
+    """The state machine of one agent; one subclass per autopilot (:func:`make_lifecycle`).
+
+    A subclass sets the class attributes below and :meth:`next_phase` (the order of its
+    preparation), and adds ``_p_<phase>`` methods for phases of its own.
+
+    Parameters
+    ----------
+    takeoff_alt_m : float
+        Takeoff / climb altitude when the vehicle is landed [m above the start].
+    arm_timeout_s : float
+        Give up when arming stays refused this long [s]; also bounds the wait for STANDBY.
+    end_state : {'hold', 'land'}
+        Where :meth:`request_stop` leaves a vehicle the agent armed or flew.
+    backoff_s : (first, limit)
+        Retry delay after a refusal (arming, takeoff, modes): doubles from first up to limit [s].
+    confirm_s : float
+        How long an accepted mode/arm change may take to show in the HEARTBEAT before it is
+        asked again [s].
+    mode_timeout_s : float
+        Give up a mode change after this long [s].
+    takeoff_timeout_s : float
+        Give up when the takeoff stays refused this long since it was first asked for,
+        re-arming included [s].
+    airborne_timeout_s : float
+        Give up when the vehicle is not airborne this long after the takeoff/climb started [s].
+    landed_wait_s : float
+        How long to wait for an EXTENDED_SYS_STATE before assuming "in air" [s].
+    land_timeout_s : float
+        'land': stop waiting for touchdown after this long in the land mode [s] (the vehicle
+        keeps landing by itself; logged as ``land_timeout``).
+    reason_wait_s : float
+        After a refusal, wait this long for the autopilot's STATUSTEXT reasons before logging it [s].
+    report_s : float
+        Period of the progress line while waiting for STANDBY [s].
+    """
+
+    dialect: ClassVar[str]
+    control_name: ClassVar[str]
+    """Name of the mode the agent commands in ('offboard' | 'guided')."""
+    control_mode: ClassVar[int]
+    """HEARTBEAT custom_mode of that mode."""
+    end_modes: ClassVar[dict[str, int]]
+    """end_state -> custom_mode of the mode that realises it."""
+    control_phases: ClassVar[tuple[str, ...]]
+    """Phases in which the vehicle moves on the agent's command (a mode change there = yield)."""
+    prepare_stream: ClassVar[str] = "none"
+    """Stream in the preparation phases (PX4: 'zero', OFFBOARD needs a live stream)."""
+    phase_streams: ClassVar[dict[str, str]] = {}
+    """Streams of dialect phases that differ from ``prepare_stream``."""
+    stop_stream: ClassVar[str] = "none"
+    """Stream while the end-state mode is being requested."""
 
     def __init__(
         self,
-        dialect: str,
         *,
         takeoff_alt_m: float = 5.0,
-        prestream_s: float = 1.0,
         arm_timeout_s: float = 120.0,
-        backoff_s: tuple[float, float] = (0.5, 5.0),
+        end_state: str = "hold",
+        backoff_s: tuple[float, float] = (0.5, 2.0),
         confirm_s: float = 3.0,
-        mode_tries: int = 5,
-        landed_wait_s: float = 1.5,
+        mode_timeout_s: float = 30.0,
+        takeoff_timeout_s: float = 60.0,
         airborne_timeout_s: float = 60.0,
+        landed_wait_s: float = 1.5,
+        land_timeout_s: float = 120.0,
+        reason_wait_s: float = 0.25,
+        report_s: float = 5.0,
     ):
-        if dialect not in ("px4", "ardupilot"):
-            raise ValueError(f"unknown dialect {dialect!r}")
-        self.dialect = dialect
+        if end_state not in END_STATES:
+            raise ValueError(f"end_state {end_state!r} is not one of {END_STATES}")
         self.takeoff_alt_m = takeoff_alt_m
-        self.prestream_s = prestream_s
         self.arm_timeout_s = arm_timeout_s
+        self.end_state = end_state
         self.backoff = backoff_s
         self.confirm_s = confirm_s
-        self.mode_tries = mode_tries
-        self.landed_wait_s = landed_wait_s
+        self.mode_timeout_s = mode_timeout_s
+        self.takeoff_timeout_s = takeoff_timeout_s
         self.airborne_timeout_s = airborne_timeout_s
+        self.landed_wait_s = landed_wait_s
+        self.land_timeout_s = land_timeout_s
+        self.reason_wait_s = reason_wait_s
+        self.report_s = report_s
         self.phase = "start"
         self.reason = ""
-        self._t_phase = 0.0
-        self._t0: float | None = None
-        self._outstanding: str | None = None
-        self._next_try = 0.0
-        self._arm_delay = backoff_s[0]
-        self._arm_start: float | None = None
-        self._tries = 0
-        self._awaiting_confirm = False
-        self._stop_requested = False
-        self._verify: tuple | None = None
-        self._held_mode: int | None = None
-        self._mode_lost = False
-        self.arm_refusals = 0
+        """Why the machine failed or yielded ('' otherwise)."""
         self.history: list[str] = []
         """Phases entered, in order."""
+        self.counters = {"arm_refusals": 0, "mode_refusals": 0, "takeoff_refusals": 0, "rearms": 0,
+                         "mode_fallbacks": 0}
+        self._t_phase = 0.0
+        self._attempt: Attempt | None = None
+        self._outstanding: str | None = None
+        self._stop_reason: str | None = None
+        self._mode_held = False  # the HEARTBEAT showed the control mode (and has not left it since)
+        self._armed_seen = False  # the HEARTBEAT showed armed (and has not shown disarmed since)
+        self._in_control = False
+        self._had_control = False
+        self._arm_since: float | None = None
+        self._takeoff_since: float | None = None
+        self._next_report = 0.0
 
-    # ---- inputs
+    # ---- what the runner reads
 
     @property
     def active(self) -> bool:
@@ -165,230 +328,311 @@ class Lifecycle:
 
     @property
     def finished(self) -> bool:
-        return self.phase in ("done", "failed")
+        """Nothing more to do: 'done', 'failed' or 'yielded' (someone else took the vehicle)."""
+        return self.phase in TERMINAL_PHASES
 
-    def request_stop(self) -> None:
-        """Leave offboard/guided to a hold (idempotent)."""
-        self._stop_requested = True
+    @property
+    def stopping(self) -> bool:
+        """Leaving the vehicle in its end state (zero velocity, hold/land)."""
+        return self.phase in STOP_PHASES
+
+    @property
+    def arm_refusals(self) -> int:
+        return self.counters["arm_refusals"]
+
+    # ---- inputs
+
+    def request_stop(self, reason: str = "stop") -> None:
+        """Leave the vehicle in the scenario's end state (idempotent)."""
+        self._stop_reason = self._stop_reason or reason
 
     def command_result(self, name: str, result: int, now: float) -> list[tuple[str, dict]]:
-        """Feed the final result of a command that :meth:`update` asked for; returns log events."""
-        self._outstanding = None
-        log = [("command_result", {"command": name, "result": result})]
-        ok = result == ACCEPTED
-        if name == "arm":
-            if ok:
-                self._awaiting_confirm = True
-                self._confirm_deadline = now + self.confirm_s
-            else:
-                self.arm_refusals += 1
-                self._next_try = now + self._arm_delay
-                log.append(("arm_refused", {"result": result, "retry_in_s": round(self._arm_delay, 2)}))
-                self._arm_delay = min(self._arm_delay * 2.0, self.backoff[1])
-        elif name in ("offboard", "guided", "hold"):
-            if ok:
-                self._awaiting_confirm = True
-                self._confirm_deadline = now + self.confirm_s
-            else:
-                self._next_try = now + self.backoff[0]
-                log.append(("mode_refused", {"command": name, "result": result, "tries": self._tries}))
-        elif name == "takeoff":
-            if ok:
-                self._awaiting_confirm = True
-            else:
-                self._next_try = now + self._arm_delay
-                log.append(("takeoff_refused", {"result": result, "tries": self._tries}))
-        return log
+        """Feed the final result (MAV_RESULT, −1 = timeout) of a command :meth:`update` asked for."""
+        if name == self._outstanding:
+            self._outstanding = None
+        a = self._attempt
+        if a is not None and a.outstanding and a.name == name:
+            a.answered(result, now)
+        return [("command_result", {"command": name, "result": result_name(result)})]
 
-    # ---- the machine
+    def update(self, st: Status) -> Step:
+        """Advance the machine with the latest status; returns what to do now."""
+        log: list = []
+        if self._attempt is not None:
+            self._attempt.hear(st.texts)
+        self._log_refusal(st.now, log)
+        if not self.finished and not self.stopping:
+            if self._stop_reason is not None:
+                self._begin_stop(st, log)
+            else:
+                self._watch(st, log)
+        cmd = None
+        if not self.finished:
+            cmd = getattr(self, f"_p_{self.phase}")(st, log)
+        if cmd is not None:
+            self._outstanding = cmd.name
+        return Step(cmd, self.stream_for(self.phase), log)
+
+    # ---- what each dialect defines
+
+    def next_phase(self, st: Status) -> str:
+        """The first phase of the preparation whose goal is not met yet."""
+        raise NotImplementedError
+
+    def stream_for(self, phase: str) -> str:
+        """Stream kind of a phase (see :attr:`Step.stream`)."""
+        if phase == "active":
+            return "control"
+        if phase in TERMINAL_PHASES or phase == "landing":
+            return "none"
+        if phase == "stop_zero":
+            return "zero" if self._had_control or self.prepare_stream == "zero" else "none"
+        if phase in ("hold", "land"):
+            return self.stop_stream
+        return self.phase_streams.get(phase, self.prepare_stream)
+
+    # ---- machinery
 
     def _enter(self, phase: str, now: float, log: list) -> None:
+        self._log_refusal(now, log, force=True)  # a refusal still collecting reasons is logged now
         self.phase = phase
         self._t_phase = now
-        self._tries = 0
-        self._awaiting_confirm = False
-        self._next_try = now
+        self._attempt = None
+        self._in_control = phase in self.control_phases
+        self._had_control = self._had_control or self._in_control
         self.history.append(phase)
         log.append(("phase", {"phase": phase}))
+
+    def _advance(self, st: Status, log: list) -> None:
+        """Go on with the preparation: enter the first phase whose goal is not met."""
+        nxt = self.next_phase(st)
+        if nxt != self.phase:
+            self._enter(nxt, st.now, log)
 
     def _fail(self, reason: str, now: float, log: list) -> None:
         self.reason = reason
         self._enter("failed", now, log)
         log.append(("lifecycle_failed", {"reason": reason}))
 
-    def _stream_for(self, phase: str) -> str:
-        if phase == "active":
-            return "control"
-        if phase == "climb":
-            return "climb"
-        if self.dialect == "px4" and phase in ("prestream", "arm", "offboard", "stop_zero", "hold"):
-            return "zero"
-        if self.dialect == "ardupilot" and phase in ("stop_zero", "hold") and "active" in self.history:
-            return "zero" if phase == "stop_zero" else "none"
-        return "none"
+    def _yield(self, reason: str, now: float, log: list) -> None:
+        self.reason = reason
+        self._enter("yielded", now, log)
 
-    def _mode_command(self, which: str) -> Command:
-        if which == "offboard":
-            return Command("offboard", CMD_DO_SET_MODE, (BASE_CUSTOM | BASE_ARMED, 6, 0))
-        if which == "guided":
-            return Command("guided", CMD_DO_SET_MODE, (BASE_CUSTOM, APM_GUIDED, 0))
-        if self.dialect == "px4":
-            return Command("hold", CMD_DO_SET_MODE, (BASE_CUSTOM | BASE_ARMED, 4, 3))
-        return Command("hold", CMD_DO_SET_MODE, (BASE_CUSTOM | BASE_ARMED, APM_LOITER, 0))
+    def _attempt_for(self, name: str, now: float) -> Attempt:
+        if self._attempt is None or self._attempt.name != name:
+            self._attempt = Attempt(name, now, self.backoff, self.confirm_s)
+        return self._attempt
 
-    def _mode_target(self, which: str) -> int:
-        return {"offboard": PX4_OFFBOARD, "guided": APM_GUIDED}.get(
-            which, PX4_HOLD if self.dialect == "px4" else APM_LOITER
-        )
+    def _send(self, a: Attempt, cmd: Command, now: float, log: list,
+              not_confirmed: tuple[str, dict] | None = None) -> Command | None:
+        """``cmd`` if ``a`` is due and no other command is outstanding, else None.
 
-    def _mode_phase(self, which: str, st: Status, log: list, next_phase, early: bool = False) -> Command | None:
-        """Send the mode command, wait for the heartbeat to show it, retry up to mode_tries.
-
-        ``early``: go on as soon as the ACK is ACCEPTED (as MAVSDK's offboard.start() does) and
-        verify the mode in the heartbeats of the next ``confirm_s`` (:meth:`_verify_mode`).
+        ``not_confirmed``: event logged when this re-sends a command that was accepted but never
+        showed in the HEARTBEAT.
         """
-        target = self._mode_target(which)
-        if st.custom_mode == target and (self._awaiting_confirm or self._tries == 0):
-            next_phase()
-            if which != "hold":
-                self._held_mode = target
+        if self._outstanding is not None or not a.due(now):
             return None
-        if early and self._awaiting_confirm:
-            tries = self._tries
-            next_phase()
-            self._verify = (which, target, st.now + self.confirm_s, tries)
-            return None
-        if self._outstanding is not None:
-            return None
-        if self._awaiting_confirm and st.now < self._confirm_deadline:
-            return None
-        if st.now < self._next_try:
-            return None
-        if self._tries >= self.mode_tries:
-            self._fail(f"{which} mode not entered after {self._tries} tries", st.now, log)
-            return None
-        self._tries += 1
-        self._awaiting_confirm = False
-        self._outstanding = which
-        return self._mode_command(which)
+        self._log_refusal(now, log, force=True)
+        if a.accepted_at is not None and not_confirmed is not None:
+            log.append(not_confirmed)
+        a.sent()
+        return cmd
 
-    def _verify_mode(self, st: Status, log: list) -> None:
-        """After an early hand-over: the heartbeat must show the mode within confirm_s, else re-send.
-
-        Once confirmed (or for modes confirmed before), a later change of mode — a pilot or a
-        failsafe taking over — is reported once and respected (no automatic re-entry).
-        """
-        if self._verify is not None:
-            which, target, deadline, tries = self._verify
-            if st.custom_mode == target:
-                self._verify = None
-                self._held_mode = target
-                log.append(("mode_confirmed", {"mode": which}))
-            elif st.now > deadline:
-                self._verify = None
-                log.append(("mode_not_confirmed", {"mode": which, "custom_mode": st.custom_mode}))
-                self._enter(which, st.now, log)
-                self._tries = tries
-        elif self._held_mode is not None and st.custom_mode != self._held_mode and not self._mode_lost:
-            self._mode_lost = True
-            log.append(("mode_lost", {"custom_mode": st.custom_mode, "armed": st.armed}))
-
-    def update(self, st: Status) -> Step:
-        """Advance the machine with the latest status; returns what to do now."""
-        log: list = []
-        now = st.now
-        if self.phase in ("active", "climb", "airborne_wait"):
-            self._verify_mode(st, log)
-        if self._t0 is None:
-            self._t0 = now
-        if self._stop_requested and self.phase not in ("stop_zero", "hold", "done", "failed"):
-            if self.phase in ("start", "prestream", "guided") and not st.armed:
-                self._enter("done", now, log)  # never took control: nothing to leave
-            else:
-                self._enter("stop_zero", now, log)
-        cmd = None
-        p = self.phase
-        if p == "start":
-            self._enter("prestream" if self.dialect == "px4" else "guided", now, log)
-        elif p == "prestream":
-            if now - self._t_phase >= self.prestream_s:
-                self._enter("arm", now, log)
-                self._arm_start = now
-        elif p == "guided":
-            cmd = self._mode_phase("guided", st, log, lambda: self._begin_arm(now, log))
-        elif p == "arm":
-            cmd = self._arm_step(st, log)
-        elif p == "offboard":
-            cmd = self._mode_phase("offboard", st, log, lambda: self._after_offboard(st, log), early=True)
-        elif p == "landed_check":
-            self._landed_check(st, log)
-        elif p == "takeoff":
-            if self._awaiting_confirm:
-                self._enter("airborne_wait", now, log)
-            elif self._outstanding is None and now >= self._next_try:
-                if self._tries >= self.mode_tries:
-                    self._fail(f"takeoff refused {self._tries} times", now, log)
-                else:
-                    self._tries += 1
-                    self._outstanding = "takeoff"
-                    cmd = Command("takeoff", CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, self.takeoff_alt_m))
-        elif p in ("airborne_wait", "climb"):
-            if self._airborne(st):
-                self._enter("active", now, log)
-            elif now - self._t_phase > self.airborne_timeout_s:
-                self._fail(f"not airborne {self.airborne_timeout_s:g} s after takeoff", now, log)
-            elif not st.armed and now - self._t_phase > self.confirm_s:
-                self._fail("vehicle disarmed during takeoff", now, log)
-        elif p == "stop_zero":
-            # one stream period of zero velocity is sent by the runner, then leave to hold
-            if now - self._t_phase >= 0.1:
-                self._enter("hold", now, log)
-        elif p == "hold":
-            cmd = self._mode_phase("hold", st, log, lambda: self._enter("done", now, log))
-            if self.phase == "failed":
-                self.reason = "hold mode not confirmed"
-        return Step(cmd, self._stream_for(self.phase), log)
-
-    def _begin_arm(self, now: float, log: list) -> None:
-        self._enter("arm", now, log)
-        self._arm_start = now
-
-    def _arm_step(self, st: Status, log: list) -> Command | None:
-        if st.armed and (self._awaiting_confirm or self._tries == 0):
-            if self.dialect == "px4":
-                self._enter("offboard", st.now, log)
-            else:
-                self._enter("landed_check", st.now, log)
-            return None
-        if self._outstanding is not None:
-            return None
-        if self._awaiting_confirm and st.now < self._confirm_deadline:
-            return None
-        if st.now - (self._arm_start or st.now) > self.arm_timeout_s:
-            self._fail(f"arming refused for {self.arm_timeout_s:g} s ({self.arm_refusals} refusals)", st.now, log)
-            return None
-        if st.now < self._next_try:
-            return None
-        self._tries += 1
-        self._awaiting_confirm = False
-        self._outstanding = "arm"
-        return Command("arm", CMD_ARM, (1, 0, 0, 0, 0, 0, 0))
-
-    def _after_offboard(self, st: Status, log: list) -> None:
-        if st.landed_state == LANDED_ON_GROUND:
-            self._enter("climb", st.now, log)
-        else:
-            self._enter("active", st.now, log)
-
-    def _landed_check(self, st: Status, log: list) -> None:
-        if st.landed_state is None and st.now - self._t_phase < self.landed_wait_s:
+    def _log_refusal(self, now: float, log: list, force: bool = False) -> None:
+        a = self._attempt
+        if a is None:
             return
-        if st.landed_state in (None, LANDED_IN_AIR):
-            self._enter("active", st.now, log)
+        fields = a.take_refusal(now, self.reason_wait_s, force)
+        if fields is None:
+            return
+        if a.name == "arm":
+            self.counters["arm_refusals"] += 1
+            log.append(("arm_refused", fields))
+        elif a.name == "takeoff":
+            self.counters["takeoff_refusals"] += 1
+            log.append(("takeoff_refused", fields))
         else:
-            self._enter("takeoff", st.now, log)
+            self.counters["mode_refusals"] += 1
+            log.append(("mode_refused", {"command": a.name, **fields}))
+
+    def _mode_command(self, name: str, custom_mode: int, armed: bool) -> Command:
+        base, p2, p3 = set_mode_params(self.dialect, custom_mode)
+        if armed:
+            base = float(int(base) | mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        return Command(name, mavlink.MAV_CMD_DO_SET_MODE, (base, p2, p3))
+
+    def _mode_name(self, custom_mode: int | None) -> str:
+        return mode_name(self.dialect, custom_mode)
+
+    # ---- the watchers (every update, before the phase)
+
+    def _watch(self, st: Status, log: list) -> None:
+        """Modes and arming that changed under the machine's feet."""
+        if self._in_control and st.custom_mode != self.control_mode:
+            log.append(("mode_lost", {"custom_mode": st.custom_mode, "mode": self._mode_name(st.custom_mode),
+                                      "armed": st.armed}))
+            self._yield(f"mode changed to {self._mode_name(st.custom_mode)} without a request (pilot or "
+                        "failsafe): stopped commanding", st.now, log)
+            return
+        if self._armed_seen and not st.armed:
+            self._armed_seen = False
+            log.append(("disarmed", {"phase": self.phase}))
+            if self.phase == "active":
+                self._yield("vehicle disarmed in flight", st.now, log)
+                return
+            self.counters["rearms"] += 1
+            self._advance(st, log)  # back to arming, then on to the takeoff
+            return
+        if self._mode_held and st.custom_mode != self.control_mode:
+            self._mode_held = False
+            self.counters["mode_fallbacks"] += 1
+            log.append(("mode_fell_back", {"mode": self.control_name, "custom_mode": st.custom_mode,
+                                           "now": self._mode_name(st.custom_mode)}))
+            self._advance(st, log)  # ask again
+
+    # ---- shared phases
+
+    def _p_start(self, st: Status, log: list) -> None:
+        if self._ready(st):
+            self._advance(st, log)
+        else:
+            self._enter("standby", st.now, log)
+            self._next_report = st.now + self.report_s
+
+    def _p_standby(self, st: Status, log: list) -> None:
+        if self._ready(st):
+            self._advance(st, log)
+        elif st.now - self._t_phase > self.arm_timeout_s:
+            self._fail(f"autopilot not ready ({self._state_name(st.system_status)}) after {self.arm_timeout_s:g} s",
+                       st.now, log)
+        elif st.now >= self._next_report:
+            self._next_report = st.now + self.report_s
+            log.append(("waiting_standby", {"system_status": self._state_name(st.system_status),
+                                            "waited_s": round(st.now - self._t_phase, 1)}))
+
+    @staticmethod
+    def _ready(st: Status) -> bool:
+        return st.system_status is not None and st.system_status >= mavlink.MAV_STATE_STANDBY
+
+    @staticmethod
+    def _state_name(state: int | None) -> str:
+        entry = mavlink.enums["MAV_STATE"].get(state) if state is not None else None
+        return entry.name.removeprefix("MAV_STATE_") if entry is not None else str(state)
+
+    def _p_arm(self, st: Status, log: list) -> Command | None:
+        if self._arm_since is None:
+            self._arm_since = st.now
+        a = self._attempt_for("arm", st.now)
+        if st.armed:
+            self._armed_seen = True
+            self._arm_since = None
+            self._advance(st, log)
+            return None
+        if st.now - self._arm_since > self.arm_timeout_s:
+            self._give_up("arming", "arm_refusals", self.arm_timeout_s, st, log)
+            return None
+        cmd = Command("arm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1, 0, 0, 0, 0, 0, 0))
+        return self._send(a, cmd, st.now, log, ("arm_not_confirmed", {"tries": a.tries}))
+
+    def _give_up(self, what: str, counter: str, timeout_s: float, st: Status, log: list) -> None:
+        """Fail after ``timeout_s`` of refusals, naming the autopilot's last reasons."""
+        self._log_refusal(st.now, log, force=True)
+        reasons = self._attempt.reasons if self._attempt is not None else []
+        why = f"; last reasons: {'; '.join(reasons)}" if reasons else ""
+        self._fail(f"{what} refused for {timeout_s:g} s ({self.counters[counter]} refusals{why})", st.now, log)
+
+    def _request_mode(self, name: str, target: int, st: Status, log: list) -> tuple[bool, Command | None]:
+        """Ask for ``target`` until the HEARTBEAT shows it; (entered, command to send)."""
+        a = self._attempt_for(name, st.now)
+        if st.custom_mode == target:
+            if a.tries:
+                log.append(("mode_confirmed", {"mode": name}))
+            return True, None
+        if st.now - a.since > self.mode_timeout_s:
+            self._log_refusal(st.now, log, force=True)
+            last = result_name(a.last_result) if a.last_result is not None else "no answer"
+            self._fail(f"{name} mode not entered within {self.mode_timeout_s:g} s ({a.tries} requests, last {last}, "
+                       f"HEARTBEAT shows {self._mode_name(st.custom_mode)})", st.now, log)
+            return False, None
+        not_confirmed = ("mode_not_confirmed", {"mode": name, "custom_mode": st.custom_mode,
+                                                "now": self._mode_name(st.custom_mode)})
+        return False, self._send(a, self._mode_command(name, target, st.armed), st.now, log, not_confirmed)
+
+    def _control_mode_phase(self, st: Status, log: list) -> Command | None:
+        """The phase named ``control_name``: enter the mode the agent commands in."""
+        entered, cmd = self._request_mode(self.control_name, self.control_mode, st, log)
+        if entered:
+            self._mode_held = True
+            self._advance(st, log)
+        return cmd
+
+    def _landed(self, st: Status) -> bool | None:
+        """On the ground (or taking off / landing), in the air, or None while still unknown."""
+        if st.landed_state is None and st.now - self._t_phase < self.landed_wait_s:
+            return None
+        return st.landed_state not in (None, _IN_AIR)
 
     def _airborne(self, st: Status) -> bool:
+        """In the air and at ≥ 90 % of the takeoff altitude (no EXTENDED_SYS_STATE: altitude alone)."""
         alt_ok = st.altitude_m is not None and st.altitude_m >= 0.9 * self.takeoff_alt_m
-        in_air = st.landed_state in (None, LANDED_IN_AIR)
-        return alt_ok and in_air
+        return alt_ok and st.landed_state in (None, _IN_AIR)
+
+    def _wait_airborne(self, st: Status, log: list) -> None:
+        if self._airborne(st):
+            self._enter("active", st.now, log)
+        elif st.now - self._t_phase > self.airborne_timeout_s:
+            self._fail(f"not airborne {self.airborne_timeout_s:g} s after takeoff", st.now, log)
+
+    def _p_active(self, st: Status, log: list) -> None:
+        return None
+
+    # ---- the stop sequence
+
+    def _begin_stop(self, st: Status, log: list) -> None:
+        log.append(("stopping", {"reason": self._stop_reason, "end_state": self.end_state}))
+        if not self._had_control and not st.armed:
+            self._enter("done", st.now, log)  # never armed or flew: nothing to leave
+        else:
+            self._enter("stop_zero", st.now, log)
+
+    def _p_stop_zero(self, st: Status, log: list) -> None:
+        if st.now - self._t_phase >= STOP_ZERO_S:  # the runner streamed zero velocity meanwhile
+            self._enter(self.end_state, st.now, log)
+
+    def _p_hold(self, st: Status, log: list) -> Command | None:
+        entered, cmd = self._request_mode("hold", self.end_modes["hold"], st, log)
+        if entered:
+            self._enter("done", st.now, log)
+        return cmd
+
+    def _p_land(self, st: Status, log: list) -> Command | None:
+        entered, cmd = self._request_mode("land", self.end_modes["land"], st, log)
+        if entered:
+            self._enter("landing", st.now, log)
+        return cmd
+
+    def _p_landing(self, st: Status, log: list) -> None:
+        if st.landed_state == _ON_GROUND or not st.armed:
+            log.append(("landed", {"landed_state": st.landed_state, "armed": st.armed,
+                                   "waited_s": round(st.now - self._t_phase, 1)}))
+            self._enter("done", st.now, log)
+        elif st.custom_mode != self.end_modes["land"]:
+            log.append(("mode_lost", {"custom_mode": st.custom_mode, "mode": self._mode_name(st.custom_mode),
+                                      "armed": st.armed}))
+            self._enter("done", st.now, log)  # someone else took over the landing
+        elif st.now - self._t_phase > self.land_timeout_s:
+            log.append(("land_timeout", {"waited_s": round(st.now - self._t_phase, 1),
+                                         "altitude_m": st.altitude_m}))
+            self._enter("done", st.now, log)
+
+
+def make_lifecycle(dialect: str, *, takeoff_alt_m: float, arm_timeout_s: float, end_state: str = "hold",
+                   **options) -> Lifecycle:
+    """The lifecycle of ``dialect`` ('px4' | 'ardupilot'); ``options`` as :class:`Lifecycle`
+    (and the dialect's own, e.g. PX4 ``prestream_s``)."""
+    module = _DIALECT_MODULES.get(dialect)
+    if module is None:
+        raise ValueError(f"unknown dialect {dialect!r} (known: {', '.join(_DIALECT_MODULES)})")
+    # imported here, not at the top: each dialect module imports this one for the machinery
+    cls = importlib.import_module(module).LIFECYCLE
+    return cls(takeoff_alt_m=takeoff_alt_m, arm_timeout_s=arm_timeout_s, end_state=end_state, **options)

@@ -1,0 +1,76 @@
+"""ArduCopter's guided sequence (measured on ArduCopter 4.7 SITL; spec §7, §9, §11). No I/O.
+
+``standby`` (a GUIDED set during BOOT falls back to STABILIZE when BOOT ends, so nothing is
+asked before the HEARTBEAT shows STANDBY) → ``guided`` (DO_SET_MODE(1, 4) until the HEARTBEAT
+shows 4; asked again whenever it falls back before the takeoff, so the copter is never armed
+in STABILIZE, where NAV_TAKEOFF fails) → ``arm`` (FAILED for ~40 s after boot, "Arm: AHRS:
+waiting for home", "Arm: Need Position Estimate" …, until "EKF3 IMU0 is using GPS": retried
+with back-off, each refusal logged with its reasons) → ``landed_check`` → ``takeoff`` if landed
+(MAV_CMD_NAV_TAKEOFF p7 = ``takeoff_alt_m``, retried while FAILED; the copter disarms itself
+10 s after arming without a takeoff, DISARM_DELAY, and a disarmed HEARTBEAT sends the machine
+back to ``arm``) → ``airborne_wait`` (no velocity setpoint until in air at 90 % of the
+altitude: setpoints on the ground cancel the takeoff) → ``active``.
+
+End: 'hold' = LOITER (5): it holds position like PX4's AUTO.LOITER and an RC pilot can fly it
+with the sticks at once; BRAKE (17) would also stop, but ignores the sticks until someone
+changes the mode. Both need the position estimate that GUIDED flight already has. 'land' =
+LAND (9): touchdown ~10 s from 5 m, the copter disarms itself ~2 s later.
+"""
+
+from __future__ import annotations
+
+from loadshare.agents.lifecycle import Command, Lifecycle, Status
+from loadshare.bridge.autopilots import ARDUPILOT, CopterMode
+from loadshare.bridge.mav import mavlink
+
+__all__ = ["ArduPilotLifecycle", "LIFECYCLE"]
+
+
+class ArduPilotLifecycle(Lifecycle):
+    """ArduCopter: GUIDED → arm → [NAV_TAKEOFF → airborne] → active.
+
+    Parameters
+    ----------
+    **options
+        As :class:`loadshare.agents.lifecycle.Lifecycle`.
+    """
+
+    dialect = ARDUPILOT
+    control_name = "guided"
+    control_mode = CopterMode.GUIDED
+    end_modes = {"hold": CopterMode.LOITER, "land": CopterMode.LAND}
+    control_phases = ("airborne_wait", "active")
+
+    def next_phase(self, st: Status) -> str:
+        if not self._mode_held:
+            return "guided"
+        if not self._armed_seen:
+            return "arm"
+        return "landed_check"
+
+    def _p_guided(self, st: Status, log: list):
+        return self._control_mode_phase(st, log)
+
+    def _p_landed_check(self, st: Status, log: list) -> None:
+        landed = self._landed(st)
+        if landed is not None:
+            self._enter("takeoff" if landed else "active", st.now, log)
+
+    def _p_takeoff(self, st: Status, log: list) -> Command | None:
+        if self._takeoff_since is None:
+            self._takeoff_since = st.now
+        a = self._attempt_for("takeoff", st.now)
+        if a.accepted_at is not None:
+            self._enter("airborne_wait", st.now, log)
+            return None
+        if st.now - self._takeoff_since > self.takeoff_timeout_s:
+            self._give_up("takeoff", "takeoff_refusals", self.takeoff_timeout_s, st, log)
+            return None
+        cmd = Command("takeoff", mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, self.takeoff_alt_m))
+        return self._send(a, cmd, st.now, log)
+
+    def _p_airborne_wait(self, st: Status, log: list) -> None:
+        self._wait_airborne(st, log)
+
+
+LIFECYCLE = ArduPilotLifecycle
