@@ -30,7 +30,7 @@ import zenoh
 
 from loadshare.agents.control import AgentController, Observation
 from loadshare.agents.faults import agent_fault_options, bus_class
-from loadshare.agents.lifecycle import Lifecycle, Status
+from loadshare.agents.lifecycle import Lifecycle, Status, make_lifecycle
 from loadshare.agents.logs import EventLog
 from loadshare.bridge.errors import UserError
 from loadshare.bridge.frames import C_FLIP, frd_to_paper_body, mavlink_quat_to_paper, ned_to_paper_world, quat_rotmat
@@ -241,7 +241,7 @@ class Agent:
             elif pc.done:
                 self.log.warning("message_interval_refused", message=name, rate_hz=hz, result=result_name(pc.result))
 
-    def _status(self, link: MavlinkLink, now: float) -> Status:
+    def _status(self, link: MavlinkLink, now: float, texts: list[tuple[int, str]]) -> Status:
         v = link.view
         pos = self.position_ned(v)
         alt = None
@@ -249,7 +249,8 @@ class Agent:
             if self._z_start is None:
                 self._z_start = float(pos[2])
             alt = -(float(pos[2]) - self._z_start)
-        return Status(now=now, armed=v.armed, custom_mode=v.custom_mode, landed_state=v.landed_state, altitude_m=alt)
+        return Status(now=now, armed=v.armed, custom_mode=v.custom_mode, system_status=v.system_status,
+                      landed_state=v.landed_state, altitude_m=alt, texts=texts)
 
     def _fly(self, link: MavlinkLink, bus, dialect: str) -> int:
         ag = self.sc.agent
@@ -258,7 +259,8 @@ class Agent:
         if self.lockstep and self.neighbours:
             ok = bus.wait_ready(2.5 * ag.lockstep_wait_s)
             self.log.event("neighbours_ready" if ok else "neighbours_missing", missing=bus.missing())
-        lc = Lifecycle(dialect, takeoff_alt_m=ag.takeoff_alt_m, arm_timeout_s=ag.arm_timeout_s)
+        lc = make_lifecycle(dialect, takeoff_alt_m=ag.takeoff_alt_m, arm_timeout_s=ag.arm_timeout_s,
+                            end_state=ag.end_state)
         next_stream = 0.0
         pending = False
         exit_code = 0
@@ -273,25 +275,24 @@ class Agent:
                 self.log.sim_time_s = link.view.attitude.time_boot_ms / 1000.0
             for pc in link.take_finished():
                 for ev, fields in lc.command_result(pc.name, pc.result, now):
-                    if "result" in fields:
-                        fields = {**fields, "result": result_name(fields["result"])}
                     self.log.event(ev, **fields)
-            texts = link.view.statustexts
-            while texts:
-                sev, text = texts.popleft()
+            texts = []
+            while link.view.statustexts:
+                sev, text = link.view.statustexts.popleft()
+                texts.append((sev, text))
                 self.log.event("statustext", severity=sev, text=text)
-            if lc.phase in ("stop_zero", "hold") and now - link.view.heartbeat_wall > VEHICLE_GONE_S:
+            if lc.stopping and now - link.view.heartbeat_wall > VEHICLE_GONE_S:
                 self.log.warning("vehicle_gone", seconds=round(now - link.view.heartbeat_wall, 1), phase=lc.phase)
                 break  # e.g. the plant ended the scenario and exited: nothing left to command
             if now - link.view.heartbeat_wall > self.hb_timeout:
                 self.log.warning("heartbeat_lost", seconds=round(now - link.view.heartbeat_wall, 1))
-                if lc.phase in ("stop_zero", "hold"):
+                if lc.stopping:
                     break  # the vehicle went away while we were leaving: nothing left to command
                 self._summary(link, bus, lc)
                 raise UserError(f"vehicle sysid {self.id + 1} on {self.url}: no HEARTBEAT for {self.hb_timeout:g} s")
             if self.stop_reason is not None:
-                lc.request_stop()
-            step = lc.update(self._status(link, now))
+                lc.request_stop(self.stop_reason)
+            step = lc.update(self._status(link, now, texts))
             for ev, fields in step.log:
                 self.log.event(ev, **fields)
             if step.command is not None:
@@ -310,7 +311,7 @@ class Agent:
                     pending = False
                     self._sample(link, bus)
                     if self.stop_reason == "end_of_scenario":
-                        lc.request_stop()
+                        lc.request_stop(self.stop_reason)
                 elif not self.lockstep and now - self._last_send > KEEPALIVE_S:
                     link.send_velocity(NOT_A_SAMPLE_MS, self._last_v)
                     self._last_send = now

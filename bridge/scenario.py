@@ -183,6 +183,9 @@ class AgentConfig:
     """Give up arming after this long [s of wall time] (real ArduPilot refuses for ~45 s after boot)."""
     lockstep_wait_s: float = 2.0
     """Lockstep: wall-clock bound of the wait for the neighbours' messages of one sample [s]."""
+    end_state: str = "hold"
+    """Where the agent leaves its vehicle at the end: 'hold' (hover in the dialect's hold mode:
+    PX4 AUTO.LOITER, ArduCopter LOITER) or 'land' (PX4 AUTO.LAND, ArduCopter LAND)."""
 
 
 @dataclass(frozen=True)
@@ -419,6 +422,7 @@ _RULES: dict[str, tuple[Any, str]] = {
     "agent.attitude_source": (lambda v: v in ("telemetry", "scenario"), "'telemetry' or 'scenario'"),
     "agent.arm_timeout_s": (lambda v: 0 < v <= 3600, "> 0 and <= 3600"),
     "agent.lockstep_wait_s": (lambda v: 0 < v <= 60, "> 0 and <= 60"),
+    "agent.end_state": (lambda v: v in ("hold", "land"), "'hold' or 'land'"),
     "faults.seed": (lambda v: 0 <= v < 2**63, ">= 0"),
     "faults.link_vehicles": (lambda v: all(0 <= x < 250 for x in v), "vehicle ids 0..n-1"),
     "faults.link_loss_pct": (lambda v: 0 <= v <= 100, "0..100"),

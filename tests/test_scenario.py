@@ -33,6 +33,8 @@ def _doc(**sections):
         (_doc(roles={"default": "follower", "leaders": [9]}), "roles.leaders = [9] is out of range (allowed: ids 0..7)"),
         (_doc(roles={"default": "follower"}), "at least one AM must be 'nominal' or 'leader'"),
         (_doc(network={"dialect": "inav"}), "network.dialect = 'inav' is out of range (allowed: 'px4' or 'ardupilot')"),
+        (_doc(agent={"end_state": "crash"}), "agent.end_state = 'crash' is out of range (allowed: 'hold' or 'land')"),
+        (_doc(agent={"end_state": 1}), "agent.end_state = 1 must be a string"),
         (_doc(formation={"graph": "edges", "edges": [[0, 1], [1, 0], [2, 3]], "n": 4}), "formation.edges"),
         (_doc(extra={"x": 1}), "unknown table [extra]"),
         ({"scenario": {"name": "bad name!"}}, "scenario.name = 'bad name!'"),
@@ -56,6 +58,11 @@ def test_paper_files_load_with_table1_values(scenario_dir):
     assert (fail.control.kp, fail.control.kd) == (1.0, 0.1)
     lf = load_scenario(scenario_dir / "paper-leader-follower.toml")
     assert lf.roles == ("leader",) + ("follower",) * 7
+
+
+def test_agent_end_state_defaults_to_hold_and_takes_land():
+    assert parse_scenario(_doc()).agent.end_state == "hold"
+    assert parse_scenario(_doc(agent={"end_state": "land"})).agent.end_state == "land"
 
 
 def test_initial_positions_follow_eq22_and_seed(scenario_dir):
