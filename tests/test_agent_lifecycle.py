@@ -332,7 +332,28 @@ def test_arm_refusal_is_logged_with_the_autopilot_reasons_since_the_command():
 # --------------------------------------------------------------------------- scripted autopilots
 
 
-class FakeAutopilot:
+class Vehicle:
+    """What both test vehicles share: the Status they show and the ACKs due now."""
+
+    t: float
+    hb: dict
+    landed_state: int | None
+    alt: float | None
+    texts: list[tuple[int, str]]
+    acks: list[tuple[float, str, int]]
+    """(due time [s], command name, MAV_RESULT)."""
+
+    def status(self) -> Status:
+        texts, self.texts = self.texts, []
+        return Status(now=self.t, landed_state=self.landed_state, altitude_m=self.alt, texts=texts, **self.hb)
+
+    def due_acks(self):
+        due = [(name, res) for t, name, res in self.acks if t <= self.t]
+        self.acks = [a for a in self.acks if a[0] > self.t]
+        return due
+
+
+class FakeAutopilot(Vehicle):
     """An autopilot in simulated time that does what the real SITL did (README, measured).
 
     HEARTBEAT-derived fields (armed, mode, system_status) reach the lifecycle only at 1 Hz, like
@@ -391,15 +412,6 @@ class FakeAutopilot:
 
     def _snapshot(self) -> dict:
         return dict(armed=self.armed, custom_mode=self.mode, system_status=self._system_status())
-
-    def status(self) -> Status:
-        texts, self.texts = self.texts, []
-        return Status(now=self.t, landed_state=self.landed_state, altitude_m=self.alt, texts=texts, **self.hb)
-
-    def due_acks(self):
-        due = [(name, res) for t, name, res in self.acks if t <= self.t]
-        self.acks = [a for a in self.acks if a[0] > self.t]
-        return due
 
     def text(self, text: str, severity: int = CRITICAL) -> None:
         self.texts.append((severity, text))
@@ -689,12 +701,18 @@ def test_pilot_mode_change_while_active_yields(dialect):
     assert phase_time(log, "yielded") - streams[0][0] <= 1.0 + 1e-6
 
 
+def fly_to_the_end(dialect: str, end_state: str, until: float):
+    """Boot, fly to 3 m, stop at 25 s towards ``end_state``; (autopilot, lifecycle, log, streams)."""
+    ap = FakeAutopilot(dialect, boot_s=0.5, ready_s=1.0)
+    lc = lifecycle(dialect, takeoff_alt_m=3.0, end_state=end_state)
+    log, streams = fly(lc, ap, until=until, stop_at=25.0)
+    assert lc.phase == "done", lc.reason
+    return ap, lc, log, streams
+
+
 @pytest.mark.parametrize("dialect, params", [("px4", (129, 4, 3)), ("ardupilot", (129, LOITER, 0))])
 def test_end_state_hold(dialect, params):
-    ap = FakeAutopilot(dialect, boot_s=0.5, ready_s=1.0)
-    lc = lifecycle(dialect, takeoff_alt_m=3.0, end_state="hold")
-    log, streams = fly(lc, ap, until=60.0, stop_at=25.0)
-    assert lc.phase == "done"
+    ap, lc, log, streams = fly_to_the_end(dialect, "hold", 60.0)
     hold = ap.commands("hold")
     assert len(hold) == 1 and hold[0][3] == params
     t_stop = phase_time(log, "stop_zero")
@@ -705,10 +723,7 @@ def test_end_state_hold(dialect, params):
 
 @pytest.mark.parametrize("dialect, params", [("px4", (129, 4, 6)), ("ardupilot", (129, LAND, 0))])
 def test_end_state_land(dialect, params):
-    ap = FakeAutopilot(dialect, boot_s=0.5, ready_s=1.0)
-    lc = lifecycle(dialect, takeoff_alt_m=3.0, end_state="land")
-    log, _ = fly(lc, ap, until=80.0, stop_at=25.0)
-    assert lc.phase == "done"
+    ap, lc, log, _ = fly_to_the_end(dialect, "land", 80.0)
     assert [c[3] for c in ap.commands("land")] == [params]
     assert lc.history[-4:] == ["stop_zero", "land", "landing", "done"]
     (t_landed, landed), = events(log, "landed")
@@ -725,7 +740,7 @@ def test_end_state_land_gives_up_waiting_after_its_timeout():
 # --------------------------------------------------------------------------- a real ArduCopter, replayed
 
 
-class Recorded:
+class Recorded(Vehicle):
     """What a real ArduCopter 4.7 SITL sent from boot to landing, replayed in time order.
 
     Status fields change exactly when the recording's messages say so (HEARTBEAT, EXTENDED_SYS_STATE,
@@ -741,10 +756,10 @@ class Recorded:
             if m.get_type() != "BAD_DATA":
                 self.msgs.append(m)
         self.t0 = self.msgs[0]._timestamp
-        self.acks: dict[int, list[tuple[float, int]]] = {}
+        self.recorded_acks: dict[int, list[tuple[float, int]]] = {}
         for m in self.msgs:
             if m.get_type() == "COMMAND_ACK":
-                self.acks.setdefault(m.command, []).append((m._timestamp - self.t0, m.result))
+                self.recorded_acks.setdefault(m.command, []).append((m._timestamp - self.t0, m.result))
         self.i = 0
         self.t = 0.0
         self.hb = dict(armed=False, custom_mode=None, system_status=None)
@@ -752,7 +767,7 @@ class Recorded:
         self.z0 = None
         self.alt = None
         self.texts = []
-        self.pending = []
+        self.acks = []
         self.sent = []  # (t, name, params, hb at send)
 
     def advance(self, dt):
@@ -774,24 +789,15 @@ class Recorded:
         elif kind == "STATUSTEXT":
             self.texts.append((m.severity, m.text))
 
-    def status(self):
-        texts, self.texts = self.texts, []
-        return Status(now=self.t, landed_state=self.landed_state, altitude_m=self.alt, texts=texts, **self.hb)
-
-    def due_acks(self):
-        due = [(name, res) for t, name, res in self.pending if t <= self.t]
-        self.pending = [p for p in self.pending if p[0] > self.t]
-        return due
-
     def receive(self, step):
         c = step.command
         if c is None:
             return
         self.sent.append((self.t, c.name, c.params, dict(self.hb)))
-        acks = self.acks[c.command]
-        later = [a for a in acks if a[0] >= self.t]
-        t_ack, result = later[0] if later else (self.t + 0.05, acks[-1][1])
-        self.pending.append((t_ack, c.name, result))
+        recorded = self.recorded_acks[c.command]
+        later = [a for a in recorded if a[0] >= self.t]
+        t_ack, result = later[0] if later else (self.t + 0.05, recorded[-1][1])
+        self.acks.append((t_ack, c.name, result))
 
 
 def test_replay_of_a_real_arducopter_boot_to_landing():
