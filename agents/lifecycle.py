@@ -10,9 +10,10 @@ The runner executes it. Each autopilot's sequence lives in its own module behind
 Rules every dialect follows (measured on ArduCopter 4.7 and PX4 1.16 SITL,
 ``docs/agents.md``):
 
-* **Ready**: nothing is requested before the HEARTBEAT's ``system_status`` is STANDBY or
+* **Ready**: no mode is requested before the HEARTBEAT's ``system_status`` is STANDBY or
   later (``standby`` phase, progress logged every ``report_s``). A real ArduCopter drops a
-  mode set during BOOT when BOOT ends.
+  mode set during BOOT when BOOT ends. (Arming is not gated: PX4 arms before it asks for
+  OFFBOARD, and a refusal tells why.)
 * **Modes**: a mode counts as entered only when the HEARTBEAT shows it (an ACK is not a mode
   change); accepted but not shown within ``confirm_s`` → asked again; refused → asked again
   after a back-off; bounded by ``mode_timeout_s``.
@@ -228,7 +229,8 @@ class Lifecycle:
     takeoff_alt_m : float
         Takeoff / climb altitude when the vehicle is landed [m above the start].
     arm_timeout_s : float
-        Give up when arming stays refused this long [s]; also bounds the wait for STANDBY.
+        Give up when arming stays refused this long [s]; also bounds the wait for STANDBY before
+        a mode request.
     end_state : {'hold', 'land'}
         Where :meth:`request_stop` leaves a vehicle the agent armed or flew.
     backoff_s : (first, limit)
@@ -404,8 +406,15 @@ class Lifecycle:
         log.append(("phase", {"phase": phase}))
 
     def _advance(self, st: Status, log: list) -> None:
-        """Go on with the preparation: enter the first phase whose goal is not met."""
+        """Go on with the preparation: enter the first phase whose goal is not met.
+
+        A mode is only asked for once the autopilot is ready (STANDBY or later): before that the
+        machine waits in ``standby``. Arming is not gated: its refusals carry the reasons.
+        """
         nxt = self.next_phase(st)
+        if nxt == self.control_name and not self._ready(st):
+            nxt = "standby"
+            self._next_report = st.now + self.report_s
         if nxt != self.phase:
             self._enter(nxt, st.now, log)
 
@@ -493,11 +502,7 @@ class Lifecycle:
     # ---- shared phases
 
     def _p_start(self, st: Status, log: list) -> None:
-        if self._ready(st):
-            self._advance(st, log)
-        else:
-            self._enter("standby", st.now, log)
-            self._next_report = st.now + self.report_s
+        self._advance(st, log)
 
     def _p_standby(self, st: Status, log: list) -> None:
         if self._ready(st):

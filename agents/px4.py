@@ -1,10 +1,11 @@
 """PX4's offboard sequence (measured on PX4 1.16 SITL with SIH; spec §7, §9). No I/O.
 
-``standby`` (only if the HEARTBEAT is not yet STANDBY or later) → ``prestream`` (zero-velocity
+``prestream`` (zero-velocity
 setpoints for ``prestream_s``: OFFBOARD is refused without a live stream, so the stream runs
 in every phase until control starts) → ``arm`` (COMMAND 400; PX4 answers TEMPORARILY_REJECTED,
 "Resolve system health failures first", for ~4–5 s after start: retried with back-off) →
-``offboard`` (DO_SET_MODE(1|128, 6, 0) until the HEARTBEAT shows custom_mode 393216) →
+``offboard`` (DO_SET_MODE(1|128, 6, 0) until the HEARTBEAT shows custom_mode 393216; an
+armed PX4 reports ACTIVE, so the STANDBY rule for mode requests holds by itself) →
 ``climb`` if landed (vz = −climb speed until airborne; PX4 disarms 10 s after arming without a
 takeoff, COM_DISARM_PRFLT, and a disarmed HEARTBEAT sends the machine back to ``arm``) →
 ``active``. End: AUTO.LOITER ('hold') or AUTO.LAND ('land').

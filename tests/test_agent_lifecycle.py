@@ -296,17 +296,34 @@ def test_unknown_dialect_and_end_state_are_refused():
         lifecycle("px4", end_state="crash")
 
 
-@pytest.mark.parametrize("dialect, mode, first", [("px4", PX4_HOLD, "arm"), ("ardupilot", STABILIZE, "guided")])
-def test_no_request_before_standby_and_progress_while_booting(dialect, mode, first):
-    lc = lifecycle(dialect, report_s=2.0)
-    sim = Sim(lc, custom_mode=mode, system_status=BOOT)
+def test_no_mode_request_before_standby_and_progress_while_booting():
+    lc = lifecycle("ardupilot", report_s=2.0)
+    sim = Sim(lc, custom_mode=STABILIZE, system_status=BOOT)
     for _ in range(100):  # 5 s of BOOT
         assert sim.step() is None
     assert lc.history == ["standby"]
     assert [f["system_status"] for f in sim.events("waiting_standby")] == ["BOOT", "BOOT"]
     sim.st.update(system_status=STANDBY)
     sim.run_until(lambda: sim.sent)
-    assert sim.sent[0][1] == first
+    assert sim.sent[0][1] == "guided"
+
+
+def test_px4_tries_arming_before_standby_but_asks_for_offboard_only_after():
+    # PX4 reports UNINIT while its preflight checks fail: arming is refused with reasons, no mode is asked
+    lc = lifecycle("px4", prestream_s=0.5, backoff_s=(0.5, 0.5))
+    sim = Sim(lc, custom_mode=PX4_HOLD, system_status=mavlink.MAV_STATE_UNINIT)
+
+    def respond(cmd):
+        assert cmd.name == "arm"
+        if sim.t < 3.0:
+            sim.texts.append((CRITICAL, "Arming denied: Resolve system health failures first"))
+            sim.answer(cmd, TEMP_REJECTED)
+        else:
+            sim.answer(cmd, ACCEPTED, armed=True, system_status=ACTIVE)
+
+    sim.run_until(lambda: lc.phase == "offboard", respond=respond)
+    assert sim.events("arm_refused")[0]["reasons"] == ["Arming denied: Resolve system health failures first"]
+    assert "standby" not in lc.history and [s[1] for s in sim.sent].count("arm") >= 5
 
 
 def test_arm_refusal_is_logged_with_the_autopilot_reasons_since_the_command():
