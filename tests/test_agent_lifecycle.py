@@ -309,7 +309,7 @@ def test_no_mode_request_before_standby_and_progress_while_booting():
 
 
 def test_px4_tries_arming_before_standby_but_asks_for_offboard_only_after():
-    # PX4 reports UNINIT while its preflight checks fail: arming is refused with reasons, no mode is asked
+    # a PX4 reporting UNINIT (initialising): arming is refused with reasons, no mode is asked for
     lc = lifecycle("px4", prestream_s=0.5, backoff_s=(0.5, 0.5))
     sim = Sim(lc, custom_mode=PX4_HOLD, system_status=mavlink.MAV_STATE_UNINIT)
 
