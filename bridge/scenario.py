@@ -42,9 +42,28 @@ __all__ = [
     "scenario_from_args",
     "apply_fault_overrides",
     "ROLES",
+    "HOME_LAT_DEG",
+    "HOME_LON_DEG",
+    "HOME_ALT_M",
+    "PLANT_STARTS",
+    "BOOT_PROFILES",
 ]
 
 ROLES = ("nominal", "leader", "follower")
+
+#: The one home of every simulated vehicle and the default shared reference of the agents:
+#: PX4 SITL's default home (Zurich), also what ArduPilot SITL is started with (``--home``).
+HOME_LAT_DEG = 47.397742
+"""Home latitude [deg, WGS84]; the plant's local NED origin."""
+HOME_LON_DEG = 8.545594
+"""Home longitude [deg, WGS84]."""
+HOME_ALT_M = 488.0
+"""Home altitude [m, AMSL]; the ground of the plant (NED z = 0)."""
+
+#: ``plant.start``: where the vehicles are when the plant starts.
+PLANT_STARTS = ("air", "ground")
+#: ``plant.boot``: how long the simulated autopilots take from power-on to armable.
+BOOT_PROFILES = ("short", "measured")
 
 
 class ScenarioError(UserError, ValueError):
@@ -137,6 +156,17 @@ class PlantConfig:
     """RK4 step [s]."""
     velocity_lag_s: float = 0.0
     """First-order lag τ between commanded and actual AM velocity [s]; 0 = paper."""
+    start: str = "air"
+    """'air': every AM starts in the air at its scenario position (landed_state IN_AIR, as the
+    paper); 'ground': on the ground (height 0) below it, ON_GROUND, so a client must arm and take
+    off as on a real autopilot (needs payload.present = false)."""
+    boot: str = "short"
+    """Boot profile of the simulated autopilots (docs/plant.md): 'short' (armable ≈ 1–1.5 s after
+    start, tests stay fast) or 'measured' (the recorded ArduCopter 4.7 / PX4 1.16 SITL timelines:
+    ArduCopter armable in GUIDED ≈ 39 s after its first HEARTBEAT, PX4 ≈ 4 s)."""
+    boot_ready_s: float = 0.0
+    """Time from power-on to armable in OFFBOARD/GUIDED [s]; the profile's boot timeline is
+    stretched to it. 0 = the profile's own time."""
 
 
 @dataclass(frozen=True)
@@ -168,11 +198,12 @@ class AgentConfig:
     position_source: str = "local"
     """'local': LOCAL_POSITION_NED (plant, or autopilots sharing one origin); 'global':
     GLOBAL_POSITION_INT converted to NED about the reference point below (real multi-vehicle SITL)."""
-    reference_lat_deg: float = 47.397742
-    """Shared reference latitude [deg] for position_source = 'global' (default: PX4 SITL home)."""
-    reference_lon_deg: float = 8.545594
+    reference_lat_deg: float = HOME_LAT_DEG
+    """Shared reference latitude [deg] for position_source = 'global' (default: the plant's home,
+    PX4 SITL's default home)."""
+    reference_lon_deg: float = HOME_LON_DEG
     """Shared reference longitude [deg]."""
-    reference_alt_m: float = 488.0
+    reference_alt_m: float = HOME_ALT_M
     """Shared reference altitude [m, AMSL]."""
     takeoff_alt_m: float = 5.0
     """Takeoff / climb altitude [m above the start] when the vehicle reports itself landed."""
@@ -405,6 +436,9 @@ _RULES: dict[str, tuple[Any, str]] = {
     "control.max_speed_mps": (lambda v: 0 < v <= 1000, "> 0 and <= 1000"),
     "plant.dt_s": (lambda v: 1e-5 <= v <= 0.1, ">= 1e-5 and <= 0.1"),
     "plant.velocity_lag_s": (lambda v: 0 <= v <= 10, ">= 0 and <= 10"),
+    "plant.start": (lambda v: v in PLANT_STARTS, "'air' or 'ground'"),
+    "plant.boot": (lambda v: v in BOOT_PROFILES, "'short' or 'measured'"),
+    "plant.boot_ready_s": (lambda v: 0 <= v <= 600, ">= 0 and <= 600 (0 = the profile's own)"),
     "network.offboard_base_port": (lambda v: 1 <= v <= 65535, "1..65535"),
     "network.local_base_port": (lambda v: 1 <= v <= 65535, "1..65535"),
     "network.port_stride": (lambda v: 1 <= v <= 100, "1..100"),
@@ -615,6 +649,11 @@ def _check_cross(sc: Scenario) -> None:
     if sc.payload.present and not sc.leaders():
         raise ScenarioError(
             "scenario error: roles: with a payload at least one AM must be 'nominal' or 'leader'"
+        )
+    if sc.plant.start == "ground" and sc.payload.present:
+        raise ScenarioError(
+            "scenario error: plant.start = 'ground' is out of range (allowed: 'air' while payload.present = true; "
+            "'ground' needs payload.present = false)"
         )
     _check_faults(sc)
     top = sc.network.offboard_base_port + (f.n - 1) * sc.network.port_stride

@@ -24,11 +24,13 @@ import numpy as np
 
 from loadshare.bridge import signing
 from loadshare.bridge.errors import UserError
+from loadshare.bridge.frames import rotate, rotate_inverse
 from loadshare.bridge.mav import MAV_COMP_ID_AUTOPILOT, mavlink, new_parser, parse_datagram
 from loadshare.bridge.ports import layout
 from loadshare.bridge.records import TruthRecorder
 from loadshare.bridge.scenario import Scenario, add_override_arguments, scenario_from_args
 from loadshare.plant import telemetry
+from loadshare.plant.dialect import BootProfile
 from loadshare.plant.dynamics import Plant
 from loadshare.plant.faults import LinkFaults
 from loadshare.plant.stats import LoopStats
@@ -145,6 +147,12 @@ class PlantServer:
         self.ts = sc.control_period_s
         self.plant = Plant.from_scenario(sc)
         self.payload_ned = np.asarray(sc.payload.position_ned_m, dtype=float)
+        if sc.plant.start == "ground":  # every AM on the ground (NED z = 0) below its scenario position
+            s = self.plant.state
+            w = rotate(s.q, s.r)
+            w[:, 2] = self.payload_ned[2]
+            s.r = rotate_inverse(s.q, w)
+        boot = BootProfile(sc.plant.boot, sc.plant.boot_ready_s or None)
         self.stop = False
         self.t = 0.0  # simulation time since boot [s]
         self.wall0 = time.monotonic()
@@ -176,7 +184,8 @@ class PlantServer:
                 if key is not None:
                     link.sign_with(key)
                 self.links.append(link)
-                self.vehicles.append(Vehicle(i, sc.network.dialect, link.mav, limit, log=self._vlog))
+                self.vehicles.append(Vehicle(i, sc.network.dialect, link.mav, limit, log=self._vlog, boot=boot,
+                                             start=sc.plant.start, payload=sc.payload.present))
                 self.sel.register(sock, selectors.EVENT_READ, i)
         except OSError:
             self.close()
@@ -204,7 +213,10 @@ class PlantServer:
 
     def _views(self, stamp_ms: int) -> telemetry.AmViews:
         s = self.plant.state
-        return telemetry.am_views(s.q, s.omega, s.r, s.v, self.payload_ned, stamp_ms)
+        views = telemetry.am_views(s.q, s.omega, s.r, s.v, self.payload_ned, stamp_ms)
+        for i, v in enumerate(self.vehicles):  # height above the ground (NED z = 0) [m, up]
+            v.set_altitude(-float(views.pos[i, 2]))
+        return views
 
     def _send(self, i: int, msg) -> None:
         if msg is not None:
@@ -418,7 +430,7 @@ class PlantServer:
             self._wait_step(stamp, views, answered0 if k == 0 else None)
             if self.faults is not None and self.faults.delays():
                 self._deliver_delayed(k)
-            u = np.array([v.u_applied() for v in self.vehicles])
+            u = np.array([v.u_applied(self.plant.state.q) for v in self.vehicles])
             self.plant.advance(u, self.sc.substeps)
         if not self.stop:
             _event("end", t=f"{self.t:.3f}", steps=self.steps)
@@ -512,7 +524,7 @@ class PlantServer:
                     self.stats.mark("end")
                     self._linger()
                     break
-                u = np.array([v.u_applied() for v in self.vehicles])
+                u = np.array([v.u_applied(self.plant.state.q) for v in self.vehicles])
                 self.plant.advance(u, self.sc.substeps)
             k += 1
         return 0

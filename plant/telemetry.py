@@ -25,6 +25,8 @@ from loadshare.bridge.frames import (
     paper_world_to_ned,
     rotate,
 )
+from loadshare.bridge.mav import mavlink
+from loadshare.bridge.scenario import HOME_ALT_M, HOME_LAT_DEG, HOME_LON_DEG
 
 __all__ = [
     "AmViews",
@@ -32,40 +34,53 @@ __all__ = [
     "build",
     "DEFAULT_RATES_HZ",
     "ONE_SHOT",
-    "HOME_LAT_DEG",
-    "HOME_LON_DEG",
-    "HOME_ALT_M",
     "SENSORS",
 ]
 
-#: Fixed home (PX4 SITL's default Zurich home); the local NED origin.
-HOME_LAT_DEG = 47.3977
-HOME_LON_DEG = 8.5456
-HOME_ALT_M = 488.0
 _EARTH_RADIUS_M = 6_378_137.0
+_ML = mavlink
 
-# MAV_SYS_STATUS_SENSOR bits: gyro 1, accel 2, mag 4, abs pressure 8, GPS 32,
-# vision position 128, AHRS 0x200000, pre-arm check 0x10000000.
-SENSORS = 1 | 2 | 4 | 8 | 32 | 128 | 0x200000 | 0x10000000
+#: SYS_STATUS sensors present and enabled: gyro, accel, mag, baro, GPS, vision position,
+#: AHRS, pre-arm check. Health drops GPS and PREARM_CHECK while the autopilot's position
+#: estimate is not ready / arming would fail, and AHRS until its attitude estimate is.
+SENSORS = (
+    _ML.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | _ML.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | _ML.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | _ML.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | _ML.MAV_SYS_STATUS_SENSOR_GPS
+    | _ML.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+    | _ML.MAV_SYS_STATUS_AHRS
+    | _ML.MAV_SYS_STATUS_PREARM_CHECK
+)
 
-#: Default stream rates [Hz] per message id (sim time). 0 HEARTBEAT, 1 SYS_STATUS,
-#: 2 SYSTEM_TIME, 24 GPS_RAW_INT, 30 ATTITUDE, 31 ATTITUDE_QUATERNION,
-#: 32 LOCAL_POSITION_NED, 33 GLOBAL_POSITION_INT, 242 HOME_POSITION, 245 EXTENDED_SYS_STATE.
+#: Default stream rates [Hz] per message id (sim time).
 DEFAULT_RATES_HZ: dict[int, float] = {
-    0: 1.0,
-    1: 5.0,
-    2: 1.0,
-    24: 5.0,
-    30: 100.0,
-    31: 100.0,
-    32: 50.0,
-    33: 10.0,
-    242: 0.5,
-    245: 5.0,
+    _ML.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+    _ML.MAVLINK_MSG_ID_SYS_STATUS: 5.0,
+    _ML.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+    _ML.MAVLINK_MSG_ID_GPS_RAW_INT: 5.0,
+    _ML.MAVLINK_MSG_ID_ATTITUDE: 100.0,
+    _ML.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 100.0,
+    _ML.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 50.0,
+    _ML.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
+    _ML.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+    _ML.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
 }
 
 #: Messages that can be requested once (MAV_CMD_REQUEST_MESSAGE) but are not streamed by default.
-ONE_SHOT = {148}
+ONE_SHOT = {_ML.MAVLINK_MSG_ID_AUTOPILOT_VERSION}
+
+#: AUTOPILOT_VERSION capabilities: MISSION_FLOAT, PARAM_FLOAT, MISSION_INT, COMMAND_INT,
+#: SET_POSITION_TARGET_LOCAL_NED, MAVLINK2.
+_CAPABILITIES = (
+    _ML.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+    | _ML.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | _ML.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | _ML.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | _ML.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | _ML.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+)
 
 
 @dataclass
@@ -142,7 +157,7 @@ def build(mav, msg_id: int, veh, views: AmViews, i: int, wall_unix_us: int):
     msg_id : int
         MAVLink message id.
     veh : loadshare.plant.vehicle.Vehicle
-        Protocol state of vehicle i (mode, armed, dialect).
+        Protocol state of vehicle i (mode, armed, landed state, readiness, dialect).
     views : AmViews
         Current telemetry quantities.
     i : int
@@ -155,58 +170,99 @@ def build(mav, msg_id: int, veh, views: AmViews, i: int, wall_unix_us: int):
     pymavlink message or None
         None if ``msg_id`` is not a message this plant produces.
     """
-    t_ms = views.time_boot_ms
-    if msg_id == 0:
-        return mav.heartbeat_encode(2, veh.autopilot, veh.base_mode(), veh.custom_mode, veh.system_status(), 3)
-    if msg_id == 31:
-        q, w = views.q, views.rates
-        return mav.attitude_quaternion_encode(
-            t_ms, float(q[0]), float(q[1]), float(q[2]), float(q[3]), float(w[0]), float(w[1]), float(w[2]), [0.0] * 4
-        )
-    if msg_id == 32:
-        p, u = views.pos[i], views.vel[i]
-        return mav.local_position_ned_encode(
-            t_ms, float(p[0]), float(p[1]), float(p[2]), float(u[0]), float(u[1]), float(u[2])
-        )
-    if msg_id == 30:
-        (roll, pitch, yaw), w = views.euler, views.rates
-        return mav.attitude_encode(t_ms, roll, pitch, yaw, float(w[0]), float(w[1]), float(w[2]))
-    if msg_id == 1:
-        # ArduPilot reports the geofence healthy (not breached) even when no fence is enabled;
-        # MAVProxy announces "fence breach" otherwise
-        health = SENSORS | (0x100000 if veh.dialect == "ardupilot" else 0)
-        return mav.sys_status_encode(SENSORS, SENSORS, health, 100, 16000, -1, 100, 0, 0, 0, 0, 0, 0)
-    if msg_id == 2:
-        return mav.system_time_encode(wall_unix_us, t_ms)
-    if msg_id == 245:
-        return mav.extended_sys_state_encode(0, 2)  # MAV_VTOL_STATE_UNDEFINED, MAV_LANDED_STATE_IN_AIR
-    if msg_id == 33:
-        p, u = views.pos[i], views.vel[i]
-        lat, lon = _latlon(float(p[0]), float(p[1]))
-        hdg = int(round(math.degrees(views.euler[2]) * 100)) % 36000
-        return mav.global_position_int_encode(
-            t_ms, lat, lon, int(round((HOME_ALT_M - p[2]) * 1000)), int(round(-p[2] * 1000)),
-            _int16(u[0] * 100), _int16(u[1] * 100), _int16(u[2] * 100), hdg,
-        )
-    if msg_id == 24:
-        p, u = views.pos[i], views.vel[i]
-        lat, lon = _latlon(float(p[0]), float(p[1]))
-        speed = min(int(round(math.hypot(u[0], u[1]) * 100)), 65534)  # uint16, 65535 = unknown
-        cog = int(round(math.degrees(math.atan2(u[1], u[0])) * 100)) % 36000
-        return mav.gps_raw_int_encode(
-            wall_unix_us, 3, lat, lon, int(round((HOME_ALT_M - p[2]) * 1000)), 80, 120, speed, cog, 12
-        )
-    if msg_id == 242:
-        lat, lon = _latlon(0.0, 0.0)
-        return mav.home_position_encode(
-            lat, lon, int(HOME_ALT_M * 1000), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, t_ms * 1000
-        )
-    if msg_id == 148:
-        # MAV_PROTOCOL_CAPABILITY: MISSION_FLOAT 1, PARAM_FLOAT 2, MISSION_INT 4, COMMAND_INT 8,
-        # SET_POSITION_TARGET_LOCAL_NED 128, MAVLINK2 8192.
-        caps = 1 | 2 | 4 | 8 | 128 | 8192
-        sw = (1 << 24) | (15 << 16) | (0 << 8) | 255 if veh.dialect == "px4" else (4 << 24) | (5 << 16) | (7 << 8) | 255
-        return mav.autopilot_version_encode(
-            caps, sw, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, veh.sysid, [0] * 18
-        )
-    return None
+    encode = _ENCODERS.get(msg_id)
+    return encode(mav, veh, views, i, wall_unix_us) if encode is not None else None
+
+
+def _heartbeat(mav, veh, views, i, wall_us):
+    return mav.heartbeat_encode(
+        _ML.MAV_TYPE_QUADROTOR, veh.autopilot, veh.base_mode(), veh.custom_mode, veh.system_status, 3
+    )
+
+
+def _attitude_quaternion(mav, veh, views, i, wall_us):
+    q, w = views.q, views.rates
+    return mav.attitude_quaternion_encode(
+        views.time_boot_ms, float(q[0]), float(q[1]), float(q[2]), float(q[3]), float(w[0]), float(w[1]), float(w[2]),
+        [0.0] * 4,
+    )
+
+
+def _local_position_ned(mav, veh, views, i, wall_us):
+    p, u = views.pos[i], views.vel[i]
+    return mav.local_position_ned_encode(
+        views.time_boot_ms, float(p[0]), float(p[1]), float(p[2]), float(u[0]), float(u[1]), float(u[2])
+    )
+
+
+def _attitude(mav, veh, views, i, wall_us):
+    (roll, pitch, yaw), w = views.euler, views.rates
+    return mav.attitude_encode(views.time_boot_ms, roll, pitch, yaw, float(w[0]), float(w[1]), float(w[2]))
+
+
+def _sys_status(mav, veh, views, i, wall_us):
+    health = SENSORS | veh.ap.sys_status_extra_health
+    if not veh.position_ready:
+        health &= ~_ML.MAV_SYS_STATUS_SENSOR_GPS
+    if not veh.attitude_ready:
+        health &= ~_ML.MAV_SYS_STATUS_AHRS
+    if not veh.armable:
+        health &= ~_ML.MAV_SYS_STATUS_PREARM_CHECK
+    return mav.sys_status_encode(SENSORS, SENSORS, health, 100, 16000, -1, 100, 0, 0, 0, 0, 0, 0)
+
+
+def _system_time(mav, veh, views, i, wall_us):
+    return mav.system_time_encode(wall_us, views.time_boot_ms)
+
+
+def _extended_sys_state(mav, veh, views, i, wall_us):
+    return mav.extended_sys_state_encode(veh.ap.vtol_state, veh.landed_state)
+
+
+def _global_position_int(mav, veh, views, i, wall_us):
+    p, u = views.pos[i], views.vel[i]
+    lat, lon = _latlon(float(p[0]), float(p[1]))
+    hdg = int(round(math.degrees(views.euler[2]) * 100)) % 36000
+    return mav.global_position_int_encode(
+        views.time_boot_ms, lat, lon, int(round((HOME_ALT_M - p[2]) * 1000)), int(round(-p[2] * 1000)),
+        _int16(u[0] * 100), _int16(u[1] * 100), _int16(u[2] * 100), hdg,
+    )
+
+
+def _gps_raw_int(mav, veh, views, i, wall_us):
+    p, u = views.pos[i], views.vel[i]
+    lat, lon = _latlon(float(p[0]), float(p[1]))
+    speed = min(int(round(math.hypot(u[0], u[1]) * 100)), 65534)  # uint16, 65535 = unknown
+    cog = int(round(math.degrees(math.atan2(u[1], u[0])) * 100)) % 36000
+    fix, sats = (_ML.GPS_FIX_TYPE_3D_FIX, 12) if veh.position_ready else (_ML.GPS_FIX_TYPE_NO_GPS, 0)
+    return mav.gps_raw_int_encode(
+        wall_us, fix, lat, lon, int(round((HOME_ALT_M - p[2]) * 1000)), 80, 120, speed, cog, sats
+    )
+
+
+def _home_position(mav, veh, views, i, wall_us):
+    lat, lon = _latlon(0.0, 0.0)
+    return mav.home_position_encode(
+        lat, lon, int(HOME_ALT_M * 1000), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, views.time_boot_ms * 1000
+    )
+
+
+def _autopilot_version(mav, veh, views, i, wall_us):
+    return mav.autopilot_version_encode(
+        _CAPABILITIES, veh.ap.sw_version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, veh.sysid, [0] * 18
+    )
+
+
+_ENCODERS = {
+    _ML.MAVLINK_MSG_ID_HEARTBEAT: _heartbeat,
+    _ML.MAVLINK_MSG_ID_SYS_STATUS: _sys_status,
+    _ML.MAVLINK_MSG_ID_SYSTEM_TIME: _system_time,
+    _ML.MAVLINK_MSG_ID_GPS_RAW_INT: _gps_raw_int,
+    _ML.MAVLINK_MSG_ID_ATTITUDE: _attitude,
+    _ML.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: _attitude_quaternion,
+    _ML.MAVLINK_MSG_ID_LOCAL_POSITION_NED: _local_position_ned,
+    _ML.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: _global_position_int,
+    _ML.MAVLINK_MSG_ID_HOME_POSITION: _home_position,
+    _ML.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: _extended_sys_state,
+    _ML.MAVLINK_MSG_ID_AUTOPILOT_VERSION: _autopilot_version,
+}

@@ -1,58 +1,98 @@
-"""Protocol state machine of one simulated AM (PX4 or ArduPilot copter dialect). No sockets.
+"""Protocol state machine of one simulated AM as a MAVLink autopilot. No sockets.
 
-A :class:`Vehicle` consumes decoded pymavlink messages and returns the messages to
-send back (encoded with the vehicle's own ``MAVLink`` object, so sysid i+1 and
-component 1). It holds the mode, arming state, parameter table, message-interval
-table, the last velocity setpoint u_i [m/s, body FLU] and counters of everything
-it rejected. Time comes in from the caller: ``t`` is simulation time [s] and
-``wall`` a monotonic wall clock [s]. See docs/plant.md for the behaviour table.
+A :class:`Vehicle` consumes decoded pymavlink messages and returns the messages to send
+back (encoded with the vehicle's own ``MAVLink`` object: sysid i+1, component 1). It is
+two halves:
+
+* the shared mechanics, here: target filtering, the parameter protocol, message
+  intervals, REQUEST_MESSAGE, TIMESYNC, PING, STATUSTEXT (rate limits, chunks), setpoint
+  conversion to u_i [m/s, body FLU], counters, the boot timeline, and the flight phases
+  ``ground`` → ``takeoff`` → ``air`` → ``landing`` → ``ground``;
+* a :class:`loadshare.plant.dialect.Dialect` (``plant/px4.py``, ``plant/ardupilot.py``):
+  how this autopilot answers modes, arming, takeoff and landing, its boot texts and
+  arming checks, failsafes and auto-disarm, parameters and their encoding.
+
+Time. ``handle`` and ``tick`` get ``t``, simulation time [s], and ``wall``, a monotonic
+wall clock [s]. The vehicle keeps its own clock ``now`` [s since power-on, its first
+call]: it follows ``wall`` while ``t`` stands still at its first value, and ``t`` once
+that moves. In lockstep the plant's clock is frozen at 0 until every vehicle is active
+(the start gate), so the boot, arming refusals and auto-disarm progress on the wall
+clock while the gate is closed, exactly as a real autopilot would while its clients get
+ready; once the gate opens (and from the start in real time) everything the vehicle does
+is a function of simulation time, so a lockstep run stays repeatable. Setpoint-loss
+failsafes (COM_OF_LOSS_T, GUID_TIMEOUT) always run on ``t`` as before.
+
+Where the vehicle is: ``start = 'air'`` (the paper's setting) starts in the air (IN_AIR);
+``'ground'`` starts landed at height 0. The server reports the height each step
+(:meth:`Vehicle.set_altitude`) and applies :meth:`Vehicle.u_applied`: 0 unless the
+vehicle may move — the client's setpoint when armed in OFFBOARD/GUIDED in the air, the
+dialect's own climb in a takeoff, the descent in a landing, never below the ground.
+See docs/plant.md for the behaviour table.
 """
 
 from __future__ import annotations
 
 import math
-import struct
 from collections import Counter, deque
-from dataclasses import dataclass
 
 import numpy as np
 
-from loadshare.bridge.frames import C_FLIP, paper_quat_to_mavlink, rotate_inverse, yaw_from_quat
+from loadshare.bridge.autopilots import mode_name
+from loadshare.bridge.frames import C_FLIP, paper_quat_to_mavlink, rotate, rotate_inverse, yaw_from_quat
+from loadshare.bridge.mav import FORCE_ARM_MAGIC, MAV_COMP_ID_AUTOPILOT, mavlink
 from loadshare.plant import telemetry
+from loadshare.plant.ardupilot import ArduPilot
+from loadshare.plant.dialect import BootProfile, Dialect, Frames, Reply
+from loadshare.plant.px4 import Px4
 
 __all__ = [
     "Vehicle",
     "SetpointError",
     "setpoint_to_body",
-    "PX4_OFFBOARD",
-    "PX4_HOLD",
-    "AP_GUIDED",
-    "AP_LOITER",
-    "px4_custom_mode",
     "MessageSchedule",
+    "DIALECTS",
+    "make_dialect",
+    "STARTS",
 ]
 
-# MAV_RESULT
-ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
-# MAV_SEVERITY
-SEV_CRITICAL, SEV_WARNING, SEV_INFO = 2, 4, 6
+#: Every autopilot the plant imitates, by scenario name (a third one: its module + one entry here).
+DIALECTS: dict[str, type[Dialect]] = {d.name: d for d in (Px4, ArduPilot)}
+STARTS = ("air", "ground")
+
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+DENIED = mavlink.MAV_RESULT_DENIED
+UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
+
+_TOUCH_M = 0.02
+"""At or below this height [m] the vehicle touches the ground."""
+_LIFT_M = 0.10
+"""Above this height [m] a vehicle on the ground has left it."""
+_TEXT_LEN = 50
+"""STATUSTEXT.text bytes; longer texts go out in chunks (MAVLink 2 id / chunk_seq)."""
+
+_VELOCITY_ONLY = (
+    mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE
+)
+_VELOCITY_USED = (
+    mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE
+)
+_ACCEL_IGNORED = (
+    mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+)
 
 
-def px4_custom_mode(main: int, sub: int = 0) -> int:
-    """PX4 custom_mode of (main, sub): main mode in bits 16–23, sub mode in bits 24–31."""
-    return ((main & 0xFF) << 16) | ((sub & 0xFF) << 24)
-
-
-PX4_OFFBOARD = px4_custom_mode(6, 0)  # 393216
-PX4_HOLD = px4_custom_mode(4, 3)  # 50593792 (AUTO.LOITER)
-AP_GUIDED, AP_LOITER, AP_BRAKE, AP_POSHOLD = 4, 5, 17, 16
-_AP_HOLDS = {AP_LOITER, AP_BRAKE, AP_POSHOLD}
-_AP_DENIED = {6: "RTL", 9: "LAND", 21: "SMART_RTL"}
-
-# frames
-_NED_FRAMES = {1, 7}
-_HEADING_FRAMES = {8, 9}
-_FRD_FRAME = 12
+def make_dialect(name: str, *, boot: BootProfile | None = None, payload: bool = True) -> Dialect:
+    """The dialect object of autopilot ``name`` ('px4', 'ardupilot')."""
+    cls = DIALECTS.get(name)
+    if cls is None:
+        raise ValueError(f"unknown dialect {name!r} (known: {', '.join(DIALECTS)})")
+    return cls(boot=boot, payload=payload)
 
 
 class SetpointError(ValueError):
@@ -65,25 +105,24 @@ class SetpointError(ValueError):
 
 
 def setpoint_to_body(
-    frame: int, type_mask: int, vel: tuple[float, float, float], q_ib: np.ndarray, dialect: str, limit_mps: float
+    frame: int, type_mask: int, vel: tuple[float, float, float], q_ib: np.ndarray, frames: Frames, limit_mps: float
 ) -> np.ndarray:
     """Map a SET_POSITION_TARGET_LOCAL_NED velocity setpoint to u_i (contract 3).
 
     Parameters
     ----------
     frame : int
-        MAV_FRAME: 1/7 world NED, 8/9 heading-relative (forward, right, down),
-        12 body FRD (PX4 only).
+        MAV_FRAME: LOCAL_NED / LOCAL_OFFSET_NED world NED, BODY_NED / BODY_OFFSET_NED
+        heading-relative (forward, right, down), BODY_FRD (where ``frames.body_frd``).
     type_mask : int
-        POSITION_TARGET_TYPEMASK; must select velocity only (position bits 0–2
-        set, velocity bits 3–5 clear). Accelerations, if used, are ignored unless
-        FORCE (512) is also set, which is refused.
+        POSITION_TARGET_TYPEMASK; must select velocity only (position ignored, velocity
+        used). Accelerations, if used, are ignored unless FORCE is also set, which is refused.
     vel : tuple of float
         vx, vy, vz [m/s] in ``frame``.
     q_ib : array_like, shape (4,)
         Payload attitude q_IB (body FLU → world NWU) at receipt.
-    dialect : str
-        'px4' or 'ardupilot'.
+    frames : Frames
+        The frames the dialect accepts (``Dialect.frames``).
     limit_mps : float
         Largest accepted speed |v| [m/s].
 
@@ -97,9 +136,9 @@ def setpoint_to_body(
     SetpointError
         Non-finite or too large velocity, a non-velocity type_mask or an unsupported frame.
     """
-    if (type_mask & 0b111) != 0b111 or (type_mask & 0b111000) != 0:
+    if (type_mask & _VELOCITY_ONLY) != _VELOCITY_ONLY or (type_mask & _VELOCITY_USED) != 0:
         raise SetpointError(f"setpoint type_mask {type_mask} is not velocity-only (plant supports velocity)")
-    if (type_mask & 512) and (type_mask & 0b111000000) != 0b111000000:
+    if (type_mask & mavlink.POSITION_TARGET_TYPEMASK_FORCE_SET) and (type_mask & _ACCEL_IGNORED) != _ACCEL_IGNORED:
         raise SetpointError("setpoint FORCE with accelerations is not supported")
     v = np.array(vel, dtype=float)
     if not np.all(np.isfinite(v)):
@@ -107,28 +146,17 @@ def setpoint_to_body(
     speed = float(np.linalg.norm(v))
     if speed > limit_mps:
         raise SetpointError(f"setpoint speed {speed:.3g} m/s exceeds {limit_mps:g} m/s")
-    if frame in _NED_FRAMES:
+    if frame in frames.ned:
         v_ned = v
-    elif frame in _HEADING_FRAMES:
+    elif frame in frames.heading:
         psi = yaw_from_quat(paper_quat_to_mavlink(q_ib))
         c, s = math.cos(psi), math.sin(psi)
         v_ned = np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
-    elif frame == _FRD_FRAME and dialect == "px4":
+    elif frame == mavlink.MAV_FRAME_BODY_FRD and frames.body_frd:
         return C_FLIP @ v
     else:
-        raise SetpointError(f"setpoint frame {frame} is not supported", silent=dialect == "ardupilot")
+        raise SetpointError(f"setpoint frame {frame} is not supported", silent=frames.silent_refusal)
     return rotate_inverse(q_ib, C_FLIP @ v_ned)
-
-
-@dataclass
-class _Param:
-    name: str
-    value: float
-    kind: str  # 'real' or 'int'
-    lo: float = -math.inf
-    hi: float = math.inf
-    readonly: bool = False
-    honoured: bool = True
 
 
 class MessageSchedule:
@@ -179,6 +207,26 @@ class MessageSchedule:
         return out
 
 
+class _PowerOnClock:
+    """The vehicle's own clock [s since power-on]: wall time while simulation time stands still
+    at its first value, simulation time once it moves (see the module docstring). Monotonic."""
+
+    def __init__(self):
+        self.now = 0.0
+        self._t0: float | None = None
+        self._wall0 = 0.0
+        self._sim_base: float | None = None  # now [s] when simulation time took over
+
+    def update(self, t: float, wall: float) -> float:
+        if self._t0 is None:
+            self._t0, self._wall0 = t, wall
+        if self._sim_base is None and t != self._t0:
+            self._sim_base = self.now
+        now = self._sim_base + (t - self._t0) if self._sim_base is not None else wall - self._wall0
+        self.now = max(self.now, now)
+        return self.now
+
+
 class Vehicle:
     """One AM as a MAVLink autopilot.
 
@@ -187,27 +235,60 @@ class Vehicle:
     index : int
         Vehicle index i (0-based); sysid = i+1.
     dialect : str
-        'px4' or 'ardupilot'.
+        Autopilot to imitate: a key of :data:`DIALECTS` ('px4', 'ardupilot').
     mav : pymavlink MAVLink
         Encoder with srcSystem i+1, srcComponent 1.
     speed_limit_mps : float
         Largest accepted setpoint speed [m/s].
     log : callable, optional
-        ``log(event, **fields)`` for structured events.
+        ``log(event, **fields)`` for structured events (``mode``, ``arm``, ``failsafe``,
+        ``landed_state``, ``boot``, ``command``, ``reject``, ``param``).
+    boot : BootProfile, optional
+        Boot profile (default: short).
+    start : {'air', 'ground'}
+        Where the vehicle is at power-on.
+    payload : bool
+        The AMs carry a shared payload (LAND / RTL refused).
     """
 
-    def __init__(self, index: int, dialect: str, mav, speed_limit_mps: float, log=None):
-        if dialect not in ("px4", "ardupilot"):
-            raise ValueError(f"unknown dialect {dialect!r}")
+    def __init__(
+        self,
+        index: int,
+        dialect: str,
+        mav,
+        speed_limit_mps: float,
+        *,
+        log=None,
+        boot: BootProfile | None = None,
+        start: str = "air",
+        payload: bool = True,
+    ):
+        if start not in STARTS:
+            raise ValueError(f"unknown start {start!r} (known: {', '.join(STARTS)})")
         self.index = index
         self.sysid = index + 1
-        self.dialect = dialect
+        self.ap = make_dialect(dialect, boot=boot, payload=payload)
+        """The autopilot dialect (plant/px4.py, plant/ardupilot.py)."""
+        self.dialect = self.ap.name
+        """Dialect name ('px4', 'ardupilot')."""
+        self.autopilot = self.ap.autopilot
+        self.payload = payload
         self.mav = mav
         self.speed_limit = float(speed_limit_mps)
         self._log = log or (lambda event, **kw: None)
-        self.autopilot = 12 if dialect == "px4" else 3
+        self.counters: Counter[str] = Counter()
+        self.schedule = MessageSchedule(telemetry.DEFAULT_RATES_HZ)
+        self.requested: list[int] = []
+        """One-shot messages to send (MAV_CMD_REQUEST_MESSAGE), drained by the caller."""
+        self._init_protocol_state()
+        self._init_flight_state(start)
+        plist = self.ap.params(self.sysid)
+        self.params = {p.name: p for p in plist}
+        self._param_order = [p.name for p in plist]
+
+    def _init_protocol_state(self) -> None:
         self.armed = False
-        self.custom_mode = PX4_HOLD if dialect == "px4" else AP_LOITER
+        self.custom_mode = self.ap.initial_mode
         self.u_cmd = np.zeros(3)
         """Last accepted setpoint u_i [m/s, body FLU]."""
         self.have_setpoint = False
@@ -219,65 +300,112 @@ class Vehicle:
         """time_boot_ms of the last setpoint received (valid or not)."""
         self.sp_count = 0
         """Setpoints received (valid or not)."""
-        self.counters: Counter[str] = Counter()
-        self.schedule = MessageSchedule(telemetry.DEFAULT_RATES_HZ)
-        self.requested: list[int] = []
-        """One-shot messages to send (MAV_CMD_REQUEST_MESSAGE), drained by the caller."""
         self._text_wall: dict[str, float] = {}
-        self._t_now = 0.0  # sim time [s] of the message being handled
+        self._chunk_id = 0
+        self._clock = _PowerOnClock()
+        self.t = 0.0
+        """Simulation time [s] of the latest call."""
+        self._wall = 0.0
         self._sched_now = 0.0  # value [s] of the clock the streams are scheduled on
-        if dialect == "px4":
-            plist = [
-                _Param("COM_OF_LOSS_T", 1.0, "real", 0.0, 60.0),
-                _Param("MAV_SYS_ID", float(self.sysid), "int", readonly=True),
-                _Param("MIS_TAKEOFF_ALT", 2.5, "real", 0.0, 1000.0, honoured=False),
-            ]
-        else:
-            plist = [
-                _Param("GUID_TIMEOUT", 3.0, "real", 0.1, 5.0),
-                _Param("SYSID_THISMAV", float(self.sysid), "int", readonly=True),
-                _Param("MAV_SYSID", float(self.sysid), "int", readonly=True),
-            ]
-        self.params = {p.name: p for p in plist}
-        self._param_order = [p.name for p in plist]
+        self._boot_done = self.ap.timeline.boot_s <= 0
+        self._boot_text_k = 0
+
+    def _init_flight_state(self, start: str) -> None:
+        self.phase = "ground" if start == "ground" else "air"
+        """Flight phase: 'ground', 'takeoff' (the autopilot's own climb), 'air', 'landing'."""
+        self.altitude_m: float | None = 0.0 if start == "ground" else None
+        """Height above the ground [m, up] as the server last reported it (None: not yet, in the air)."""
+        self.armed_at = 0.0
+        """``now`` [s] of the latest arming."""
+        self.landed_at = 0.0
+        """``now`` [s] when the vehicle was last found landed."""
+        self.airborne_since_arm = start == "air"
+        """The vehicle left the ground since it was armed (PX4 auto-disarm)."""
+        self.takeoff_target_m: float | None = None
+        """Target height of the takeoff in progress or just completed [m]; held until a client commands."""
+        self.takeoff_requested_at = 0.0
+        self.liftoff_time: float | None = None
+        """``now`` [s] the takeoff climb started (None: still on the ground)."""
+        self.up_since: float | None = None
+        """``now`` [s] since when a client on the ground asks to climb (PX4 OFFBOARD), None if it does not."""
+        self._touch_since: float | None = None
+        self._last_landed_state = self.landed_state
 
     # ------------------------------------------------------------------ state
 
     @property
+    def now(self) -> float:
+        """Vehicle clock [s since power-on] (module docstring)."""
+        return self._clock.now
+
+    @property
+    def booting(self) -> bool:
+        """The autopilot is still in MAV_STATE_BOOT."""
+        return not self._boot_done
+
+    @property
     def offboard(self) -> bool:
         """In PX4 OFFBOARD / ArduPilot GUIDED."""
-        return self.custom_mode == (PX4_OFFBOARD if self.dialect == "px4" else AP_GUIDED)
+        return self.custom_mode == self.ap.offboard_mode
 
     @property
     def active(self) -> bool:
-        """Armed and in OFFBOARD/GUIDED (contract 4)."""
+        """Armed and in OFFBOARD/GUIDED: a client commands it (contract 4)."""
         return self.armed and self.offboard
 
-    def base_mode(self) -> int:
-        """HEARTBEAT base_mode (spec §2.2)."""
-        bm = 1
-        if self.dialect == "px4" and (self.custom_mode >> 16) & 0xFF in (4, 6):
-            bm |= 4 | 8 | 16
-        if self.armed:
-            bm |= 128
-        return bm
+    @property
+    def commanded(self) -> bool:
+        """Active with a live client setpoint (not timed out)."""
+        return self.active and self.have_setpoint and not self.guided_timed_out
 
+    @property
+    def lifted(self) -> bool:
+        """Off the ground or leaving it (takeoff climb started, in the air, landing)."""
+        return self.phase in ("air", "landing") or (self.phase == "takeoff" and self.liftoff_time is not None)
+
+    @property
+    def landed_state(self) -> int:
+        """EXTENDED_SYS_STATE landed_state (MAV_LANDED_STATE)."""
+        if self.phase == "ground" or (self.phase == "takeoff" and self.liftoff_time is None):
+            return mavlink.MAV_LANDED_STATE_ON_GROUND
+        if self.phase == "takeoff":
+            return mavlink.MAV_LANDED_STATE_TAKEOFF
+        if self.phase == "landing":
+            return mavlink.MAV_LANDED_STATE_LANDING
+        return mavlink.MAV_LANDED_STATE_IN_AIR
+
+    @property
     def system_status(self) -> int:
-        """MAV_STATE_ACTIVE (4) when armed, else STANDBY (3)."""
-        return 4 if self.armed else 3
+        """HEARTBEAT system_status (MAV_STATE)."""
+        return self.ap.system_status(self)
 
-    def u_applied(self) -> np.ndarray:
-        """u_i [m/s, body FLU] the plant applies now (0 unless active with a live setpoint)."""
-        if not self.active or not self.have_setpoint or self.guided_timed_out:
-            return np.zeros(3)
-        return self.u_cmd
+    @property
+    def position_ready(self) -> bool:
+        """The autopilot's position estimate is ready (armable in OFFBOARD/GUIDED)."""
+        return self.ap.position_ready(self)
 
-    def stream_alive(self, wall: float, t: float) -> bool:
+    @property
+    def attitude_ready(self) -> bool:
+        """The autopilot's attitude estimate is ready."""
+        return self.ap.attitude_ready(self)
+
+    @property
+    def armable(self) -> bool:
+        """Arming in the current mode would pass the checks."""
+        return not self.ap.arm_failures(self, self.custom_mode)
+
+    def base_mode(self) -> int:
+        """HEARTBEAT base_mode."""
+        return self.ap.base_mode(self)
+
+    def stream_alive(self, wall: float | None = None, t: float | None = None) -> bool:
         """PX4 proof of life: the last two valid setpoints ≤ 0.5 s apart and the last ≤ 0.5 s old.
 
         Checked on the wall clock, or on sim time when sim time advanced between them
-        (so a frozen lockstep clock does not fake a stream).
+        (so a frozen lockstep clock does not fake a stream). Default: the latest call's clocks.
         """
+        wall = self._wall if wall is None else wall
+        t = self.t if t is None else t
         if len(self._sp_hist) < 2:
             return False
         (w0, s0), (w1, s1) = self._sp_hist
@@ -285,25 +413,187 @@ class Vehicle:
             return True
         return 0.0 < s1 - s0 <= 0.5 and t - s1 <= 0.5
 
+    def param(self, name: str) -> float:
+        """Current value of parameter ``name``."""
+        return self.params[name].value
+
+    # ------------------------------------------------------------------ server interface
+
+    def set_altitude(self, alt_m: float) -> None:
+        """The server's report of the vehicle's height above the ground [m, up] (every step)."""
+        self.altitude_m = float(alt_m)
+
+    def u_applied(self, q_ib: np.ndarray) -> np.ndarray:
+        """u_i [m/s, body FLU] the plant applies now.
+
+        0 unless the vehicle may move: the client's setpoint when commanded in the air, the
+        dialect's climb in a takeoff (and the height hold after it), the descent in a landing,
+        a client's climb from the ground where the dialect allows it; the down component is
+        clamped at height 0.
+        """
+        if not self.armed:
+            return np.zeros(3)
+        up = self._vertical_override(q_ib)
+        if up is not None:
+            u = rotate_inverse(q_ib, np.array([0.0, 0.0, up]))
+        elif self.commanded:
+            u = self.u_cmd
+        else:
+            return np.zeros(3)
+        if self.altitude_m is not None and self.altitude_m <= 0.0:
+            w = rotate(q_ib, u)
+            if w[2] < 0.0:
+                w[2] = 0.0
+                u = rotate_inverse(q_ib, w)
+        return u
+
+    def _vertical_override(self, q_ib: np.ndarray) -> float | None:
+        """Up velocity [m/s] the autopilot flies by itself now, None when the client's u applies."""
+        h = self.altitude_m if self.altitude_m is not None else 0.0
+        if self.phase == "ground":
+            if not self.commanded:
+                return 0.0
+            return self.ap.ground_climb(self, float(rotate(q_ib, self.u_cmd)[2]))
+        if self.phase == "takeoff":
+            if self.liftoff_time is None or self.takeoff_target_m is None:
+                return 0.0
+            return self.ap.climb().velocity(self.now - self.liftoff_time, h, self.takeoff_target_m)
+        if self.phase == "landing":
+            return -self.ap.land_speed(h)
+        if self.commanded or self.takeoff_target_m is None or self.altitude_m is None:
+            return None
+        return self.ap.climb().hold(h, self.takeoff_target_m)
+
+    def set_schedule_clock(self, now: float) -> None:
+        """Tell the vehicle the current value [s] of the clock its streams are scheduled on."""
+        self._sched_now = now
+
+    # ------------------------------------------------------------------ actions (for dialects)
+
+    def enter_mode(self, mode: int, *, keep_takeoff: bool = False) -> None:
+        """Switch to custom_mode ``mode`` with its side effects on the flight phase.
+
+        Leaving a mode ends a takeoff and its height hold unless ``keep_takeoff``; the
+        dialect's landing mode starts a landing from the air; leaving it while landing
+        returns to the air.
+        """
+        if mode == self.custom_mode:
+            return
+        old = self.custom_mode
+        self.custom_mode = mode
+        self._log("mode", vehicle=self.index, t=round(self.t, 3), mode=mode_name(self.dialect, mode))
+        if not keep_takeoff:
+            self._end_takeoff()
+        if mode == self.ap.offboard_mode and self.ap.fresh_setpoint_on_entry:
+            self.have_setpoint = False
+            self.u_cmd = np.zeros(3)
+            self.guided_timed_out = False
+        if mode == self.ap.land_mode and self.phase in ("air", "takeoff"):
+            self._set_phase("landing")
+        elif old == self.ap.land_mode and self.phase == "landing":
+            self._set_phase("air")
+
+    def set_armed(self, armed: bool, reason: str = "command") -> None:
+        """Arm or disarm (logged); a disarm ends a takeoff."""
+        if armed == self.armed:
+            return
+        self.armed = armed
+        self._log("arm", vehicle=self.index, t=round(self.t, 3), armed=int(armed), reason=reason)
+        if armed:
+            self.armed_at = self.now
+            self.airborne_since_arm = self.phase != "ground"
+        else:
+            self._end_takeoff()
+            self.up_since = None
+
+    def start_takeoff(self, target_m: float) -> None:
+        """Begin the autopilot's own climb to ``target_m`` [m above the ground]."""
+        self.takeoff_target_m = float(target_m)
+        self.takeoff_requested_at = self.now
+        self.liftoff_time = None
+        self._set_phase("takeoff")
+        self._log("takeoff", vehicle=self.index, t=round(self.t, 3), target_m=round(float(target_m), 3))
+
+    def cancel_takeoff(self) -> None:
+        """A takeoff still on the ground is abandoned (the vehicle stays down)."""
+        if self.phase == "takeoff" and self.liftoff_time is None:
+            self.takeoff_target_m = None
+            self._set_phase("ground")
+
+    def _end_takeoff(self) -> None:
+        """A takeoff (or its height hold) ends: in the air the vehicle holds, on the ground it stays."""
+        if self.phase == "takeoff":
+            self._set_phase("air" if self.liftoff_time is not None else "ground")
+        self.takeoff_target_m = None
+        self.liftoff_time = None
+
+    def release_hold(self) -> None:
+        """A client commands: the height hold after a takeoff ends (in a takeoff climb too)."""
+        if self.phase == "takeoff" and self.liftoff_time is not None:
+            self._set_phase("air")
+        if self.phase != "takeoff":
+            self.takeoff_target_m = None
+            self.liftoff_time = None
+
+    def _set_phase(self, phase: str) -> None:
+        if phase == self.phase:
+            return
+        self.phase = phase
+        if phase == "ground":
+            self.landed_at = self.now
+            self._touch_since = None
+        elif phase != "takeoff":
+            self.airborne_since_arm = self.airborne_since_arm or self.armed
+        self._note_landed_state()
+
+    def _note_landed_state(self) -> None:
+        ls = self.landed_state
+        if ls != self._last_landed_state:
+            self._last_landed_state = ls
+            name = mavlink.enums["MAV_LANDED_STATE"][ls].name.removeprefix("MAV_LANDED_STATE_")
+            self._log("landed_state", vehicle=self.index, t=round(self.t, 3), state=name)
+
+    def count(self, name: str) -> None:
+        """Add one to counter ``name``."""
+        self.counters[name] += 1
+
+    def log(self, event: str, **fields) -> None:
+        """A structured event with this vehicle's id and the simulation time."""
+        self._log(event, vehicle=self.index, t=round(self.t, 3), **fields)
+
     # ------------------------------------------------------------------ outputs
 
     def text(self, severity: int, text: str, wall: float | None = None, key: str | None = None):
-        """A STATUSTEXT message; rate-limited to 1/s per ``key`` when ``wall`` is given (else None)."""
+        """One STATUSTEXT (text cut at 50 bytes); rate-limited to 1/s per ``key`` when ``wall`` is given (else None)."""
         if wall is not None:
             k = key or text
             if wall - self._text_wall.get(k, -math.inf) < 1.0:
                 return None
             self._text_wall[k] = wall
-        return self.mav.statustext_encode(severity, text[:50].encode())
+        return self.mav.statustext_encode(severity, text.encode()[:_TEXT_LEN])
+
+    def statustexts(self, severity: int, text: str) -> list:
+        """The STATUSTEXTs of ``text``: one message, or MAVLink 2 chunks (shared id, chunk_seq
+        0, 1, …, the last shorter than 50 bytes) when it is longer, as PX4 sends its long texts."""
+        raw = text.encode()
+        if len(raw) <= _TEXT_LEN:
+            return [self.mav.statustext_encode(severity, raw)]
+        self._chunk_id = self._chunk_id % 65535 + 1
+        parts = [raw[k : k + _TEXT_LEN] for k in range(0, len(raw), _TEXT_LEN)]
+        if len(parts[-1]) == _TEXT_LEN:
+            parts.append(b"")
+        return [self.mav.statustext_encode(severity, p, self._chunk_id, k) for k, p in enumerate(parts)]
+
+    def _say(self, texts, out: list) -> None:
+        for severity, text in texts:
+            out.extend(self.statustexts(severity, text))
 
     def _ack(self, msg, command: int, result: int):
-        return self.mav.command_ack_encode(
-            command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
-        )
+        return self.mav.command_ack_encode(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
 
-    def _reject(self, counter: str, out: list, text: str | None, wall: float, severity: int = SEV_WARNING):
+    def _reject(self, counter: str, out: list, text: str | None, wall: float, severity: int = mavlink.MAV_SEVERITY_WARNING):
         self.counters[counter] += 1
-        self._log("reject", vehicle=self.index, t=f"{self._t_now:.3f}", what=counter, reason=repr(text or ""))
+        self._log("reject", vehicle=self.index, t=round(self.t, 3), what=counter, reason=text or "")
         if text:
             m = self.text(severity, text, wall, key=counter)
             if m is not None:
@@ -311,27 +601,54 @@ class Vehicle:
 
     # ------------------------------------------------------------------ periodic
 
+    def _advance(self, t: float, wall: float) -> None:
+        """Update the clocks and the boot state to (t, wall)."""
+        self.t, self._wall = t, wall
+        now = self._clock.update(t, wall)
+        if not self._boot_done and now >= self.ap.timeline.boot_s:
+            self._boot_done = True
+            self._log("boot", vehicle=self.index, t=round(t, 3), boot_s=round(now, 3), status="STANDBY")
+            self.ap.on_boot_end(self)
+
     def tick(self, t: float, wall: float) -> list:
-        """Setpoint-loss failsafes in sim time ``t`` [s]; returns STATUSTEXTs to send."""
-        out = []
-        if not self.offboard:
-            return out
-        if self.dialect == "px4":
-            limit = self.params["COM_OF_LOSS_T"].value
-            last = self.last_valid_sp_t
-            if last is None or t - last > limit + 1e-9:
-                self.custom_mode = PX4_HOLD
-                self.counters["offboard_lost"] += 1
-                self._log("failsafe", vehicle=self.index, t=f"{t:.3f}", action="offboard_lost_to_hold")
-                out.append(self.text(SEV_CRITICAL, "Failsafe: offboard lost, Hold activated"))
-        else:
-            limit = self.params["GUID_TIMEOUT"].value
-            last = self.last_valid_sp_t
-            if self.have_setpoint and not self.guided_timed_out and last is not None and t - last > limit + 1e-9:
-                self.guided_timed_out = True
-                self.counters["guided_timeout"] += 1
-                self._log("failsafe", vehicle=self.index, t=f"{t:.3f}", action="guided_timeout_stop")
+        """Boot progress, flight phases, failsafes and auto-disarm at (t, wall); returns STATUSTEXTs to send."""
+        self._advance(t, wall)
+        out: list = []
+        texts = self.ap.timeline.texts
+        while self._boot_text_k < len(texts) and texts[self._boot_text_k].at_s <= self.now:
+            b = texts[self._boot_text_k]
+            out.extend(self.statustexts(b.severity, b.text))
+            self._boot_text_k += 1
+        self._say(self._fly(), out)
+        self._say(self.ap.tick(self), out)
+        self._note_landed_state()
         return out
+
+    def _fly(self) -> list[tuple[int, str]]:
+        """Advance the flight phase from the reported height; returns texts (landing)."""
+        h = self.altitude_m
+        if self.phase == "takeoff" and self.armed:
+            if self.liftoff_time is None:
+                at = self.ap.liftoff_at(self, self.takeoff_requested_at)
+                if self.now >= at:
+                    self.liftoff_time = at
+                    self.airborne_since_arm = True
+            elif h is not None and self.takeoff_target_m is not None and h >= self.takeoff_target_m - self.ap.climb().done_m:
+                self._set_phase("air")
+                self.ap.on_takeoff_done(self)
+        elif self.phase == "ground":
+            if h is not None and h > _LIFT_M:
+                self._set_phase("air")
+        elif h is not None:  # air, landing
+            if h > _TOUCH_M:
+                self._touch_since = None
+            elif self._touch_since is None:
+                self._touch_since = self.now
+            elif self.now - self._touch_since >= self.ap.land_detect_s:
+                landing = self.phase == "landing"
+                self._set_phase("ground")
+                return self.ap.on_landed(self, landing)
+        return []
 
     # ------------------------------------------------------------------ input
 
@@ -341,7 +658,7 @@ class Vehicle:
         if ts is not None and ts not in (0, self.sysid):
             return False
         tc = getattr(msg, "target_component", None)
-        if tc is not None and tc not in (0, 1):
+        if tc is not None and tc not in (0, MAV_COMP_ID_AUTOPILOT):
             return False
         return True
 
@@ -361,7 +678,7 @@ class Vehicle:
         """
         mtype = msg.get_type()
         out: list = []
-        self._t_now = t
+        self._advance(t, wall)
         if mtype == "BAD_DATA":
             self.counters["bad_data"] += 1
             return out
@@ -371,229 +688,198 @@ class Vehicle:
         if not self.accepts_target(msg):
             self.counters["wrong_target"] += 1
             return out
-        if mtype == "SET_POSITION_TARGET_LOCAL_NED":
-            self._on_setpoint(msg, t, wall, q_ib, out)
-        elif mtype in ("COMMAND_LONG", "COMMAND_INT"):
-            self._on_command(msg, t, wall, out)
-        elif mtype == "SET_MODE":
-            self._on_set_mode(msg, wall, out)
-        elif mtype == "PARAM_REQUEST_LIST":
-            for k in range(len(self._param_order)):
-                out.append(self._param_value(k))
-        elif mtype == "PARAM_REQUEST_READ":
-            k = msg.param_index
-            if k < 0:
-                name = msg.param_id.decode(errors="replace") if isinstance(msg.param_id, bytes) else msg.param_id
-                k = self._param_order.index(name) if name in self.params else -1
-            if 0 <= k < len(self._param_order):
-                out.append(self._param_value(k))
-            else:
-                self.counters["param_unknown"] += 1
-        elif mtype == "PARAM_SET":
-            self._on_param_set(msg, wall, out)
-        elif mtype == "MISSION_REQUEST_LIST":
-            out.append(
-                self.mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type)
-            )
-        elif mtype == "TIMESYNC":
-            if msg.tc1 == 0:
-                out.append(self.mav.timesync_encode(int(round(t * 1e9)) + 1, msg.ts1))
-        elif mtype == "PING":
-            if msg.target_system == 0:
-                out.append(self.mav.ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()))
-        elif mtype == "HEARTBEAT":
-            pass
-        else:
-            self.counters["ignored_msg"] += 1
+        handler = self._HANDLERS.get(mtype)
+        if handler is None:
+            if mtype != "HEARTBEAT":
+                self.counters["ignored_msg"] += 1
+            return out
+        handler(self, msg, q_ib, out)
         return out
+
+    def _on_param_request_list(self, msg, q_ib, out: list) -> None:
+        out.extend(self._param_value(k) for k in range(len(self._param_order)))
+
+    def _on_param_request_read(self, msg, q_ib, out: list) -> None:
+        k = msg.param_index
+        if k < 0:
+            name = _param_name(msg.param_id)
+            k = self._param_order.index(name) if name in self.params else -1
+        if 0 <= k < len(self._param_order):
+            out.append(self._param_value(k))
+        else:
+            self.counters["param_unknown"] += 1
+
+    def _on_mission_request_list(self, msg, q_ib, out: list) -> None:
+        out.append(self.mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type))
+
+    def _on_timesync(self, msg, q_ib, out: list) -> None:
+        if msg.tc1 == 0:
+            out.append(self.mav.timesync_encode(int(round(self.t * 1e9)) + 1, msg.ts1))
+
+    def _on_ping(self, msg, q_ib, out: list) -> None:
+        if msg.target_system == 0:
+            out.append(self.mav.ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()))
 
     # ---- setpoints
 
-    def _on_setpoint(self, msg, t: float, wall: float, q_ib: np.ndarray, out: list) -> None:
+    def _on_setpoint(self, msg, q_ib, out: list) -> None:
         self.sp_count += 1
         self.last_sp_stamp = int(msg.time_boot_ms)
-        if self.dialect == "ardupilot" and not self.offboard:
+        if not self.ap.setpoints_outside_offboard and not self.offboard:
             self.counters["setpoint_outside_guided"] += 1  # ArduPilot ignores them silently
             return
         try:
             u = setpoint_to_body(
-                int(msg.coordinate_frame), int(msg.type_mask), (msg.vx, msg.vy, msg.vz), q_ib, self.dialect,
+                int(msg.coordinate_frame), int(msg.type_mask), (msg.vx, msg.vy, msg.vz), q_ib, self.ap.frames,
                 self.speed_limit,
             )
         except SetpointError as exc:
             self.u_cmd = np.zeros(3)
             self.have_setpoint = True  # hold: u = 0
-            self._reject("setpoint_rejected", out, None if exc.silent else f"Setpoint refused: {exc.reason}", wall)
+            self._reject("setpoint_rejected", out, None if exc.silent else f"Setpoint refused: {exc.reason}", self._wall)
             return
         self.u_cmd = u
         self.have_setpoint = True
         self.guided_timed_out = False
-        self.last_valid_sp_t = t
-        self._sp_hist.append((wall, t))
+        self.last_valid_sp_t = self.t
+        self._sp_hist.append((self._wall, self.t))
+        if self.phase != "ground" or float(rotate(q_ib, u)[2]) <= 0.0:
+            self.up_since = None
+        elif self.up_since is None:
+            self.up_since = self.now
+        if self.offboard:
+            self.ap.on_setpoint(self)
 
     # ---- modes
 
-    def _set_mode_px4(self, main: int, sub: int, wall: float, out: list) -> int:
-        if main == 6:
-            if not self.stream_alive(wall, self._t_now):
-                out.append(self.text(SEV_CRITICAL, "Switching to Offboard is currently not available"))
-                self.counters["offboard_refused"] += 1
-                return TEMPORARILY_REJECTED
-            if self.custom_mode != PX4_OFFBOARD:
-                self._log("mode", vehicle=self.index, t=f"{self._t_now:.3f}", mode="OFFBOARD")
-            self.custom_mode = PX4_OFFBOARD
-            return ACCEPTED
-        if main == 4 and sub in (3, 2):
-            if sub == 2:
-                out.append(self.text(SEV_CRITICAL, "Already higher than takeoff altitude"))
-            self.custom_mode = PX4_HOLD
-            return ACCEPTED
-        if main == 4 and sub in (5, 6, 7):
-            out.append(self.text(SEV_CRITICAL, "Mode denied: AM carries a shared payload"))
-            return DENIED
-        if main in (1, 2, 3, 4, 5, 7, 8):
-            out.append(self.text(SEV_CRITICAL, "Mode not available in this plant"))
-            return TEMPORARILY_REJECTED
-        return DENIED
-
-    def _set_mode_ap(self, mode: int, out: list) -> int:
-        if mode == AP_GUIDED:
-            if not self.offboard:
-                self.have_setpoint = False
-                self.u_cmd = np.zeros(3)
-                self.guided_timed_out = False
-                self._log("mode", vehicle=self.index, t=f"{self._t_now:.3f}", mode="GUIDED")
-            self.custom_mode = AP_GUIDED
-            return ACCEPTED
-        if mode in _AP_HOLDS:
-            self.custom_mode = mode
-            return ACCEPTED
-        if mode in _AP_DENIED:
-            out.append(self.text(SEV_CRITICAL, f"{_AP_DENIED[mode]} denied: AM carries a shared payload"))
-            return DENIED
-        out.append(self.text(SEV_WARNING, "Flight mode change failed"))
-        return FAILED
-
-    def _on_set_mode(self, msg, wall: float, out: list) -> None:
-        if not msg.base_mode & 1:
+    def _on_set_mode(self, msg, q_ib, out: list) -> None:
+        if not msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             self.counters["set_mode_rejected"] += 1
             return
-        cm = int(msg.custom_mode)
-        if self.dialect == "px4":
-            self._set_mode_px4((cm >> 16) & 0xFF, (cm >> 24) & 0xFF, wall, out)
+        reply = self.ap.set_mode(self, self.ap.mode_of_message(int(msg.custom_mode)))
+        self._count_result(mavlink.MAVLINK_MSG_ID_SET_MODE, reply.result)
+        if self.ap.set_mode_ack_command is None:
+            self._say(reply.texts, out)
         else:
-            res = self._set_mode_ap(cm, out)
-            out.append(self._ack(msg, 11, res))  # ArduPilot acks SET_MODE with command = 11
+            self._reply(msg, self.ap.set_mode_ack_command, reply, out)
 
     # ---- commands
 
-    def _on_command(self, msg, t: float, wall: float, out: list) -> None:
+    def _on_command(self, msg, q_ib, out: list) -> None:
         if msg.get_type() == "COMMAND_LONG":
             p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
         else:
             p = [msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z]
         cmd = int(msg.command)
-        pre: list = []
         post: list = []
-        result = self._command(cmd, p, t, wall, pre, post)
+        reply = self._command(cmd, p, post)
+        self._count_result(cmd, reply.result)
+        self._log("command", vehicle=self.index, t=round(self.t, 3), command=cmd, result=reply.result)
+        self._reply(msg, cmd, reply, out)
+        out.extend(post)
+
+    def _count_result(self, cmd: int, result: int) -> None:
         if result != ACCEPTED:
             self.counters[f"command_{cmd}_result_{result}"] += 1
-        self._log("command", vehicle=self.index, t=f"{t:.3f}", command=cmd, result=result)
-        out.extend(m for m in pre if m is not None)
-        out.append(self._ack(msg, cmd, result))
-        out.extend(m for m in post if m is not None)
 
-    def _command(self, cmd: int, p: list[float], t: float, wall: float, pre: list, post: list) -> int:
-        def num(x: float, default: float = 0.0) -> float:
-            return default if x is None or not math.isfinite(x) else float(x)
+    def _reply(self, msg, command: int, reply: Reply, out: list) -> None:
+        texts: list = []
+        self._say(reply.texts, texts)
+        ack = self._ack(msg, command, reply.result)
+        out.extend([ack, *texts] if self.ap.texts_after_ack else [*texts, ack])
 
-        if cmd == 400:  # COMPONENT_ARM_DISARM
-            arm = num(p[0], -1.0)
+    def _command(self, cmd: int, p: list[float], post: list) -> Reply:
+        """The reply to command ``cmd``; messages that follow its ACK go to ``post``."""
+        if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            arm = _num(p[0], -1.0)
             if arm not in (0.0, 1.0):
-                return DENIED
-            if self.armed != (arm == 1.0):
-                self._log("arm", vehicle=self.index, t=f"{t:.3f}", armed=int(arm), force=int(num(p[1]) in (21196, 2989)))
-            self.armed = arm == 1.0
-            return ACCEPTED
-        if cmd == 176:  # DO_SET_MODE
-            base = int(num(p[0]))
-            if not base & 1:
-                return DENIED
-            if self.dialect == "px4":
-                return self._set_mode_px4(int(num(p[1])), int(num(p[2])), wall, pre)
-            return self._set_mode_ap(int(num(p[1])), pre)
-        if cmd == 511:  # SET_MESSAGE_INTERVAL
-            mid = num(p[0], -1.0)
+                return Reply(DENIED)
+            return self.ap.arm(self, _num(p[1]) in FORCE_ARM_MAGIC) if arm == 1.0 else self.ap.disarm(self)
+        if cmd == mavlink.MAV_CMD_DO_SET_MODE:
+            if not int(_num(p[0])) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return Reply(DENIED)
+            return self.ap.set_mode(self, self.ap.mode_of_command([_num(x) for x in p[:3]]))
+        if cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
+            return self.ap.takeoff(self, p[6] if p[6] is not None else math.nan)
+        if cmd == mavlink.MAV_CMD_NAV_LAND:
+            return self.ap.land(self)
+        if cmd == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return self.ap.return_to_launch(self)
+        return Reply(self._stream_command(cmd, p, post))
+
+    def _stream_command(self, cmd: int, p: list[float], post: list) -> int:
+        """Message intervals and requests (the same for every dialect)."""
+        mid = _num(p[0], -1.0)
+        if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             if mid not in telemetry.DEFAULT_RATES_HZ:
                 return DENIED
-            ok = self.schedule.set_interval(int(mid), num(p[1], math.nan), self._sched_now)
+            ok = self.schedule.set_interval(int(mid), _num(p[1], math.nan), self._sched_now)
             return ACCEPTED if ok else DENIED
-        if cmd == 510:  # GET_MESSAGE_INTERVAL -> MESSAGE_INTERVAL after the ack
-            mid = num(p[0], -1.0)
+        if cmd == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:  # MESSAGE_INTERVAL after the ack
             if mid not in telemetry.DEFAULT_RATES_HZ:
                 return DENIED
             period = self.schedule.interval[int(mid)]
             us = -1 if period is None else int(round(period * 1e6))
             post.append(self.mav.message_interval_encode(int(mid), us))
             return ACCEPTED
-        if cmd == 512:  # REQUEST_MESSAGE
-            mid = num(p[0], -1.0)
+        if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
             if mid not in telemetry.DEFAULT_RATES_HZ and mid not in telemetry.ONE_SHOT:
                 return DENIED
             self.requested.append(int(mid))
             return ACCEPTED
-        if cmd == 520:  # REQUEST_AUTOPILOT_CAPABILITIES
-            self.requested.append(148)
+        if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self.requested.append(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
             return ACCEPTED
-        if cmd == 22:  # NAV_TAKEOFF
-            if self.dialect == "px4":
-                post.append(self.text(SEV_CRITICAL, "Already higher than takeoff altitude"))
-                self.custom_mode = PX4_HOLD
-                return ACCEPTED
-            pre.append(self.text(SEV_WARNING, "Takeoff: Already flying"))
-            return FAILED
-        if cmd in (21, 20):  # NAV_LAND, NAV_RETURN_TO_LAUNCH
-            what = "Land" if cmd == 21 else "RTL"
-            pre.append(self.text(SEV_CRITICAL, f"{what} denied: AM carries a shared payload"))
-            return DENIED
         return UNSUPPORTED
-
-    def set_schedule_clock(self, now: float) -> None:
-        """Tell the vehicle the current value [s] of the clock its streams are scheduled on."""
-        self._sched_now = now
 
     # ---- parameters
 
     def _param_value(self, k: int):
         prm = self.params[self._param_order[k]]
         if prm.kind == "int":
-            ptype = 6  # MAV_PARAM_TYPE_INT32
-            if self.dialect == "px4":  # PX4 encodes integers bytewise in the float
-                value = struct.unpack("<f", struct.pack("<i", int(prm.value)))[0]
-            else:
-                value = float(prm.value)
+            ptype, value = prm.int_type, self.ap.encode_int(prm.value)
         else:
-            ptype, value = 9, float(prm.value)  # MAV_PARAM_TYPE_REAL32
+            ptype, value = mavlink.MAV_PARAM_TYPE_REAL32, float(prm.value)
         return self.mav.param_value_encode(prm.name.encode(), value, ptype, len(self._param_order), k)
 
-    def _on_param_set(self, msg, wall: float, out: list) -> None:
-        name = msg.param_id.decode(errors="replace") if isinstance(msg.param_id, bytes) else msg.param_id
+    def _on_param_set(self, msg, q_ib, out: list) -> None:
+        name = _param_name(msg.param_id)
         prm = self.params.get(name)
         if prm is None:
-            self._reject("param_unknown", out, None, wall)
+            self._reject("param_unknown", out, None, self._wall)
             return
         k = self._param_order.index(name)
         if prm.readonly:
-            self._reject("param_readonly", out, f"Param {name} is read-only", wall)
+            self._reject("param_readonly", out, f"Param {name} is read-only", self._wall)
             out.append(self._param_value(k))
             return
-        value = float(msg.param_value)
-        if prm.kind == "int" and self.dialect == "px4":
-            value = float(struct.unpack("<i", struct.pack("<f", msg.param_value))[0])
+        value = self.ap.decode_int(msg.param_value) if prm.kind == "int" else float(msg.param_value)
         if not math.isfinite(value) or not prm.lo <= value <= prm.hi:
-            self._reject("param_invalid", out, f"Param {name}: {value:g} out of range", wall)
+            self._reject("param_invalid", out, f"Param {name}: {value:g} out of range", self._wall)
             out.append(self._param_value(k))
             return
         prm.value = value
         self._log("param", vehicle=self.index, name=name, value=value)
         out.append(self._param_value(k))
+
+    _HANDLERS = {
+        "SET_POSITION_TARGET_LOCAL_NED": _on_setpoint,
+        "COMMAND_LONG": _on_command,
+        "COMMAND_INT": _on_command,
+        "SET_MODE": _on_set_mode,
+        "PARAM_REQUEST_LIST": _on_param_request_list,
+        "PARAM_REQUEST_READ": _on_param_request_read,
+        "PARAM_SET": _on_param_set,
+        "MISSION_REQUEST_LIST": _on_mission_request_list,
+        "TIMESYNC": _on_timesync,
+        "PING": _on_ping,
+    }
+
+
+def _num(x: float | None, default: float = 0.0) -> float:
+    """A command parameter as a number (NaN / None → ``default``)."""
+    return default if x is None or not math.isfinite(x) else float(x)
+
+
+def _param_name(raw) -> str:
+    return raw.decode(errors="replace") if isinstance(raw, bytes) else raw

@@ -8,21 +8,17 @@ import struct
 import numpy as np
 import pytest
 
+from loadshare.bridge.autopilots import CopterMode, Px4Mode
 from loadshare.bridge.frames import mavlink_quat_to_paper, quat_from_euler_zyx
 from loadshare.bridge.mav import mavutil
 from loadshare.plant import telemetry
-from loadshare.plant.vehicle import (
-    AP_GUIDED,
-    PX4_HOLD,
-    PX4_OFFBOARD,
-    MessageSchedule,
-    SetpointError,
-    Vehicle,
-    setpoint_to_body,
-)
+from loadshare.plant.vehicle import MessageSchedule, SetpointError, Vehicle, make_dialect, setpoint_to_body
 
 ml = mavutil.mavlink
 IDENT = np.array([1.0, 0.0, 0.0, 0.0])
+PX4_FRAMES = make_dialect("px4").frames
+AP_FRAMES = make_dialect("ardupilot").frames
+FRAMES = {"px4": PX4_FRAMES, "ardupilot": AP_FRAMES}
 
 
 def _client():
@@ -36,7 +32,12 @@ def _decode(msg):
 
 
 def _veh(dialect="px4"):
-    return Vehicle(0, dialect, ml.MAVLink(None, srcSystem=1, srcComponent=1), 50.0)
+    """A vehicle past its (short) boot: armable, sim time still at 0 and the wall clock at 0."""
+    v = Vehicle(0, dialect, ml.MAVLink(None, srcSystem=1, srcComponent=1), 50.0)
+    v.tick(0.0, -v.ap.timeline.ready_s)
+    v.tick(0.0, 0.0)
+    assert v.position_ready and not v.booting
+    return v
 
 
 def _cmd(cmd, *p, ts=1, tc=1):
@@ -57,16 +58,16 @@ def test_setpoint_mapping_ned_body_heading_frd():
     # yaw +90 deg (facing east) in MAVLink = paper q about -z
     q_east = mavlink_quat_to_paper(quat_from_euler_zyx(0.0, 0.0, math.pi / 2))
     # frame 1: north velocity expressed in body FLU of an east-facing payload -> body right = -y_FLU
-    u = setpoint_to_body(1, 1479, (1.0, 0.0, 0.0), q_east, "px4", 50.0)
+    u = setpoint_to_body(1, 1479, (1.0, 0.0, 0.0), q_east, PX4_FRAMES, 50.0)
     np.testing.assert_allclose(u, [0.0, 1.0, 0.0], atol=1e-12)  # north = left of an east-facing body
     # frame 8: forward -> body +x whatever the heading
-    u = setpoint_to_body(8, 1479, (1.0, 0.0, 0.0), q_east, "px4", 50.0)
+    u = setpoint_to_body(8, 1479, (1.0, 0.0, 0.0), q_east, PX4_FRAMES, 50.0)
     np.testing.assert_allclose(u, [1.0, 0.0, 0.0], atol=1e-12)
     # frame 8 keeps vz down (world), frame 12 is full attitude FRD
     q_roll = mavlink_quat_to_paper(quat_from_euler_zyx(math.radians(30), 0.0, 0.0))
-    u8 = setpoint_to_body(8, 1479, (0.0, 0.0, 1.0), q_roll, "px4", 50.0)
+    u8 = setpoint_to_body(8, 1479, (0.0, 0.0, 1.0), q_roll, PX4_FRAMES, 50.0)
     np.testing.assert_allclose(u8, [0.0, -math.sin(math.radians(30)), -math.cos(math.radians(30))], atol=1e-12)
-    u12 = setpoint_to_body(12, 1479, (0.0, 0.0, 1.0), q_roll, "px4", 50.0)
+    u12 = setpoint_to_body(12, 1479, (0.0, 0.0, 1.0), q_roll, PX4_FRAMES, 50.0)
     np.testing.assert_allclose(u12, [0.0, 0.0, -1.0], atol=1e-12)
 
 
@@ -83,30 +84,30 @@ def test_setpoint_mapping_ned_body_heading_frd():
 )
 def test_setpoint_refusals(frame, mask, vel, dialect):
     with pytest.raises(SetpointError):
-        setpoint_to_body(frame, mask, vel, IDENT, dialect, 50.0)
+        setpoint_to_body(frame, mask, vel, IDENT, FRAMES[dialect], 50.0)
 
 
 def test_force_bit_tolerated_when_accels_ignored():
-    u = setpoint_to_body(8, 4039, (1.0, 0.0, 0.0), IDENT, "ardupilot", 50.0)
+    u = setpoint_to_body(8, 4039, (1.0, 0.0, 0.0), IDENT, AP_FRAMES, 50.0)
     np.testing.assert_allclose(u, [1.0, 0.0, 0.0])
 
 
 def test_px4_offboard_needs_stream_and_loss_goes_to_hold():
     v = _veh("px4")
     out = v.handle(_cmd(176, 1, 6, 0), 0.0, 0.0, IDENT)
-    assert _acks(out)[0].result == 1 and v.custom_mode == PX4_HOLD
+    assert _acks(out)[0].result == 1 and v.custom_mode == Px4Mode.HOLD
     assert any(m.get_type() == "STATUSTEXT" for m in out)
     v.handle(_sp(1, 0, 0), 0.0, 0.0, IDENT)
     v.handle(_sp(1, 0, 0), 0.05, 0.05, IDENT)
     assert _acks(v.handle(_cmd(176, 129, 6, 0), 0.05, 0.1, IDENT))[0].result == 0
-    assert v.custom_mode == PX4_OFFBOARD
+    assert v.custom_mode == Px4Mode.OFFBOARD
     v.handle(_cmd(400, 1, math.nan, math.nan), 0.05, 0.1, IDENT)
     assert v.active
-    np.testing.assert_allclose(v.u_applied(), [1.0, 0.0, 0.0])
+    np.testing.assert_allclose(v.u_applied(IDENT), [1.0, 0.0, 0.0])
     assert v.tick(1.04, 0.2) == [] and v.offboard
     out = v.tick(1.06, 0.2)
-    assert v.custom_mode == PX4_HOLD and out and out[0].get_type() == "STATUSTEXT"
-    np.testing.assert_allclose(v.u_applied(), 0.0)
+    assert v.custom_mode == Px4Mode.HOLD and out and out[0].get_type() == "STATUSTEXT"
+    np.testing.assert_allclose(v.u_applied(IDENT), 0.0)
 
 
 def test_ardupilot_guided_timeout_stops_and_stays_guided():
@@ -114,11 +115,11 @@ def test_ardupilot_guided_timeout_stops_and_stays_guided():
     assert _acks(v.handle(_cmd(176, 1, 4), 0.0, 0.0, IDENT))[0].result == 0
     v.handle(_cmd(400, 1), 0.0, 0.0, IDENT)
     v.handle(_sp(0, 1, 0), 1.0, 1.0, IDENT)
-    np.testing.assert_allclose(v.u_applied(), [0.0, -1.0, 0.0])  # east = -y body FLU at identity
+    np.testing.assert_allclose(v.u_applied(IDENT), [0.0, -1.0, 0.0])  # east = -y body FLU at identity
     v.tick(3.99, 4.0)
-    assert np.any(v.u_applied())
+    assert np.any(v.u_applied(IDENT))
     v.tick(4.01, 4.0)
-    assert v.custom_mode == AP_GUIDED and not np.any(v.u_applied())
+    assert v.custom_mode == CopterMode.GUIDED and not np.any(v.u_applied(IDENT))
 
 
 def test_commands_results_and_targets():
@@ -133,7 +134,7 @@ def test_commands_results_and_targets():
     assert v.handle(_cmd(400, 0, tc=5), 0, 0, IDENT) == [] and v.counters["wrong_target"] == 2
     p = _veh("px4")
     out = p.handle(_cmd(22, math.nan, 0, 0, math.nan, math.nan, math.nan, math.nan), 0, 0, IDENT)
-    assert _acks(out)[0].result == 0 and p.custom_mode == PX4_HOLD
+    assert _acks(out)[0].result == 0 and p.custom_mode == Px4Mode.HOLD
     texts = [_decode(m).text for m in out if m.get_type() == "STATUSTEXT"]
     assert any("Already higher" in t for t in texts), texts
 

@@ -1,0 +1,245 @@
+"""ArduCopter (4.7) as the plant's vehicles imitate it. No I/O.
+
+Every figure of :data:`MEASURED` and of the flight constants below was measured on
+ArduCopter V4.7.0-dev SITL (``tests/data/arducopter-boot-to-land.tlog``; times in
+seconds after the first HEARTBEAT): BOOT (system_status 1, mode STABILIZE) until 0.98 s,
+then STANDBY; a mode set during BOOT is accepted and shown, then falls back to STABILIZE
+when BOOT ends; arming is refused with MAV_RESULT_FAILED and severity-2 "Arm: …" reasons
+(in this order) until the EKF is ready — in STABILIZE from ≈ 21.5 s, in GUIDED (and the
+other position modes) only from "EKF3 IMU0 is using GPS" at 39.4 s; NAV_TAKEOFF is FAILED
+unless GUIDED + armed + ready, else the copter leaves the ground 3.1 s after the ACK and
+reaches 4.5 m 6.7 s after it (landed_state TAKEOFF, then IN_AIR 4.65 m up); LAND descends
+at 0.5 m/s, the land detector reports landed 2 s after touchdown and the copter disarms
+("Disarming motors"); armed on the ground without a takeoff it disarms after 10 s
+(DISARM_DELAY); system_status is ACTIVE only while armed and flying. Velocity setpoints
+count only in GUIDED; on the ground they cancel a takeoff (the copter stays down; ArduCopter
+``ModeGuided`` runs velocity control as "landed: make safe").
+"""
+
+from __future__ import annotations
+
+import math
+
+from loadshare.bridge.autopilots import ARDUPILOT, CopterMode, mode_name
+from loadshare.bridge.mav import SET_MODE_ACK_COMMAND, mavlink
+from loadshare.plant.dialect import (
+    ACCEPTED,
+    CRITICAL,
+    DENIED,
+    FAILED,
+    INFO,
+    WARNING,
+    ArmCheck,
+    BootText,
+    Climb,
+    Dialect,
+    Frames,
+    Param,
+    Reply,
+    Timeline,
+)
+
+__all__ = ["ArduPilot", "MEASURED"]
+
+_BOOT_S = 0.98
+_READY_S = 39.36  # "EKF3 IMU0 is using GPS"
+
+MEASURED = Timeline(
+    boot_s=_BOOT_S,
+    ready_s=_READY_S,
+    texts=(
+        BootText(0.40, INFO, "ArduPilot Ready"),
+        BootText(0.40, INFO, "AHRS: DCM active"),
+        BootText(2.39, INFO, "EKF3 IMU0 initialised"),
+        BootText(2.39, INFO, "EKF3 IMU1 initialised"),
+        BootText(2.40, INFO, "AHRS: EKF3 active"),
+        BootText(3.74, INFO, "EKF3 IMU0 tilt alignment complete"),
+        BootText(3.74, INFO, "EKF3 IMU1 tilt alignment complete"),
+        BootText(3.84, INFO, "EKF3 IMU0 MAG0 initial yaw alignment complete"),
+        BootText(3.84, INFO, "EKF3 IMU1 MAG0 initial yaw alignment complete"),
+        BootText(7.75, INFO, "GPS 1: probing for u-blox at 230400 baud"),
+        BootText(7.77, INFO, "GPS 1: detected u-blox"),
+        BootText(17.96, INFO, "EKF3 IMU0 origin set"),
+        BootText(17.99, INFO, "Field Elevation Set: 488m"),
+        BootText(18.16, INFO, "EKF3 IMU1 origin set"),
+        BootText(_READY_S, INFO, "EKF3 IMU0 is using GPS"),
+        BootText(39.56, INFO, "EKF3 IMU1 is using GPS"),
+    ),
+    checks=(
+        ArmCheck("Arm: System not initialised", 0.0, _BOOT_S),
+        ArmCheck("Arm: Need Alt Estimate", _BOOT_S, 3.74, position_only=True),
+        ArmCheck("Arm: Accels inconsistent", _BOOT_S, 11.25),
+        ArmCheck("Arm: Gyros inconsistent", 11.25, 21.55),
+        ArmCheck("Arm: EKF attitude is bad", _BOOT_S, 3.84),
+        ArmCheck("Arm: AHRS: not using configured AHRS type", _BOOT_S, 2.40),
+        ArmCheck("Arm: AHRS: waiting for home", 2.40, 17.96, position_only=True),
+        ArmCheck("Arm: Need Position Estimate", 17.96, _READY_S, position_only=True),
+    ),
+)
+"""The recorded boot. The "Arm: AHRS: not using configured AHRS type" window and the
+STABILIZE reasons come from the agent log of the same build (agent0-failed-takeoff.log)."""
+
+TAKEOFF_DELAY_S = 3.1
+"""NAV_TAKEOFF ACK to leaving the ground [s] (measured)."""
+TAKEOFF_CLIMB = Climb(accel_mps2=1.2, max_mps=1.8, gain_per_s=1.2, done_m=0.35)
+"""Fitted to the measured climb to 5 m (RMS error 6 cm); IN_AIR at 4.65 m."""
+
+#: Modes that need a position estimate to arm in or (armed) to enter.
+POSITION_MODES = frozenset({
+    CopterMode.AUTO, CopterMode.GUIDED, CopterMode.LOITER, CopterMode.RTL, CopterMode.POSHOLD,
+    CopterMode.BRAKE, CopterMode.SMART_RTL,
+})
+#: Modes with MAV_MODE_FLAG_GUIDED_ENABLED in base_mode (GUIDED and LAND measured).
+_GUIDED_FLAG_MODES = POSITION_MODES | {CopterMode.LAND}
+#: Modes the plant flies: the client's (GUIDED), holds (u = 0), LAND.
+_FLOWN = frozenset({
+    CopterMode.STABILIZE, CopterMode.ALT_HOLD, CopterMode.GUIDED, CopterMode.LOITER, CopterMode.POSHOLD,
+    CopterMode.BRAKE, CopterMode.LAND,
+})
+_PAYLOAD_DENIED = frozenset({CopterMode.RTL, CopterMode.LAND, CopterMode.SMART_RTL})
+PAYLOAD = "{} denied: AM carries a shared payload"
+
+
+class ArduPilot(Dialect):
+    """ArduCopter (module docstring)."""
+
+    name = ARDUPILOT
+    autopilot = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+    initial_mode = CopterMode.STABILIZE
+    offboard_mode = CopterMode.GUIDED
+    land_mode = CopterMode.LAND
+    boot_status = mavlink.MAV_STATE_BOOT
+    set_mode_ack_command = SET_MODE_ACK_COMMAND
+    texts_after_ack = True  # measured: the "Arm: …" reasons follow the FAILED ACK
+    frames = Frames(silent_refusal=True)
+    setpoints_outside_offboard = False
+    fresh_setpoint_on_entry = True
+    vtol_state = mavlink.MAV_VTOL_STATE_MC  # measured
+    sys_status_extra_health = mavlink.MAV_SYS_STATUS_GEOFENCE  # reported healthy without a fence
+    sw_version = (4 << 24) | (7 << 16) | (0 << 8) | mavlink.FIRMWARE_VERSION_TYPE_DEV
+    land_detect_s = 2.0  # measured: touchdown to landed + disarm
+    measured = MEASURED
+    short = (0.5, 1.5)
+
+    def params(self, sysid: int) -> list[Param]:
+        """GUID_TIMEOUT, DISARM_DELAY (honoured), SYSID_THISMAV and MAV_SYSID (read-only)."""
+        return [
+            Param("GUID_TIMEOUT", 3.0, "real", 0.1, 5.0),
+            Param("DISARM_DELAY", 10.0, "int", 0.0, 127.0, int_type=mavlink.MAV_PARAM_TYPE_INT8),
+            Param("SYSID_THISMAV", float(sysid), "int", readonly=True),
+            Param("MAV_SYSID", float(sysid), "int", readonly=True),
+        ]
+
+    def base_mode(self, v) -> int:
+        """CUSTOM_MODE | STABILIZE | MANUAL_INPUT, + GUIDED in position modes and LAND, + SAFETY_ARMED (measured 81/89/217)."""
+        bm = super().base_mode(v) | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        if v.custom_mode in _GUIDED_FLAG_MODES:
+            bm |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+        return bm
+
+    def system_status(self, v) -> int:
+        """BOOT, then STANDBY; ACTIVE only while armed and flying (measured)."""
+        if v.booting:
+            return mavlink.MAV_STATE_BOOT
+        return mavlink.MAV_STATE_ACTIVE if v.armed and v.lifted else mavlink.MAV_STATE_STANDBY
+
+    def needs_position(self, mode: int) -> bool:
+        return mode in POSITION_MODES
+
+    def on_boot_end(self, v) -> None:
+        """A mode set during BOOT falls back to STABILIZE (measured)."""
+        if v.custom_mode != self.initial_mode:
+            v.count("boot_mode_fallback")
+            v.enter_mode(self.initial_mode)
+
+    # ------------------------------------------------------------------ commands
+
+    def arm(self, v, force: bool) -> Reply:
+        if v.armed:
+            return Reply(ACCEPTED)
+        fails = [] if force else self.arm_failures(v, v.custom_mode)
+        if fails:
+            return Reply(FAILED, tuple((CRITICAL, s) for s in fails))
+        v.set_armed(True)
+        return Reply(ACCEPTED, ((INFO, "Arming motors"),))
+
+    def disarm(self, v) -> Reply:
+        if not v.armed:
+            return Reply(ACCEPTED)
+        v.set_armed(False)
+        return Reply(ACCEPTED, ((INFO, "Disarming motors"),))
+
+    def set_mode(self, v, mode: int) -> Reply:
+        name = mode_name(ARDUPILOT, mode)
+        if self.payload and mode in _PAYLOAD_DENIED:
+            return Reply(DENIED, ((CRITICAL, PAYLOAD.format(name)),))
+        if mode not in _FLOWN:
+            return Reply(FAILED, ((WARNING, "Flight mode change failed"),))
+        if v.armed and self.needs_position(mode) and not self.position_ready(v):
+            return Reply(FAILED, ((WARNING, f"Mode change to {name} failed: requires position"),))
+        v.enter_mode(mode)
+        return Reply(ACCEPTED)
+
+    def takeoff(self, v, altitude: float) -> Reply:
+        """FAILED (no text, as ArduCopter) unless GUIDED + armed + ready + on the ground and param7 > 0 [m]."""
+        ok = (
+            v.custom_mode == CopterMode.GUIDED and v.armed and self.position_ready(v) and v.phase == "ground"
+            and math.isfinite(altitude) and altitude > 0
+        )
+        if not ok:
+            return Reply(FAILED)
+        v.start_takeoff(altitude)
+        return Reply(ACCEPTED)
+
+    def land(self, v) -> Reply:
+        if self.payload:
+            return Reply(DENIED, ((CRITICAL, PAYLOAD.format("Land")),))
+        return self.set_mode(v, CopterMode.LAND)
+
+    def return_to_launch(self, v) -> Reply:
+        if self.payload:
+            return Reply(DENIED, ((CRITICAL, PAYLOAD.format("RTL")),))
+        return self.set_mode(v, CopterMode.RTL)
+
+    # ------------------------------------------------------------------ flight
+
+    def liftoff_at(self, v, requested_at: float) -> float:
+        return requested_at + TAKEOFF_DELAY_S
+
+    def on_setpoint(self, v) -> None:
+        """On the ground a setpoint cancels the takeoff; in the air it takes over from the takeoff."""
+        if v.phase == "takeoff" and v.liftoff_time is None:
+            v.count("takeoff_cancelled_by_setpoint")
+            v.cancel_takeoff()
+        v.release_hold()
+
+    def climb(self) -> Climb:
+        return TAKEOFF_CLIMB
+
+    def land_speed(self, height_m: float) -> float:
+        """LAND_SPEED 0.5 m/s (measured) below LAND_ALT_LOW 10 m, WPNAV_SPEED_DN 1.5 m/s above (default)."""
+        return 1.5 if height_m > 10.0 else 0.5
+
+    def on_landed(self, v, landing: bool) -> list[tuple[int, str]]:
+        """LAND disarms when the land detector reports landed (measured)."""
+        if landing and v.armed:
+            v.set_armed(False, reason="landed")
+            return [(INFO, "Disarming motors")]
+        return []
+
+    def tick(self, v) -> list[tuple[int, str]]:
+        """GUID_TIMEOUT (sim time: the last velocity is held, then the copter stops in GUIDED) and DISARM_DELAY."""
+        last = v.last_valid_sp_t
+        if (
+            v.custom_mode == CopterMode.GUIDED and v.have_setpoint and not v.guided_timed_out and last is not None
+            and v.t - last > v.param("GUID_TIMEOUT") + 1e-9
+        ):
+            v.guided_timed_out = True
+            v.count("guided_timeout")
+            v.log("failsafe", action="guided_timeout_stop")
+        delay = v.param("DISARM_DELAY")
+        if v.armed and v.phase == "ground" and delay > 0 and v.now - max(v.armed_at, v.landed_at) >= delay - 1e-9:
+            v.set_armed(False, reason="auto_disarm")
+            v.count("auto_disarm")
+            return [(INFO, "Disarming motors")]
+        return []
