@@ -538,9 +538,11 @@ class Vehicle:
     def _set_phase(self, phase: str) -> None:
         if phase == self.phase:
             return
+        was_lifted = self.lifted
         self.phase = phase
         if phase == "ground":
-            self.landed_at = self.now
+            if was_lifted:
+                self.landed_at = self.now
             self._touch_since = None
         elif phase != "takeoff":
             self.airborne_since_arm = self.airborne_since_arm or self.armed
