@@ -122,12 +122,12 @@ class ArduPilot(Dialect):
     short = (0.5, 1.5)
 
     def params(self, sysid: int) -> list[Param]:
-        """GUID_TIMEOUT, DISARM_DELAY (honoured), SYSID_THISMAV and MAV_SYSID (read-only)."""
+        """GUID_TIMEOUT, SYSID_THISMAV and MAV_SYSID (read-only), DISARM_DELAY (0: off)."""
         return [
             Param("GUID_TIMEOUT", 3.0, "real", 0.1, 5.0),
-            Param("DISARM_DELAY", 10.0, "int", 0.0, 127.0, int_type=mavlink.MAV_PARAM_TYPE_INT8),
             Param("SYSID_THISMAV", float(sysid), "int", readonly=True),
             Param("MAV_SYSID", float(sysid), "int", readonly=True),
+            Param("DISARM_DELAY", 10.0, "int", 0.0, 127.0, int_type=mavlink.MAV_PARAM_TYPE_INT8),
         ]
 
     def base_mode(self, v) -> int:

@@ -86,13 +86,13 @@ class Px4(Dialect):
     """MPC_TKO_SPEED 1.5 m/s, NAV_MC_ALT_RAD 0.8 m (defaults)."""
 
     def params(self, sysid: int) -> list[Param]:
-        """COM_OF_LOSS_T, COM_DISARM_PRFLT, COM_DISARM_LAND, MAV_SYS_ID, MIS_TAKEOFF_ALT."""
+        """COM_OF_LOSS_T, MAV_SYS_ID (read-only), MIS_TAKEOFF_ALT, COM_DISARM_PRFLT, COM_DISARM_LAND (≤ 0: off)."""
         return [
             Param("COM_OF_LOSS_T", 1.0, "real", 0.0, 60.0),
-            Param("COM_DISARM_PRFLT", 10.0, "real", -1.0, 60.0),
-            Param("COM_DISARM_LAND", 2.0, "real", -1.0, 60.0),
             Param("MAV_SYS_ID", float(sysid), "int", readonly=True),
             Param("MIS_TAKEOFF_ALT", 2.5, "real", 0.0, 1000.0),
+            Param("COM_DISARM_PRFLT", 10.0, "real", -1.0, 60.0),
+            Param("COM_DISARM_LAND", 2.0, "real", -1.0, 60.0),
         ]
 
     def encode_int(self, value: float) -> float:

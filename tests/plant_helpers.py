@@ -146,11 +146,21 @@ class Client:
             if cond is None or cond(msg):
                 return msg
 
-    def heartbeat(self, timeout: float = 20.0):
-        hb = self.recv(["HEARTBEAT"], timeout)
+    def heartbeat(self, timeout: float = 20.0, ready: bool = True):
+        """The vehicle's HEARTBEAT; with ``ready``, the first one after its boot, once its position
+        estimate is ready (GPS_RAW_INT 3D fix), as a real client waits for a booting autopilot."""
+        deadline = time.monotonic() + timeout
+        cond = (lambda h: h.system_status >= mavutil.mavlink.MAV_STATE_STANDBY) if ready else None
+        hb = self.recv(["HEARTBEAT"], timeout, cond=cond)
         if hb is None:
             raise TimeoutError(f"no heartbeat on port {self.port}")
         self.m.target_system, self.m.target_component = hb.get_srcSystem(), 1
+        if ready:
+            fix = self.recv(["GPS_RAW_INT"], deadline - time.monotonic(),
+                            cond=lambda g: g.fix_type >= mavutil.mavlink.GPS_FIX_TYPE_3D_FIX)
+            if fix is None:
+                raise TimeoutError(f"vehicle on port {self.port} not ready")
+            hb = self.recv(["HEARTBEAT"], deadline - time.monotonic()) or hb
         return hb
 
     def command(self, cmd: int, *params: float, timeout: float = 5.0, target=None, use_int: bool = False):

@@ -15,7 +15,7 @@ import time
 import pytest
 from plant_helpers import Client, PlantProcess, write_scenario
 
-from loadshare.bridge.autopilots import Px4Mode
+from loadshare.bridge.autopilots import CopterMode, Px4Mode
 
 pytestmark = pytest.mark.integration
 
@@ -52,7 +52,7 @@ def test_identity_one_system_per_port(plant):
         assert hb.type == 2 and hb.autopilot == (12 if dialect == "px4" else 3)
         assert hb.base_mode & 1 and hb.mavlink_version == 3
         assert hb.get_header().mlen is not None and c.m.WIRE_PROTOCOL_VERSION == "2.0"
-        expected_mode = Px4Mode.HOLD if dialect == "px4" else 5
+        expected_mode = Px4Mode.HOLD if dialect == "px4" else CopterMode.STABILIZE
         assert hb.custom_mode == expected_mode and hb.system_status == 3
     # for a while every message on port i comes from system i+1 only
     c = clients[3]
@@ -119,10 +119,12 @@ def test_takeoff_land_statustext(plant):
     c.command(21)
     texts = _texts(c, 0.5)
     assert any("Land denied" in t for t in texts), texts
-    c.command(22, 0, 0, 0, 0, 0, 0, 10)
+    ack = c.command(22, 0, 0, 0, 0, 0, 0, 10)
     texts = _texts(c, 0.5)
-    want = "Already higher than takeoff altitude" if dialect == "px4" else "Takeoff: Already flying"
-    assert any(want in t for t in texts), texts
+    if dialect == "px4":
+        assert any("Already higher than takeoff altitude" in t for t in texts), texts
+    else:  # ArduCopter refuses a takeoff in the air without a STATUSTEXT
+        assert ack.result == 4 and texts == [], texts
 
 
 def test_legacy_set_mode(plant):
