@@ -163,8 +163,15 @@ class Client:
             hb = self.recv(["HEARTBEAT"], deadline - time.monotonic()) or hb
         return hb
 
+    def drain(self) -> None:
+        """Read what is queued (a full socket buffer would drop the answer to the next request)."""
+        while (msg := self.m.recv_match(blocking=False)) is not None:
+            if msg.get_type() == "STATUSTEXT":
+                self.texts.append(msg.text)
+
     def command(self, cmd: int, *params: float, timeout: float = 5.0, target=None, use_int: bool = False):
         """Send COMMAND_LONG (or COMMAND_INT) and return its COMMAND_ACK (or None)."""
+        self.drain()
         p = list(params) + [0.0] * (7 - len(params))
         ts, tc = target if target else (self.m.target_system, 1)
         if use_int:
