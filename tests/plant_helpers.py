@@ -121,6 +121,9 @@ class Client:
         self.m = mavutil.mavlink_connection(
             f"udpin:127.0.0.1:{port}", source_system=source_system, source_component=source_component
         )
+        # a client that waits for one vehicle while others stream must not lose the next answer
+        # to a full socket buffer (as the plant, ask for 4 MB, capped at rmem_max)
+        self.m.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
         self.port = port
         self.texts: list[str] = []
         """Every STATUSTEXT seen by :meth:`recv`."""
@@ -160,18 +163,10 @@ class Client:
                             cond=lambda g: g.fix_type >= mavutil.mavlink.GPS_FIX_TYPE_3D_FIX)
             if fix is None:
                 raise TimeoutError(f"vehicle on port {self.port} not ready")
-            hb = self.recv(["HEARTBEAT"], deadline - time.monotonic()) or hb
         return hb
-
-    def drain(self) -> None:
-        """Read what is queued (a full socket buffer would drop the answer to the next request)."""
-        while (msg := self.m.recv_match(blocking=False)) is not None:
-            if msg.get_type() == "STATUSTEXT":
-                self.texts.append(msg.text)
 
     def command(self, cmd: int, *params: float, timeout: float = 5.0, target=None, use_int: bool = False):
         """Send COMMAND_LONG (or COMMAND_INT) and return its COMMAND_ACK (or None)."""
-        self.drain()
         p = list(params) + [0.0] * (7 - len(params))
         ts, tc = target if target else (self.m.target_system, 1)
         if use_int:
