@@ -115,7 +115,9 @@ class ArduPilot(Dialect):
     setpoints_outside_offboard = False
     fresh_setpoint_on_entry = True
     vtol_state = mavlink.MAV_VTOL_STATE_MC  # measured
-    sys_status_extra_health = mavlink.MAV_SYS_STATUS_GEOFENCE  # reported healthy without a fence
+    # ArduPilot reports the geofence healthy (not breached) even when no fence is enabled;
+    # MAVProxy announces "fence breach" otherwise
+    sys_status_extra_health = mavlink.MAV_SYS_STATUS_GEOFENCE
     sw_version = (4 << 24) | (7 << 16) | (0 << 8) | mavlink.FIRMWARE_VERSION_TYPE_DEV
     land_detect_s = 2.0  # measured: touchdown to landed + disarm
     measured = MEASURED

@@ -30,6 +30,7 @@ from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 from loadshare.bridge.mav import mavlink
+from loadshare.bridge.scenario import BOOT_PROFILES
 
 if TYPE_CHECKING:  # type hints only: vehicle.py imports this module
     from loadshare.plant.vehicle import Vehicle
@@ -44,13 +45,11 @@ __all__ = [
     "Timeline",
     "Climb",
     "Frames",
-    "BOOT_PROFILES",
     "int_bytewise",
     "int_from_bytewise",
 ]
 
-BOOT_PROFILES = ("short", "measured")
-
+# MAV_RESULT and MAV_SEVERITY values the dialects answer with
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
 DENIED = mavlink.MAV_RESULT_DENIED

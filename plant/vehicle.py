@@ -40,9 +40,10 @@ import numpy as np
 from loadshare.bridge.autopilots import mode_name
 from loadshare.bridge.frames import C_FLIP, paper_quat_to_mavlink, rotate, rotate_inverse, yaw_from_quat
 from loadshare.bridge.mav import FORCE_ARM_MAGIC, MAV_COMP_ID_AUTOPILOT, mavlink
+from loadshare.bridge.scenario import PLANT_STARTS
 from loadshare.plant import telemetry
 from loadshare.plant.ardupilot import ArduPilot
-from loadshare.plant.dialect import BootProfile, Dialect, Frames, Reply
+from loadshare.plant.dialect import ACCEPTED, DENIED, UNSUPPORTED, BootProfile, Dialect, Frames, Reply
 from loadshare.plant.px4 import Px4
 
 __all__ = [
@@ -52,16 +53,10 @@ __all__ = [
     "MessageSchedule",
     "DIALECTS",
     "make_dialect",
-    "STARTS",
 ]
 
 #: Every autopilot the plant imitates, by scenario name (a third one: its module + one entry here).
 DIALECTS: dict[str, type[Dialect]] = {d.name: d for d in (Px4, ArduPilot)}
-STARTS = ("air", "ground")
-
-ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
-DENIED = mavlink.MAV_RESULT_DENIED
-UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
 
 _TOUCH_M = 0.02
 """At or below this height [m] the vehicle touches the ground."""
@@ -263,8 +258,8 @@ class Vehicle:
         start: str = "air",
         payload: bool = True,
     ):
-        if start not in STARTS:
-            raise ValueError(f"unknown start {start!r} (known: {', '.join(STARTS)})")
+        if start not in PLANT_STARTS:
+            raise ValueError(f"unknown start {start!r} (known: {', '.join(PLANT_STARTS)})")
         self.index = index
         self.sysid = index + 1
         self.ap = make_dialect(dialect, boot=boot, payload=payload)
