@@ -119,6 +119,9 @@ class ArduPilot(Dialect):
     # MAVProxy announces "fence breach" otherwise
     sys_status_extra_health = mavlink.MAV_SYS_STATUS_GEOFENCE
     sw_version = (4 << 24) | (7 << 16) | (0 << 8) | mavlink.FIRMWARE_VERSION_TYPE_DEV
+    arm_refused_result = FAILED  # measured
+    armed_text = "Arming motors"
+    disarmed_text = "Disarming motors"
     land_detect_s = 2.0  # measured: touchdown to landed + disarm
     measured = MEASURED
     short = (0.5, 1.5)
@@ -155,21 +158,6 @@ class ArduPilot(Dialect):
             v.enter_mode(self.initial_mode)
 
     # ------------------------------------------------------------------ commands
-
-    def arm(self, v, force: bool) -> Reply:
-        if v.armed:
-            return Reply(ACCEPTED)
-        fails = [] if force else self.arm_failures(v, v.custom_mode)
-        if fails:
-            return Reply(FAILED, tuple((CRITICAL, s) for s in fails))
-        v.set_armed(True)
-        return Reply(ACCEPTED, ((INFO, "Arming motors"),))
-
-    def disarm(self, v) -> Reply:
-        if not v.armed:
-            return Reply(ACCEPTED)
-        v.set_armed(False)
-        return Reply(ACCEPTED, ((INFO, "Disarming motors"),))
 
     def set_mode(self, v, mode: int) -> Reply:
         name = mode_name(ARDUPILOT, mode)

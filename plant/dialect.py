@@ -252,6 +252,12 @@ class Dialect:
     """SYS_STATUS health bits reported on top of the sensors."""
     sw_version: int = 0
     """AUTOPILOT_VERSION.flight_sw_version."""
+    arm_refused_result: int = FAILED
+    """MAV_RESULT of a refused arm command."""
+    armed_text: str = ""
+    """STATUSTEXT (INFO) when an arm command is accepted."""
+    disarmed_text: str = ""
+    """STATUSTEXT (INFO) when a disarm command is accepted."""
     land_detect_s: float = 1.0
     """Time on the ground before the land detector reports landed [s]."""
     measured: Timeline = Timeline(0.0, 0.0)
@@ -327,12 +333,22 @@ class Dialect:
     # ------------------------------------------------------------------ commands
 
     def arm(self, v: Vehicle, force: bool) -> Reply:
-        """MAV_CMD_COMPONENT_ARM_DISARM param1 = 1."""
-        raise NotImplementedError
+        """MAV_CMD_COMPONENT_ARM_DISARM param1 = 1: refused with the failing checks' reasons
+        (CRITICAL) unless ``force``; idempotent when armed."""
+        if v.armed:
+            return Reply(ACCEPTED)
+        fails = [] if force else self.arm_failures(v, v.custom_mode)
+        if fails:
+            return Reply(self.arm_refused_result, tuple((CRITICAL, s) for s in fails))
+        v.set_armed(True)
+        return Reply(ACCEPTED, ((INFO, self.armed_text),))
 
     def disarm(self, v: Vehicle) -> Reply:
-        """MAV_CMD_COMPONENT_ARM_DISARM param1 = 0."""
-        raise NotImplementedError
+        """MAV_CMD_COMPONENT_ARM_DISARM param1 = 0 (idempotent)."""
+        if not v.armed:
+            return Reply(ACCEPTED)
+        v.set_armed(False)
+        return Reply(ACCEPTED, ((INFO, self.disarmed_text),))
 
     def set_mode(self, v: Vehicle, mode: int) -> Reply:
         """A mode request (DO_SET_MODE or SET_MODE) for custom_mode ``mode``."""

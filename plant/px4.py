@@ -75,6 +75,9 @@ class Px4(Dialect):
     fresh_setpoint_on_entry = False
     vtol_state = mavlink.MAV_VTOL_STATE_UNDEFINED  # a multicopter is not a VTOL
     sw_version = (1 << 24) | (16 << 16) | (0 << 8) | mavlink.FIRMWARE_VERSION_TYPE_OFFICIAL
+    arm_refused_result = TEMPORARILY_REJECTED  # measured
+    armed_text = "Armed by external command"
+    disarmed_text = "Disarmed by external command"
     land_detect_s = 1.0  # LNDMC_TRIG_TIME default
     measured = Timeline(
         boot_s=0.0,
@@ -127,21 +130,6 @@ class Px4(Dialect):
         return [] if self.position_ready(v) else [HEALTH]
 
     # ------------------------------------------------------------------ commands
-
-    def arm(self, v, force: bool) -> Reply:
-        if v.armed:
-            return Reply(ACCEPTED)
-        fails = [] if force else self.arm_failures(v, v.custom_mode)
-        if fails:
-            return Reply(TEMPORARILY_REJECTED, tuple((CRITICAL, s) for s in fails))
-        v.set_armed(True)
-        return Reply(ACCEPTED, ((INFO, "Armed by external command"),))
-
-    def disarm(self, v) -> Reply:
-        if not v.armed:
-            return Reply(ACCEPTED)
-        v.set_armed(False)
-        return Reply(ACCEPTED, ((INFO, "Disarmed by external command"),))
 
     def set_mode(self, v, mode: int) -> Reply:
         main, _ = px4_main_sub(mode)
