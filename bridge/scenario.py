@@ -137,6 +137,9 @@ class PlantConfig:
     """RK4 step [s]."""
     velocity_lag_s: float = 0.0
     """First-order lag τ between commanded and actual AM velocity [s]; 0 = paper."""
+    start: str = "air"
+    """Where the AMs start: 'air' (at their scenario positions) or 'ground' (below them, on the
+    ground at NED z = 0; payload-free scenarios only)."""
 
 
 @dataclass(frozen=True)
@@ -405,6 +408,7 @@ _RULES: dict[str, tuple[Any, str]] = {
     "control.max_speed_mps": (lambda v: 0 < v <= 1000, "> 0 and <= 1000"),
     "plant.dt_s": (lambda v: 1e-5 <= v <= 0.1, ">= 1e-5 and <= 0.1"),
     "plant.velocity_lag_s": (lambda v: 0 <= v <= 10, ">= 0 and <= 10"),
+    "plant.start": (lambda v: v in ("air", "ground"), "'air' or 'ground'"),
     "network.offboard_base_port": (lambda v: 1 <= v <= 65535, "1..65535"),
     "network.local_base_port": (lambda v: 1 <= v <= 65535, "1..65535"),
     "network.port_stride": (lambda v: 1 <= v <= 100, "1..100"),

@@ -17,6 +17,12 @@ Dynamics::
 Integrated with classic fixed-step RK4; the commands ``u`` are held constant over
 a step (zero-order hold) and ``q`` is renormalized after every step.
 
+Held payload (the plant before its start gate): the payload is supported, so q stays
+and ω = 0, while every AM moves with its own command (ṙ_i = v_i as above): the dynamics
+of the payload-free plant. :meth:`Plant.release` lets it go with the initial ω.
+Ground: without a payload each AM stays at or above the ground (its world height
+``ground_m + (R(q) r_i)·up`` ≥ 0; a descent stops there), so takeoffs and landings work.
+
 With τ = 0 the position part is linear (ṙ_i = u_i, constant over a step), so RK4
 integrates it exactly, r_i(t+h) = r_i + h u_i, and the torque at each RK4 stage
 follows from Σ r_i at the stage time. :meth:`Plant.advance` uses this to run the
@@ -26,10 +32,12 @@ general vector path to rounding, see tests). The general path serves τ > 0.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
+from loadshare.bridge.frames import rotate_inverse
 from loadshare.bridge.scenario import Scenario
 
 __all__ = ["PlantParams", "PlantState", "Plant", "state_derivative"]
@@ -51,10 +59,13 @@ class PlantParams:
     """Include −J⁻¹(ω × Jω) (not in the paper)."""
     payload: bool = True
     """False: free-flying AMs, the attitude does not evolve."""
+    ground_m: float | None = None
+    """Height [m] of the frame origin (the payload COM position) above the ground, which no
+    AM goes below; None = no ground (a payload: ground contact is not modelled)."""
 
     @classmethod
     def from_scenario(cls, sc: Scenario) -> "PlantParams":
-        """Parameters of a scenario."""
+        """Parameters of a scenario (the ground is the NED origin's height, z = 0, without a payload)."""
         return cls(
             n=sc.n,
             force_n=sc.force_n,
@@ -62,6 +73,7 @@ class PlantParams:
             velocity_lag_s=sc.plant.velocity_lag_s,
             gyroscopic=sc.payload.gyroscopic,
             payload=sc.payload.present,
+            ground_m=None if sc.payload.present else -float(sc.payload.position_ned_m[2]),
         )
 
 
@@ -139,36 +151,75 @@ class Plant:
         Initial state (copied).
     dt : float
         RK4 step [s].
+    held : bool
+        The payload starts held (q fixed, ω = 0 until :meth:`release`, which sets
+        ``state.omega``); ignored without a payload.
     """
 
-    def __init__(self, params: PlantParams, state: PlantState, dt: float):
+    def __init__(self, params: PlantParams, state: PlantState, dt: float, *, held: bool = False):
         if dt <= 0:
             raise ValueError(f"dt must be > 0, got {dt}")
         self.params = params
         self.state = state.copy()
         self.dt = float(dt)
         self._steps = 0
+        self.held = held and params.payload
+        """The payload is held: only the AMs move (payload-free dynamics)."""
+        self._free = dataclasses.replace(params, payload=False)
+        self._release_omega = self.state.omega.copy()
+        if self.held:
+            self.state.omega = np.zeros(3)
 
     @classmethod
-    def from_scenario(cls, sc: Scenario) -> "Plant":
-        """The plant of a scenario at t = 0 (initial attitude, ω(0), eq. 22 positions, v = 0)."""
+    def from_scenario(cls, sc: Scenario, *, held: bool = False, on_ground: bool = False) -> "Plant":
+        """The plant of a scenario at t = 0 (initial attitude, ω(0), eq. 22 positions, v = 0).
+
+        ``held``: the payload starts held (see :class:`Plant`). ``on_ground``: every AM starts
+        on the ground below its scenario position (payload-free scenarios only).
+        """
         q0 = np.asarray(sc.payload.initial_attitude, dtype=float)
         q0 = q0 / np.linalg.norm(q0)
+        params = PlantParams.from_scenario(sc)
+        r = sc.initial_positions()
+        if on_ground:
+            if params.ground_m is None:
+                raise ValueError("a start on the ground needs payload.present = false")
+            up = rotate_inverse(q0, np.array([0.0, 0.0, 1.0]))  # world up in the body frame
+            r = r - np.outer(r @ up + params.ground_m, up)
         state = PlantState(
             t=0.0,
             q=q0,
             omega=np.asarray(sc.payload.initial_omega_radps, dtype=float).copy(),
-            r=sc.initial_positions(),
+            r=r,
             v=np.zeros((sc.n, 3)),
         )
-        return cls(PlantParams.from_scenario(sc), state, sc.plant.dt_s)
+        return cls(params, state, sc.plant.dt_s, held=held)
+
+    def release(self) -> bool:
+        """Let a held payload go (ω = its initial value); True if the state changed."""
+        if not self.held:
+            return False
+        self.held = False
+        changed = bool(np.any(self._release_omega != self.state.omega))
+        self.state.omega = self._release_omega.copy()
+        return changed
+
+    @property
+    def _dynamics(self) -> PlantParams:
+        """The parameters integrated now: those of the payload-free plant while held."""
+        return self._free if self.held else self.params
 
     def step(self, u: np.ndarray) -> PlantState:
         """Advance one RK4 step with commands ``u`` [m/s, body FLU, shape (n, 3)] held.
 
         Returns the new state (the live object; copy it to keep it).
         """
-        p, s, h = self.params, self.state, self.dt
+        self._rk4_step(self._dynamics, u)
+        self._ground_contact()
+        return self.state
+
+    def _rk4_step(self, p: PlantParams, u: np.ndarray) -> None:
+        s, h = self.state, self.dt
         f = state_derivative
         k1 = f(p, s.q, s.omega, s.r, s.v, u)
         k2 = f(p, s.q + 0.5 * h * k1[0], s.omega + 0.5 * h * k1[1], s.r + 0.5 * h * k1[2], s.v + 0.5 * h * k1[3], u)
@@ -182,23 +233,39 @@ class Plant:
         s.v = u.copy() if p.velocity_lag_s == 0.0 else s.v + sixth * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])
         self._steps += 1
         s.t = self._steps * h
-        return s
 
     def advance(self, u: np.ndarray, substeps: int) -> PlantState:
         """Advance ``substeps`` RK4 steps with ``u`` held (one control period)."""
         u = np.asarray(u, dtype=float)
         if u.shape != (self.params.n, 3):
             raise ValueError(f"u must have shape ({self.params.n}, 3), got {u.shape}")
-        if self.params.velocity_lag_s == 0.0:
-            self._advance_exact_positions(u, substeps)
+        p = self._dynamics
+        if p.velocity_lag_s == 0.0:
+            self._advance_exact_positions(p, u, substeps)
         else:
             for _ in range(substeps):
-                self.step(u)
+                self._rk4_step(p, u)
+        self._ground_contact()
         return self.state
 
-    def _advance_exact_positions(self, u: np.ndarray, substeps: int) -> None:
+    def _ground_contact(self) -> None:
+        """No AM below the ground: put it on the ground and stop its descent there."""
+        g = self.params.ground_m
+        if g is None:
+            return
+        s = self.state
+        up = rotate_inverse(s.q, np.array([0.0, 0.0, 1.0]))
+        below = s.r @ up + g
+        if np.all(below >= 0.0):
+            return
+        low = below < 0.0
+        s.r[low] -= np.outer(below[low], up)
+        sink = np.minimum(s.v[low] @ up, 0.0)
+        s.v[low] -= np.outer(sink, up)
+
+    def _advance_exact_positions(self, p: PlantParams, u: np.ndarray, substeps: int) -> None:
         """RK4 of (q, ω) in scalars with Σr(t) = Σr(0) + t Σu exact (τ = 0 only)."""
-        p, s, h = self.params, self.state, self.dt
+        s, h = self.state, self.dt
         sx, sy, _ = (float(x) for x in s.r.sum(axis=0))
         ux, uy, _ = (float(x) for x in u.sum(axis=0))
         fF = p.force_n

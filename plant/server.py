@@ -3,7 +3,10 @@
 One non-blocking UDP socket per vehicle, bound to ``host:local_port(i)``; a single
 selector loop serves all of them. Each vehicle sends to ``host:offboard_port(i)``,
 to the GCS port (if not 0) and to every address it has heard valid MAVLink from.
-Clocks follow system contract 4 (lockstep / real time); see docs/plant.md.
+When to publish, step and open the start gate is decided by :class:`~loadshare.plant.clock.Clock`
+(real time or lockstep, docs/plant.md); this module does the sockets, the records and the
+packets around it. Events go to the log (stderr, ``event=NAME key=value``, for humans) and,
+with ``--events FILE``, as JSON lines to FILE (:class:`loadshare.bridge.events.EventWriter`).
 """
 
 from __future__ import annotations
@@ -24,37 +27,90 @@ import numpy as np
 
 from loadshare.bridge import signing
 from loadshare.bridge.errors import UserError
+from loadshare.bridge.events import EventWriter, NullEvents
 from loadshare.bridge.mav import MAV_COMP_ID_AUTOPILOT, mavlink, new_parser, parse_datagram
 from loadshare.bridge.ports import layout
 from loadshare.bridge.records import TruthRecorder
 from loadshare.bridge.scenario import Scenario, add_override_arguments, scenario_from_args
 from loadshare.plant import telemetry
+from loadshare.plant.clock import (
+    ANSWER,
+    RUNNING,
+    STALE,
+    Advance,
+    Clock,
+    End,
+    GateOpen,
+    LingerDone,
+    Note,
+    Publish,
+    Text,
+)
 from loadshare.plant.dynamics import Plant
 from loadshare.plant.faults import LinkFaults
 from loadshare.plant.stats import LoopStats
 from loadshare.plant.vehicle import Vehicle
 
-__all__ = ["add_arguments", "run", "PlantServer"]
+__all__ = ["add_arguments", "run", "PlantServer", "Notes"]
 
 log = logging.getLogger("loadshare.plant")
 
-
 _MAX_PEERS = 8
 _HEARTBEAT_WALL_S = 1.0
+_MAX_DATAGRAM = 1472
+"""Bytes of MAVLink frames packed into one UDP datagram at most (an Ethernet MTU less IP/UDP headers)."""
+
+_HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+_ATTITUDE_QUATERNION = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+_LOCAL_POSITION_NED = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+_SAMPLE = (_LOCAL_POSITION_NED, _ATTITUDE_QUATERNION)
+"""A control step's sample, in this order (position first: a client samples on the attitude)."""
+_SETPOINT = "SET_POSITION_TARGET_LOCAL_NED"
 
 
-def _event(event: str, **fields) -> None:
-    """One structured log line: ``event=NAME key=value ...``."""
-    if log.isEnabledFor(logging.INFO):
-        log.info("event=%s %s", event, " ".join(f"{k}={v}" for k, v in fields.items()))
+class Notes:
+    """The plant's events: one JSON line each in the events file and one human log line.
+
+    Parameters
+    ----------
+    events : EventWriter or NullEvents
+        Where the JSON lines go.
+    """
+
+    def __init__(self, events: EventWriter | NullEvents):
+        self.events = events
+
+    def __call__(self, event: str, **fields) -> None:
+        """Emit ``event`` with JSON-ready ``fields`` (``vehicle`` an int index, ``t`` a float)."""
+        self.events.emit(event, **fields)
+        if log.isEnabledFor(logging.INFO):
+            log.info("event=%s %s", event, _human(fields))
+
+
+def _human(fields: dict) -> str:
+    """``key=value`` text of event fields; a dict (counters) is spelled out flat."""
+    parts = []
+    for k, v in fields.items():
+        if isinstance(v, dict):
+            parts.extend(f"{a}={b}" for a, b in v.items())
+        elif isinstance(v, float):
+            parts.append(f"{k}={v:.3f}")
+        else:
+            parts.append(f"{k}={v}")
+    return " ".join(parts)
 
 
 class _Link:
-    """The UDP side of one vehicle: socket, destinations, parsers, encoder, tlog."""
+    """The UDP side of one vehicle: socket, destinations, parsers, encoder, tlog.
 
-    def __init__(self, i: int, sock: socket.socket, fixed: list[tuple[str, int]], tlog_path: Path | None):
+    Frames encoded with ``mav`` are collected and sent by :meth:`send_pending` as few datagrams
+    as they fit in (one per destination per step): one wake-up of each receiver per step.
+    """
+
+    def __init__(self, i: int, sock: socket.socket, fixed: list[tuple[str, int]], tlog_path: Path | None, notes: Notes):
         self.i = i
         self.sock = sock
+        self.notes = notes
         self.fixed = list(dict.fromkeys(fixed))
         self.peers: dict[tuple[str, int], object] = {}  # address -> parser
         self.dests = list(self.fixed)
@@ -63,6 +119,7 @@ class _Link:
         self.mav = mavlink.MAVLink(self, srcSystem=i + 1, srcComponent=MAV_COMP_ID_AUTOPILOT)
         self.signing = None  # shared pymavlink signing state when a key is set (bridge/signing.py)
         self.blocked = False  # link cut (plant/faults.py): nothing sent or accepted
+        self._out = bytearray()
 
     def sign_with(self, key: bytes) -> None:
         """Sign everything sent and accept only correctly signed frames (one state for all parsers)."""
@@ -80,16 +137,26 @@ class _Link:
         return p
 
     def write(self, buf: bytes) -> None:
-        """File interface used by ``MAVLink.send``: one frame to every destination (+ tlog)."""
+        """File interface used by ``MAVLink.send``: queue one frame (tlog: one record per frame)."""
         if self.blocked:
             return
-        for addr in self.dests:
-            try:
-                self.sock.sendto(buf, addr)
-            except OSError:
-                self.send_errors += 1
         if self.tlog:
             self.tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + buf)
+        if self._out and len(self._out) + len(buf) > _MAX_DATAGRAM:
+            self.send_pending()
+        self._out += buf
+
+    def send_pending(self) -> None:
+        """Send the queued frames as one datagram to every destination."""
+        if not self._out:
+            return
+        data = bytes(self._out)
+        self._out.clear()
+        for addr in self.dests:
+            try:
+                self.sock.sendto(data, addr)
+            except OSError:
+                self.send_errors += 1
 
     def log_rx(self, buf: bytes) -> None:
         if self.tlog:
@@ -108,16 +175,33 @@ class _Link:
             self.peers.pop(next(iter(self.peers)))
         self.peers[addr] = parser
         self.dests = list(dict.fromkeys(self.fixed + list(self.peers)))
-        _event("peer", vehicle=self.i, addr=f"{addr[0]}:{addr[1]}")
+        self.notes("peer", vehicle=self.i, addr=f"{addr[0]}:{addr[1]}")
 
     def close(self) -> None:
+        self.send_pending()
         if self.tlog and not self.tlog.closed:
             self.tlog.close()
         self.sock.close()
 
 
+class _FleetView:
+    """The vehicles as :class:`loadshare.plant.clock.Fleet` sees them."""
+
+    def __init__(self, server: PlantServer):
+        self._s = server
+
+    def active(self, i: int) -> bool:
+        return self._s.vehicles[i].active
+
+    def cut(self, i: int) -> bool:
+        return self._s.links[i].blocked
+
+    def moving(self, i: int) -> bool:
+        return bool(np.any(self._s.vehicles[i].u_applied(self._s.plant.state.q)))
+
+
 class PlantServer:
-    """The plant process.
+    """The plant process: sockets, vehicles, dynamics and records around a :class:`Clock`.
 
     Parameters
     ----------
@@ -126,83 +210,171 @@ class PlantServer:
     lockstep : bool
         Lockstep (True) or real-time clock.
     speed : float
-        Real-time factor (sim seconds per wall second) of real-time pacing.
+        Real-time factor (sim seconds per wall second) of wall-paced steps.
     out_dir : path or None
-        Where truth.csv and vehicle{i}.tlog go; None = no records.
+        Where truth.csv, vehicle{i}.tlog and plant_stats.json go; None = no records.
     lockstep_timeout_s : float
         Wall-clock watchdog of a vehicle that stops answering in lockstep.
-    steps : int
-        Control steps after the start gate before the plant exits.
+    linger_s : float
+        After the end, wall seconds to keep serving until every vehicle left offboard/guided.
+    events : EventWriter or NullEvents, optional
+        Where the structured events go (default: nowhere but the log).
     """
 
-    def __init__(self, sc: Scenario, lockstep: bool, speed: float, out_dir: Path | None, lockstep_timeout_s: float, steps: int):
+    def __init__(self, sc: Scenario, *, lockstep: bool, speed: float = 1.0, out_dir: Path | None = None,
+                 lockstep_timeout_s: float = 5.0, linger_s: float = 5.0, events: EventWriter | NullEvents | None = None):
         self.sc = sc
         self.lockstep = lockstep
-        self.speed = speed
-        self.timeout = lockstep_timeout_s
-        self.linger_s = 5.0
-        self.steps = steps
+        self.notes = Notes(events if events is not None else NullEvents())
         self.ts = sc.control_period_s
-        self.plant = Plant.from_scenario(sc)
+        self.plant = Plant.from_scenario(sc, held=sc.payload.present, on_ground=sc.plant.start == "ground")
         self.payload_ned = np.asarray(sc.payload.position_ned_m, dtype=float)
         self.stop = False
-        self.t = 0.0  # simulation time since boot [s]
         self.wall0 = time.monotonic()
         self.stats = LoopStats(sc.n)
         self.stats_path = out_dir / "plant_stats.json" if out_dir is not None else None
-        lay = layout(sc)
-        host = sc.network.host
+        self.faults = LinkFaults(sc) if sc.faults.any else None
         self.sel = selectors.DefaultSelector()
         self.links: list[_Link] = []
         self.vehicles: list[Vehicle] = []
-        limit = max(50.0, 2.0 * sc.control.max_speed_mps)
+        self.truth = None
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
         try:
-            for i in range(sc.n):
-                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                try:
-                    sock.bind((host, lay.local_port(i)))
-                except OSError as exc:
-                    sock.close()
-                    raise OSError(f"cannot bind {host}:{lay.local_port(i)} (vehicle {i}): {exc.strerror}") from None
-                sock.setblocking(False)
-                # a burst of datagrams (a flood, or every client answering at once) must not be
-                # dropped by the kernel while the loop steps: ask for 4 MB (capped at rmem_max)
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
-                fixed = [(host, lay.offboard_port(i))] + ([(host, lay.gcs_port)] if lay.gcs_port else [])
-                link = _Link(i, sock, fixed, out_dir / f"vehicle{i}.tlog" if out_dir else None)
-                key = signing.key_for(sc, i)
-                if key is not None:
-                    link.sign_with(key)
-                self.links.append(link)
-                self.vehicles.append(Vehicle(i, sc.network.dialect, link.mav, limit, log=self._vlog))
-                self.sel.register(sock, selectors.EVENT_READ, i)
+            self._open_links(out_dir)
         except OSError:
             self.close()
             raise
         self.truth = TruthRecorder(out_dir / "truth.csv", sc.n, flush_every=1) if out_dir else None
         self.last_hb_wall = [-math.inf] * sc.n
-        self.unresponsive = [False] * sc.n
-        self.expect_stamp: int | None = None
-        """Lockstep: the stamp every active vehicle must answer (None outside the stepping phase)."""
-        self.answered = [False] * sc.n
-        self.gating = False
-        self.faults = LinkFaults(sc) if sc.faults.any else None
-        self.step_k = 0
         self._sig_text_wall = [-math.inf] * sc.n
-        _event("start", n=sc.n, dialect=sc.network.dialect, clock="lockstep" if lockstep else "realtime",
-               local=f"{host}:{lay.local_port(0)}", offboard=f"{host}:{lay.offboard_port(0)}", gcs=lay.gcs_port)
+        self.clock = Clock(sc.n, self.ts, sc.steps, lockstep=lockstep, speed=speed, watchdog_s=lockstep_timeout_s,
+                           linger_s=linger_s, payload=sc.payload.present, now=self.wall())
+        self.fleet = _FleetView(self)
+        self._views = self._views_at(0)
+        self._perform = {Publish: self._publish, Advance: self._advance, GateOpen: self._gate_open, End: self._end,
+                         LingerDone: self._linger_done, Note: self._note, Text: self._text}
+        lay = layout(sc)
+        host = sc.network.host
+        self.notes("start", n=sc.n, dialect=sc.network.dialect, clock="lockstep" if lockstep else "realtime",
+                   local=f"{host}:{lay.local_port(0)}", offboard=f"{host}:{lay.offboard_port(0)}", gcs=lay.gcs_port)
 
-    def _vlog(self, event: str, **fields) -> None:
-        _event(event, **fields)
-
-    # ------------------------------------------------------------------ I/O
+    def _open_links(self, out_dir: Path | None) -> None:
+        sc = self.sc
+        lay = layout(sc)
+        host = sc.network.host
+        limit = max(50.0, 2.0 * sc.control.max_speed_mps)
+        for i in range(sc.n):
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                sock.bind((host, lay.local_port(i)))
+            except OSError as exc:
+                sock.close()
+                raise OSError(f"cannot bind {host}:{lay.local_port(i)} (vehicle {i}): {exc.strerror}") from None
+            sock.setblocking(False)
+            # a burst of datagrams (a flood, or every client answering at once) must not be
+            # dropped by the kernel while the loop steps: ask for 4 MB (capped at rmem_max)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+            fixed = [(host, lay.offboard_port(i))] + ([(host, lay.gcs_port)] if lay.gcs_port else [])
+            link = _Link(i, sock, fixed, out_dir / f"vehicle{i}.tlog" if out_dir else None, self.notes)
+            key = signing.key_for(sc, i)
+            if key is not None:
+                link.sign_with(key)
+            self.links.append(link)
+            self.vehicles.append(Vehicle(i, sc.network.dialect, link.mav, limit, log=self.notes))
+            self.sel.register(sock, selectors.EVENT_READ, i)
 
     def wall(self) -> float:
+        """Monotonic wall clock [s since the server started]."""
         return time.monotonic() - self.wall0
 
-    def _views(self, stamp_ms: int) -> telemetry.AmViews:
+    # ------------------------------------------------------------------ the loop
+
+    def run(self) -> int:
+        """Serve until the clock is done (or :attr:`stop`); returns the exit status."""
+        clock, fleet = self.clock, self.fleet
+        while not self.stop:
+            for act in clock.update(self.wall(), fleet):
+                self._perform[type(act)](act)
+            self._wall_heartbeats()
+            self._send_pending()
+            if clock.done:
+                break
+            now = self.wall()
+            wake = min(clock.wake_at(now, fleet), min(self.last_hb_wall) + _HEARTBEAT_WALL_S)
+            self.poll(wake - now)
+        return 0
+
+    def _send_pending(self) -> None:
+        for link in self.links:
+            if link._out:
+                link.send_pending()
+
+    # ------------------------------------------------------------------ what the clock asks for
+
+    def _publish(self, p: Publish) -> None:
+        """Telemetry of step ``p.k`` to every vehicle (its sample first), the vehicles' checks, records."""
+        t = p.k * self.ts
+        if self.faults is not None:
+            fault_t = p.experiment_t if self.lockstep else t  # docs/faults.md
+            if fault_t is not None:
+                self._apply_cuts(fault_t)
+        if p.step and p.experiment_t is not None and self.truth:
+            s = self.plant.state
+            self.truth.write(p.experiment_t, s.q, s.omega, s.r, s.v)
+        views = self._views = self._views_at(p.stamp_ms)
+        heights = -views.pos[:, 2]  # the ground is the NED origin's height (z = 0)
+        force = self.lockstep and p.step
+        wall = self.wall()
+        for i, v in enumerate(self.vehicles):
+            v.set_altitude(float(heights[i]))
+            for m in v.tick(t, wall):
+                self._send(i, m)
+            v.set_schedule_clock(p.sched_s)
+            due = v.schedule.due(p.sched_s)
+            for mid in _SAMPLE:
+                if mid in due or (force and v.schedule.interval.get(mid) is not None):
+                    self._emit(i, mid, views)
+            for mid in due:
+                if mid not in _SAMPLE:
+                    self._emit(i, mid, views)
+        for link in self.links:
+            if link.tlog:
+                link.tlog.flush()
+
+    def _advance(self, a: Advance) -> None:
+        """Integrate one control period with every vehicle's applied velocity."""
+        if self.faults is not None and self.faults.delays() and self.clock.gate_k is not None and self.lockstep:
+            self._deliver_delayed(a.k - self.clock.gate_k)
+        q = self.plant.state.q
+        u = np.array([v.u_applied(q) for v in self.vehicles])
+        self.plant.advance(u, self.sc.substeps)
+
+    def _gate_open(self, g: GateOpen) -> None:
+        self.notes("gate_open", t=g.t, wall=g.wall)
+        self.stats.mark("gate_open")
+        if self.plant.release():
+            self.clock.forget_answers()  # the released payload spins: the held answers are outdated
+
+    def _end(self, e: End) -> None:
+        self.notes("end", t=e.t, steps=e.steps)
+        self.stats.mark("end")
+
+    def _linger_done(self, d: LingerDone) -> None:
+        for i in range(self.sc.n):
+            self._emit(i, _HEARTBEAT, self._views)
+        self.notes("linger_done", t=d.t, active=d.active)
+
+    def _note(self, n: Note) -> None:
+        self.notes(n.event, **n.fields)
+
+    def _text(self, x: Text) -> None:
+        for i in range(self.sc.n) if x.vehicle is None else (x.vehicle,):
+            self._send(i, self.vehicles[i].text(x.severity, x.text))
+
+    # ------------------------------------------------------------------ sending
+
+    def _views_at(self, stamp_ms: int) -> telemetry.AmViews:
         s = self.plant.state
         return telemetry.am_views(s.q, s.omega, s.r, s.v, self.payload_ned, stamp_ms)
 
@@ -214,131 +386,110 @@ class PlantServer:
         m = telemetry.build(self.links[i].mav, msg_id, self.vehicles[i], views, i, int(time.time() * 1e6))
         if m is not None:
             self._send(i, m)
-            if msg_id == 0:
+            if msg_id == _HEARTBEAT:
                 self.last_hb_wall[i] = self.wall()
-            elif msg_id == 31:
+            elif msg_id == _ATTITUDE_QUATERNION:
                 self.stats.on_attitude(i, views.time_boot_ms, self.vehicles[i].active)
 
-    def _serve_due(self, i: int, views: telemetry.AmViews, sched_now: float, skip: tuple[int, ...] = ()) -> None:
-        v = self.vehicles[i]
-        v.set_schedule_clock(sched_now)
-        for mid in v.schedule.due(sched_now):
-            if mid not in skip:
-                self._emit(i, mid, views)
-        if self.wall() - self.last_hb_wall[i] >= _HEARTBEAT_WALL_S:
-            self._emit(i, 0, views)
+    def _wall_heartbeats(self) -> None:
+        """A heartbeat from every vehicle whose last one is a wall second old (time may stand still)."""
+        now = self.wall()
+        for i in range(self.sc.n):
+            if now - self.last_hb_wall[i] >= _HEARTBEAT_WALL_S:
+                self._emit(i, _HEARTBEAT, self._views)
 
-    def _drain_requests(self, i: int, views: telemetry.AmViews) -> None:
+    def _drain_requests(self, i: int) -> None:
         v = self.vehicles[i]
         while v.requested:
-            self._emit(i, v.requested.pop(0), views)
+            self._emit(i, v.requested.pop(0), self._views)
 
-    def poll(self, timeout: float, stamp_ms: int) -> None:
+    # ------------------------------------------------------------------ receiving
+
+    def poll(self, timeout: float) -> None:
         """Receive and handle everything that arrives within ``timeout`` [s wall]."""
         for key, _ in self.sel.select(max(0.0, timeout)):
-            i = key.data
-            link, veh = self.links[i], self.vehicles[i]
-            while True:
-                try:
-                    data, addr = link.sock.recvfrom(65535)
-                except (BlockingIOError, InterruptedError):
-                    break
-                except OSError:
-                    veh.counters["recv_error"] += 1
-                    break
-                if link.blocked:
-                    veh.counters["fault_cut_rx"] += 1
-                    continue
-                self._datagram(i, link, veh, data, addr, stamp_ms)
+            self._drain_socket(key.data)
 
-    def _datagram(self, i: int, link: _Link, veh: Vehicle, data: bytes, addr, stamp_ms: int) -> None:
+    def _drain_socket(self, i: int) -> None:
+        link, veh = self.links[i], self.vehicles[i]
+        while True:
+            try:
+                data, addr = link.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                veh.counters["recv_error"] += 1
+                return
+            if link.blocked:
+                veh.counters["fault_cut_rx"] += 1
+                continue
+            self._datagram(i, data, addr)
+
+    def _datagram(self, i: int, data: bytes, addr) -> None:
+        """One received datagram: parse it, then hand every message to the clock and the vehicle."""
+        link, veh = self.links[i], self.vehicles[i]
+        msgs, parser = self._parse(i, data, addr)
+        good = False
+        for m in msgs:
+            if m.get_type() != "BAD_DATA":
+                good = True
+                link.log_rx(m.get_msgbuf())
+            if m.get_type() == _SETPOINT and veh.accepts_target(m) and not self._setpoint_goes_on(i, m):
+                continue
+            self._handle(i, m)
+        if good:
+            link.add_peer(addr, parser)
+        elif msgs:
+            veh.counters["garbage_datagram"] += 1
+
+    def _parse(self, i: int, data: bytes, addr) -> tuple[list, object]:
+        """Messages of a datagram (a torn tail dropped, signing rejections counted) and its parser."""
+        link, veh = self.links[i], self.vehicles[i]
         parser = link.parser(addr)
         dg = parse_datagram(parser, data)
-        msgs = dg.messages
         if dg.error is not None:
             veh.counters["parse_error"] += 1
-            _event("parse_error", vehicle=i, error=dg.error)
+            self.notes("parse_error", vehicle=i, error=dg.error)
         if dg.torn:  # a datagram holds whole frames: drop a torn tail
             veh.counters["truncated"] += 1
             parser = link.new_parser()
             if addr in link.peers:
                 link.peers[addr] = parser
         if link.signing is not None:
-            self._count_signing(i, link, veh)
-        good = False
-        views = None
-        for m in msgs:
-            if m.get_type() != "BAD_DATA":
-                good = True
-                link.log_rx(m.get_msgbuf())
-            if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and veh.accepts_target(m):
-                self.stats.on_setpoint(i, int(m.time_boot_ms))
-                if self.unresponsive[i]:
-                    self.unresponsive[i] = False
-                    _event("rejoin", vehicle=i, t=f"{self.t:.3f}")
-                if self.expect_stamp is not None:
-                    if int(m.time_boot_ms) != self.expect_stamp:
-                        if veh.active:
-                            # lockstep: an answer to an earlier sample is late; applying it would
-                            # make the run depend on timing, so it is dropped
-                            veh.counters["stale_setpoint"] += 1
-                            continue
-                        # an inactive vehicle (u = 0) takes its client's lifecycle stream, so a
-                        # restarted agent can prove its stream and re-enter offboard mid-run
-                    else:
-                        self.answered[i] = True
-                        if self.faults is not None and not self.gating and self._fault_setpoint(i, veh, m):
-                            continue
-            was_active = veh.active
-            try:
-                replies = veh.handle(m, self.t, self.wall(), self.plant.state.q)
-            except Exception as exc:  # noqa: BLE001 - one bad message must not stop the plant
-                veh.counters["handler_error"] += 1
-                _event("handler_error", vehicle=i, msg=m.get_type(), error=repr(exc))
-                replies = []
-            if self.gating:
-                # step 0 is stamped 0 like the gate: a stamp-0 setpoint of an active vehicle answers it
-                if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and veh.active and int(m.time_boot_ms) == 0:
-                    self.answered[i] = True
-                elif was_active and not veh.active:
-                    self.answered[i] = False
-            for r in replies:
-                self._send(i, r)
-            if veh.requested:
-                views = views or self._views(stamp_ms)
-                self._drain_requests(i, views)
-        if good:
-            link.add_peer(addr, parser)
-        elif msgs:
-            veh.counters["garbage_datagram"] += 1
+            self._count_signing(i)
+        return dg.messages, parser
 
-    def _fault_setpoint(self, i: int, veh: Vehicle, m) -> bool:
-        """Link loss/latency of a lockstep setpoint (plant/faults.py); True = not handled now."""
-        f = self.faults
+    def _setpoint_goes_on(self, i: int, m) -> bool:
+        """Stamp bookkeeping of a setpoint; False when the clock drops it or a link fault holds it."""
+        veh = self.vehicles[i]
         stamp = int(m.time_boot_ms)
-        if f.dropped(i, stamp):
-            veh.counters["fault_setpoint_dropped"] += 1
-            return True
-        if f.delays():
-            f.queue(i, self.step_k, stamp, m)
-            return True
-        return False
+        self.stats.on_setpoint(i, stamp)
+        verdict = self.clock.on_setpoint(i, stamp, veh.active)
+        if verdict == STALE:
+            # lockstep: an answer to an earlier sample is late; applying it would make the run
+            # depend on timing, so it is dropped
+            veh.counters["stale_setpoint"] += 1
+            return False
+        if verdict == ANSWER and self.faults is not None and self.clock.phase == RUNNING:
+            return not self._fault_setpoint(i, m)
+        return True
 
-    def _deliver_delayed(self, k: int) -> None:
-        """Hand the setpoints delayed to step ``k`` to their vehicles (converted at this step)."""
-        for i, m in self.faults.due(k):
-            for r in self.vehicles[i].handle(m, self.t, self.wall(), self.plant.state.q):
-                self._send(i, r)
+    def _handle(self, i: int, m) -> None:
+        veh = self.vehicles[i]
+        try:
+            replies = veh.handle(m, self.clock.t, self.wall(), self.plant.state.q)
+        except Exception as exc:  # noqa: BLE001 - one bad message must not stop the plant
+            veh.counters["handler_error"] += 1
+            self.notes("handler_error", vehicle=i, msg=m.get_type(), error=repr(exc))
+            replies = []
+        for r in replies:
+            self._send(i, r)
+        if veh.requested:
+            self._drain_requests(i)
 
-    def _apply_cuts(self, t: float) -> None:
-        for i, link in enumerate(self.links):
-            cut = self.faults.cut(i, t)
-            if cut != link.blocked:
-                link.blocked = cut
-                _event("fault_cut" if cut else "fault_cut_end", vehicle=i, t=f"{t:.3f}")
-
-    def _count_signing(self, i: int, link: _Link, veh: Vehicle) -> None:
+    def _count_signing(self, i: int) -> None:
         """Count frames pymavlink's signing refused; one STATUSTEXT per second at most."""
+        link, veh = self.links[i], self.vehicles[i]
         unsigned, bad = link.rejections.take()
         if unsigned or bad:
             veh.counters["unsigned_rejected"] += unsigned
@@ -346,183 +497,46 @@ class PlantServer:
             now = self.wall()
             if now - self._sig_text_wall[i] >= 1.0:
                 self._sig_text_wall[i] = now
-                _event("signature_reject", vehicle=i, t=f"{self.t:.3f}", unsigned=unsigned, bad=bad)
-                self._send(i, veh.text(4, f"Rejected {unsigned} unsigned, {bad} badly signed MAVLink frames"))
+                self.notes("signature_reject", vehicle=i, t=self.clock.t, unsigned=unsigned, bad=bad)
+                self._send(i, veh.text(mavlink.MAV_SEVERITY_WARNING,
+                                       f"Rejected {unsigned} unsigned, {bad} badly signed MAVLink frames"))
 
-    def flush(self) -> None:
-        for link in self.links:
-            if link.tlog:
-                link.tlog.flush()
+    # ------------------------------------------------------------------ link faults
 
-    # ------------------------------------------------------------------ clocks
+    def _fault_setpoint(self, i: int, m) -> bool:
+        """Link loss/latency of a lockstep setpoint (plant/faults.py); True = not handled now."""
+        f, veh = self.faults, self.vehicles[i]
+        stamp = int(m.time_boot_ms)
+        if f.dropped(i, stamp):
+            veh.counters["fault_setpoint_dropped"] += 1
+            return True
+        if f.delays():
+            f.queue(i, self.clock.k - self.clock.gate_k, stamp, m)
+            return True
+        return False
 
-    def _all_active(self) -> bool:
-        return all(v.active for v in self.vehicles)
+    def _deliver_delayed(self, step: int) -> None:
+        """Hand the setpoints delayed to experiment step ``step`` to their vehicles (converted now)."""
+        for i, m in self.faults.due(step):
+            for r in self.vehicles[i].handle(m, self.clock.t, self.wall(), self.plant.state.q):
+                self._send(i, r)
 
-    def _gate_tick(self, views: telemetry.AmViews, sched_now: float) -> None:
-        for i, v in enumerate(self.vehicles):
-            for m in v.tick(self.t, self.wall()):
-                self._send(i, m)
-            self._serve_due(i, views, sched_now)
-        self.flush()
+    def _apply_cuts(self, t: float) -> None:
+        for i, link in enumerate(self.links):
+            cut = self.faults.cut(i, t)
+            if cut != link.blocked:
+                link.send_pending()
+                link.blocked = cut
+                self.notes("fault_cut" if cut else "fault_cut_end", vehicle=i, t=t)
 
-    def _truth_row(self, t: float) -> None:
-        """Truth row of the current state at time ``t`` [s since the start gate]."""
-        if self.truth:
-            s = self.plant.state
-            self.truth.write(t, s.q, s.omega, s.r, s.v)
-
-    def run_lockstep(self) -> int:
-        """Contract 4, lockstep. Returns the exit status."""
-        # Gate: sim time frozen at 0, wall-clock paced service, stamps 0.
-        next_tick = self.wall()
-        self.gating = True
-        while not self.stop:
-            self.poll(next_tick - self.wall(), 0)
-            if self.wall() < next_tick:
-                continue
-            self._gate_tick(self._views(0), self.wall())
-            next_tick += self.ts
-            if self.wall() - next_tick > 0.5:
-                next_tick = self.wall()
-            if self._all_active():
-                break
-        self.gating = False
-        if self.stop:
-            return 0
-        _event("gate_open", t="0.000", wall=f"{self.wall():.3f}")
-        self.stats.mark("gate_open")
-        answered0 = [a and v.active for a, v in zip(self.answered, self.vehicles, strict=False)]
-        self.expect_stamp = 0
-        for v in self.vehicles:
-            v.schedule.reset(0.0)
-        for k in range(self.steps + 1):
-            if self.stop:
-                break
-            self.t = k * self.ts
-            self.step_k = k
-            if self.faults is not None:
-                self._apply_cuts(self.t)
-            stamp = int(round(self.t * 1000))
-            self._truth_row(self.t)
-            views = self._views(stamp)
-            for i, v in enumerate(self.vehicles):
-                for m in v.tick(self.t, self.wall()):
-                    self._send(i, m)
-                self._emit(i, 32, views)
-                self._emit(i, 31, views)
-                self._serve_due(i, views, self.t, skip=(31, 32))
-            self.flush()
-            if k == self.steps:
-                break
-            self._wait_step(stamp, views, answered0 if k == 0 else None)
-            if self.faults is not None and self.faults.delays():
-                self._deliver_delayed(k)
-            u = np.array([v.u_applied() for v in self.vehicles])
-            self.plant.advance(u, self.sc.substeps)
-        if not self.stop:
-            _event("end", t=f"{self.t:.3f}", steps=self.steps)
-            self.stats.mark("end")
-            self._linger()
-        return 0
-
-    def _linger(self) -> None:
-        """After the last step: time frozen, keep serving until every vehicle left offboard/guided.
-
-        Agents stop at the end of the scenario by switching their vehicle to a hold, which
-        needs an ACK and a heartbeat showing the new mode; a vehicle that vanished at the
-        end would make each agent wait for its heartbeat timeout instead. Bounded by
-        ``linger_s`` of wall time; once no vehicle is active a last heartbeat goes out.
-        """
-        stamp = int(round(self.t * 1000))
-        views = self._views(stamp)
-        deadline = self.wall() + self.linger_s
-        while not self.stop and self.wall() < deadline and any(v.active for v in self.vehicles):
-            self.poll(0.02, stamp)
-            for i in range(self.sc.n):
-                if self.wall() - self.last_hb_wall[i] >= _HEARTBEAT_WALL_S:
-                    self._emit(i, 0, views)
-            self.flush()
-        for i in range(self.sc.n):
-            self._emit(i, 0, views)
-        self.flush()
-        _event("linger_done", t=f"{self.t:.3f}", active=sum(v.active for v in self.vehicles))
-
-    def _wait_step(self, stamp: int, views: telemetry.AmViews, answered: list[bool] | None) -> None:
-        self.expect_stamp = stamp
-        self.answered = list(answered) if answered else [False] * self.sc.n
-        sent = self.wall()
-        while not self.stop:
-            waiting = [
-                i for i, v in enumerate(self.vehicles)
-                if v.active and not self.unresponsive[i] and not self.answered[i] and not self.links[i].blocked
-            ]
-            now = self.wall()
-            if not waiting:
-                pace_until = sent + self.ts / self.speed
-                if any(self.answered) or now >= pace_until:
-                    break
-                self.poll(min(pace_until - now, 0.05), stamp)
-                continue
-            if now - sent > self.timeout:
-                for i in waiting:
-                    self.unresponsive[i] = True
-                    _event("watchdog", vehicle=i, t=f"{self.t:.3f}", waited_s=f"{now - sent:.2f}")
-                    self._send(i, self.vehicles[i].text(4, f"Plant: vehicle {i + 1} stopped answering setpoints"))
-                continue
-            self.poll(min(0.05, self.timeout - (now - sent) + 1e-3), stamp)
-            for i in range(self.sc.n):  # wall-clock heartbeats while waiting
-                if self.wall() - self.last_hb_wall[i] >= _HEARTBEAT_WALL_S:
-                    self._emit(i, 0, views)
-            self.flush()
-
-    def run_realtime(self) -> int:
-        """Contract 4, real time paced at ``speed``. Returns the exit status."""
-        k = 0
-        start_k: int | None = None
-        base_wall = self.wall()
-        while not self.stop:
-            target = base_wall + (k * self.ts) / self.speed
-            now = self.wall()
-            if now < target:
-                self.poll(target - now, int(round(self.t * 1000)))
-                continue
-            if now - target > 0.5:
-                _event("overrun", t=f"{self.t:.3f}", behind_s=f"{now - target:.3f}")
-                base_wall = now - (k * self.ts) / self.speed
-            self.t = k * self.ts
-            if self.faults is not None:
-                self._apply_cuts(self.t)
-            if start_k is None and self._all_active():
-                start_k = k
-                _event("gate_open", t=f"{self.t:.3f}", wall=f"{now:.3f}")
-                self.stats.mark("gate_open")
-            stamp = int(round(self.t * 1000))
-            views = self._views(stamp)
-            if start_k is not None:
-                self._truth_row((k - start_k) * self.ts)
-            for i, v in enumerate(self.vehicles):
-                for m in v.tick(self.t, now):
-                    self._send(i, m)
-                self._serve_due(i, views, self.t)
-            self.flush()
-            if start_k is not None:
-                if k - start_k >= self.steps:
-                    _event("end", t=f"{self.t:.3f}", steps=self.steps)
-                    self.stats.mark("end")
-                    self._linger()
-                    break
-                u = np.array([v.u_applied() for v in self.vehicles])
-                self.plant.advance(u, self.sc.substeps)
-            k += 1
-        return 0
+    # ------------------------------------------------------------------ exit
 
     def close(self) -> None:
         """Flush records and release the sockets."""
-        if getattr(self, "truth", None):
+        if self.truth:
             self.truth.close()
-        if getattr(self, "stats_path", None) is not None:
-            self.stats.write(self.stats_path, self.ts, self.steps)
+        if self.stats_path is not None:
+            self.stats.write(self.stats_path, self.ts, self.sc.steps)
         for link in self.links:
             try:
                 self.sel.unregister(link.sock)
@@ -531,7 +545,7 @@ class PlantServer:
             link.close()
         for i, v in enumerate(self.vehicles):
             if v.counters:
-                _event("counters", vehicle=i, **dict(sorted(v.counters.items())))
+                self.notes("counters", vehicle=i, counters=dict(sorted(v.counters.items())))
 
 
 # ---------------------------------------------------------------------- CLI
@@ -541,12 +555,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """Arguments of ``loadshare plant``."""
     p.add_argument("scenario", help="scenario TOML file")
     mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--lockstep", dest="lockstep", action="store_true", default=True,
-                      help="simulated time advances only when every active vehicle answered (default)")
-    mode.add_argument("--realtime", dest="lockstep", action="store_false", help="simulated time follows the wall clock")
+    mode.add_argument("--lockstep", dest="lockstep", action="store_true", default=False,
+                      help="simulated time advances when every active lockstep vehicle answered its stamp")
+    mode.add_argument("--realtime", dest="lockstep", action="store_false",
+                      help="simulated time follows the wall clock (default)")
     p.add_argument("--speed", type=float, default=1.0, help="real-time factor (sim s per wall s), default 1")
     p.add_argument("--dialect", choices=("px4", "ardupilot"), default=None, help="autopilot to imitate (default: scenario)")
     p.add_argument("--out", type=Path, default=None, help="directory for truth.csv and vehicle{i}.tlog (default: none)")
+    p.add_argument("--events", type=Path, default=None, metavar="FILE",
+                   help="append the plant's events to FILE as JSON lines (default: log only)")
     p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
                    help="wall-clock seconds before a silent vehicle is no longer waited for (default 5)")
     p.add_argument("--host", default=None, help="address to bind and send to (default: scenario network.host)")
@@ -565,9 +582,8 @@ def _setup_logging(level: str) -> None:
     log.setLevel(level)
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run ``loadshare plant``."""
-    _setup_logging(args.log_level)
+def _scenario(args: argparse.Namespace) -> Scenario:
+    """The scenario with the command line's overrides, checked."""
     sc = scenario_from_args(args.scenario, args)
     net = sc.network
     if args.dialect:
@@ -581,25 +597,38 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--lockstep-timeout {args.lockstep_timeout} must be > 0")
     if not (math.isfinite(args.linger) and args.linger >= 0):
         raise UserError(f"--linger {args.linger} must be >= 0")
+    if sc.plant.start == "ground" and sc.payload.present:
+        raise UserError("plant.start = 'ground' needs payload.present = false (a payload on the ground is not modelled)")
     try:
         for i in range(sc.n):
             signing.key_for(sc, i)
     except signing.SigningKeyError as exc:
         raise UserError(str(exc)) from None
-    try:
-        server = PlantServer(sc, args.lockstep, args.speed, args.out, args.lockstep_timeout, sc.steps)
-    except OSError as exc:
-        raise UserError(str(exc)) from None
-    server.linger_s = args.linger
+    return sc
 
-    def _stop(signum, _frame):
-        server.stop = True
-        _event("signal", signal=signal.Signals(signum).name)
 
-    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+def run(args: argparse.Namespace) -> int:
+    """Run ``loadshare plant``."""
+    _setup_logging(args.log_level)
+    sc = _scenario(args)
+    events = EventWriter(args.events, "plant") if args.events else NullEvents()
     try:
-        return server.run_lockstep() if args.lockstep else server.run_realtime()
+        try:
+            server = PlantServer(sc, lockstep=args.lockstep, speed=args.speed, out_dir=args.out,
+                                 lockstep_timeout_s=args.lockstep_timeout, linger_s=args.linger, events=events)
+        except OSError as exc:
+            raise UserError(str(exc)) from None
+
+        def _stop(signum, _frame):
+            server.stop = True
+            server.notes("signal", signal=signal.Signals(signum).name)
+
+        old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            return server.run()
+        finally:
+            server.close()
+            for s, h in old.items():
+                signal.signal(s, h)
     finally:
-        server.close()
-        for s, h in old.items():
-            signal.signal(s, h)
+        events.close()

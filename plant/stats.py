@@ -32,6 +32,12 @@ def percentiles(values, qs=(50.0, 99.0)) -> dict[str, float | None]:
     return out
 
 
+def _cpu_s() -> float:
+    """CPU time [s] of this process so far (user + system)."""
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
+
+
 class LoopStats:
     """Per-vehicle attitude-sent / setpoint-received bookkeeping.
 
@@ -53,6 +59,8 @@ class LoopStats:
         self.late = 0
         """Setpoints that arrived after the next attitude had gone out (counted in ``missed`` already)."""
         self.marks: dict[str, float] = {}
+        self.cpu_marks: dict[str, float] = {}
+        """Process CPU time [s, user + system] at each mark."""
         self.counting = False
         """Latencies and deadlines count only between the ``gate_open`` and ``end`` marks."""
 
@@ -81,6 +89,7 @@ class LoopStats:
     def mark(self, name: str) -> None:
         """Remember the wall time [s, monotonic] of an event (``gate_open``, ``end``)."""
         self.marks[name] = time.monotonic()
+        self.cpu_marks[name] = _cpu_s()
         if name == "gate_open":
             self.counting = True
         elif name in ("end", "leaving"):
@@ -107,6 +116,9 @@ class LoopStats:
             wall = self.marks["end"] - self.marks["gate_open"]
             out["stepping_wall_s"] = wall
             out["realtime_factor"] = steps_done * ts / wall if wall > 0 else None
+            cpu = self.cpu_marks["end"] - self.cpu_marks["gate_open"]
+            out["stepping_cpu_s"] = cpu
+            out["cpu_per_step_ms"] = 1e3 * cpu / steps_done if steps_done > 0 else None
         return out
 
     def write(self, path: Path, ts: float, steps_done: int) -> None:

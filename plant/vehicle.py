@@ -220,6 +220,8 @@ class Vehicle:
         self.sp_count = 0
         """Setpoints received (valid or not)."""
         self.counters: Counter[str] = Counter()
+        self.altitude_m = 0.0
+        """Height above ground [m, up], as the plant last told it (:meth:`set_altitude`)."""
         self.schedule = MessageSchedule(telemetry.DEFAULT_RATES_HZ)
         self.requested: list[int] = []
         """One-shot messages to send (MAV_CMD_REQUEST_MESSAGE), drained by the caller."""
@@ -266,8 +268,15 @@ class Vehicle:
         """MAV_STATE_ACTIVE (4) when armed, else STANDBY (3)."""
         return 4 if self.armed else 3
 
-    def u_applied(self) -> np.ndarray:
-        """u_i [m/s, body FLU] the plant applies now (0 unless active with a live setpoint)."""
+    def set_altitude(self, alt_m: float) -> None:
+        """The plant tells the vehicle its height above ground [m, up] every step."""
+        self.altitude_m = float(alt_m)
+
+    def u_applied(self, q_ib: np.ndarray | None = None) -> np.ndarray:
+        """u_i [m/s, body FLU] the plant applies now (0 unless active with a live setpoint).
+
+        ``q_ib``: payload attitude now (for a dialect's own climb or descent; unused here).
+        """
         if not self.active or not self.have_setpoint or self.guided_timed_out:
             return np.zeros(3)
         return self.u_cmd
@@ -303,7 +312,7 @@ class Vehicle:
 
     def _reject(self, counter: str, out: list, text: str | None, wall: float, severity: int = SEV_WARNING):
         self.counters[counter] += 1
-        self._log("reject", vehicle=self.index, t=f"{self._t_now:.3f}", what=counter, reason=repr(text or ""))
+        self._log("reject", vehicle=self.index, t=self._t_now, what=counter, reason=repr(text or ""))
         if text:
             m = self.text(severity, text, wall, key=counter)
             if m is not None:
@@ -322,7 +331,7 @@ class Vehicle:
             if last is None or t - last > limit + 1e-9:
                 self.custom_mode = PX4_HOLD
                 self.counters["offboard_lost"] += 1
-                self._log("failsafe", vehicle=self.index, t=f"{t:.3f}", action="offboard_lost_to_hold")
+                self._log("failsafe", vehicle=self.index, t=t, action="offboard_lost_to_hold")
                 out.append(self.text(SEV_CRITICAL, "Failsafe: offboard lost, Hold activated"))
         else:
             limit = self.params["GUID_TIMEOUT"].value
@@ -330,7 +339,7 @@ class Vehicle:
             if self.have_setpoint and not self.guided_timed_out and last is not None and t - last > limit + 1e-9:
                 self.guided_timed_out = True
                 self.counters["guided_timeout"] += 1
-                self._log("failsafe", vehicle=self.index, t=f"{t:.3f}", action="guided_timeout_stop")
+                self._log("failsafe", vehicle=self.index, t=t, action="guided_timeout_stop")
         return out
 
     # ------------------------------------------------------------------ input
@@ -440,7 +449,7 @@ class Vehicle:
                 self.counters["offboard_refused"] += 1
                 return TEMPORARILY_REJECTED
             if self.custom_mode != PX4_OFFBOARD:
-                self._log("mode", vehicle=self.index, t=f"{self._t_now:.3f}", mode="OFFBOARD")
+                self._log("mode", vehicle=self.index, t=self._t_now, mode="OFFBOARD")
             self.custom_mode = PX4_OFFBOARD
             return ACCEPTED
         if main == 4 and sub in (3, 2):
@@ -462,7 +471,7 @@ class Vehicle:
                 self.have_setpoint = False
                 self.u_cmd = np.zeros(3)
                 self.guided_timed_out = False
-                self._log("mode", vehicle=self.index, t=f"{self._t_now:.3f}", mode="GUIDED")
+                self._log("mode", vehicle=self.index, t=self._t_now, mode="GUIDED")
             self.custom_mode = AP_GUIDED
             return ACCEPTED
         if mode in _AP_HOLDS:
@@ -498,7 +507,7 @@ class Vehicle:
         result = self._command(cmd, p, t, wall, pre, post)
         if result != ACCEPTED:
             self.counters[f"command_{cmd}_result_{result}"] += 1
-        self._log("command", vehicle=self.index, t=f"{t:.3f}", command=cmd, result=result)
+        self._log("command", vehicle=self.index, t=t, command=cmd, result=result)
         out.extend(m for m in pre if m is not None)
         out.append(self._ack(msg, cmd, result))
         out.extend(m for m in post if m is not None)
@@ -512,7 +521,7 @@ class Vehicle:
             if arm not in (0.0, 1.0):
                 return DENIED
             if self.armed != (arm == 1.0):
-                self._log("arm", vehicle=self.index, t=f"{t:.3f}", armed=int(arm), force=int(num(p[1]) in (21196, 2989)))
+                self._log("arm", vehicle=self.index, t=t, armed=int(arm), force=int(num(p[1]) in (21196, 2989)))
             self.armed = arm == 1.0
             return ACCEPTED
         if cmd == 176:  # DO_SET_MODE

@@ -1,0 +1,515 @@
+"""The plant's clock: start gate, lockstep stepping, real-time pacing, watchdog, linger. No I/O.
+
+:class:`Clock` decides *when* the plant publishes telemetry, integrates a control period
+and opens the start gate; ``plant/server.py`` does the sockets and calls it. Everything comes
+in as arguments (``now`` is a monotonic wall clock [s], the fleet's state through
+:class:`Fleet`), everything goes out as actions returned by :meth:`Clock.update`, so the clock
+is tested alone with fake time (``tests/test_plant_clock.py``).
+
+Time: step ``k`` (0, 1, …, counted from plant start) is simulation time t_k = k·Ts [s] and
+stamp round(t_k·1000) [ms] (time_boot_ms). Phases: ``held`` (before the start gate: the
+payload is held, every vehicle moves with its own applied velocity), ``running`` (the
+experiment: from the gate step k_g for ``steps`` steps), ``linger`` (time frozen until every
+vehicle left offboard/guided, at most ``linger_s``), ``done``. The gate opens at the first step
+at which every vehicle is active.
+
+**Real time.** Step k is due at base + k·Ts/speed [s wall]; a lag over :data:`OVERRUN_S` is
+dropped (``overrun`` note, base moved). At a due step: publish it, then integrate it to k+1
+with the velocities applied at that moment (so setpoints take effect from the next step).
+
+**Lockstep.** After publishing step k the clock waits for every *waited* vehicle (active,
+responsive, not paced, link not cut) to answer stamp k (a setpoint stamped with it), then
+integrates. While nobody is waited for, and whenever a paced vehicle is active, steps are paced
+at Ts/speed of wall time; otherwise they follow the answers at once. Details:
+
+* Answers are per stamp: a new stamp clears them, so answers received while the gate was held
+  at the gate's stamp answer the experiment's first step (the state is the same).
+* A setpoint from an active lockstep vehicle that echoes an earlier stamp is *stale* (dropped:
+  applying it would make the run depend on timing); one that echoes no stamp of the last
+  :data:`RECENT_STAMPS` steps counts towards :data:`PACE_AFTER` in a row, after which the vehicle
+  is *paced*: its client does not echo stamps (MAVSDK, MAVProxy, a plain pymavlink script), it
+  is no longer waited for, its setpoints apply on receipt, and time runs in real time while it
+  is active (``paced_realtime`` note + a STATUSTEXT). Echoing the current stamp again rejoins.
+* Watchdog: a vehicle waited for longer than ``watchdog_s`` of wall time is unresponsive (not
+  waited for, ``watchdog`` note + STATUSTEXT) until its next setpoint (``rejoin``).
+* Before the gate, time stands still at the current stamp (re-served every Ts of wall time)
+  while nothing needs it: a lockstep swarm that answers the held stamp starts the experiment
+  from exactly the scenario's state, however long its members take to become active. Time runs
+  (paced at Ts/speed, lockstep vehicles still waited for at every step) while a vehicle needs
+  it: an active paced vehicle, or a vehicle whose applied velocity is not zero without it being
+  an active lockstep vehicle that answered the current stamp (a client that streams its own
+  stamps, the dialect's own takeoff or landing).
+
+A client whose setpoints carry time_boot_ms = 0 cannot be told from a lockstep client while
+time stands at 0; once time ran it is judged by the stamps it echoes like any other.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from loadshare.bridge.mav import NOT_A_SAMPLE_MS, mavlink
+
+__all__ = [
+    "Clock",
+    "Fleet",
+    "Publish",
+    "Advance",
+    "GateOpen",
+    "End",
+    "LingerDone",
+    "Note",
+    "Text",
+    "ANSWER",
+    "APPLY",
+    "STALE",
+    "HELD",
+    "RUNNING",
+    "LINGER",
+    "DONE",
+    "OVERRUN_S",
+    "PACE_AFTER",
+    "RECENT_STAMPS",
+]
+
+HELD, RUNNING, LINGER, DONE = "held", "running", "linger", "done"
+
+ANSWER = "answer"
+"""The setpoint answers the current stamp: apply it, the vehicle is no longer waited for."""
+APPLY = "apply"
+"""Apply the setpoint on receipt (inactive or paced vehicle, real-time clock)."""
+STALE = "stale"
+"""Drop the setpoint (an active lockstep vehicle's answer to another stamp)."""
+
+OVERRUN_S = 0.5
+"""Real time: a lag behind the schedule larger than this [s wall] is dropped, not caught up."""
+PACE_AFTER = 5
+"""Lockstep: setpoints in a row that echo no recent stamp before a vehicle is paced in real time."""
+RECENT_STAMPS = 256
+"""Lockstep: how many published stamps count as echoes (older or unknown stamps are not)."""
+
+_INFO = mavlink.MAV_SEVERITY_INFO
+_WARNING = mavlink.MAV_SEVERITY_WARNING
+
+
+class Fleet(Protocol):
+    """What the clock needs to know about the vehicles (the server's view of them)."""
+
+    def active(self, i: int) -> bool:
+        """Vehicle ``i`` is armed and in OFFBOARD/GUIDED."""
+
+    def cut(self, i: int) -> bool:
+        """Vehicle ``i``'s link is cut (fault injection): it cannot answer."""
+
+    def moving(self, i: int) -> bool:
+        """Vehicle ``i``'s applied velocity is not zero."""
+
+
+@dataclass(frozen=True)
+class Publish:
+    """Send the telemetry of step ``k`` (stamp ``stamp_ms``) and run the vehicles' periodic checks."""
+
+    k: int
+    stamp_ms: int
+    step: bool
+    """True: a control step (lockstep: every vehicle's sample; a truth row once the experiment runs).
+    False: a service tick at a stamp that stands still (streams on their schedule only)."""
+    sched_s: float
+    """Value [s] of the clock the message streams are scheduled on: Ts per publish."""
+    experiment_t: float | None
+    """Time since the start gate [s] (None before it)."""
+
+
+@dataclass(frozen=True)
+class Advance:
+    """Integrate one control period from step ``k`` to ``k + 1`` with the applied velocities."""
+
+    k: int
+    held: bool
+    """The payload is still held (its attitude does not move)."""
+
+
+@dataclass(frozen=True)
+class GateOpen:
+    """Every vehicle is active: the experiment starts at step ``k`` (release the payload)."""
+
+    k: int
+    t: float
+    """Simulation time [s] of the gate."""
+    wall: float
+    """Wall clock [s] of the gate."""
+
+
+@dataclass(frozen=True)
+class End:
+    """The experiment's last step was published (the clock lingers now)."""
+
+    t: float
+    steps: int
+
+
+@dataclass(frozen=True)
+class LingerDone:
+    """Linger over: send every vehicle a last heartbeat and exit."""
+
+    t: float
+    active: int
+
+
+@dataclass(frozen=True)
+class Note:
+    """A structured event (name + JSON fields) for the events file and the log."""
+
+    event: str
+    fields: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Text:
+    """A STATUSTEXT to vehicle ``vehicle``'s clients (None: to every vehicle's)."""
+
+    vehicle: int | None
+    severity: int
+    text: str
+
+
+class Clock:
+    """The plant's clock (see the module docstring).
+
+    Parameters
+    ----------
+    n : int
+        Number of vehicles.
+    ts : float
+        Control period Ts [s of simulation time].
+    steps : int
+        Control steps of the experiment after the start gate (≥ 0).
+    lockstep : bool
+        Lockstep (True) or real-time clock.
+    speed : float
+        Real-time factor of every wall-paced step (sim seconds per wall second).
+    watchdog_s : float
+        Lockstep: wall seconds a vehicle is waited for before it is declared unresponsive.
+    linger_s : float
+        Wall seconds to keep serving after the end while a vehicle is still active.
+    payload : bool
+        A payload is present (held until the gate; the STATUSTEXTs say so).
+    held_text_s : float
+        Period [s wall] of the "payload held: …" STATUSTEXT to every vehicle before the gate.
+    now : float
+        Wall clock [s] at construction (start of the real-time schedule and of the first tick).
+    """
+
+    def __init__(self, n: int, ts: float, steps: int, *, lockstep: bool, speed: float = 1.0,
+                 watchdog_s: float = 5.0, linger_s: float = 5.0, payload: bool = True,
+                 held_text_s: float = 5.0, now: float = 0.0):
+        for name, value in (("ts", ts), ("speed", speed), ("watchdog_s", watchdog_s), ("held_text_s", held_text_s)):
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be > 0, got {value!r}")
+        if not (math.isfinite(linger_s) and linger_s >= 0):
+            raise ValueError(f"linger_s must be >= 0, got {linger_s!r}")
+        if n < 1 or steps < 0:
+            raise ValueError(f"need n >= 1 and steps >= 0, got n={n}, steps={steps}")
+        self.n = n
+        self.ts = float(ts)
+        self.steps = int(steps)
+        self.lockstep = lockstep
+        self.speed = float(speed)
+        self.watchdog_s = float(watchdog_s)
+        self.linger_s = float(linger_s)
+        self.payload = payload
+        self.held_text_s = float(held_text_s)
+        self.k = 0
+        """Current step (published, or next to publish) [control periods since plant start]."""
+        self.gate_k: int | None = None
+        """Step of the start gate (None before it)."""
+        self.phase = HELD
+        self._pace = self.ts / self.speed  # wall seconds per paced step
+        self._out: list = []  # notes and texts raised between updates (on_setpoint)
+        self._active = [False] * n
+        self._published = False  # step k published as a control step
+        self._ticks = 0  # publishes so far (the stream schedule clock)
+        self._next_held_text = now
+        self._linger_until = math.inf
+        # real time
+        self._base_wall = now
+        self._base_k = 0
+        # lockstep
+        self.answered = [False] * n
+        """The vehicle answered the current stamp."""
+        self.unresponsive = [False] * n
+        """Lockstep watchdog fired; not waited for until its next setpoint."""
+        self.paced = [False] * n
+        """Lockstep: the client does not echo stamps; paced in real time, not waited for."""
+        self._non_echo = [0] * n
+        self._recent: deque[int] = deque(maxlen=RECENT_STAMPS)
+        self._recent_set: set[int] = set()
+        self._want_since: float | None = None  # wall time since which the clock wants to step
+        self._last_advance = now - self._pace
+        self._next_serve = now
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def t(self) -> float:
+        """Simulation time of the current step [s since plant start]."""
+        return self.k * self.ts
+
+    @property
+    def stamp_ms(self) -> int:
+        """time_boot_ms of the current step [ms]."""
+        return _stamp(self.k, self.ts)
+
+    @property
+    def experiment_t(self) -> float | None:
+        """Time since the start gate [s] (None before it)."""
+        return None if self.gate_k is None else (self.k - self.gate_k) * self.ts
+
+    @property
+    def done(self) -> bool:
+        """Linger is over: the plant exits."""
+        return self.phase == DONE
+
+    # ------------------------------------------------------------------ inputs
+
+    def on_setpoint(self, i: int, stamp_ms: int, active: bool) -> str:
+        """Vehicle ``i`` received a setpoint stamped ``stamp_ms`` [ms]; ``active`` before handling it.
+
+        Returns :data:`ANSWER`, :data:`APPLY` or :data:`STALE` (drop it).
+        """
+        if not self.lockstep:
+            return APPLY
+        if self.unresponsive[i]:
+            self.unresponsive[i] = False
+            self._out.append(Note("rejoin", {"vehicle": i, "t": self.t}))
+        if stamp_ms == self.stamp_ms:
+            self._non_echo[i] = 0
+            # only an active vehicle's setpoint answers (its client controls it): a lifecycle
+            # stream stamped like the held stamp before activation does not
+            self.answered[i] = self.answered[i] or active
+            if self.paced[i]:
+                self.paced[i] = False
+                self._out.append(Note("rejoin", {"vehicle": i, "t": self.t}))
+            return ANSWER
+        if not active or self.paced[i]:
+            # an inactive vehicle (u = 0) takes its client's lifecycle stream, so a restarted
+            # agent can prove its stream and re-enter offboard mid-run; a paced one its commands
+            return APPLY
+        if stamp_ms == NOT_A_SAMPLE_MS or stamp_ms in self._recent_set:
+            # an answer to an earlier step, or a lifecycle stream (an agent entering or leaving
+            # control) that says it answers no sample: not the sign of a client without echo
+            self._non_echo[i] = 0
+            return STALE
+        self._non_echo[i] += 1
+        if self._non_echo[i] < PACE_AFTER:
+            return STALE
+        self.paced[i] = True
+        self._out.append(Note("paced_realtime", {"vehicle": i, "t": self.t}))
+        self._out.append(Text(i, _WARNING, "Lockstep: stamps not echoed, paced in real time"))
+        return APPLY
+
+    def forget_answers(self) -> None:
+        """The state changed without a new stamp (payload released with its initial ω): ask again."""
+        self.answered = [False] * self.n
+
+    # ------------------------------------------------------------------ driving
+
+    def update(self, now: float, fleet: Fleet) -> list:
+        """Everything due at wall time ``now``, in order (actions, notes, texts)."""
+        acts, self._out = self._out, []
+        self._track_activity(fleet, acts)
+        if self.phase == LINGER:
+            self._linger(now, acts)
+        elif self.phase != DONE:
+            if self.phase == HELD and all(self._active):
+                self._open_gate(now, acts)
+                if self.lockstep:
+                    # publish the gate's step; decide on its answers at the next update, after
+                    # the server released the payload (which may call forget_answers)
+                    self._publish_step(now, acts)
+                    return acts
+            if self.phase == HELD:
+                self._held_texts(now, acts)
+            if self.lockstep:
+                self._lockstep(now, fleet, acts)
+            else:
+                self._realtime(now, acts)
+        return acts
+
+    def wake_at(self, now: float, fleet: Fleet) -> float:
+        """Wall time [s] by which :meth:`update` has something to do even if nothing arrives."""
+        if self.phase == DONE or self._out:
+            return now
+        if self.phase == LINGER:
+            return self._linger_until
+        wake = self._next_held_text if self.phase == HELD else math.inf
+        if not self.lockstep:
+            return min(wake, self._due())
+        wants = self.phase == RUNNING or self._time_needed(fleet)
+        if not wants:
+            return min(wake, self._next_serve)
+        if not self._published:
+            return now
+        if self._waiting(fleet):
+            since = self._want_since if self._want_since is not None else now
+            return min(wake, since + self.watchdog_s, self._next_serve if self.phase == HELD else math.inf)
+        return min(wake, self._advance_at(fleet))
+
+    # ------------------------------------------------------------------ phases
+
+    def _open_gate(self, now: float, acts: list) -> None:
+        self.gate_k = self.k
+        self.phase = RUNNING
+        self._published = False  # publish the gate's step as the experiment's first step
+        acts.append(GateOpen(self.k, self.t, now))
+        text = f"payload released: all {self.n} vehicles active" if self.payload else f"all {self.n} vehicles active: experiment started"
+        acts.append(Text(None, _INFO, text))
+
+    def _publish_step(self, now: float, acts: list) -> None:
+        stamp = self.stamp_ms
+        if stamp not in self._recent_set:
+            if len(self._recent) == self._recent.maxlen:
+                self._recent_set.discard(self._recent[0])
+            self._recent.append(stamp)
+            self._recent_set.add(stamp)
+        acts.append(Publish(self.k, stamp, True, self._ticks * self.ts, self.experiment_t))
+        self._ticks += 1
+        self._published = True
+        self._want_since = now
+        if self.phase == RUNNING and self.k - self.gate_k >= self.steps:
+            acts.append(End(self.t, self.steps))
+            self.phase = LINGER
+            self._linger_until = now + self.linger_s
+
+    def _advance(self, now: float, acts: list) -> None:
+        acts.append(Advance(self.k, self.phase == HELD))
+        self.k += 1
+        self.answered = [False] * self.n
+        self._published = False
+        due = self._last_advance + self._pace
+        # paced steps keep their cadence (catching up less than one period, never in a burst);
+        # a step taken early (lockstep answers) restarts the cadence from now
+        self._last_advance = due if 0.0 <= now - due < self._pace else now
+
+    def _realtime(self, now: float, acts: list) -> None:
+        due = self._due()
+        if now < due:
+            return
+        if now - due > OVERRUN_S:
+            acts.append(Note("overrun", {"t": self.t, "behind_s": now - due}))
+            self._base_wall, self._base_k = now, self.k
+        self._publish_step(now, acts)
+        if self.phase != LINGER:
+            self._advance(now, acts)
+
+    def _due(self) -> float:
+        return self._base_wall + (self.k - self._base_k) * self._pace
+
+    def _lockstep(self, now: float, fleet: Fleet, acts: list) -> None:
+        if self.phase == HELD and not self._time_needed(fleet):
+            self._want_since = None
+            self._serve_tick(now, acts)
+            return
+        if not self._published:
+            self._publish_step(now, acts)  # time runs: every vehicle gets this step's sample
+            if self.phase == LINGER:
+                return
+        elif self._want_since is None:
+            self._want_since = now
+        waiting = self._waiting(fleet)
+        if waiting:
+            self._watchdog(now, waiting, acts)
+            if self.phase == HELD:
+                self._serve_tick(now, acts)
+            return
+        if now >= self._advance_at(fleet):
+            self._advance(now, acts)
+            if self.phase == RUNNING or self._time_needed(fleet):
+                self._publish_step(now, acts)
+
+    def _serve_tick(self, now: float, acts: list) -> None:
+        """Re-serve the standing stamp every Ts of wall time (streams on their schedule)."""
+        if now < self._next_serve:
+            return
+        acts.append(Publish(self.k, self.stamp_ms, False, self._ticks * self.ts, self.experiment_t))
+        self._ticks += 1
+        self._next_serve += self.ts
+        if now - self._next_serve > OVERRUN_S:
+            self._next_serve = now
+
+    def _advance_at(self, fleet: Fleet) -> float:
+        """Wall time from which the next lockstep step may be integrated (waited-for answers in)."""
+        paced_active = any(self.paced[i] and fleet.active(i) for i in range(self.n))
+        fast = self.phase == RUNNING and not paced_active and any(self.answered)
+        return -math.inf if fast else self._last_advance + self._pace
+
+    def _waiting(self, fleet: Fleet) -> list[int]:
+        """Vehicles whose answer to the current stamp the lockstep waits for."""
+        return [
+            i for i in range(self.n)
+            if self._active[i] and not self.answered[i] and not self.unresponsive[i] and not self.paced[i]
+            and not fleet.cut(i)
+        ]
+
+    def _time_needed(self, fleet: Fleet) -> bool:
+        """Before the gate: does some vehicle need time to run (see the module docstring)?"""
+        for i in range(self.n):
+            lockstep_answered = self._active[i] and self.answered[i] and not self.paced[i]
+            if (self._active[i] and self.paced[i]) or (not lockstep_answered and fleet.moving(i)):
+                return True
+        return False
+
+    def _watchdog(self, now: float, waiting: list[int], acts: list) -> None:
+        waited = now - self._want_since
+        if waited <= self.watchdog_s:
+            return
+        for i in waiting:
+            self.unresponsive[i] = True
+            acts.append(Note("watchdog", {"vehicle": i, "t": self.t, "waited_s": waited}))
+            acts.append(Text(i, _WARNING, f"Plant: vehicle {i + 1} stopped answering setpoints"))
+
+    def _linger(self, now: float, acts: list) -> None:
+        active = sum(self._active)
+        if now >= self._linger_until or active == 0:
+            acts.append(LingerDone(self.t, active))
+            self.phase = DONE
+
+    # ------------------------------------------------------------------ what the clients hear
+
+    def _track_activity(self, fleet: Fleet, acts: list) -> None:
+        changed = False
+        for i in range(self.n):
+            a = bool(fleet.active(i))
+            if a == self._active[i]:
+                continue
+            changed = True
+            self._active[i] = a
+            acts.append(Note("vehicle_active" if a else "vehicle_inactive", {"vehicle": i, "t": self.t}))
+            if not a:
+                self.answered[i] = False
+                self._non_echo[i] = 0
+            elif self.phase == HELD:
+                acts.append(Text(i, _INFO, self._held_text()))
+        if changed and self.phase == HELD and self.payload:
+            acts.append(Note("payload_held", {"active": sum(self._active), "n": self.n}))
+
+    def _held_text(self) -> str:
+        active = sum(self._active)
+        if self.payload:
+            return f"payload held: {active} of {self.n} vehicles active"
+        return f"moving as commanded; {active} of {self.n} vehicles active"
+
+    def _held_texts(self, now: float, acts: list) -> None:
+        """Every ``held_text_s`` before the gate: tell every client what the plant waits for."""
+        if now < self._next_held_text:
+            return
+        self._next_held_text = now + self.held_text_s
+        if self.payload:
+            acts.append(Text(None, _INFO, self._held_text()))
+
+
+def _stamp(k: int, ts: float) -> int:
+    return int(round(k * ts * 1000))
