@@ -84,3 +84,62 @@ def test_quaternion_stays_unit(nominal):
 def test_advance_rejects_wrong_shape(nominal):
     with pytest.raises(ValueError):
         Plant.from_scenario(nominal).advance(np.zeros((3, 3)), 1)
+
+
+@pytest.mark.parametrize("lag", [0.0, 0.05])
+def test_held_payload_keeps_its_attitude_while_the_ams_move(nominal, lag):
+    sc = dataclasses.replace(nominal, payload=dataclasses.replace(nominal.payload, initial_omega_radps=(0.1, -0.2, 0.3)),
+                             plant=dataclasses.replace(nominal.plant, velocity_lag_s=lag))
+    p = Plant.from_scenario(sc, held=True)
+    free = Plant.from_scenario(sc)
+    q0, r0 = p.state.q.copy(), p.state.r.copy()
+    assert p.held and np.all(p.state.omega == 0)  # supported: at rest
+    u = np.random.default_rng(2).normal(size=(sc.n, 3))
+    p.advance(u, 1000)  # 1 s; the COM offset would tilt a free payload
+    free.advance(u, 1000)
+    assert np.all(p.state.q == q0) and np.all(p.state.omega == 0)
+    assert np.abs(free.state.q - q0).max() > 1e-3
+    if lag == 0.0:
+        np.testing.assert_allclose(p.state.r, r0 + u, atol=1e-12)  # every AM moved with its command
+    else:
+        # v = u (1 − e^(−t/τ)) from rest: r = r0 + u (T − τ (1 − e^(−T/τ)))
+        np.testing.assert_allclose(p.state.r, r0 + u * (1.0 - lag * (1.0 - np.exp(-1.0 / lag))), atol=1e-9)
+    assert p.release() is True and np.all(p.state.omega == np.array([0.1, -0.2, 0.3]))
+    assert not p.held and p.release() is False
+    q1 = p.state.q.copy()
+    p.advance(np.zeros((sc.n, 3)), 10)
+    assert np.abs(p.state.q - q1).max() > 0  # released: the attitude evolves
+
+
+def test_release_without_spin_changes_nothing(nominal):
+    p = Plant.from_scenario(nominal, held=True)
+    s0 = p.state.copy()
+    assert p.release() is False
+    assert np.all(p.state.omega == s0.omega) and np.all(p.state.q == s0.q)
+
+
+def _free_formation(scenario_dir):
+    return load_scenario(scenario_dir / "free-formation.toml")
+
+
+def test_ground_start_and_contact(scenario_dir):
+    sc = _free_formation(scenario_dir)
+    air = Plant.from_scenario(sc)
+    p = Plant.from_scenario(sc, on_ground=True)
+    height = float(-sc.payload.position_ned_m[2])
+    assert p.params.ground_m == height
+    np.testing.assert_allclose(p.state.r[:, 2], -height)  # level attitude: body z is up
+    np.testing.assert_allclose(p.state.r[:, :2], air.state.r[:, :2])  # below the scenario positions
+    up = np.tile([0.0, 0.0, 1.0], (sc.n, 1))
+    second = int(round(1.0 / sc.plant.dt_s))
+    p.advance(up * 2.0, second)  # climb 2 m/s for 1 s
+    np.testing.assert_allclose(p.state.r[:, 2], -height + 2.0, atol=1e-9)
+    p.advance(-up * 1.0 + [0.5, 0.0, 0.0], 3 * second)  # descend 3 m while moving north
+    np.testing.assert_allclose(p.state.r[:, 2], -height, atol=1e-12)  # landed, not below the ground
+    assert np.all(p.state.v[:, 2] == 0) and np.all(p.state.v[:, 0] == 0.5)
+    np.testing.assert_allclose(p.state.r[:, 0], air.state.r[:, 0] + 1.5, atol=1e-9)
+
+
+def test_ground_start_needs_no_payload(nominal):
+    with pytest.raises(ValueError, match="payload"):
+        Plant.from_scenario(nominal, on_ground=True)

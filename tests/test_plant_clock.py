@@ -1,0 +1,323 @@
+"""The plant's clock alone (plant/clock.py): fake wall time, a fake fleet, no sockets."""
+
+from __future__ import annotations
+
+import pytest
+
+from loadshare.bridge.mav import NOT_A_SAMPLE_MS
+from loadshare.plant.clock import (
+    ANSWER,
+    APPLY,
+    DONE,
+    HELD,
+    LINGER,
+    PACE_AFTER,
+    RUNNING,
+    STALE,
+    Advance,
+    Clock,
+    End,
+    GateOpen,
+    LingerDone,
+    Note,
+    Publish,
+    Text,
+)
+
+TS = 0.01
+
+
+class FakeFleet:
+    """Vehicles as the clock sees them; the test sets what they do."""
+
+    def __init__(self, n: int):
+        self.act = [False] * n
+        self.cuts = [False] * n
+        self.move = [False] * n
+
+    def active(self, i: int) -> bool:
+        return self.act[i]
+
+    def cut(self, i: int) -> bool:
+        return self.cuts[i]
+
+    def moving(self, i: int) -> bool:
+        return self.move[i]
+
+
+def _of(acts, kind):
+    return [a for a in acts if isinstance(a, kind)]
+
+
+def _notes(acts, name):
+    return [a.fields for a in acts if isinstance(a, Note) and a.event == name]
+
+
+class Runner:
+    """Drives a clock with fake wall time; a lockstep 'agent' answers each new step's stamp at once."""
+
+    def __init__(self, clock: Clock, fleet: FakeFleet, answer=()):
+        self.clock, self.fleet, self.now = clock, fleet, 0.0
+        self.answer = set(answer)  # vehicles whose client echoes every stamp
+        self.acts: list = []
+
+    def update(self):
+        acts = self.clock.update(self.now, self.fleet)
+        self.acts += acts
+        for a in acts:
+            if isinstance(a, Publish):
+                for i in sorted(self.answer):
+                    if self.fleet.act[i]:
+                        assert self.clock.on_setpoint(i, a.stamp_ms, True) == ANSWER
+        return acts
+
+    def run(self, seconds: float, dt: float = 0.001):
+        """Advance fake time in steps of dt, updating whenever the clock wants (or data 'arrived')."""
+        end = self.now + seconds
+        while self.now < end and not self.clock.done:
+            self.update()
+            self.now = min(end, max(self.now + dt, min(self.clock.wake_at(self.now, self.fleet), self.now + dt)))
+        return self.acts
+
+    def steps(self):
+        return [a for a in self.acts if isinstance(a, Advance)]
+
+
+def test_options_are_checked():
+    for kw in ({"ts": 0.0}, {"speed": -1.0}, {"watchdog_s": 0.0}, {"linger_s": -1.0}):
+        args = {"ts": TS, **kw}
+        with pytest.raises(ValueError):
+            Clock(2, args.pop("ts"), 10, lockstep=True, **args)
+
+
+def test_lockstep_held_at_zero_while_the_swarm_answers_then_steps_to_the_end():
+    fleet = FakeFleet(2)
+    clock = Clock(2, TS, 5, lockstep=True, linger_s=1.0)
+    r = Runner(clock, fleet, answer={0, 1})
+    r.run(0.1)
+    serves = _of(r.acts, Publish)
+    # time stands still, the stamp is re-served every Ts of wall time (streams on their schedule)
+    assert clock.phase == HELD and clock.stamp_ms == 0 and not r.steps()
+    assert len(serves) == pytest.approx(10, abs=1) and not any(p.step for p in serves)
+    fleet.act[0] = True
+    clock.on_setpoint(0, 0, True)
+    fleet.move[0] = True  # its answer commands a velocity: still no time, it is a lockstep client
+    r.run(0.2)
+    assert clock.stamp_ms == 0 and not r.steps()
+    assert _notes(r.acts, "vehicle_active") == [{"vehicle": 0, "t": 0.0}]
+    assert {"active": 1, "n": 2} in _notes(r.acts, "payload_held")
+    fleet.act[1] = True
+    clock.on_setpoint(1, 0, True)
+    r.acts = []
+    r.run(0.05)
+    gate = _of(r.acts, GateOpen)
+    assert len(gate) == 1 and gate[0].k == 0 and gate[0].t == 0.0
+    # the gate's stamp answered while held answers the experiment's first step: it steps at once
+    steps = [a for a in r.acts if isinstance(a, (Publish, Advance)) and getattr(a, "step", True)]
+    assert [type(a).__name__ for a in steps[:4]] == ["Publish", "Advance", "Publish", "Advance"]
+    assert [p.experiment_t for p in _of(steps, Publish)] == pytest.approx([k * TS for k in range(6)])
+    assert all(not a.held for a in _of(r.acts, Advance))
+    assert len(_of(r.acts, Advance)) == 5 and _of(r.acts, End)[0].steps == 5
+    assert clock.phase == LINGER
+    fleet.act = [False, False]
+    r.run(0.01)
+    assert clock.phase == DONE and _of(r.acts, LingerDone)[0].active == 0
+
+
+def test_lockstep_steps_as_fast_as_the_answers():
+    fleet = FakeFleet(1)
+    fleet.act[0] = True
+    clock = Clock(1, TS, 100, lockstep=True, linger_s=0.0)
+    r = Runner(clock, fleet, answer={0})
+    r.run(0.05, dt=0.0001)  # every step follows the answer at once: far faster than Ts of wall time each
+    assert clock.done and len(r.steps()) == 100
+
+
+def test_linger_is_bounded():
+    fleet = FakeFleet(1)
+    fleet.act[0] = True
+    clock = Clock(1, TS, 1, lockstep=True, linger_s=2.0)
+    r = Runner(clock, fleet, answer={0})
+    r.run(1.9)
+    assert clock.phase == LINGER
+    r.run(0.2)
+    assert clock.done and _of(r.acts, LingerDone)[0].active == 1
+
+
+def test_a_client_that_does_not_echo_is_paced_in_real_time():
+    fleet = FakeFleet(3)
+    clock = Clock(3, TS, 1000, lockstep=True)
+    r = Runner(clock, fleet, answer={0})
+    fleet.act[0] = True
+    clock.on_setpoint(0, 0, True)
+    fleet.act[1] = True  # a MAVSDK-like client: streams its own time_boot_ms at 20 Hz
+    r.run(0.05)
+    verdicts = [clock.on_setpoint(1, 123_457 + 50 * j, True) for j in range(PACE_AFTER)]
+    assert verdicts == [STALE] * (PACE_AFTER - 1) + [APPLY]
+    assert clock.paced[1] and _notes(clock.update(r.now, fleet), "paced_realtime") == [{"vehicle": 1, "t": 0.0}]
+    assert clock.on_setpoint(1, 999, True) == APPLY  # from now on its setpoints apply on receipt
+    fleet.move[1] = True
+    r.acts = []
+    r.run(1.0)
+    # time runs before the gate for it, in real time; the lockstep vehicle 0 still answers each step
+    advances = r.steps()
+    assert len(advances) == pytest.approx(100, abs=2) and all(a.held for a in advances)
+    assert clock.stamp_ms == pytest.approx(1000, abs=20)
+    # echoing the current stamp puts it back into lockstep
+    t = clock.t
+    assert clock.on_setpoint(1, clock.stamp_ms, True) == ANSWER and not clock.paced[1]
+    assert _notes(clock.update(r.now, fleet), "rejoin") == [{"vehicle": 1, "t": t}]
+
+
+def test_paced_vehicle_keeps_the_experiment_in_real_time():
+    fleet = FakeFleet(2)
+    fleet.act = [True, True]
+    clock = Clock(2, TS, 10_000, lockstep=True)
+    r = Runner(clock, fleet, answer={0})
+    r.run(0.01)
+    for j in range(PACE_AFTER):
+        clock.on_setpoint(1, NOT_A_SAMPLE_MS - 1 - j, True)
+    r.acts = []
+    r.run(2.0)
+    assert len(r.steps()) == pytest.approx(200, abs=3)  # not as fast as vehicle 0 answers
+    paced_texts = [t for t in r.acts if isinstance(t, Text) and t.vehicle == 1]
+    assert paced_texts and "real time" in paced_texts[0].text
+
+
+def test_stale_and_lifecycle_setpoints_are_not_a_client_without_echo():
+    fleet = FakeFleet(2)
+    fleet.act = [True, True]
+    clock = Clock(2, TS, 1000, lockstep=True)
+    r = Runner(clock, fleet, answer={0, 1})
+    r.run(0.5)
+    now = clock.stamp_ms
+    assert now > 100
+    for _ in range(3 * PACE_AFTER):
+        assert clock.on_setpoint(1, now - 50, True) == STALE  # an earlier step: late, dropped
+        assert clock.on_setpoint(1, NOT_A_SAMPLE_MS, True) == STALE  # an agent's lifecycle stream
+    assert not clock.paced[1]
+    assert clock.on_setpoint(1, 7, False) == APPLY  # an inactive vehicle takes its client's stream
+
+
+def test_watchdog_stops_waiting_for_a_silent_vehicle_until_it_answers():
+    fleet = FakeFleet(2)
+    fleet.act = [True, True]
+    clock = Clock(2, TS, 10_000, lockstep=True, watchdog_s=0.5)
+    r = Runner(clock, fleet, answer={0, 1})
+    r.run(0.2)
+    stamp = clock.stamp_ms
+    r.answer = {0}  # vehicle 1 falls silent
+    r.acts = []
+    r.run(0.4)
+    assert clock.stamp_ms <= stamp + 10 and not _notes(r.acts, "watchdog")  # everyone waits for it
+    r.run(0.2)
+    wd = _notes(r.acts, "watchdog")
+    assert len(wd) == 1 and wd[0]["vehicle"] == 1 and wd[0]["waited_s"] > 0.5
+    assert any(isinstance(t, Text) and t.vehicle == 1 for t in r.acts)
+    r.acts = []
+    r.run(0.5)
+    assert len(r.steps()) > 20  # no longer waited for
+    t = clock.t
+    clock.on_setpoint(1, clock.stamp_ms, True)
+    assert _notes(clock.update(r.now, fleet), "rejoin") == [{"vehicle": 1, "t": t}]
+    assert not clock.unresponsive[1]
+
+
+def test_cut_link_is_not_waited_for():
+    fleet = FakeFleet(2)
+    fleet.act = [True, True]
+    clock = Clock(2, TS, 10_000, lockstep=True, watchdog_s=5.0)
+    r = Runner(clock, fleet, answer={0})
+    fleet.cuts[1] = True
+    r.run(0.5)
+    assert len(r.steps()) > 20 and not _notes(r.acts, "watchdog")
+
+
+def test_held_time_runs_for_a_vehicle_that_moves_by_itself():
+    # e.g. the dialect's own takeoff climb of a vehicle that is not (yet) active
+    fleet = FakeFleet(2)
+    clock = Clock(2, TS, 100, lockstep=True, payload=False)
+    r = Runner(clock, fleet)
+    r.run(0.1)
+    assert not r.steps()
+    fleet.move[1] = True
+    r.run(0.5)
+    assert len(r.steps()) == pytest.approx(50, abs=2)
+    fleet.move[1] = False
+    n = len(r.steps())
+    r.run(0.3)
+    assert len(r.steps()) == n  # nothing moves: time stands again
+
+
+def test_answers_are_per_stamp_and_dropped_when_a_vehicle_leaves():
+    fleet = FakeFleet(2)
+    fleet.act = [True, False]
+    clock = Clock(2, TS, 100, lockstep=True)
+    clock.update(0.0, fleet)
+    assert clock.on_setpoint(1, 0, False) == ANSWER and not clock.answered[1]  # inactive: not an answer
+    assert clock.on_setpoint(0, 0, True) == ANSWER and clock.answered[0]
+    fleet.act[0] = False
+    acts = clock.update(0.001, fleet)
+    assert not clock.answered[0] and _notes(acts, "vehicle_inactive") == [{"vehicle": 0, "t": 0.0}]
+
+
+def test_forget_answers_after_a_release_that_changes_the_state():
+    fleet = FakeFleet(1)
+    clock = Clock(1, TS, 100, lockstep=True)
+    clock.update(0.0, fleet)
+    fleet.act[0] = True
+    clock.on_setpoint(0, 0, True)
+    acts = clock.update(0.001, fleet)
+    assert _of(acts, GateOpen) and not _of(acts, Advance)  # decided at the next update
+    clock.forget_answers()
+    acts = clock.update(0.002, fleet)
+    assert not _of(acts, Advance)  # waits for a fresh answer to the released state
+    clock.on_setpoint(0, 0, True)
+    assert _of(clock.update(0.003, fleet), Advance)
+
+
+def test_realtime_paces_steps_holds_the_payload_and_ends():
+    fleet = FakeFleet(2)
+    clock = Clock(2, TS, 50, lockstep=False, speed=2.0, linger_s=0.0)
+    r = Runner(clock, fleet)
+    r.run(0.5)
+    # speed 2: a step every 5 ms of wall time; the payload is held before the gate
+    assert len(r.steps()) == pytest.approx(100, abs=1) and all(a.held for a in r.steps())
+    assert clock.on_setpoint(0, 12345, True) == APPLY
+    fleet.act = [True, True]
+    r.acts = []
+    r.run(1.0)
+    gate = _of(r.acts, GateOpen)[0]
+    assert gate.t == pytest.approx(1.0, abs=0.02)
+    pubs = [p for p in _of(r.acts, Publish) if p.experiment_t is not None]
+    assert pubs[0].k == gate.k and len(pubs) == 51 and pubs[-1].experiment_t == pytest.approx(0.5)
+    assert len([a for a in r.steps() if not a.held]) == 50
+    assert _of(r.acts, End) and clock.done
+
+
+def test_realtime_overrun_drops_the_lag():
+    fleet = FakeFleet(1)
+    clock = Clock(1, TS, 10_000, lockstep=False)
+    clock.update(0.0, fleet)
+    acts = clock.update(2.0, fleet)  # the loop stalled for 2 s
+    over = _notes(acts, "overrun")
+    assert len(over) == 1 and over[0]["behind_s"] == pytest.approx(1.99)
+    assert len(_of(acts, Advance)) == 1  # no burst of 200 steps
+    assert clock.wake_at(2.0, fleet) == pytest.approx(2.0 + TS)
+
+
+def test_clients_hear_what_the_plant_waits_for():
+    fleet = FakeFleet(8)
+    clock = Clock(8, TS, 100, lockstep=False, held_text_s=5.0)
+    r = Runner(clock, fleet)
+    fleet.act[:3] = [True] * 3
+    r.run(12.0)
+    texts = _of(r.acts, Text)
+    to_all = [t.text for t in texts if t.vehicle is None]
+    assert to_all[-1] == "payload held: 3 of 8 vehicles active" and 3 <= len(to_all) <= 4  # every 5 s
+    assert [t.vehicle for t in texts if t.vehicle is not None] == [0, 1, 2]  # on becoming active
+    assert all(len(t.text) <= 50 for t in texts)  # one STATUSTEXT each
+    fleet.act = [True] * 8
+    r.run(0.1)
+    assert clock.phase == RUNNING
+    assert any(t.vehicle is None and "released" in t.text for t in _of(r.acts, Text))

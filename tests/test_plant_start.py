@@ -1,0 +1,268 @@
+"""A commanded vehicle moves at once, whatever the others do (issue 11): held payload, clocks, pacing, texts.
+
+Real ``loadshare plant`` subprocesses on free loopback ports. The "plain" client here is what
+MAVSDK, MAVProxy and hand-written pymavlink scripts are to the plant: it stamps its setpoints
+with its own clock instead of echoing the plant's time_boot_ms. Motion is measured from
+LOCAL_POSITION_NED in simulated time (time_boot_ms); events are read from ``--events``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import select
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from plant_helpers import Client, PlantProcess, write_scenario
+
+from loadshare.bridge.events import read_events
+from loadshare.bridge.mav import mavlink
+from loadshare.bridge.records import load_truth
+
+pytestmark = pytest.mark.integration
+
+EAST = (math.cos(math.pi / 4), 0.0, 0.0, -math.sin(math.pi / 4))  # paper q_IB: heading east (MAVLink yaw +90°)
+ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+SET_MODE = mavlink.MAV_CMD_DO_SET_MODE
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+
+
+class PlainClient:
+    """A pymavlink client that stamps setpoints with its own milliseconds (like MAVSDK) at 20 Hz."""
+
+    def __init__(self, c: Client, dialect: str):
+        self.c, self.dialect = c, dialect
+        self.t0 = time.monotonic()
+        self.lpn: list = []
+
+    def _stamp(self) -> int:
+        return 1 + int((time.monotonic() - self.t0) * 1000)
+
+    def fly(self, seconds: float, vel=(0.0, 0.0, 0.0), frame: int = mavlink.MAV_FRAME_LOCAL_NED) -> None:
+        """Stream ``vel`` for ``seconds`` of wall time, collecting LOCAL_POSITION_NED."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.c.setpoint(self._stamp(), *vel, frame=frame)
+            stop = time.monotonic() + 0.05
+            while (left := stop - time.monotonic()) > 0:
+                m = self.c.recv(["LOCAL_POSITION_NED"], timeout=left)
+                if m is not None:
+                    self.lpn.append(m)
+
+    def engage(self) -> None:
+        """PX4: setpoint stream, arm, OFFBOARD; ArduPilot: arm, GUIDED (each ACKed ACCEPTED)."""
+        self.c.heartbeat()
+        if self.dialect == "px4":
+            self.fly(0.6)
+        assert self.c.command(ARM, 1).result == ACCEPTED
+        mode = (1, 6, 0) if self.dialect == "px4" else (1, 4)
+        assert self.c.command(SET_MODE, *mode).result == ACCEPTED
+
+    def velocity(self, since: int) -> tuple[np.ndarray, float]:
+        """Mean NED velocity [m/s] from positions after stamp ``since``, and the sim time it spans [s]."""
+        ms = [m for m in self.lpn if m.time_boot_ms > since]
+        a, b = ms[0], ms[-1]
+        dt = (b.time_boot_ms - a.time_boot_ms) / 1000.0
+        return np.array([b.x - a.x, b.y - a.y, b.z - a.z]) / dt, dt
+
+
+def _named(events: list[dict], name: str) -> list[dict]:
+    return [e for e in events if e["event"] == name]
+
+
+@pytest.mark.parametrize(
+    "dialect,clock,present,frame,attitude,expect",
+    [
+        ("px4", "default", True, mavlink.MAV_FRAME_LOCAL_NED, (1.0, 0.0, 0.0, 0.0), (1.0, 0.0, 0.0)),
+        ("px4", "lockstep", True, mavlink.MAV_FRAME_BODY_NED, EAST, (0.0, 1.0, 0.0)),
+        ("ardupilot", "default", False, mavlink.MAV_FRAME_BODY_NED, EAST, (0.0, 1.0, 0.0)),
+        ("ardupilot", "lockstep", True, mavlink.MAV_FRAME_LOCAL_NED, (1.0, 0.0, 0.0, 0.0), (1.0, 0.0, 0.0)),
+    ],
+)
+def test_one_vehicle_moves_while_seven_idle(tmp_path, dialect, clock, present, frame, attitude, expect):
+    path, off, _ = write_scenario(tmp_path / "s.toml", n=8, dialect=dialect, present=present, attitude=attitude,
+                                  duration_s=600)
+    events = tmp_path / "plant.events.jsonl"
+    args = (["--lockstep"] if clock == "lockstep" else []) + ["--events", str(events)]
+    proc = PlantProcess(path, *args, log_path=tmp_path / "plant.log")
+    c, idle = Client(off + 2), Client(off + 5)
+    try:
+        p = PlainClient(c, dialect)
+        p.engage()
+        idle_before = idle.recv(["LOCAL_POSITION_NED"])
+        start = max((m.time_boot_ms for m in p.lpn), default=0)
+        p.fly(2.0, (1.0, 0.0, 0.0), frame=frame)  # north (NED) or forward (body) at 1 m/s
+        v, span = p.velocity(start + 300)  # after the command took effect
+        idle_after = idle.recv(["LOCAL_POSITION_NED"], cond=lambda m: m.time_boot_ms > start + 1000)
+        c.recv(["STATUSTEXT"], timeout=0.5)
+    finally:
+        c.close()
+        idle.close()
+        assert proc.stop() == 0
+    assert span > 1.0  # simulated time ran for the commanded vehicle
+    assert v == pytest.approx(expect, abs=0.02)
+    # the idle vehicles did not move (the payload is held; nothing else moves them)
+    assert [idle_after.x, idle_after.y, idle_after.z] == pytest.approx([idle_before.x, idle_before.y, idle_before.z], abs=1e-6)
+    ev = read_events(events)
+    assert _named(ev, "start")[0]["clock"] == ("lockstep" if clock == "lockstep" else "realtime")
+    assert {"vehicle": 2} in [{"vehicle": e["vehicle"]} for e in _named(ev, "vehicle_active")]
+    assert not _named(ev, "gate_open")  # the experiment waits for all eight
+    if present:
+        assert any(e["active"] == 1 and e["n"] == 8 for e in _named(ev, "payload_held"))
+        assert "payload held: 1 of 8 vehicles active" in c.texts
+    paced = _named(ev, "paced_realtime")
+    if clock == "lockstep":
+        assert [e["vehicle"] for e in paced] == [2] and isinstance(paced[0]["t"], float)
+        assert any("paced in real time" in t for t in c.texts)
+        assert 0.5 < v_over_wall(p) < 1.5  # paced in real time: sim time runs at about wall speed
+    else:
+        assert not paced
+
+
+def v_over_wall(p: PlainClient) -> float:
+    """Simulated seconds per wall second over the client's positions (receipt order ~ wall time)."""
+    ms = [m.time_boot_ms for m in p.lpn]
+    return (ms[-1] - ms[len(ms) // 2]) / 1000.0 / (2.0 * (len(ms) - len(ms) // 2) / len(ms))
+
+
+def _serve(clients: list[Client], echo: set[int], plain: dict[int, tuple], until, timeout: float = 60.0) -> dict:
+    """Serve several clients at once until ``until()``: the ``echo`` ones answer each ATTITUDE_QUATERNION
+    with its stamp (lockstep clients), the ``plain`` ones stream their velocity at 20 Hz with their own
+    stamps. Returns every LOCAL_POSITION_NED received, per client."""
+    socks = {c.m.port.fileno(): i for i, c in enumerate(clients)}
+    lpn: dict[int, list] = {i: [] for i in range(len(clients))}
+    deadline, next_plain = time.monotonic() + timeout, 0.0
+    while time.monotonic() < deadline and not until():
+        if time.monotonic() >= next_plain:
+            for i, vel in plain.items():
+                clients[i].setpoint(1 + int(time.monotonic() * 1000) % 100_000, *vel)
+            next_plain = time.monotonic() + 0.05
+        ready, _, _ = select.select(list(socks), [], [], 0.01)
+        for fd in ready:
+            i = socks[fd]
+            while (m := clients[i].m.recv_match(blocking=False)) is not None:
+                if m.get_type() == "ATTITUDE_QUATERNION" and i in echo:
+                    clients[i].setpoint(m.time_boot_ms, 0.0, 0.0, 0.0)
+                elif m.get_type() == "LOCAL_POSITION_NED":
+                    lpn[i].append(m)
+    assert until(), "condition not reached"
+    return lpn
+
+
+def _for(seconds: float):
+    end = time.monotonic() + seconds
+    return lambda: time.monotonic() >= end
+
+
+def test_lockstep_paced_client_does_not_freeze_the_swarm(tmp_path):
+    """Lockstep, 3 vehicles: lockstep clients on 0 and 2, a plain client on 1. Time runs for 1 before the
+    gate, with 0 answering every step; after it, the experiment runs in real time and ends."""
+    path, off, _ = write_scenario(tmp_path / "s.toml", n=3, duration_s=1.0)
+    events = tmp_path / "ev.jsonl"
+    proc = PlantProcess(path, "--lockstep", "--events", str(events), "--out", str(tmp_path / "rec"),
+                        log_path=tmp_path / "plant.log")
+    clients = [Client(off + i) for i in range(3)]
+    try:
+        PlainClient(clients[0], "px4").engage()
+        PlainClient(clients[1], "px4").engage()
+        east = {1: (0.0, 0.5, 0.0)}
+        lpn = _serve(clients, {0}, east, _for(2.5))
+        ms = [m for m in lpn[1] if m.time_boot_ms > 500]
+        a, b = ms[0], ms[-1]
+        v_east = (b.y - a.y) / ((b.time_boot_ms - a.time_boot_ms) / 1000.0)
+        assert (b.time_boot_ms - a.time_boot_ms) > 1000  # time ran before the gate, in about real time
+        stamps0 = {m.time_boot_ms for m in lpn[0]}
+        assert len(stamps0) > 100  # the lockstep client got (and answered) every step
+        PlainClient(clients[2], "px4").engage()  # the last vehicle: the gate opens, 1 s of experiment
+        _serve(clients, {0, 2}, east, lambda: any(e["event"] == "end" for e in read_events(events)), timeout=30)
+    finally:
+        for c in clients:
+            c.close()
+        proc.stop()
+    assert v_east == pytest.approx(0.5, abs=0.02)
+    ev = read_events(events)
+    assert [e["vehicle"] for e in _named(ev, "paced_realtime")] == [1]
+    assert not _named(ev, "watchdog")
+    assert _named(ev, "gate_open")[0]["t"] > 1.0
+    traj = load_truth(tmp_path / "rec" / "truth.csv")
+    assert len(traj.t) == 101 and traj.t[0] == 0.0
+    stats = json.loads((tmp_path / "rec" / "plant_stats.json").read_text())
+    assert 0.6 < stats["realtime_factor"] < 1.4  # paced for vehicle 1: about real time
+
+
+MAVSDK_SCRIPT = r"""
+import asyncio, json, sys
+from mavsdk.asyncio import Mavsdk, Configuration, ComponentType
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.offboard import OffboardAsync
+from mavsdk.plugins.offboard import VelocityNedYaw
+
+async def first(gen):
+    async for x in gen:
+        return x
+
+async def main(port):
+    cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(cfg) as m:
+        await m.add_any_connection(f"udpin://127.0.0.1:{port}")
+        s = await m.first_autopilot(timeout_s=20.0)
+        tel, act, off = TelemetryAsync(s), ActionAsync(s), OffboardAsync(s)
+        await asyncio.wait_for(first(tel.subscribe_position_velocity_ned()), 10)
+        await act.arm()
+        await off.set_velocity_ned(VelocityNedYaw(0.0, 1.0, 0.0, 0.0))  # MAVSDK streams it from here
+        await asyncio.sleep(0.5)
+        await off.start()
+        await asyncio.sleep(1.0)
+        a = await asyncio.wait_for(first(tel.subscribe_position_velocity_ned()), 10)
+        t0 = asyncio.get_running_loop().time()
+        await asyncio.sleep(2.0)
+        b = await asyncio.wait_for(first(tel.subscribe_position_velocity_ned()), 10)
+        t1 = asyncio.get_running_loop().time()
+        await off.stop()
+        print("RESULT " + json.dumps({"d": [b.position.north_m - a.position.north_m, b.position.east_m - a.position.east_m],
+                                      "wall": t1 - t0, "v": [b.velocity.north_m_s, b.velocity.east_m_s]}), flush=True)
+
+asyncio.run(main(int(sys.argv[1])))
+"""
+
+
+def test_mavsdk_flies_one_vehicle_of_a_lockstep_plant(tmp_path):
+    """MAVSDK does not echo stamps: in lockstep it is paced in real time, the seven others idle."""
+    path, off, _ = write_scenario(tmp_path / "s.toml", n=8, duration_s=600)
+    proc = PlantProcess(path, "--lockstep", log_path=tmp_path / "plant.log")
+    try:
+        res = subprocess.run([sys.executable, "-c", MAVSDK_SCRIPT, str(off + 1)], capture_output=True, text=True,
+                             timeout=90)
+    finally:
+        assert proc.stop() == 0
+    line = next((ln for ln in res.stdout.splitlines() if ln.startswith("RESULT ")), None)
+    assert line is not None, res.stderr[-3000:]
+    r = json.loads(line[7:])
+    assert r["v"] == pytest.approx([0.0, 1.0], abs=0.02)
+    assert abs(r["d"][0]) < 0.05 and r["d"][1] == pytest.approx(r["wall"], rel=0.3)  # east, about real time
+
+
+def test_ground_start_climbs_and_lands_on_the_ground(tmp_path):
+    """Without a payload each AM starts on the ground, climbs when commanded up and stops on landing."""
+    path, off, _ = write_scenario(tmp_path / "s.toml", n=3, present=False, duration_s=600,
+                                  extra='[plant]\nstart = "ground"\n')
+    proc = PlantProcess(path, log_path=tmp_path / "plant.log")
+    c = Client(off)
+    try:
+        p = PlainClient(c, "px4")
+        p.engage()
+        assert p.lpn[-1].z == pytest.approx(0.0, abs=1e-6)  # on the ground (NED origin height)
+        p.fly(1.5, (0.0, 0.0, -1.0))  # up
+        up = p.lpn[-1].z
+        p.fly(3.0, (0.0, 0.0, 1.0))  # down, longer than the climb
+        down = p.lpn[-1]
+    finally:
+        c.close()
+        assert proc.stop() == 0
+    assert up < -1.0
+    assert down.z == pytest.approx(0.0, abs=1e-6) and down.vz == pytest.approx(0.0, abs=1e-6)
