@@ -4,7 +4,9 @@
 and opens the start gate; ``plant/server.py`` does the sockets and calls it. Everything comes
 in as arguments (``now`` is a monotonic wall clock [s], the fleet's state through
 :class:`Fleet`), everything goes out as actions returned by :meth:`Clock.update`, so the clock
-is tested alone with fake time (``tests/test_plant_clock.py``).
+is tested alone with fake time (``tests/test_plant_clock.py``). The server tells it when a
+vehicle becomes active or inactive (:meth:`Clock.note_active`) or its link is cut
+(:meth:`Clock.note_cut`); the work per call is O(1), per step O(n).
 
 Time: step ``k`` (0, 1, …, counted from plant start) is simulation time t_k = k·Ts [s] and
 stamp round(t_k·1000) [ms] (time_boot_ms). Phases: ``held`` (before the start gate: the
@@ -96,13 +98,7 @@ _WARNING = mavlink.MAV_SEVERITY_WARNING
 
 
 class Fleet(Protocol):
-    """What the clock needs to know about the vehicles (the server's view of them)."""
-
-    def active(self, i: int) -> bool:
-        """Vehicle ``i`` is armed and in OFFBOARD/GUIDED."""
-
-    def cut(self, i: int) -> bool:
-        """Vehicle ``i``'s link is cut (fault injection): it cannot answer."""
+    """What the clock asks about the vehicles (before the gate, once per tick)."""
 
     def moving(self, i: int) -> bool:
         """Vehicle ``i``'s applied velocity is not zero."""
@@ -228,8 +224,11 @@ class Clock:
         """Step of the start gate (None before it)."""
         self.phase = HELD
         self._pace = self.ts / self.speed  # wall seconds per paced step
-        self._out: list = []  # notes and texts raised between updates (on_setpoint)
-        self._active = [False] * n
+        self._out: list = []  # notes and texts raised between updates (on_setpoint, note_active)
+        self.active = [False] * n
+        """Vehicle is armed and in OFFBOARD/GUIDED, as the server last noted."""
+        self.cut = [False] * n
+        """Vehicle's link is cut (fault injection): it cannot answer."""
         self._published = False  # step k published as a control step
         self._ticks = 0  # publishes so far (the stream schedule clock)
         self._next_held_text = now
@@ -245,6 +244,11 @@ class Clock:
         self.paced = [False] * n
         """Lockstep: the client does not echo stamps; paced in real time, not waited for."""
         self._non_echo = [0] * n
+        self._waited: set[int] = set()  # active, not answered, responsive, not paced, not cut
+        self._n_answered = 0  # active vehicles that answered the current stamp
+        self._paced_active: set[int] = set()
+        self._need = False  # before the gate: some vehicle needs time to run (checked each tick)
+        self._next_need_check = now
         self._recent: deque[int] = deque(maxlen=RECENT_STAMPS)
         self._recent_set: set[int] = set()
         self._want_since: float | None = None  # wall time since which the clock wants to step
@@ -275,24 +279,29 @@ class Clock:
 
     # ------------------------------------------------------------------ inputs
 
-    def on_setpoint(self, i: int, stamp_ms: int, active: bool) -> str:
-        """Vehicle ``i`` received a setpoint stamped ``stamp_ms`` [ms]; ``active`` before handling it.
+    def on_setpoint(self, i: int, stamp_ms: int) -> str:
+        """Vehicle ``i`` received a setpoint stamped ``stamp_ms`` [ms].
 
         Returns :data:`ANSWER`, :data:`APPLY` or :data:`STALE` (drop it).
         """
         if not self.lockstep:
             return APPLY
+        active = self.active[i]
         if self.unresponsive[i]:
             self.unresponsive[i] = False
             self._out.append(Note("rejoin", {"vehicle": i, "t": self.t}))
+            self._refresh(i)
         if stamp_ms == self.stamp_ms:
             self._non_echo[i] = 0
             # only an active vehicle's setpoint answers (its client controls it): a lifecycle
             # stream stamped like the held stamp before activation does not
-            self.answered[i] = self.answered[i] or active
+            if active and not self.answered[i]:
+                self.answered[i] = True
+                self._n_answered += 1
             if self.paced[i]:
                 self.paced[i] = False
                 self._out.append(Note("rejoin", {"vehicle": i, "t": self.t}))
+            self._refresh(i)
             return ANSWER
         if not active or self.paced[i]:
             # an inactive vehicle (u = 0) takes its client's lifecycle stream, so a restarted
@@ -307,24 +316,65 @@ class Clock:
         if self._non_echo[i] < PACE_AFTER:
             return STALE
         self.paced[i] = True
+        self._refresh(i)
         self._out.append(Note("paced_realtime", {"vehicle": i, "t": self.t}))
         self._out.append(Text(i, _WARNING, "Lockstep: stamps not echoed, paced in real time"))
         return APPLY
 
     def forget_answers(self) -> None:
         """The state changed without a new stamp (payload released with its initial ω): ask again."""
+        self._new_stamp()
+
+    def note_active(self, i: int, active: bool) -> None:
+        """Vehicle ``i`` became active (armed in OFFBOARD/GUIDED) or stopped being active."""
+        active = bool(active)
+        if active == self.active[i]:
+            return
+        self.active[i] = active
+        self._out.append(Note("vehicle_active" if active else "vehicle_inactive", {"vehicle": i, "t": self.t}))
+        if not active:
+            if self.answered[i]:
+                self.answered[i] = False
+                self._n_answered -= 1
+            self._non_echo[i] = 0
+        self._refresh(i)
+        if self.phase == HELD:
+            if active:
+                self._out.append(Text(i, _INFO, self._held_text()))
+            if self.payload:
+                self._out.append(Note("payload_held", {"active": sum(self.active), "n": self.n}))
+
+    def note_cut(self, i: int, cut: bool) -> None:
+        """Vehicle ``i``'s link is cut (True) or back (False): a cut vehicle is not waited for."""
+        self.cut[i] = bool(cut)
+        self._refresh(i)
+
+    def _refresh(self, i: int) -> None:
+        """Recompute what vehicle ``i``'s flags imply (the wait set, the paced active vehicles)."""
+        if self.active[i] and not self.answered[i] and not self.unresponsive[i] and not self.paced[i] and not self.cut[i]:
+            self._waited.add(i)
+        else:
+            self._waited.discard(i)
+        if self.active[i] and self.paced[i]:
+            self._paced_active.add(i)
+        else:
+            self._paced_active.discard(i)
+
+    def _new_stamp(self) -> None:
         self.answered = [False] * self.n
+        self._n_answered = 0
+        for i in range(self.n):
+            self._refresh(i)
 
     # ------------------------------------------------------------------ driving
 
     def update(self, now: float, fleet: Fleet) -> list:
         """Everything due at wall time ``now``, in order (actions, notes, texts)."""
         acts, self._out = self._out, []
-        self._track_activity(fleet, acts)
         if self.phase == LINGER:
             self._linger(now, acts)
         elif self.phase != DONE:
-            if self.phase == HELD and all(self._active):
+            if self.phase == HELD and all(self.active):
                 self._open_gate(now, acts)
                 if self.lockstep:
                     # publish the gate's step; decide on its answers at the next update, after
@@ -339,24 +389,26 @@ class Clock:
                 self._realtime(now, acts)
         return acts
 
-    def wake_at(self, now: float, fleet: Fleet) -> float:
+    def wake_at(self, now: float) -> float:
         """Wall time [s] by which :meth:`update` has something to do even if nothing arrives."""
         if self.phase == DONE or self._out:
             return now
         if self.phase == LINGER:
             return self._linger_until
-        wake = self._next_held_text if self.phase == HELD else math.inf
         if not self.lockstep:
-            return min(wake, self._due())
-        wants = self.phase == RUNNING or self._time_needed(fleet)
-        if not wants:
-            return min(wake, self._next_serve)
+            return min(self._next_held_text, self._due()) if self.phase == HELD else self._due()
+        if self.phase == HELD:
+            wake = min(self._next_held_text, self._next_need_check)
+            if not self._need:
+                return min(wake, self._next_serve)
+        else:
+            wake = math.inf
         if not self._published:
             return now
-        if self._waiting(fleet):
+        if self._waited:
             since = self._want_since if self._want_since is not None else now
             return min(wake, since + self.watchdog_s, self._next_serve if self.phase == HELD else math.inf)
-        return min(wake, self._advance_at(fleet))
+        return min(wake, self._advance_at())
 
     # ------------------------------------------------------------------ phases
 
@@ -387,7 +439,7 @@ class Clock:
     def _advance(self, now: float, acts: list) -> None:
         acts.append(Advance(self.k, self.phase == HELD))
         self.k += 1
-        self.answered = [False] * self.n
+        self._new_stamp()
         self._published = False
         due = self._last_advance + self._pace
         # paced steps keep their cadence (catching up less than one period, never in a burst);
@@ -409,25 +461,30 @@ class Clock:
         return self._base_wall + (self.k - self._base_k) * self._pace
 
     def _lockstep(self, now: float, fleet: Fleet, acts: list) -> None:
-        if self.phase == HELD and not self._time_needed(fleet):
-            self._want_since = None
-            self._serve_tick(now, acts)
-            return
+        if self.phase == HELD:
+            if now >= self._next_need_check:
+                self._need = self._time_needed(fleet)
+                self._next_need_check = now + self.ts
+            if not self._need:
+                self._want_since = None
+                self._serve_tick(now, acts)
+                return
         if not self._published:
             self._publish_step(now, acts)  # time runs: every vehicle gets this step's sample
             if self.phase == LINGER:
                 return
         elif self._want_since is None:
             self._want_since = now
-        waiting = self._waiting(fleet)
-        if waiting:
-            self._watchdog(now, waiting, acts)
+        if self._waited:
+            self._watchdog(now, acts)
             if self.phase == HELD:
                 self._serve_tick(now, acts)
             return
-        if now >= self._advance_at(fleet):
+        if now >= self._advance_at():
             self._advance(now, acts)
-            if self.phase == RUNNING or self._time_needed(fleet):
+            if self.phase == HELD:
+                self._need = self._time_needed(fleet)
+            if self.phase == RUNNING or self._need:
                 self._publish_step(now, acts)
 
     def _serve_tick(self, now: float, acts: list) -> None:
@@ -440,64 +497,41 @@ class Clock:
         if now - self._next_serve > OVERRUN_S:
             self._next_serve = now
 
-    def _advance_at(self, fleet: Fleet) -> float:
-        """Wall time from which the next lockstep step may be integrated (waited-for answers in)."""
-        paced_active = any(self.paced[i] and fleet.active(i) for i in range(self.n))
-        fast = self.phase == RUNNING and not paced_active and any(self.answered)
+    def _advance_at(self) -> float:
+        """Wall time from which the next lockstep step may be integrated (the waited-for answers are in)."""
+        fast = self.phase == RUNNING and not self._paced_active and self._n_answered > 0
         return -math.inf if fast else self._last_advance + self._pace
-
-    def _waiting(self, fleet: Fleet) -> list[int]:
-        """Vehicles whose answer to the current stamp the lockstep waits for."""
-        return [
-            i for i in range(self.n)
-            if self._active[i] and not self.answered[i] and not self.unresponsive[i] and not self.paced[i]
-            and not fleet.cut(i)
-        ]
 
     def _time_needed(self, fleet: Fleet) -> bool:
         """Before the gate: does some vehicle need time to run (see the module docstring)?"""
+        if self._paced_active:
+            return True
         for i in range(self.n):
-            lockstep_answered = self._active[i] and self.answered[i] and not self.paced[i]
-            if (self._active[i] and self.paced[i]) or (not lockstep_answered and fleet.moving(i)):
+            lockstep_answered = self.active[i] and self.answered[i] and not self.paced[i]
+            if not lockstep_answered and fleet.moving(i):
                 return True
         return False
 
-    def _watchdog(self, now: float, waiting: list[int], acts: list) -> None:
+    def _watchdog(self, now: float, acts: list) -> None:
         waited = now - self._want_since
         if waited <= self.watchdog_s:
             return
-        for i in waiting:
+        for i in sorted(self._waited):
             self.unresponsive[i] = True
+            self._refresh(i)
             acts.append(Note("watchdog", {"vehicle": i, "t": self.t, "waited_s": waited}))
             acts.append(Text(i, _WARNING, f"Plant: vehicle {i + 1} stopped answering setpoints"))
 
     def _linger(self, now: float, acts: list) -> None:
-        active = sum(self._active)
+        active = sum(self.active)
         if now >= self._linger_until or active == 0:
             acts.append(LingerDone(self.t, active))
             self.phase = DONE
 
     # ------------------------------------------------------------------ what the clients hear
 
-    def _track_activity(self, fleet: Fleet, acts: list) -> None:
-        changed = False
-        for i in range(self.n):
-            a = bool(fleet.active(i))
-            if a == self._active[i]:
-                continue
-            changed = True
-            self._active[i] = a
-            acts.append(Note("vehicle_active" if a else "vehicle_inactive", {"vehicle": i, "t": self.t}))
-            if not a:
-                self.answered[i] = False
-                self._non_echo[i] = 0
-            elif self.phase == HELD:
-                acts.append(Text(i, _INFO, self._held_text()))
-        if changed and self.phase == HELD and self.payload:
-            acts.append(Note("payload_held", {"active": sum(self._active), "n": self.n}))
-
     def _held_text(self) -> str:
-        active = sum(self._active)
+        active = sum(self.active)
         if self.payload:
             return f"payload held: {active} of {self.n} vehicles active"
         return f"moving as commanded; {active} of {self.n} vehicles active"

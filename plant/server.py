@@ -107,8 +107,10 @@ class _Link:
     as they fit in (one per destination per step): one wake-up of each receiver per step.
     """
 
-    def __init__(self, i: int, sock: socket.socket, fixed: list[tuple[str, int]], tlog_path: Path | None, notes: Notes):
+    def __init__(self, i: int, sock: socket.socket, fixed: list[tuple[str, int]], tlog_path: Path | None, notes: Notes,
+                 dirty: list):
         self.i = i
+        self._dirty = dirty  # shared by all links: those with frames queued
         self.sock = sock
         self.notes = notes
         self.fixed = list(dict.fromkeys(fixed))
@@ -142,8 +144,11 @@ class _Link:
             return
         if self.tlog:
             self.tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + buf)
-        if self._out and len(self._out) + len(buf) > _MAX_DATAGRAM:
+        if not self._out:
+            self._dirty.append(self)
+        elif len(self._out) + len(buf) > _MAX_DATAGRAM:
             self.send_pending()
+            self._dirty.append(self)
         self._out += buf
 
     def send_pending(self) -> None:
@@ -190,12 +195,6 @@ class _FleetView:
     def __init__(self, server: PlantServer):
         self._s = server
 
-    def active(self, i: int) -> bool:
-        return self._s.vehicles[i].active
-
-    def cut(self, i: int) -> bool:
-        return self._s.links[i].blocked
-
     def moving(self, i: int) -> bool:
         return bool(np.any(self._s.vehicles[i].u_applied(self._s.plant.state.q)))
 
@@ -235,6 +234,7 @@ class PlantServer:
         self.stats_path = out_dir / "plant_stats.json" if out_dir is not None else None
         self.faults = LinkFaults(sc) if sc.faults.any else None
         self.sel = selectors.DefaultSelector()
+        self._dirty: list[_Link] = []  # links with frames queued (sent at the end of each loop turn)
         self.links: list[_Link] = []
         self.vehicles: list[Vehicle] = []
         self.truth = None
@@ -247,6 +247,7 @@ class PlantServer:
             raise
         self.truth = TruthRecorder(out_dir / "truth.csv", sc.n, flush_every=1) if out_dir else None
         self.last_hb_wall = [-math.inf] * sc.n
+        self._hb_check = -math.inf  # wall time of the next look for a vehicle due a wall-clock heartbeat
         self._sig_text_wall = [-math.inf] * sc.n
         self.clock = Clock(sc.n, self.ts, sc.steps, lockstep=lockstep, speed=speed, watchdog_s=lockstep_timeout_s,
                            linger_s=linger_s, payload=sc.payload.present, now=self.wall())
@@ -276,7 +277,7 @@ class PlantServer:
             # dropped by the kernel while the loop steps: ask for 4 MB (capped at rmem_max)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
             fixed = [(host, lay.offboard_port(i))] + ([(host, lay.gcs_port)] if lay.gcs_port else [])
-            link = _Link(i, sock, fixed, out_dir / f"vehicle{i}.tlog" if out_dir else None, self.notes)
+            link = _Link(i, sock, fixed, out_dir / f"vehicle{i}.tlog" if out_dir else None, self.notes, self._dirty)
             key = signing.key_for(sc, i)
             if key is not None:
                 link.sign_with(key)
@@ -296,19 +297,19 @@ class PlantServer:
         while not self.stop:
             for act in clock.update(self.wall(), fleet):
                 self._perform[type(act)](act)
-            self._wall_heartbeats()
+            now = self.wall()
+            if now >= self._hb_check:
+                self._wall_heartbeats(now)
             self._send_pending()
             if clock.done:
                 break
-            now = self.wall()
-            wake = min(clock.wake_at(now, fleet), min(self.last_hb_wall) + _HEARTBEAT_WALL_S)
-            self.poll(wake - now)
+            self.poll(min(clock.wake_at(now), self._hb_check) - self.wall())
         return 0
 
     def _send_pending(self) -> None:
-        for link in self.links:
-            if link._out:
-                link.send_pending()
+        dirty, self._dirty[:] = list(self._dirty), []
+        for link in dirty:
+            link.send_pending()
 
     # ------------------------------------------------------------------ what the clock asks for
 
@@ -330,6 +331,7 @@ class PlantServer:
             v.set_altitude(float(heights[i]))
             for m in v.tick(t, wall):
                 self._send(i, m)
+            self._note_active(i)
             v.set_schedule_clock(p.sched_s)
             due = v.schedule.due(p.sched_s)
             for mid in _SAMPLE:
@@ -338,7 +340,8 @@ class PlantServer:
             for mid in due:
                 if mid not in _SAMPLE:
                     self._emit(i, mid, views)
-        for link in self.links:
+            link = self.links[i]
+            link.send_pending()  # at once: this vehicle's client computes while the next ones are encoded
             if link.tlog:
                 link.tlog.flush()
 
@@ -391,12 +394,12 @@ class PlantServer:
             elif msg_id == _ATTITUDE_QUATERNION:
                 self.stats.on_attitude(i, views.time_boot_ms, self.vehicles[i].active)
 
-    def _wall_heartbeats(self) -> None:
+    def _wall_heartbeats(self, now: float) -> None:
         """A heartbeat from every vehicle whose last one is a wall second old (time may stand still)."""
-        now = self.wall()
         for i in range(self.sc.n):
             if now - self.last_hb_wall[i] >= _HEARTBEAT_WALL_S:
                 self._emit(i, _HEARTBEAT, self._views)
+        self._hb_check = min(self.last_hb_wall) + _HEARTBEAT_WALL_S
 
     def _drain_requests(self, i: int) -> None:
         v = self.vehicles[i]
@@ -464,7 +467,7 @@ class PlantServer:
         veh = self.vehicles[i]
         stamp = int(m.time_boot_ms)
         self.stats.on_setpoint(i, stamp)
-        verdict = self.clock.on_setpoint(i, stamp, veh.active)
+        verdict = self.clock.on_setpoint(i, stamp)
         if verdict == STALE:
             # lockstep: an answer to an earlier sample is late; applying it would make the run
             # depend on timing, so it is dropped
@@ -484,8 +487,15 @@ class PlantServer:
             replies = []
         for r in replies:
             self._send(i, r)
+        self._note_active(i)
         if veh.requested:
             self._drain_requests(i)
+
+    def _note_active(self, i: int) -> None:
+        """Tell the clock when vehicle ``i`` became active or stopped being active."""
+        active = self.vehicles[i].active
+        if active != self.clock.active[i]:
+            self.clock.note_active(i, active)
 
     def _count_signing(self, i: int) -> None:
         """Count frames pymavlink's signing refused; one STATUSTEXT per second at most."""
@@ -520,6 +530,7 @@ class PlantServer:
         for i, m in self.faults.due(step):
             for r in self.vehicles[i].handle(m, self.clock.t, self.wall(), self.plant.state.q):
                 self._send(i, r)
+            self._note_active(i)
 
     def _apply_cuts(self, t: float) -> None:
         for i, link in enumerate(self.links):
@@ -527,6 +538,7 @@ class PlantServer:
             if cut != link.blocked:
                 link.send_pending()
                 link.blocked = cut
+                self.clock.note_cut(i, cut)
                 self.notes("fault_cut" if cut else "fault_cut_end", vehicle=i, t=t)
 
     # ------------------------------------------------------------------ exit

@@ -28,21 +28,18 @@ TS = 0.01
 
 
 class FakeFleet:
-    """Vehicles as the clock sees them; the test sets what they do."""
+    """Which vehicles move (what the clock asks); activity goes to the clock as the server tells it."""
 
     def __init__(self, n: int):
-        self.act = [False] * n
-        self.cuts = [False] * n
         self.move = [False] * n
-
-    def active(self, i: int) -> bool:
-        return self.act[i]
-
-    def cut(self, i: int) -> bool:
-        return self.cuts[i]
 
     def moving(self, i: int) -> bool:
         return self.move[i]
+
+
+def activate(clock: Clock, *vehicles: int, active: bool = True) -> None:
+    for i in vehicles:
+        clock.note_active(i, active)
 
 
 def _of(acts, kind):
@@ -65,10 +62,10 @@ class Runner:
         acts = self.clock.update(self.now, self.fleet)
         self.acts += acts
         for a in acts:
-            if isinstance(a, Publish):
+            if isinstance(a, Publish) and a.stamp_ms == self.clock.stamp_ms:  # earlier ones: late answers
                 for i in sorted(self.answer):
-                    if self.fleet.act[i]:
-                        assert self.clock.on_setpoint(i, a.stamp_ms, True) == ANSWER
+                    if self.clock.active[i]:
+                        assert self.clock.on_setpoint(i, a.stamp_ms) == ANSWER
         return acts
 
     def run(self, seconds: float, dt: float = 0.001):
@@ -76,7 +73,7 @@ class Runner:
         end = self.now + seconds
         while self.now < end and not self.clock.done:
             self.update()
-            self.now = min(end, max(self.now + dt, min(self.clock.wake_at(self.now, self.fleet), self.now + dt)))
+            self.now = min(end, max(self.now + dt, min(self.clock.wake_at(self.now), self.now + dt)))
         return self.acts
 
     def steps(self):
@@ -99,15 +96,15 @@ def test_lockstep_held_at_zero_while_the_swarm_answers_then_steps_to_the_end():
     # time stands still, the stamp is re-served every Ts of wall time (streams on their schedule)
     assert clock.phase == HELD and clock.stamp_ms == 0 and not r.steps()
     assert len(serves) == pytest.approx(10, abs=1) and not any(p.step for p in serves)
-    fleet.act[0] = True
-    clock.on_setpoint(0, 0, True)
+    activate(clock, 0)
+    clock.on_setpoint(0, 0)
     fleet.move[0] = True  # its answer commands a velocity: still no time, it is a lockstep client
     r.run(0.2)
     assert clock.stamp_ms == 0 and not r.steps()
     assert _notes(r.acts, "vehicle_active") == [{"vehicle": 0, "t": 0.0}]
     assert {"active": 1, "n": 2} in _notes(r.acts, "payload_held")
-    fleet.act[1] = True
-    clock.on_setpoint(1, 0, True)
+    activate(clock, 1)
+    clock.on_setpoint(1, 0)
     r.acts = []
     r.run(0.05)
     gate = _of(r.acts, GateOpen)
@@ -119,15 +116,15 @@ def test_lockstep_held_at_zero_while_the_swarm_answers_then_steps_to_the_end():
     assert all(not a.held for a in _of(r.acts, Advance))
     assert len(_of(r.acts, Advance)) == 5 and _of(r.acts, End)[0].steps == 5
     assert clock.phase == LINGER
-    fleet.act = [False, False]
+    activate(clock, 0, 1, active=False)
     r.run(0.01)
     assert clock.phase == DONE and _of(r.acts, LingerDone)[0].active == 0
 
 
 def test_lockstep_steps_as_fast_as_the_answers():
     fleet = FakeFleet(1)
-    fleet.act[0] = True
     clock = Clock(1, TS, 100, lockstep=True, linger_s=0.0)
+    activate(clock, 0)
     r = Runner(clock, fleet, answer={0})
     r.run(0.05, dt=0.0001)  # every step follows the answer at once: far faster than Ts of wall time each
     assert clock.done and len(r.steps()) == 100
@@ -135,8 +132,8 @@ def test_lockstep_steps_as_fast_as_the_answers():
 
 def test_linger_is_bounded():
     fleet = FakeFleet(1)
-    fleet.act[0] = True
     clock = Clock(1, TS, 1, lockstep=True, linger_s=2.0)
+    activate(clock, 0)
     r = Runner(clock, fleet, answer={0})
     r.run(1.9)
     assert clock.phase == LINGER
@@ -148,14 +145,14 @@ def test_a_client_that_does_not_echo_is_paced_in_real_time():
     fleet = FakeFleet(3)
     clock = Clock(3, TS, 1000, lockstep=True)
     r = Runner(clock, fleet, answer={0})
-    fleet.act[0] = True
-    clock.on_setpoint(0, 0, True)
-    fleet.act[1] = True  # a MAVSDK-like client: streams its own time_boot_ms at 20 Hz
+    activate(clock, 0)
+    clock.on_setpoint(0, 0)
+    activate(clock, 1)  # a MAVSDK-like client: streams its own time_boot_ms at 20 Hz
     r.run(0.05)
-    verdicts = [clock.on_setpoint(1, 123_457 + 50 * j, True) for j in range(PACE_AFTER)]
+    verdicts = [clock.on_setpoint(1, 123_457 + 50 * j) for j in range(PACE_AFTER)]
     assert verdicts == [STALE] * (PACE_AFTER - 1) + [APPLY]
     assert clock.paced[1] and _notes(clock.update(r.now, fleet), "paced_realtime") == [{"vehicle": 1, "t": 0.0}]
-    assert clock.on_setpoint(1, 999, True) == APPLY  # from now on its setpoints apply on receipt
+    assert clock.on_setpoint(1, 999) == APPLY  # from now on its setpoints apply on receipt
     fleet.move[1] = True
     r.acts = []
     r.run(1.0)
@@ -165,18 +162,18 @@ def test_a_client_that_does_not_echo_is_paced_in_real_time():
     assert clock.stamp_ms == pytest.approx(1000, abs=20)
     # echoing the current stamp puts it back into lockstep
     t = clock.t
-    assert clock.on_setpoint(1, clock.stamp_ms, True) == ANSWER and not clock.paced[1]
+    assert clock.on_setpoint(1, clock.stamp_ms) == ANSWER and not clock.paced[1]
     assert _notes(clock.update(r.now, fleet), "rejoin") == [{"vehicle": 1, "t": t}]
 
 
 def test_paced_vehicle_keeps_the_experiment_in_real_time():
     fleet = FakeFleet(2)
-    fleet.act = [True, True]
     clock = Clock(2, TS, 10_000, lockstep=True)
+    activate(clock, 0, 1)
     r = Runner(clock, fleet, answer={0})
     r.run(0.01)
     for j in range(PACE_AFTER):
-        clock.on_setpoint(1, NOT_A_SAMPLE_MS - 1 - j, True)
+        clock.on_setpoint(1, NOT_A_SAMPLE_MS - 1 - j)
     r.acts = []
     r.run(2.0)
     assert len(r.steps()) == pytest.approx(200, abs=3)  # not as fast as vehicle 0 answers
@@ -186,23 +183,24 @@ def test_paced_vehicle_keeps_the_experiment_in_real_time():
 
 def test_stale_and_lifecycle_setpoints_are_not_a_client_without_echo():
     fleet = FakeFleet(2)
-    fleet.act = [True, True]
     clock = Clock(2, TS, 1000, lockstep=True)
+    activate(clock, 0, 1)
     r = Runner(clock, fleet, answer={0, 1})
     r.run(0.5)
     now = clock.stamp_ms
     assert now > 100
     for _ in range(3 * PACE_AFTER):
-        assert clock.on_setpoint(1, now - 50, True) == STALE  # an earlier step: late, dropped
-        assert clock.on_setpoint(1, NOT_A_SAMPLE_MS, True) == STALE  # an agent's lifecycle stream
+        assert clock.on_setpoint(1, now - 50) == STALE  # an earlier step: late, dropped
+        assert clock.on_setpoint(1, NOT_A_SAMPLE_MS) == STALE  # an agent's lifecycle stream
     assert not clock.paced[1]
-    assert clock.on_setpoint(1, 7, False) == APPLY  # an inactive vehicle takes its client's stream
+    activate(clock, 1, active=False)
+    assert clock.on_setpoint(1, 7) == APPLY  # an inactive vehicle takes its client's stream
 
 
 def test_watchdog_stops_waiting_for_a_silent_vehicle_until_it_answers():
     fleet = FakeFleet(2)
-    fleet.act = [True, True]
     clock = Clock(2, TS, 10_000, lockstep=True, watchdog_s=0.5)
+    activate(clock, 0, 1)
     r = Runner(clock, fleet, answer={0, 1})
     r.run(0.2)
     stamp = clock.stamp_ms
@@ -218,17 +216,17 @@ def test_watchdog_stops_waiting_for_a_silent_vehicle_until_it_answers():
     r.run(0.5)
     assert len(r.steps()) > 20  # no longer waited for
     t = clock.t
-    clock.on_setpoint(1, clock.stamp_ms, True)
+    clock.on_setpoint(1, clock.stamp_ms)
     assert _notes(clock.update(r.now, fleet), "rejoin") == [{"vehicle": 1, "t": t}]
     assert not clock.unresponsive[1]
 
 
 def test_cut_link_is_not_waited_for():
     fleet = FakeFleet(2)
-    fleet.act = [True, True]
     clock = Clock(2, TS, 10_000, lockstep=True, watchdog_s=5.0)
+    activate(clock, 0, 1)
     r = Runner(clock, fleet, answer={0})
-    fleet.cuts[1] = True
+    clock.note_cut(1, True)
     r.run(0.5)
     assert len(r.steps()) > 20 and not _notes(r.acts, "watchdog")
 
@@ -251,12 +249,12 @@ def test_held_time_runs_for_a_vehicle_that_moves_by_itself():
 
 def test_answers_are_per_stamp_and_dropped_when_a_vehicle_leaves():
     fleet = FakeFleet(2)
-    fleet.act = [True, False]
     clock = Clock(2, TS, 100, lockstep=True)
+    activate(clock, 0)
     clock.update(0.0, fleet)
-    assert clock.on_setpoint(1, 0, False) == ANSWER and not clock.answered[1]  # inactive: not an answer
-    assert clock.on_setpoint(0, 0, True) == ANSWER and clock.answered[0]
-    fleet.act[0] = False
+    assert clock.on_setpoint(1, 0) == ANSWER and not clock.answered[1]  # inactive: not an answer
+    assert clock.on_setpoint(0, 0) == ANSWER and clock.answered[0]
+    activate(clock, 0, active=False)
     acts = clock.update(0.001, fleet)
     assert not clock.answered[0] and _notes(acts, "vehicle_inactive") == [{"vehicle": 0, "t": 0.0}]
 
@@ -265,14 +263,14 @@ def test_forget_answers_after_a_release_that_changes_the_state():
     fleet = FakeFleet(1)
     clock = Clock(1, TS, 100, lockstep=True)
     clock.update(0.0, fleet)
-    fleet.act[0] = True
-    clock.on_setpoint(0, 0, True)
+    activate(clock, 0)
+    clock.on_setpoint(0, 0)
     acts = clock.update(0.001, fleet)
     assert _of(acts, GateOpen) and not _of(acts, Advance)  # decided at the next update
     clock.forget_answers()
     acts = clock.update(0.002, fleet)
     assert not _of(acts, Advance)  # waits for a fresh answer to the released state
-    clock.on_setpoint(0, 0, True)
+    clock.on_setpoint(0, 0)
     assert _of(clock.update(0.003, fleet), Advance)
 
 
@@ -283,8 +281,8 @@ def test_realtime_paces_steps_holds_the_payload_and_ends():
     r.run(0.5)
     # speed 2: a step every 5 ms of wall time; the payload is held before the gate
     assert len(r.steps()) == pytest.approx(100, abs=1) and all(a.held for a in r.steps())
-    assert clock.on_setpoint(0, 12345, True) == APPLY
-    fleet.act = [True, True]
+    assert clock.on_setpoint(0, 12345) == APPLY
+    activate(clock, 0, 1)
     r.acts = []
     r.run(1.0)
     gate = _of(r.acts, GateOpen)[0]
@@ -303,21 +301,21 @@ def test_realtime_overrun_drops_the_lag():
     over = _notes(acts, "overrun")
     assert len(over) == 1 and over[0]["behind_s"] == pytest.approx(1.99)
     assert len(_of(acts, Advance)) == 1  # no burst of 200 steps
-    assert clock.wake_at(2.0, fleet) == pytest.approx(2.0 + TS)
+    assert clock.wake_at(2.0) == pytest.approx(2.0 + TS)
 
 
 def test_clients_hear_what_the_plant_waits_for():
     fleet = FakeFleet(8)
     clock = Clock(8, TS, 100, lockstep=False, held_text_s=5.0)
     r = Runner(clock, fleet)
-    fleet.act[:3] = [True] * 3
+    activate(clock, 0, 1, 2)
     r.run(12.0)
     texts = _of(r.acts, Text)
     to_all = [t.text for t in texts if t.vehicle is None]
     assert to_all[-1] == "payload held: 3 of 8 vehicles active" and 3 <= len(to_all) <= 4  # every 5 s
     assert [t.vehicle for t in texts if t.vehicle is not None] == [0, 1, 2]  # on becoming active
     assert all(len(t.text) <= 50 for t in texts)  # one STATUSTEXT each
-    fleet.act = [True] * 8
+    activate(clock, *range(3, 8))
     r.run(0.1)
     assert clock.phase == RUNNING
     assert any(t.vehicle is None and "released" in t.text for t in _of(r.acts, Text))

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -21,6 +20,7 @@ from plant_helpers import Client, Driver, PlantProcess, write_scenario
 from pymavlink import mavutil
 
 from loadshare.bridge.autopilots import Px4Mode
+from loadshare.bridge.events import read_events
 from loadshare.bridge.records import load_truth
 from loadshare.bridge.scenario import load_scenario
 
@@ -32,9 +32,14 @@ EAST = (math.cos(math.pi / 4), 0.0, 0.0, -math.sin(math.pi / 4))  # paper q_IB: 
 
 def _start(tmp_path, *args, n=3, **kw):
     path, off, loc = write_scenario(tmp_path / "s.toml", n=n, **kw)
-    proc = PlantProcess(path, "--lockstep", *args, log_path=tmp_path / "plant.log")
+    proc = PlantProcess(path, "--lockstep", "--events", str(tmp_path / "plant.events.jsonl"), *args,
+                        log_path=tmp_path / "plant.log")
     clients = [Client(off + i) for i in range(n)]
     return path, proc, clients
+
+
+def _events(tmp_path, name):
+    return [e for e in read_events(tmp_path / "plant.events.jsonl") if e["event"] == name]
 
 
 def _stop(proc, clients):
@@ -148,8 +153,9 @@ def test_setpoint_loss_in_sim_time(tmp_path, dialect):
             assert lpn[-1].vx == pytest.approx(1.0)  # and follows setpoints again once they return
     finally:
         _stop(proc, clients)
-    log = proc.log_text()
-    assert "event=watchdog vehicle=0" in log and "event=rejoin vehicle=0" in log
+    assert [e["vehicle"] for e in _events(tmp_path, "watchdog")] == [0]
+    assert [e["vehicle"] for e in _events(tmp_path, "rejoin")] == [0]
+    assert not _events(tmp_path, "paced_realtime")  # a silent client is not one without stamp echo
 
 
 def test_invalid_setpoints_refused_vehicle_holds(tmp_path):
@@ -171,8 +177,8 @@ def test_invalid_setpoints_refused_vehicle_holds(tmp_path):
         assert proc.wait(30) == 0
     finally:
         _stop(proc, clients)
-    line = next(ln for ln in proc.log_text().splitlines() if "event=counters vehicle=0" in ln)
-    assert int(re.search(r"setpoint_rejected=(\d+)", line).group(1)) >= 60
+    counters = next(e["counters"] for e in _events(tmp_path, "counters") if e["vehicle"] == 0)
+    assert counters["setpoint_rejected"] >= 60
 
 
 def _scripted_run(tmp_path: Path, tag: str) -> Path:

@@ -6,7 +6,6 @@ A real ``loadshare plant`` subprocess on free loopback ports; pymavlink clients 
 from __future__ import annotations
 
 import math
-import re
 import socket
 import subprocess
 import sys
@@ -16,6 +15,7 @@ import pytest
 from plant_helpers import Client, PlantProcess, write_scenario
 
 from loadshare.bridge.autopilots import Px4Mode
+from loadshare.bridge.events import read_events
 
 pytestmark = pytest.mark.integration
 
@@ -184,7 +184,8 @@ def test_params_and_mission(plant):
 
 def test_garbage_and_wrong_targets_counted(tmp_path):
     path, off, loc = write_scenario(tmp_path / "s.toml", n=3)
-    proc = PlantProcess(path, "--lockstep", log_path=tmp_path / "plant.log")
+    events = tmp_path / "plant.events.jsonl"
+    proc = PlantProcess(path, "--lockstep", "--events", str(events), log_path=tmp_path / "plant.log")
     c = Client(off + 1)
     try:
         c.heartbeat()
@@ -203,9 +204,7 @@ def test_garbage_and_wrong_targets_counted(tmp_path):
     finally:
         c.close()
         assert proc.stop() == 0
-    text = proc.log_text()
-    line = next(ln for ln in text.splitlines() if "event=counters vehicle=1" in ln)
-    counts = {k: int(v) for k, v in re.findall(r"(\w+)=(\d+)", line.split("vehicle=1", 1)[1])}
+    counts = next(e["counters"] for e in read_events(events) if e["event"] == "counters" and e["vehicle"] == 1)
     assert counts.get("wrong_target") == 2
     assert counts.get("bad_data", 0) + counts.get("truncated", 0) >= 3
 
