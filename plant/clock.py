@@ -31,7 +31,8 @@ at Ts/speed of wall time; otherwise they follow the answers at once. Details:
   :data:`RECENT_STAMPS` steps counts towards :data:`PACE_AFTER` in a row, after which the vehicle
   is *paced*: its client does not echo stamps (MAVSDK, MAVProxy, a plain pymavlink script), it
   is no longer waited for, its setpoints apply on receipt, and time runs in real time while it
-  is active (``paced_realtime`` note + a STATUSTEXT). Echoing the current stamp again rejoins.
+  is active (``paced_realtime`` note + a STATUSTEXT). :data:`REJOIN_AFTER` setpoints in a row that
+  echo the current stamp put it back into lockstep (``rejoin``).
 * Watchdog: a vehicle waited for longer than ``watchdog_s`` of wall time is unresponsive (not
   waited for, ``watchdog`` note + STATUSTEXT) until its next setpoint (``rejoin``).
 * Before the gate, time stands still at the current stamp (re-served every Ts of wall time)
@@ -75,6 +76,7 @@ __all__ = [
     "OVERRUN_S",
     "PACE_AFTER",
     "RECENT_STAMPS",
+    "REJOIN_AFTER",
 ]
 
 HELD, RUNNING, LINGER, DONE = "held", "running", "linger", "done"
@@ -92,6 +94,8 @@ PACE_AFTER = 5
 """Lockstep: setpoints in a row that echo no recent stamp before a vehicle is paced in real time."""
 RECENT_STAMPS = 256
 """Lockstep: how many published stamps count as echoes (older or unknown stamps are not)."""
+REJOIN_AFTER = 3
+"""Lockstep: setpoints in a row that echo the current stamp before a paced vehicle is waited for again."""
 
 _INFO = mavlink.MAV_SEVERITY_INFO
 _WARNING = mavlink.MAV_SEVERITY_WARNING
@@ -244,6 +248,7 @@ class Clock:
         self.paced = [False] * n
         """Lockstep: the client does not echo stamps; paced in real time, not waited for."""
         self._non_echo = [0] * n
+        self._echoes = [0] * n  # paced vehicle: its setpoints in a row that echoed the current stamp
         self._waited: set[int] = set()  # active, not answered, responsive, not paced, not cut
         self._n_answered = 0  # active vehicles that answered the current stamp
         self._paced_active: set[int] = set()
@@ -293,16 +298,21 @@ class Clock:
             self._refresh(i)
         if stamp_ms == self.stamp_ms:
             self._non_echo[i] = 0
+            if self.paced[i]:
+                # a stamp of its own clock may equal ours by chance: rejoin after a run of echoes
+                self._echoes[i] += 1
+                if self._echoes[i] < REJOIN_AFTER:
+                    return APPLY
+                self.paced[i] = False
+                self._out.append(Note("rejoin", {"vehicle": i, "t": self.t}))
             # only an active vehicle's setpoint answers (its client controls it): a lifecycle
             # stream stamped like the held stamp before activation does not
             if active and not self.answered[i]:
                 self.answered[i] = True
                 self._n_answered += 1
-            if self.paced[i]:
-                self.paced[i] = False
-                self._out.append(Note("rejoin", {"vehicle": i, "t": self.t}))
             self._refresh(i)
             return ANSWER
+        self._echoes[i] = 0
         if not active or self.paced[i]:
             # an inactive vehicle (u = 0) takes its client's lifecycle stream, so a restarted
             # agent can prove its stream and re-enter offboard mid-run; a paced one its commands

@@ -65,7 +65,7 @@ class Runner:
             if isinstance(a, Publish) and a.stamp_ms == self.clock.stamp_ms:  # earlier ones: late answers
                 for i in sorted(self.answer):
                     if self.clock.active[i]:
-                        assert self.clock.on_setpoint(i, a.stamp_ms) == ANSWER
+                        assert self.clock.on_setpoint(i, a.stamp_ms) in (ANSWER, APPLY)  # APPLY: paced
         return acts
 
     def run(self, seconds: float, dt: float = 0.001):
@@ -160,10 +160,14 @@ def test_a_client_that_does_not_echo_is_paced_in_real_time():
     advances = r.steps()
     assert len(advances) == pytest.approx(100, abs=2) and all(a.held for a in advances)
     assert clock.stamp_ms == pytest.approx(1000, abs=20)
-    # echoing the current stamp puts it back into lockstep
-    t = clock.t
-    assert clock.on_setpoint(1, clock.stamp_ms) == ANSWER and not clock.paced[1]
-    assert _notes(clock.update(r.now, fleet), "rejoin") == [{"vehicle": 1, "t": t}]
+    # one stamp of its own clock that equals ours by chance does not make it a lockstep client
+    assert clock.on_setpoint(1, clock.stamp_ms) == APPLY and clock.paced[1]
+    assert clock.on_setpoint(1, 5) == APPLY
+    # echoing the current stamp REJOIN_AFTER times in a row puts it back into lockstep
+    r.answer.add(1)
+    r.acts = []
+    r.run(0.1)
+    assert not clock.paced[1] and [n["vehicle"] for n in _notes(r.acts, "rejoin")] == [1]
 
 
 def test_paced_vehicle_keeps_the_experiment_in_real_time():
