@@ -1,117 +1,20 @@
-"""Helpers for tests of the plant process: temporary scenarios, a plant subprocess, pymavlink clients.
+"""Helpers for tests of the plant process: pymavlink clients, a scripted multi-vehicle driver.
 
-Used by ``tests/test_plant_*.py``; real processes and real UDP on loopback.
+Used by ``tests/test_plant_*.py``; real processes and real UDP on loopback. Scenarios on
+private ports, the plant subprocess and free ports come from the public testing API
+(:mod:`loadshare.tools.pytest_plugin`, one home for them), re-exported here for the tests.
 """
 
 from __future__ import annotations
 
-import os
-import random
 import select
-import socket
-import subprocess
-import sys
 import time
-import tomllib
 from pathlib import Path
 
 from loadshare.bridge.mav import mavutil
+from loadshare.tools.pytest_plugin import PlantProcess, free_port_block, isolated_scenario, write_scenario
 
 __all__ = ["write_scenario", "PlantProcess", "Client", "Driver", "free_port_block", "isolated_scenario", "SCENARIOS"]
-
-
-
-def free_port_block(count: int, lo: int = 24000, hi: int = 30000, tcp: bool = False) -> int:
-    """A base port such that ``count`` consecutive UDP (and with ``tcp``, TCP) ports are free on 127.0.0.1 (best effort)."""
-    rng = random.Random(os.getpid() ^ int(time.time() * 1e6))
-    kinds = (socket.SOCK_DGRAM, socket.SOCK_STREAM) if tcp else (socket.SOCK_DGRAM,)
-    for _ in range(200):
-        base = rng.randrange(lo, hi - count)
-        socks = []
-        try:
-            for p in range(base, base + count):
-                for kind in kinds:
-                    s = socket.socket(socket.AF_INET, kind)
-                    socks.append(s)
-                    s.bind(("127.0.0.1", p))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port block")
-
-
-def write_scenario(
-    path: Path,
-    n: int = 3,
-    dialect: str = "px4",
-    present: bool = True,
-    attitude: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0),
-    duration_s: float = 30.0,
-    rate_hz: float = 100.0,
-    extra: str = "",
-) -> tuple[Path, int, int]:
-    """Write a small scenario with free ports. Returns (path, offboard_base, local_base)."""
-    base = free_port_block(2 * n + 2)
-    off, loc = base, base + n + 1
-    text = f"""
-[scenario]
-name = "plant-test"
-duration_s = {duration_s}
-seed = 3
-
-[payload]
-initial_attitude = [{", ".join(repr(float(x)) for x in attitude)}]
-present = {"true" if present else "false"}
-
-[formation]
-n = {n}
-
-[control]
-rate_hz = {rate_hz}
-
-[network]
-offboard_base_port = {off}
-local_base_port = {loc}
-gcs_port = 0
-dialect = "{dialect}"
-{extra}
-"""
-    path.write_text(text)
-    return path, off, loc
-
-
-class PlantProcess:
-    """``loadshare plant`` as a subprocess; always ``stop()`` it (fixtures do)."""
-
-    def __init__(self, scenario: Path, *args: str, log_path: Path | None = None):
-        self.log_path = log_path
-        self._log = open(log_path, "wb") if log_path else subprocess.DEVNULL
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "loadshare.tools.cli", "plant", str(scenario), *args],
-            stdout=subprocess.DEVNULL,
-            stderr=self._log,
-        )
-
-    def wait(self, timeout: float) -> int:
-        return self.proc.wait(timeout)
-
-    def stop(self) -> int | None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        if self._log is not subprocess.DEVNULL:
-            self._log.close()
-        return self.proc.returncode
-
-    def log_text(self) -> str:
-        return self.log_path.read_text(errors="replace") if self.log_path else ""
 
 
 class Client:
@@ -246,24 +149,3 @@ class Driver:
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
-
-
-def isolated_scenario(src: Path, dst_dir: Path, **overrides: str) -> Path:
-    """Copy a scenario file and give it a private block of ports (UDP vehicles, TCP Zenoh, no GCS).
-
-    ``overrides``: extra ``key = value`` lines (TOML literals) for [network].
-    """
-    n = tomllib.loads(src.read_text())["formation"]["n"]
-    n = max(n, 16)
-    base = free_port_block(3 * n + 3, lo=30000, hi=60000, tcp=True)
-    lines = [
-        "",
-        "[network]",
-        f"offboard_base_port = {base}",
-        f"local_base_port = {base + n + 1}",
-        f"zenoh_base_port = {base + 2 * n + 2}",
-        "gcs_port = 0",
-    ] + [f"{k} = {v}" for k, v in overrides.items()]
-    dst = dst_dir / src.name
-    dst.write_text(src.read_text() + "\n".join(lines) + "\n")
-    return dst
