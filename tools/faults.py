@@ -1,9 +1,10 @@
 """``loadshare run`` fault glue: agent kill/restart, recovery figures; and the loss/latency sweep tool.
 
-* :class:`FaultDirector` kills agent ``faults.kill_agent`` with SIGKILL when the plant's truth
-  reaches ``faults.kill_at_s`` and starts it again at ``faults.restart_at_s`` (sim time seen in
-  truth.csv). The restarted agent rediscovers its vehicle, runs its lifecycle (offboard/guided)
-  and rejoins; it is stopped with SIGTERM at the end of the scenario.
+* :class:`FaultDirector` kills agent ``faults.kill_agent`` (alone in its process) with SIGKILL
+  when the plant's truth reaches ``faults.kill_at_s`` and starts it again at
+  ``faults.restart_at_s`` (sim time seen in truth.csv). The restarted agent rediscovers its
+  vehicle, runs its lifecycle (offboard/guided) and rejoins; it is stopped with SIGTERM at the
+  end of the scenario. Its return is read from the plant's ``mode`` events.
 * :func:`recovery_time`: sim seconds from a time until the max formation error and the attitude
   error are below thresholds for good.
 * ``python -m loadshare.tools.faults sweep SCENARIO ...``: ``loadshare run`` over a grid of Zenoh
@@ -65,17 +66,23 @@ def _outage_errors(tr, sc, t_kill: float, t_back: float) -> dict[str, float]:
 class FaultDirector:
     """Kill / restart of one agent during ``loadshare run`` (see the module notes).
 
+    The agent runs alone in its agent host process (``loadshare run`` keeps it out of the
+    shared hosts), so the kill takes nothing else down; the restart starts the same
+    process again as ``<name>-restart`` with its own log and events file.
+
     Parameters
     ----------
     swarm : loadshare.tools.run.Swarm
-        The running swarm (its ``agent_argv(i)`` and ``_spawn`` are used).
+        The running swarm (its ``host_of``, ``spawn_agents``, ``agents`` and ``retired`` are used).
     """
 
     def __init__(self, swarm):
         self.swarm = swarm
         self.f = swarm.sc.faults
-        self.killed: list = []
+        self.killed = None
+        """The agent host process that was killed (None before)."""
         self.restarted = None
+        """The process started in its place (None before)."""
         self.events: dict[str, float] = {}
 
     @property
@@ -86,18 +93,18 @@ class FaultDirector:
         """Act on the latest sim time ``t`` [s] of the truth."""
         if not self.active or t is None:
             return
-        i = self.f.kill_agent
         sw = self.swarm
-        if not self.killed and t >= self.f.kill_at_s:
-            child = next(c for c in sw.agents if c.name == f"agent{i}")
+        if self.killed is None and t >= self.f.kill_at_s:
+            child = sw.host_of(self.f.kill_agent)
             if child.proc.poll() is None:
                 child.proc.send_signal(signal.SIGKILL)
                 child.proc.wait()
-            self.killed.append(child)
+            self.killed = child
             sw.agents.remove(child)  # its exit status -9 is the fault, not a failure
+            sw.retired.append(child)
             self.events["killed_at_s"] = t
-        elif self.killed and self.restarted is None and 0 <= self.f.restart_at_s <= t:
-            self.restarted = sw._spawn(f"agent{i}-restart", sw.agent_argv(i))
+        elif self.killed is not None and self.restarted is None and 0 <= self.f.restart_at_s <= t:
+            self.restarted = sw.spawn_agents(f"{self.killed.name}-restart", self.killed.agents)
             sw.agents.append(self.restarted)
             self.events["restarted_at_s"] = t
         if self.restarted is not None and t >= sw.sc.duration_s - 0.5 * sw.sc.control_period_s:
@@ -106,19 +113,16 @@ class FaultDirector:
                 self.restarted.proc.send_signal(signal.SIGTERM)
                 self.events["end_sent"] = t
 
-    def close_logs(self) -> None:
-        """Close the logs of killed processes."""
-        for c in self.killed:
-            c.log.close()
+    def summary(self, tr, sc, mode_events: list[dict[str, Any]]) -> dict[str, Any]:
+        """``faults`` entry of summary.json: kill/restart times, rejoin, recovery time.
 
-    def summary(self, tr, sc, plant_events) -> dict[str, Any]:
-        """``faults`` entry of summary.json: kill/restart times, rejoin, recovery time."""
+        ``mode_events`` are the plant's ``mode`` events ({vehicle, t, mode}).
+        """
         out: dict[str, Any] = {"agent": self.f.kill_agent, **{k: v for k, v in self.events.items() if k != "end_sent"}}
-        i = str(self.f.kill_agent)
         t0 = self.events.get("restarted_at_s")
-        back = [float(f["t"]) for e, f in plant_events
-                if e == "mode" and f.get("vehicle") == i and f.get("mode") in ("OFFBOARD", "GUIDED")
-                and t0 is not None and float(f.get("t", -1)) >= t0 - 1e-9]
+        back = [float(e["t"]) for e in mode_events
+                if t0 is not None and e.get("vehicle") == self.f.kill_agent and e.get("mode") in ("OFFBOARD", "GUIDED")
+                and float(e.get("t", -1.0)) >= t0 - 1e-9]
         if back:
             # sim time keeps running while the new process starts (the plant stops waiting for a
             # silent vehicle), so recovery is counted from the vehicle's return to offboard/guided

@@ -1,16 +1,23 @@
 """``loadshare run SCENARIO``: plant, n agents and their Zenoh sessions, recorded and reported.
 
-The run starts ``loadshare plant`` and one ``loadshare agent`` per AM as real
-subprocesses (each agent with its own Zenoh peer session), waits until every
-vehicle is armed in offboard/guided (the plant's start gate), follows the run,
-stops everything it started (and only that), then writes into ``--out DIR``:
+The run starts ``loadshare plant`` and the agents as real subprocesses: K agent host
+processes (``loadshare agent --id a --id b …``; every agent keeps its own MAVLink link and
+Zenoh identity), K chosen for the machine (:func:`default_agent_hosts`) or set with
+``--agent-hosts K`` (K = n: one process per agent). An agent that a fault kills and restarts
+runs in a process of its own. The run waits until every vehicle is armed in offboard/guided
+(the plant's start gate), follows the run, stops everything it started (and only that),
+then writes into ``--out DIR``:
 
 * ``summary.json`` — the reference run's metric keys plus ``mode``, ``wall_s``,
-  ``realtime_factor``, ``vehicles`` (per-vehicle setpoint counts and losses),
-  ``deviation_from_reference`` and ``reference_metrics`` (the in-process
-  reference of the same scenario, computed in the same invocation), ``interrupted``;
+  ``realtime_factor``, ``startup_s``, ``vehicles`` (per-vehicle setpoint counts and losses),
+  ``agents`` (each agent's summary counters), ``agent_hosts`` / ``agents_per_host`` /
+  ``agent_host_ids`` (the layout that ran), ``deviation_from_reference`` and
+  ``reference_metrics`` (the in-process reference of the same scenario, computed in the
+  same invocation), ``interrupted``;
 * ``truth.csv`` (the plant's ground truth), ``vehicle{i}.tlog`` (one per vehicle
-  link), ``plant.log`` and ``agent{i}.log``;
+  link), ``plant.log`` and ``agents{k}.log`` (human-readable logs), ``plant.events.jsonl``
+  and ``agents{k}.events.jsonl`` (the processes' structured events, which is all this
+  module reads of them);
 * ``states.png``, ``trajectories.png`` and ``report.md``.
 
 A process that fails makes the run exit with status 1 and a message naming the
@@ -27,19 +34,20 @@ import dataclasses
 import json
 import math
 import os
-import re
 import shlex
 import signal
 import socket
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
 
 from loadshare.bridge.errors import UserError
+from loadshare.bridge.events import EventReader
 from loadshare.bridge.ports import layout
 from loadshare.bridge.records import Trajectory, load_truth
 from loadshare.bridge.scenario import Scenario, add_override_arguments, scenario_from_args
@@ -51,10 +59,7 @@ from loadshare.tools.reference import run_reference
 from loadshare.tools.reference_cli import write_summary
 from loadshare.tools.report import metrics_table, save_scenario, write_report
 
-__all__ = ["add_arguments", "run", "Swarm"]
-
-_EVENT = re.compile(r"event=(\w+)")
-_FIELD = re.compile(r"(\w+)=(\"[^\"]*\"|\S+)")
+__all__ = ["add_arguments", "run", "Swarm", "default_agent_hosts", "plan_agent_hosts", "vehicle_counters"]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -74,8 +79,54 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stall-timeout", type=float, default=60.0, metavar="S",
                    help="fail when simulated time does not advance for S wall seconds (default 60)")
     p.add_argument("--no-reference", action="store_true", help="skip the in-process reference comparison")
+    p.add_argument("--agent-hosts", type=int, default=None, metavar="K",
+                   help="agent host processes (default: one per CPU core but one, at most n; K = n: one process per agent)")
     p.add_argument("--agent-arg", action="append", default=[], metavar="ARG",
-                   help="extra argument for every agent (repeatable; e.g. --agent-arg=--mavlink=...)")
+                   help="extra argument for every agent process (repeatable; e.g. --agent-arg=--realtime-wait=0)")
+
+
+def default_agent_hosts(n: int, cpus: int | None) -> int:
+    """Agent host processes for ``n`` agents on a machine with ``cpus`` cores: one per core but one, at least 1.
+
+    The plant steps every vehicle and waits for all of them, so it keeps a core of its own;
+    each other core runs one event loop serving its share of the agents.
+    """
+    return max(1, min(n, (cpus or 1) - 1))
+
+
+def plan_agent_hosts(n: int, hosts: int | None, cpus: int | None, isolated: Sequence[int] = ()) -> list[tuple[int, ...]]:
+    """The agent ids of each agent host process, ordered by their first id.
+
+    Parameters
+    ----------
+    n : int
+        Number of agents (ids 0 … n-1).
+    hosts : int or None
+        Host processes for the agents that share processes (None: :func:`default_agent_hosts`);
+        more than there are such agents means one process each.
+    cpus : int or None
+        Cores of the machine (``os.cpu_count()``).
+    isolated : sequence of int
+        Agents that run alone in their own process (a fault kills and restarts them).
+
+    Returns
+    -------
+    list of tuple of int
+        Contiguous, balanced groups of the shared agents (sizes differ by at most one) and
+        one group per isolated agent.
+    """
+    alone = sorted({i for i in isolated if 0 <= i < n})
+    shared = [i for i in range(n) if i not in alone]
+    groups: list[tuple[int, ...]] = [(i,) for i in alone]
+    if shared:
+        k = default_agent_hosts(len(shared), cpus) if hosts is None else max(1, min(hosts, len(shared)))
+        size, extra = divmod(len(shared), k)
+        at = 0
+        for j in range(k):
+            m = size + (1 if j < extra else 0)
+            groups.append(tuple(shared[at:at + m]))
+            at += m
+    return sorted(groups, key=lambda g: g[0])
 
 
 def _check_ports_free(sc: Scenario) -> None:
@@ -115,12 +166,25 @@ def _die_with_parent() -> None:  # pragma: no cover - runs in the child before e
 
 @dataclasses.dataclass
 class Child:
-    """One started process and its log."""
+    """One started process, its log and its structured events."""
 
     name: str
     proc: subprocess.Popen
     log_path: Path
     log: IO[str]
+    events: EventReader
+    """Its ``--events`` file, read incrementally."""
+    agents: tuple[int, ...] = ()
+    """Agent ids it hosts (empty for the plant)."""
+
+    def label(self) -> str:
+        """``agents0 (agents 0-3)`` for messages."""
+        if not self.agents:
+            return self.name
+        a = self.agents
+        contiguous = len(a) >= 4 and a[-1] - a[0] == len(a) - 1
+        ids = f"{a[0]}–{a[-1]}" if contiguous else ", ".join(map(str, a))
+        return f"{self.name} (agent{'s' if len(self.agents) > 1 else ''} {ids})"
 
     def tail(self, lines: int = 8) -> str:
         """The last lines of its log."""
@@ -208,14 +272,38 @@ class TruthTail:
 
 
 class Swarm:
-    """The processes of one run."""
+    """The processes of one run: the plant and the agent host processes, with their events.
+
+    Parameters
+    ----------
+    sc : Scenario
+        The effective scenario (overrides applied).
+    scenario_file : str
+        The scenario file the processes load (with the same overrides on their command line).
+    out : path
+        Run directory.
+    args : argparse.Namespace
+        ``loadshare run`` options.
+    """
 
     def __init__(self, sc: Scenario, scenario_file: str, out: Path, args: argparse.Namespace):
         self.sc, self.file, self.out, self.args = sc, scenario_file, out, args
         self.plant: Child | None = None
         self.agents: list[Child] = []
+        """Agent host processes that count (a killed one is taken out by the fault director)."""
+        self.retired: list[Child] = []
+        """Agent host processes killed by a fault (their events still count)."""
+        self.hosts = plan_agent_hosts(sc.n, args.agent_hosts, os.cpu_count(),
+                                      isolated=[sc.faults.kill_agent] if sc.faults.kill_agent >= 0 else [])
+        """Agent ids of each agent host process k (``agents{k}``)."""
         self.gate_wall: float | None = None
-        self.end_seen = False
+        """``time.monotonic()`` of the plant's start gate (None before)."""
+        self.gate_unix: float | None = None
+        """Unix time of the plant's start gate (its event's ``wall_unix_s``)."""
+        self.active: set[int] = set()
+        """Vehicles the plant reports active (before the gate)."""
+        self.agent_failures: list[str] = []
+        """One line per agent that exited with an error (from its ``exit`` / ``lifecycle_failed`` events)."""
         self.director = FaultDirector(self)
         """Kill/restart faults (tools/faults.py)."""
 
@@ -232,13 +320,21 @@ class Swarm:
             extra += ["--mavlink-key", str(Path(a.mavlink_key).resolve())]
         return extra
 
-    def agent_argv(self, i: int) -> list[str]:
-        """Command line of agent ``i``."""
-        mode = "--lockstep" if self.args.lockstep else "--realtime"
-        return ([sys.executable, "-m", "loadshare.tools.cli", "agent", "--id", str(i), "--scenario", self.file, mode]
+    def _mode(self) -> str:
+        return "--lockstep" if self.args.lockstep else "--realtime"
+
+    def agent_argv(self, ids: Sequence[int], events: Path) -> list[str]:
+        """Command line of an agent host process for agents ``ids`` writing its events to ``events``."""
+        return ([sys.executable, "-m", "loadshare.tools.cli", "agent"] + [x for i in ids for x in ("--id", str(i))]
+                + ["--scenario", self.file, self._mode(), "--events", str(events)]
                 + self._overrides() + list(self.args.agent_arg))
 
-    def _spawn(self, name: str, argv: list[str]) -> Child:
+    def spawn_agents(self, name: str, ids: Sequence[int]) -> Child:
+        """Start an agent host process ``name`` for agents ``ids`` (log ``name.log``, events ``name.events.jsonl``)."""
+        events = self.out / f"{name}.events.jsonl"
+        return self._spawn(name, self.agent_argv(ids, events), events, tuple(ids))
+
+    def _spawn(self, name: str, argv: list[str], events: Path, agents: tuple[int, ...] = ()) -> Child:
         log_path = self.out / f"{name}.log"
         log = open(log_path, "w", encoding="utf-8", buffering=1)
         log.write("# " + shlex.join(argv) + "\n")
@@ -247,44 +343,59 @@ class Swarm:
             argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
             start_new_session=True, preexec_fn=_die_with_parent,
         )
-        return Child(name, proc, log_path, log)
+        return Child(name, proc, log_path, log, EventReader(events), agents)
 
     def start(self) -> None:
-        """Start the plant, then every agent."""
-        base = [sys.executable, "-m", "loadshare.tools.cli"]
-        mode = "--lockstep" if self.args.lockstep else "--realtime"
-        plant_argv = base + ["plant", self.file, mode, "--out", str(self.out)] + self._overrides()
+        """Start the plant, then every agent host process."""
+        events = self.out / "plant.events.jsonl"
+        plant_argv = ([sys.executable, "-m", "loadshare.tools.cli", "plant", self.file, self._mode(), "--out", str(self.out),
+                       "--events", str(events)] + self._overrides())
         if not self.args.lockstep:
             plant_argv += ["--speed", repr(self.args.speed)]
         if self.args.dialect:
             plant_argv += ["--dialect", self.args.dialect]
-        self.plant = self._spawn("plant", plant_argv)
-        for i in range(self.sc.n):
-            self.agents.append(self._spawn(f"agent{i}", self.agent_argv(i)))
+        self.plant = self._spawn("plant", plant_argv, events)
+        for k, ids in enumerate(self.hosts):
+            self.agents.append(self.spawn_agents(f"agents{k}", ids))
+
+    def host_of(self, agent: int) -> Child:
+        """The running process that hosts ``agent``."""
+        return next(c for c in self.agents if agent in c.agents)
 
     @property
     def children(self) -> list[Child]:
-        """Every started process."""
+        """Every started process that counts (the plant and the agent hosts not killed by a fault)."""
         return ([self.plant] if self.plant else []) + self.agents
 
-    def plant_events(self) -> list[tuple[str, dict[str, str]]]:
-        """Structured events from plant.log."""
-        out = []
-        if not self.plant:
-            return out
-        try:
-            text = self.plant.log_path.read_text(errors="replace")
-        except OSError:
-            return out
-        for line in text.splitlines():
-            m = _EVENT.search(line)
-            if m:
-                fields = {k: v.strip('"') for k, v in _FIELD.findall(line)}
-                out.append((m.group(1), fields))
-        return out
+    def poll_events(self) -> None:
+        """Read what every process appended to its events and act on it (gate, activity, agent failures)."""
+        if self.plant is not None:
+            for e in self.plant.events.poll():
+                kind = e["event"]
+                if kind == "gate_open" and self.gate_unix is None:
+                    self.gate_unix = float(e["wall_unix_s"])
+                    self.gate_wall = time.monotonic() - max(0.0, time.time() - self.gate_unix)
+                elif kind == "vehicle_active":
+                    self.active.add(int(e["vehicle"]))
+                elif kind == "vehicle_inactive":
+                    self.active.discard(int(e["vehicle"]))
+        for c in self.agents:
+            for e in c.events.poll():
+                if e["event"] == "exit" and e.get("code") not in (0, None):
+                    reasons = [f["reason"] for f in c.events.named("lifecycle_failed") if f.get("agent") == e.get("agent")]
+                    self.agent_failures.append(f"agent {e.get('agent')} in {c.name} exited with code {e.get('code')}"
+                                               + (f": {reasons[-1]}" if reasons else ""))
+
+    def plant_events(self, name: str) -> list[dict[str, Any]]:
+        """The plant's events named ``name`` read so far."""
+        return self.plant.events.named(name) if self.plant else []
+
+    def agent_events(self, name: str) -> list[dict[str, Any]]:
+        """Every agent event named ``name`` read so far (killed and restarted processes included)."""
+        return [e for c in self.retired + self.agents for e in c.events.named(name)]
 
     def stop(self, grace_s: float = 8.0) -> None:
-        """Stop agents (SIGTERM), then the plant, then SIGKILL whatever is left."""
+        """Stop agents (SIGTERM), then the plant, then SIGKILL whatever is left; read the last events."""
         for group in (self.agents, [self.plant] if self.plant else []):
             for c in group:
                 if c.proc.poll() is None:
@@ -299,9 +410,10 @@ class Swarm:
                 except subprocess.TimeoutExpired:
                     c.proc.kill()
                     c.proc.wait()
-        for c in self.children:
+        for c in self.children + self.retired:
             c.log.close()
-        self.director.close_logs()
+            c.events.poll()
+            c.events.close()
 
     def wait_end(self, timeout_s: float) -> None:
         """Wait for every process to end by itself (bounded)."""
@@ -312,25 +424,25 @@ class Swarm:
             except subprocess.TimeoutExpired:
                 return
 
+    def layout(self) -> dict[str, Any]:
+        """``agent_hosts``, ``agents_per_host``, ``agent_host_ids`` of summary.json: the layout that ran."""
+        return {"agent_hosts": len(self.hosts), "agents_per_host": [len(g) for g in self.hosts],
+                "agent_host_ids": [list(g) for g in self.hosts]}
+
 
 class _Interrupted(Exception):
     pass
 
 
-def _vehicle_counters(events: list[tuple[str, dict[str, str]]]) -> dict[str, dict[str, Any]]:
-    out: dict[str, dict[str, Any]] = {}
-    for name, f in events:
-        if name == "counters" and "vehicle" in f:
-            vals: dict[str, Any] = {}
-            for k, v in f.items():
-                if k in ("vehicle", "event", "t"):
-                    continue
-                try:
-                    vals[k] = int(v)
-                except ValueError:
-                    vals[k] = v
-            out[f["vehicle"]] = vals
-    return out
+def vehicle_counters(events: list[dict[str, Any]]) -> dict[str, dict[str, int]]:
+    """``vehicles`` of summary.json: vehicle index (str) -> counters, from the plant's ``counters`` events."""
+    return {str(e["vehicle"]): dict(e.get("counters") or {}) for e in events if "vehicle" in e}
+
+
+def _agent_summaries(events: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """``agents`` of summary.json: agent id (str) -> its last ``summary`` event's fields."""
+    skip = {"event", "source", "wall_unix_s", "agent"}
+    return {str(e["agent"]): {k: v for k, v in e.items() if k not in skip} for e in events if "agent" in e}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -343,6 +455,8 @@ def run(args: argparse.Namespace) -> int:
     for name in ("startup_timeout", "stall_timeout"):
         if not getattr(args, name) > 0:
             raise UserError(f"--{name.replace('_', '-')} must be > 0")
+    if args.agent_hosts is not None and args.agent_hosts < 1:
+        raise UserError(f"--agent-hosts {args.agent_hosts} must be >= 1")
     try:
         for i in range(sc.n):
             key_for(sc, i)
@@ -362,7 +476,7 @@ def run(args: argparse.Namespace) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     tail = TruthTail(out / "truth.csv", sc)
-    t_start = time.monotonic()
+    t_start, t_start_unix = time.monotonic(), time.time()
     try:
         try:
             swarm.start()
@@ -383,8 +497,9 @@ def run(args: argparse.Namespace) -> int:
             bad = [c for c in swarm.children if c.proc.returncode not in (0,)]
             if bad:
                 c = bad[0]
-                failure = f"{c.name} exited with status {c.proc.returncode}; last log lines:\n{c.tail()}"
-        summary = _report(sc, out, swarm, args, wall, interrupted, failure)
+                failure = f"{c.label()} exited with status {c.proc.returncode}; last log lines:\n{c.tail()}"
+        startup = swarm.gate_unix - t_start_unix if swarm.gate_unix is not None else None
+        summary = _report(sc, out, swarm, args, wall, startup, interrupted, failure)
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -404,6 +519,20 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _failed_process(swarm: Swarm) -> str | None:
+    """A failure message for a process that exited with an error, or for an agent that did."""
+    for c in swarm.children:
+        code = c.proc.poll()
+        if code is not None and code != 0:
+            c.events.poll()
+            swarm.poll_events()
+            why = "".join(f"\n  {x}" for x in swarm.agent_failures)
+            return f"{c.label()} exited with status {code}{why}; last log lines:\n{c.tail()}"
+    if swarm.agent_failures:
+        return swarm.agent_failures[0]
+    return None
+
+
 def _follow(swarm: Swarm, tail: TruthTail, progress: Progress, args: argparse.Namespace, t_start: float) -> str | None:
     """Watch the run until the plant ends; returns a failure message or None."""
     sc = swarm.sc
@@ -411,21 +540,17 @@ def _follow(swarm: Swarm, tail: TruthTail, progress: Progress, args: argparse.Na
     while True:
         time.sleep(0.05)
         now = time.monotonic()
-        for c in swarm.children:
-            code = c.proc.poll()
-            if code is not None and code != 0:
-                return f"{c.name} exited with status {code}; last log lines:\n{c.tail()}"
+        swarm.poll_events()
+        failed = _failed_process(swarm)
+        if failed:
+            return failed
         if swarm.gate_wall is None:
-            events = swarm.plant_events()
-            if any(e == "gate_open" for e, _ in events):
-                swarm.gate_wall = now
-                last_advance = now
-            elif now - t_start > args.startup_timeout:
+            last_advance = now
+            if now - t_start > args.startup_timeout:
                 return (f"not every vehicle became active within {args.startup_timeout:g} s "
-                        f"(plant log: {swarm.plant.log_path if swarm.plant else '?'}); plant log tail:\n"
-                        + (swarm.plant.tail() if swarm.plant else ""))
-            else:
-                progress.show(f"[{now - t_start:5.1f} s] waiting for {sc.n} vehicles to become active …")
+                        f"({len(swarm.active)} of {sc.n} did; plant log: {swarm.plant.log_path if swarm.plant else '?'}); "
+                        "plant log tail:\n" + (swarm.plant.tail() if swarm.plant else ""))
+            progress.show(f"[{now - t_start:5.1f} s] waiting for {sc.n} vehicles to become active ({len(swarm.active)} active) …")
         tail.poll()
         st = tail.status()
         swarm.director.poll(None if st is None or swarm.gate_wall is None else st[0])
@@ -441,31 +566,36 @@ def _follow(swarm: Swarm, tail: TruthTail, progress: Progress, args: argparse.Na
             return f"simulated time stopped at t = {last_t:.3f} s for {args.stall_timeout:g} s; plant log tail:\n" + (swarm.plant.tail() if swarm.plant else "")
 
 
-def _report(sc: Scenario, out: Path, swarm: Swarm, args: argparse.Namespace, wall: float, interrupted: bool, failure: str | None) -> dict[str, Any] | None:
+def _report(sc: Scenario, out: Path, swarm: Swarm, args: argparse.Namespace, wall: float, startup_s: float | None,
+            interrupted: bool, failure: str | None) -> dict[str, Any] | None:
     """Summary, figures and report from whatever the run left."""
 
     try:
         tr = load_truth(out / "truth.csv")
     except (OSError, ValueError):
         tr = None
+    mode = "lockstep" if args.lockstep else "realtime"
     if tr is None or len(tr.t) < 2:
         (out / "summary.json").write_text(json.dumps({
-            "scenario": sc.name, "n": sc.n, "mode": "lockstep" if args.lockstep else "realtime",
-            "interrupted": interrupted, "failure": failure, "samples": 0 if tr is None else len(tr.t),
+            "scenario": sc.name, "n": sc.n, "mode": mode, "interrupted": interrupted, "failure": failure,
+            "samples": 0 if tr is None else len(tr.t), "startup_s": startup_s, **swarm.layout(),
         }, indent=2) + "\n")
         return None
     extra: dict[str, Any] = {
-        "mode": "lockstep" if args.lockstep else "realtime",
+        "mode": mode,
         "wall_s": wall,
         "realtime_factor": float(tr.t[-1]) / wall if wall > 0 else None,
+        "startup_s": startup_s,
         "interrupted": interrupted,
         "failure": failure,
         "overrides": {k: v for k, v in (("n", args.n), ("duration_s", args.duration)) if v is not None},
-        "vehicles": _vehicle_counters(swarm.plant_events()),
+        "vehicles": vehicle_counters(swarm.plant_events("counters")),
+        "agents": _agent_summaries(swarm.agent_events("summary")),
+        **swarm.layout(),
         "exit_codes": {c.name: c.proc.returncode for c in swarm.children},
     }
     if swarm.director.active:
-        extra["faults"] = swarm.director.summary(tr, sc, swarm.plant_events())
+        extra["faults"] = swarm.director.summary(tr, sc, swarm.plant_events("mode"))
     ref_metrics = None
     if not args.no_reference:
         ref = run_reference(sc)
