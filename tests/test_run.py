@@ -12,12 +12,14 @@ from pathlib import Path
 
 import pytest
 from plant_helpers import SCENARIOS, isolated_scenario
-from pymavlink import mavutil
 
+from loadshare.bridge.events import read_events
+from loadshare.bridge.mav import mavutil
 from loadshare.bridge.records import load_truth
+from loadshare.tools.run import default_agent_hosts, plan_agent_hosts, vehicle_counters
 
 CLI = [sys.executable, "-m", "loadshare.tools.cli"]
-pytestmark = pytest.mark.integration
+integration = pytest.mark.integration
 
 
 def _run(scenario: Path, out: Path, *extra: str, timeout: float = 420) -> subprocess.CompletedProcess:
@@ -48,6 +50,7 @@ def nominal_run(tmp_path_factory):
     return proc, out
 
 
+@integration
 def test_nominal_lockstep_matches_reference_and_converges(nominal_run):
     proc, out = nominal_run
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -63,13 +66,35 @@ def test_nominal_lockstep_matches_reference_and_converges(nominal_run):
     assert set(s["exit_codes"].values()) == {0}
 
 
+@integration
+def test_nominal_run_says_which_host_layout_ran(nominal_run):
+    proc, out = nominal_run
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    k = default_agent_hosts(8, os.cpu_count())
+    assert s["agent_hosts"] == k and len(s["agent_host_ids"]) == k
+    assert sorted(i for ids in s["agent_host_ids"] for i in ids) == list(range(8))
+    assert s["agents_per_host"] == [len(ids) for ids in s["agent_host_ids"]]
+    assert set(s["exit_codes"]) == {"plant"} | {f"agents{j}" for j in range(k)}
+    # every agent reported its summary through its host's events, every vehicle its counters
+    assert sorted(s["agents"], key=int) == [str(i) for i in range(8)]
+    assert all(a["stop"] == "end_of_scenario" for a in s["agents"].values()), s["agents"]
+    assert sorted(s["vehicles"], key=int) == [str(i) for i in range(8)]
+    assert 0 < s["startup_s"] < 90
+
+
+@integration
 def test_nominal_run_writes_every_record(nominal_run):
     proc, out = nominal_run
     assert proc.returncode == 0, proc.stderr[-3000:]
     tr = load_truth(out / "truth.csv")
     assert len(tr.t) == 801 and tr.t[-1] == pytest.approx(8.0)
-    for name in ["states.png", "trajectories.png", "report.md", "plant.log"] + [f"agent{i}.log" for i in range(8)]:
+    hosts = json.loads((out / "summary.json").read_text())["agent_hosts"]
+    logs = [f"agents{k}.{x}" for k in range(hosts) for x in ("log", "events.jsonl")]
+    for name in ["states.png", "trajectories.png", "report.md", "plant.log", "plant.events.jsonl"] + logs:
         assert (out / name).stat().st_size > 0, name
+    plant = [e["event"] for e in read_events(out / "plant.events.jsonl")]
+    assert plant[0] == "start" and plant.count("gate_open") == 1 and "end" in plant
     # each tlog is readable by pymavlink's mavlogdump
     dump = subprocess.run([sys.executable, "-m", "pymavlink.tools.mavlogdump", "--types", "HEARTBEAT", str(out / "vehicle3.tlog")], capture_output=True, text=True, timeout=120)
     if dump.returncode != 0 and "No module named" in dump.stderr:
@@ -83,6 +108,22 @@ def test_nominal_run_writes_every_record(nominal_run):
     assert "reference" in report and "paper" in report and "states.png" in report
 
 
+@integration
+def test_hosted_and_one_process_per_agent_fly_the_same_lockstep_trajectory(tmp_path):
+    sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", tmp_path)
+    truths = {}
+    for k in ("1", "8"):
+        out = tmp_path / f"hosts{k}"
+        proc = _run(sc, out, "--duration", "3", "--agent-hosts", k, "--no-reference")
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        s = json.loads((out / "summary.json").read_text())
+        assert s["agent_hosts"] == int(k) and s["agents_per_host"] == [8 // int(k)] * int(k)
+        truths[k] = (out / "truth.csv").read_bytes()
+    assert len(truths["1"].splitlines()) == 302
+    assert truths["1"] == truths["8"]  # to the last bit
+
+
+@integration
 def test_leader_follower_run(tmp_path):
     sc = isolated_scenario(SCENARIOS / "paper-leader-follower.toml", tmp_path)
     proc = _run(sc, tmp_path / "out", "--duration", "7")
@@ -93,6 +134,7 @@ def test_leader_follower_run(tmp_path):
     assert s["attitude_settle_s"] is not None and s["centroid_to_com_final_m"] < 1e-3
 
 
+@integration
 def test_failure_run_oscillates(tmp_path):
     sc = isolated_scenario(SCENARIOS / "paper-failure.toml", tmp_path)
     proc = _run(sc, tmp_path / "out", "--duration", "6")
@@ -103,6 +145,7 @@ def test_failure_run_oscillates(tmp_path):
     assert s["deviation_from_reference"]["max_abs_dq"] <= 1e-3
 
 
+@integration
 def test_ctrl_c_stops_everything_and_marks_interrupted(tmp_path):
     sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", tmp_path)
     out = tmp_path / "out"
@@ -132,6 +175,7 @@ def test_ctrl_c_stops_everything_and_marks_interrupted(tmp_path):
     assert _leftover_processes(out) == []
 
 
+@integration
 def test_failing_agent_makes_run_fail_cleanly(tmp_path):
     sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", tmp_path)
     out = tmp_path / "out"
@@ -143,15 +187,48 @@ def test_failing_agent_makes_run_fail_cleanly(tmp_path):
     assert _leftover_processes(out) == []
 
 
+@integration
 def test_bad_cli_values_start_nothing(tmp_path):
     sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", tmp_path)
     for args, msg in (
         (["--n", "2"], "formation.n = 2 is out of range"),
         (["--duration", "-1"], "--duration -1.0 is out of range"),
         (["--speed", "0"], "--speed 0.0 is out of range"),
+        (["--agent-hosts", "0"], "--agent-hosts 0 must be >= 1"),
     ):
         out = tmp_path / ("out" + args[0])
         proc = subprocess.run(CLI + ["run", str(sc), "--out", str(out), *args], capture_output=True, text=True, timeout=60)
         assert proc.returncode == 2, proc.stderr
         assert msg in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
         assert not out.exists()
+
+
+def test_default_host_count_leaves_the_plant_a_core_and_never_exceeds_n():
+    assert default_agent_hosts(8, 2) == 1
+    assert default_agent_hosts(8, 1) == 1 and default_agent_hosts(8, None) == 1
+    assert default_agent_hosts(8, 4) == 3
+    assert default_agent_hosts(3, 16) == 3
+
+
+def test_host_plan_is_balanced_contiguous_and_covers_every_agent_once():
+    assert plan_agent_hosts(8, 1, 2) == [tuple(range(8))]
+    assert plan_agent_hosts(8, 3, 2) == [(0, 1, 2), (3, 4, 5), (6, 7)]
+    assert plan_agent_hosts(8, 8, 2) == [(i,) for i in range(8)]  # K = n: one process per agent
+    assert plan_agent_hosts(3, 99, 2) == [(0,), (1,), (2,)]
+    assert plan_agent_hosts(8, None, 4) == [(0, 1, 2), (3, 4, 5), (6, 7)]
+    for n, k in ((5, 2), (64, 3), (128, 7)):
+        plan = plan_agent_hosts(n, k, 2)
+        assert sorted(i for g in plan for i in g) == list(range(n))
+        assert max(map(len, plan)) - min(map(len, plan)) <= 1 and len(plan) == k
+
+
+def test_a_killed_agent_runs_alone_in_its_process():
+    assert plan_agent_hosts(3, None, 2, isolated=[1]) == [(0, 2), (1,)]
+    assert plan_agent_hosts(8, 2, 2, isolated=[3]) == [(0, 1, 2, 4), (3,), (5, 6, 7)]
+    assert plan_agent_hosts(8, 8, 2, isolated=[3]) == [(i,) for i in range(8)]
+
+
+def test_vehicle_counters_come_from_the_plants_counters_events():
+    events = [{"event": "counters", "source": "plant", "wall_unix_s": 1.0, "vehicle": 0, "counters": {"setpoints": 5}},
+              {"event": "counters", "source": "plant", "wall_unix_s": 1.0, "vehicle": 3, "counters": {"stale_setpoint": 2}}]
+    assert vehicle_counters(events) == {"0": {"setpoints": 5}, "3": {"stale_setpoint": 2}}
