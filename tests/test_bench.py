@@ -9,12 +9,17 @@ import pytest
 from loadshare.bridge.scenario import load_scenario
 from loadshare.plant.stats import LoopStats, percentiles
 from loadshare.tools.bench import (
+    FULL,
+    QUICK,
     largest_holding,
+    layout_label,
     machine_busy_ticks,
     markdown_table,
     neighbour_latencies_ms,
     parse_proc_stat,
     parse_proc_status,
+    plan_rows,
+    role_of,
     scenario_text_with_rate,
 )
 
@@ -53,11 +58,47 @@ def test_neighbour_latency_joins_publish_and_receipt_by_stamp():
     assert got == [0.3, 0.4, 0.5]  # stamp 30 was never published by 0: not counted
 
 
-def test_largest_holding_per_rate():
+def test_largest_holding_per_rate_and_layout():
     rows = [{"n": 8, "rate_hz": 50.0, "holds": True}, {"n": 16, "rate_hz": 50.0, "holds": True},
-            {"n": 32, "rate_hz": 50.0, "holds": False}, {"n": 8, "rate_hz": 100.0, "holds": False}]
-    assert largest_holding(rows, 50.0) == 16
+            {"n": 32, "rate_hz": 50.0, "holds": False}, {"n": 8, "rate_hz": 100.0, "holds": False},
+            {"n": 64, "rate_hz": 50.0, "holds": True, "layout": "per-agent"}]
+    assert largest_holding(rows, 50.0) == 64
+    assert largest_holding(rows, 50.0, "hosted") == 16  # rows without a layout are hosted
+    assert largest_holding(rows, 50.0, "per-agent") == 64
     assert largest_holding(rows, 100.0) is None
+
+
+def test_full_bench_measures_the_key_rows_in_both_layouts_and_n_128_in_lockstep():
+    rows = plan_rows(FULL, "key")
+    assert (8, "hosted") in rows["lockstep"] and (8, "per-agent") in rows["lockstep"]
+    assert (128, "hosted") in rows["lockstep"]
+    for key in ((100.0, 8), (50.0, 64)):
+        assert {lay for r, n, lay in rows["realtime"] if (r, n) == key} == {"hosted", "per-agent"}
+    assert sum(lay == "per-agent" for _, _, lay in rows["realtime"]) == 2
+    assert sum(lay == "per-agent" for _, lay in rows["lockstep"]) == 1
+
+
+def test_quick_bench_is_small_and_has_the_n8_lockstep_row():
+    rows = plan_rows(QUICK, "hosted")
+    assert rows == {"lockstep": [(8, "hosted")], "realtime": [(100.0, 8, "hosted")]}
+    assert QUICK["lockstep_s"] <= 3 and QUICK["window_s"] <= 5
+    both = plan_rows(QUICK, "both")
+    assert both["lockstep"] == [(8, "hosted"), (8, "per-agent")]
+
+
+def test_roles_of_processes_by_their_command_line():
+    assert role_of(["python", "-m", "loadshare.tools.cli", "plant", "s.toml", "--events", "/o/plant.events.jsonl"]) == "plant"
+    argv = ["python", "-m", "loadshare.tools.cli", "agent", "--id", "0", "--id", "1", "--events", "/o/agents3.events.jsonl"]
+    assert role_of(argv) == "agents3"
+    assert role_of(["python", "-m", "loadshare.tools.cli", "agent", "--id", "0"]) == "agents?"
+    assert role_of(["python", "-m", "loadshare.tools.cli", "run", "s.toml"]) is None
+
+
+def test_layout_label():
+    assert layout_label({"layout": "hosted", "agents_per_host": [8]}) == "hosted 1×8"
+    assert layout_label({"layout": "per-agent", "agents_per_host": [1] * 8}) == "per-agent 8×1"
+    assert layout_label({"layout": "hosted", "agents_per_host": [3, 3, 2]}) == "hosted 3 (3/3/2)"
+    assert layout_label({"layout": "hosted"}) == "hosted"
 
 
 def test_rate_override_keeps_the_scenario_valid(tmp_path):
@@ -97,12 +138,17 @@ def test_loop_stats_latency_and_missed_deadline():
 
 def test_markdown_table_has_every_row():
     bench = {"machine": {"cpu": "X", "cores": 2}, "floor": {"udp_rtt_us": {"p50": 20.0, "p99": 50.0}, "reference": {"8": {"realtime_factor": 19.0}}},
-             "lockstep": [{"n": 8, "realtime_factor": 5.0, "ratio_to_floor": 0.26, "floor_realtime_factor": 19.0}],
-             "realtime": [{"n": 8, "rate_hz": 100.0, "latency_p99_ms": 1.5, "missed_deadlines": 0, "holds": True}],
-             "largest_realtime_n": {"100": 8}}
+             "lockstep": [{"n": 8, "realtime_factor": 5.0, "ratio_to_floor": 0.26, "floor_realtime_factor": 19.0,
+                           "layout": "hosted", "agents_per_host": [8], "startup_s": 4.25, "total_rss_mb": 310.0},
+                          {"n": 8, "realtime_factor": 1.4, "layout": "per-agent", "agents_per_host": [1] * 8}],
+             "realtime": [{"n": 8, "rate_hz": 100.0, "latency_p99_ms": 1.5, "missed_deadlines": 0, "holds": True,
+                           "layout": "hosted", "agents_per_host": [8]}],
+             "largest_realtime_n": {"100": 8}, "largest_realtime_n_per_agent": {"100": None}}
     md = markdown_table(bench)
-    assert "| 8 | 5.00 | 0.260 | 19.00 |" in md
-    assert "| 8 | 100 |" in md and "Largest n holding real time at 100 Hz: 8." in md
+    assert "| 8 | hosted 1×8 | 5.00 | 0.260 | 19.00 |" in md and "| 4.2 | 310 |" in md
+    assert "| 8 | per-agent 8×1 | 1.40 |" in md
+    assert "| 8 | 100 | hosted 1×8 |" in md and "Largest n holding real time at 100 Hz: 8." in md
+    assert "Largest n holding real time at 100 Hz, one process per agent: –." in md
 
 
 def test_bench_help():

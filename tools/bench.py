@@ -15,6 +15,14 @@ One invocation measures, on the machine it runs on:
 4. the largest n that holds real time at each rate (p99 below one control period, no
    missed deadline, no overrun).
 
+Every row runs in one of two agent layouts: ``hosted`` (``loadshare run``'s own choice of
+agent host processes for this machine) or ``per-agent`` (``--agent-hosts n``: one process
+per agent, the layout of real autopilots); the key rows (:data:`KEY_ROWS`) run in both, side
+by side. Each row records its layout (``layout``, ``agent_hosts``, ``agents_per_host``), the
+time from ``loadshare run`` starting to the swarm up (``startup_s``: the plant's
+``gate_open`` event) and the peak resident memory of all its processes (``total_rss_mb``).
+Progress is read from the plant's JSON-lines events, never from its log.
+
 Everything goes into ``--out DIR``: ``bench.json``, ``bench.md`` and one run directory per
 measurement. Benchmarks are not tests: nothing here asserts a figure.
 """
@@ -39,34 +47,76 @@ from typing import Any
 import numpy as np
 
 from loadshare.bridge.errors import UserError
+from loadshare.bridge.events import EventReader, read_events
 from loadshare.bridge.scenario import load_scenario
 from loadshare.plant.stats import percentiles
 from loadshare.tools.reference import run_reference
+from loadshare.tools.scenario_text import with_keys
 
 __all__ = [
     "add_arguments", "run", "parse_proc_stat", "parse_proc_status", "neighbour_latencies_ms",
-    "largest_holding", "markdown_table", "scenario_text_with_rate",
+    "largest_holding", "markdown_table", "scenario_text_with_rate", "plan_rows", "layout_label",
 ]
 
-FULL = {"lockstep_n": [3, 8, 16, 32, 64], "lockstep_s": 10.0, "realtime_n": [3, 8, 16, 32, 64],
+HOSTED, PER_AGENT = "hosted", "per-agent"
+"""Agent layouts of a row: ``loadshare run``'s own host count, or ``--agent-hosts n``."""
+
+FULL = {"lockstep_n": [3, 8, 16, 32, 64, 128], "lockstep_s": 10.0, "realtime_n": [3, 8, 16, 32, 64],
         "rates_hz": [50.0, 100.0], "window_s": 60.0, "udp_pings": 5000}
-QUICK = {"lockstep_n": [3, 8], "lockstep_s": 3.0, "realtime_n": [8], "rates_hz": [50.0, 100.0],
+QUICK = {"lockstep_n": [8], "lockstep_s": 3.0, "realtime_n": [8], "rates_hz": [100.0],
          "window_s": 5.0, "udp_pings": 1000}
+
+KEY_ROWS = {"lockstep": [8], "realtime": [(100.0, 8), (50.0, 64)]}
+"""Rows measured in both layouts by default: lockstep n = 8, real time n = 8 at 100 Hz and n = 64 at 50 Hz."""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Arguments of ``loadshare bench``."""
-    p.add_argument("--quick", action="store_true", help="reduced set (n = 3, 8; 5 s windows), under two minutes")
+    p.add_argument("--quick", action="store_true",
+                   help="reduced set, about a minute: lockstep n = 8 (3 s) and real time n = 8 at 100 Hz (5 s window), hosted layout")
     p.add_argument("--out", type=Path, default=None, help="output directory (default runs/bench-<timestamp>)")
     p.add_argument("--scenario", default="scenarios/paper-nominal.toml", help="scenario (default paper-nominal)")
     p.add_argument("--n", type=int, action="append", default=None, metavar="N",
-                   help="swarm size to measure (repeatable; default 3 8 16 32 64, --quick 3 8)")
+                   help="swarm size to measure (repeatable; default lockstep 3 8 16 32 64 128, real time 3 8 16 32 64; --quick 8)")
     p.add_argument("--window", type=float, default=None, metavar="S",
                    help="real-time window in simulated seconds (default 60, --quick 5)")
     p.add_argument("--agent-arg", action="append", default=[], metavar="ARG",
                    help="extra argument for every agent of the real-time runs (e.g. --agent-arg=--realtime-wait=0)")
     p.add_argument("--skip", action="append", default=[], choices=("floor", "lockstep", "realtime"),
                    help="leave a part out (repeatable)")
+    p.add_argument("--layout", choices=("key", HOSTED, PER_AGENT, "both"), default=None,
+                   help="agent layouts: key = hosted everywhere and one process per agent next to it in the key rows "
+                        "(default; --quick: hosted); hosted / per-agent = only that one; both = both in every row")
+
+
+def plan_rows(cfg: dict, layout: str) -> dict[str, list]:
+    """The measurements of a bench: ``{"lockstep": [(n, layout)…], "realtime": [(rate, n, layout)…]}``.
+
+    Parameters
+    ----------
+    cfg : dict
+        :data:`FULL` or :data:`QUICK` with ``--n`` applied.
+    layout : str
+        'key' (hosted, plus per-agent in :data:`KEY_ROWS`), 'hosted', 'per-agent' or 'both'.
+    """
+
+    def layouts(key: bool) -> list[str]:
+        return {"key": [HOSTED, PER_AGENT] if key else [HOSTED], HOSTED: [HOSTED], PER_AGENT: [PER_AGENT],
+                "both": [HOSTED, PER_AGENT]}[layout]
+
+    lock = [(n, lay) for n in cfg["lockstep_n"] for lay in layouts(n in KEY_ROWS["lockstep"])]
+    real = [(rate, n, lay) for rate in cfg["rates_hz"] for n in cfg["realtime_n"]
+            for lay in layouts((rate, n) in KEY_ROWS["realtime"])]
+    return {"lockstep": lock, "realtime": real}
+
+
+def layout_label(row: dict) -> str:
+    """``hosted 1×8``, ``per-agent 8×1``, ``hosted 3 (3/3/2)``: layout, processes × agents each."""
+    per = row.get("agents_per_host") or []
+    if not per:
+        return row.get("layout") or "–"
+    shape = f"{len(per)}×{per[0]}" if len(set(per)) == 1 else f"{len(per)} ({'/'.join(map(str, per))})"
+    return f"{row.get('layout', '?')} {shape}"
 
 
 # ---------------------------------------------------------------------- pure helpers
@@ -114,30 +164,16 @@ def neighbour_latencies_ms(stats: dict[int, dict]) -> list[float]:
     return out
 
 
-def largest_holding(rows: list[dict], rate_hz: float) -> int | None:
-    """Largest n whose real-time row at ``rate_hz`` holds (``row["holds"]``); None if none does."""
-    ok = [r["n"] for r in rows if r["rate_hz"] == rate_hz and r.get("holds")]
+def largest_holding(rows: list[dict], rate_hz: float, layout: str | None = None) -> int | None:
+    """Largest n whose real-time row at ``rate_hz`` (of ``layout``, if given) holds (``row["holds"]``); None if none does."""
+    ok = [r["n"] for r in rows if r["rate_hz"] == rate_hz and r.get("holds")
+          and (layout is None or r.get("layout", HOSTED) == layout)]
     return max(ok) if ok else None
 
 
 def scenario_text_with_rate(text: str, rate_hz: float) -> str:
     """The scenario TOML ``text`` with ``[control] rate_hz`` set to ``rate_hz``."""
-    out, section, done = [], None, False
-    for line in text.splitlines():
-        m = re.match(r"\s*\[([^\]]+)\]", line)
-        if m:
-            if section == "control" and not done:
-                out.append(f"rate_hz = {rate_hz!r}")
-                done = True
-            section = m.group(1).strip()
-        elif section == "control" and re.match(r"\s*rate_hz\s*=", line):
-            line, done = f"rate_hz = {rate_hz!r}", True
-        out.append(line)
-    if not done:
-        if section != "control":
-            out.append("[control]")
-        out.append(f"rate_hz = {rate_hz!r}")
-    return "\n".join(out) + "\n"
+    return with_keys(text, "control", {"rate_hz": repr(float(rate_hz))})
 
 
 def _fmt(v: Any, nd: int = 2) -> str:
@@ -165,28 +201,33 @@ def markdown_table(bench: dict) -> str:
             lines.append(f"| in-process reference n = {n}: sim/wall | {_fmt(r.get('realtime_factor'))} |")
         lines.append("")
     if bench.get("lockstep"):
-        lines += ["| n | lockstep sim/wall | ratio to floor | floor sim/wall | CPU per step [ms, all processes] | run realtime_factor | other load [% CPU] |",
-                  "|---|---|---|---|---|---|---|"]
+        lines += ["| n | layout (processes × agents) | lockstep sim/wall | ratio to floor | floor sim/wall | "
+                  "CPU per step [ms, all processes] | CPU per step per AM [ms] | run realtime_factor | swarm up [s] | "
+                  "total RSS [MB] | other load [% CPU] |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in bench["lockstep"]:
-            lines.append(f"| {r['n']} | {_fmt(r.get('realtime_factor'))} | {_fmt(r.get('ratio_to_floor'), 3)} | "
+            lines.append(f"| {r['n']} | {layout_label(r)} | {_fmt(r.get('realtime_factor'))} | {_fmt(r.get('ratio_to_floor'), 3)} | "
                          f"{_fmt(r.get('floor_realtime_factor'))} | {_fmt(r.get('cpu_ms_per_step'))} | "
-                         f"{_fmt(r.get('run_realtime_factor'))} | {_fmt(r.get('other_cpu_pct'), 0)} |")
+                         f"{_fmt(r.get('cpu_ms_per_step_per_am'), 3)} | {_fmt(r.get('run_realtime_factor'))} | "
+                         f"{_fmt(r.get('startup_s'), 1)} | {_fmt(r.get('total_rss_mb'), 0)} | {_fmt(r.get('other_cpu_pct'), 0)} |")
         lines.append("")
     if bench.get("realtime"):
-        lines += ["| n | rate [Hz] | window [s] | latency p50 / p99 / max [ms] | missed deadlines | overruns | "
-                  "Zenoh p50 / p99 [ms] | plant CPU [%] / RSS [MB] | agent CPU mean / max [%] / RSS [MB] | other load [% CPU] | holds |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        lines += ["| n | rate [Hz] | layout (processes × agents) | window [s] | latency p50 / p99 / max [ms] | missed deadlines | "
+                  "overruns | Zenoh p50 / p99 [ms] | plant CPU [%] / RSS [MB] | agent process CPU mean / max [%] / RSS [MB] | "
+                  "swarm up [s] | total RSS [MB] | other load [% CPU] | holds |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in bench["realtime"]:
             lines.append(
-                f"| {r['n']} | {r['rate_hz']:g} | {_fmt(r.get('window_s'), 0)} | {_fmt(r.get('latency_p50_ms'))} / "
+                f"| {r['n']} | {r['rate_hz']:g} | {layout_label(r)} | {_fmt(r.get('window_s'), 0)} | {_fmt(r.get('latency_p50_ms'))} / "
                 f"{_fmt(r.get('latency_p99_ms'))} / {_fmt(r.get('latency_max_ms'))} | {_fmt(r.get('missed_deadlines'))} | "
                 f"{_fmt(r.get('overruns'))} | {_fmt(r.get('neighbour_latency_p50_ms'))} / {_fmt(r.get('neighbour_latency_p99_ms'))} | "
                 f"{_fmt(r.get('plant_cpu_pct'), 0)} / {_fmt(r.get('plant_rss_mb'), 0)} | {_fmt(r.get('agent_cpu_pct_mean'), 0)} / "
-                f"{_fmt(r.get('agent_cpu_pct_max'), 0)} / {_fmt(r.get('agent_rss_mb_mean'), 0)} | {_fmt(r.get('other_cpu_pct'), 0)} | "
-                f"{_fmt(r.get('holds'))} |")
+                f"{_fmt(r.get('agent_cpu_pct_max'), 0)} / {_fmt(r.get('agent_rss_mb_mean'), 0)} | {_fmt(r.get('startup_s'), 1)} | "
+                f"{_fmt(r.get('total_rss_mb'), 0)} | {_fmt(r.get('other_cpu_pct'), 0)} | {_fmt(r.get('holds'))} |")
         lines.append("")
-        for rate, n in sorted(bench.get("largest_realtime_n", {}).items()):
-            lines.append(f"Largest n holding real time at {rate} Hz: {_fmt(n)}.")
+        for key, what in (("largest_realtime_n", ""), ("largest_realtime_n_per_agent", ", one process per agent")):
+            for rate, n in sorted(bench.get(key, {}).items()):
+                lines.append(f"Largest n holding real time at {rate} Hz{what}: {_fmt(n)}.")
         lines.append("")
     return "\n".join(lines)
 
@@ -242,23 +283,31 @@ def _children_of(root: int) -> list[int]:
     return out
 
 
+def role_of(argv: list[str]) -> str | None:
+    """``plant``, an agent host's name (the stem of its ``--events`` file, e.g. ``agents0``) or None, from a command line."""
+    if "plant" in argv:
+        return "plant"
+    if "agent" in argv:
+        if "--events" in argv[:-1]:
+            return Path(argv[argv.index("--events") + 1]).name.split(".")[0]
+        return "agents?"
+    return None
+
+
 def _role(pid: int) -> str | None:
     try:
         argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
     except OSError:
         return None
-    args = [a.decode(errors="replace") for a in argv]
-    if "plant" in args:
-        return "plant"
-    if "agent" in args and "--id" in args:
-        return f"agent{args[args.index('--id') + 1]}"
-    return None
+    role = role_of([a.decode(errors="replace") for a in argv])
+    return f"{role}:{pid}" if role == "agents?" else role
 
 
 class ProcSampler:
-    """Samples CPU time and RSS of the plant and agents below ``root`` from /proc every ``period_s``.
+    """Samples CPU time and RSS of the plant and agent hosts below ``root`` from /proc every ``period_s``.
 
-    CPU is counted from the first sample taken after ``started()`` returns True (the gate).
+    CPU is counted from the first sample taken after ``started()`` returns True (the gate);
+    resident memory from the start (the peak of the sum over all processes: ``total_rss_kb``).
     """
 
     def __init__(self, root: int, started, period_s: float = 0.25):
@@ -266,6 +315,8 @@ class ProcSampler:
         self.first: dict[int, tuple[float, int]] = {}
         self.last: dict[int, tuple[float, int]] = {}
         self.rss_kb: dict[int, int] = {}
+        self.total_rss_kb = 0
+        """Peak over the samples of the summed RSS of the plant and every agent host [kB]."""
         self.roles: dict[int, str] = {}
         self.machine_busy: list[tuple[float, int]] = []
         """(time, busy ticks of all CPUs from /proc/stat) at the first and the latest sample."""
@@ -283,14 +334,15 @@ class ProcSampler:
 
     def _loop(self) -> None:
         while not self._stop.wait(self.period):
-            if not self.started():
-                continue
+            counting = self.started()
             now = time.monotonic()
-            try:
-                busy = (now, machine_busy_ticks(Path("/proc/stat").read_text()))
-                self.machine_busy = [self.machine_busy[0] if self.machine_busy else busy, busy]
-            except (OSError, ValueError):
-                pass
+            if counting:
+                try:
+                    busy = (now, machine_busy_ticks(Path("/proc/stat").read_text()))
+                    self.machine_busy = [self.machine_busy[0] if self.machine_busy else busy, busy]
+                except (OSError, ValueError):
+                    pass
+            total = 0
             for pid in _children_of(self.root):
                 role = self.roles.get(pid) or _role(pid)
                 if role is None:
@@ -301,9 +353,12 @@ class ProcSampler:
                     rss = parse_proc_status(Path(f"/proc/{pid}/status").read_text())
                 except (OSError, IndexError, ValueError):
                     continue
-                self.first.setdefault(pid, (now, ut + st))
-                self.last[pid] = (now, ut + st)
+                total += rss
                 self.rss_kb[pid] = max(self.rss_kb.get(pid, 0), rss)
+                if counting:
+                    self.first.setdefault(pid, (now, ut + st))
+                    self.last[pid] = (now, ut + st)
+            self.total_rss_kb = max(self.total_rss_kb, total)
 
     def usage(self) -> dict[str, dict[str, float]]:
         """role -> {"cpu_pct", "cpu_s", "rss_mb"} over the sampled window."""
@@ -317,9 +372,28 @@ class ProcSampler:
                 continue
             (t0, c0), (t1, c1) = self.first[pid], self.last[pid]
             cpu_s = (c1 - c0) / self._tick
+            if role in out:  # one role, several processes (a process that starts children of its own)
+                role = f"{role}:{pid}"
             out[role] = {"cpu_s": cpu_s, "cpu_pct": 100.0 * cpu_s / (t1 - t0) if t1 > t0 else None,
                          "rss_mb": self.rss_kb.get(pid, 0) / 1024.0, "wall_s": t1 - t0}
         return out
+
+
+class _SteppingWindow:
+    """True between the plant's ``gate_open`` and ``end`` events (its events file, read incrementally)."""
+
+    def __init__(self, events: Path):
+        self.reader = EventReader(events)
+        self.gate_unix: float | None = None
+        self.ended = False
+
+    def __call__(self) -> bool:
+        for e in self.reader.poll():
+            if e["event"] == "gate_open" and self.gate_unix is None:
+                self.gate_unix = float(e["wall_unix_s"])
+            elif e["event"] == "end":
+                self.ended = True
+        return self.gate_unix is not None and not self.ended
 
 
 # ---------------------------------------------------------------------- measurements
@@ -374,34 +448,32 @@ def reference_floor(scenario: str, n: int, duration_s: float) -> dict[str, float
     return {"duration_s": float(tr.t[-1]), "wall_s": wall, "realtime_factor": float(tr.t[-1]) / wall}
 
 
-def _swarm(scenario: str, out: Path, n: int, duration_s: float, lockstep: bool, log,
+def _swarm(scenario: str, out: Path, n: int, duration_s: float, lockstep: bool, layout: str, log,
            agent_args: list[str] = ()) -> dict[str, Any]:
     """One ``loadshare run`` in a subprocess, sampled from /proc; its records and usage."""
     out.mkdir(parents=True, exist_ok=True)
     argv = [sys.executable, "-m", "loadshare.tools.cli", "run", scenario, "--n", str(n), "--duration", f"{duration_s:g}",
             "--quiet", "--no-reference", "--out", str(out), "--lockstep" if lockstep else "--realtime",
             "--startup-timeout", "400", f"--agent-arg=--stats-dir={out}"]
+    if layout == PER_AGENT:
+        argv += ["--agent-hosts", str(n)]
     argv += [f"--agent-arg={a}" for a in agent_args]
-    log(f"  {'lockstep' if lockstep else 'realtime'} n={n} {duration_s:g} s -> {out}")
-    plant_log = out / "plant.log"
-
-    def gate_open() -> bool:  # the stepping window: from the gate to the end of the scenario
-        try:
-            text = plant_log.read_text(errors="replace")
-        except OSError:
-            return False
-        return "event=gate_open" in text and "event=end" not in text
-
-    t0 = time.monotonic()
+    log(f"  {'lockstep' if lockstep else 'realtime'} n={n} {layout} {duration_s:g} s -> {out}")
+    window = _SteppingWindow(out / "plant.events.jsonl")
+    t0, t0_unix = time.monotonic(), time.time()
     with open(out / "run.log", "w") as rlog:
         proc = subprocess.Popen(argv, stdout=rlog, stderr=subprocess.STDOUT)
-        with ProcSampler(proc.pid, gate_open) as sampler:
+        with ProcSampler(proc.pid, window) as sampler:
             try:
                 code = proc.wait(timeout=1800)
             except subprocess.TimeoutExpired:
                 proc.terminate()
                 code = proc.wait(30)
-    res: dict[str, Any] = {"exit_code": code, "wall_total_s": time.monotonic() - t0, "usage": sampler.usage()}
+    window()
+    window.reader.close()
+    res: dict[str, Any] = {"exit_code": code, "wall_total_s": time.monotonic() - t0, "usage": sampler.usage(),
+                           "total_rss_mb": sampler.total_rss_kb / 1024.0 if sampler.total_rss_kb else None,
+                           "startup_s": window.gate_unix - t0_unix if window.gate_unix is not None else None}
     for name in ("plant_stats", "summary"):
         try:
             res[name] = json.loads((out / f"{name}.json").read_text())
@@ -414,40 +486,55 @@ def _swarm(scenario: str, out: Path, n: int, duration_s: float, lockstep: bool, 
         except (OSError, json.JSONDecodeError):
             pass
     res["agent_stats"] = agents
-    try:
-        res["overruns"] = plant_log.read_text(errors="replace").count("event=overrun")
-    except OSError:
-        res["overruns"] = None
+    events = out / "plant.events.jsonl"
+    res["overruns"] = sum(e["event"] == "overrun" for e in read_events(events)) if events.exists() else None
     if code != 0:
         log(f"    run exited {code}: see {out / 'run.log'}")
     return res
 
 
-def _lockstep_row(n: int, res: dict, floor: dict | None) -> dict[str, Any]:
+def _layout_fields(n: int, layout: str, res: dict) -> dict[str, Any]:
+    """Layout, start-up time and memory of a row (every row has them)."""
+    s = res.get("summary") or {}
+    usage = res.get("usage") or {}
+    agents = [u for r, u in usage.items() if r not in ("plant", "machine")]
+    return {"layout": layout, "agent_hosts": s.get("agent_hosts"), "agents_per_host": s.get("agents_per_host"),
+            "startup_s": res.get("startup_s"), "total_rss_mb": res.get("total_rss_mb"),
+            "agent_rss_mb_per_agent": sum(a["rss_mb"] for a in agents) / n if agents else None}
+
+
+def _ours_cpu_rate(usage: dict) -> float:
+    """CPU seconds per wall second of the plant and the agent hosts over the sampled window."""
+    return sum(u["cpu_s"] / u["wall_s"] for r, u in usage.items() if r != "machine" and u.get("wall_s"))
+
+
+def _lockstep_row(n: int, layout: str, res: dict, floor: dict | None) -> dict[str, Any]:
     ps = res.get("plant_stats") or {}
     rtf = ps.get("realtime_factor")
     row = {"n": n, "exit_code": res["exit_code"], "realtime_factor": rtf,
            "run_realtime_factor": (res.get("summary") or {}).get("realtime_factor"),
-           "floor_realtime_factor": floor["realtime_factor"] if floor else None}
+           "floor_realtime_factor": floor["realtime_factor"] if floor else None,
+           **_layout_fields(n, layout, res)}
     row["ratio_to_floor"] = rtf / floor["realtime_factor"] if (rtf and floor) else None
     usage = res.get("usage") or {}
     steps = ps.get("steps")
     wall = ps.get("stepping_wall_s")
     if usage and steps and wall:
         # CPU rate over the sampled window × stepping wall time / steps
-        cpu_rate = sum(u["cpu_s"] / u["wall_s"] for r, u in usage.items() if r != "machine" and u.get("wall_s"))
+        cpu_rate = _ours_cpu_rate(usage)
         row["cpu_ms_per_step"] = 1e3 * cpu_rate * wall / steps
+        row["cpu_ms_per_step_per_am"] = row["cpu_ms_per_step"] / n
         if "machine" in usage:
             row["other_cpu_pct"] = usage["machine"]["cpu_pct"] - 100.0 * cpu_rate
     return row
 
 
-def _realtime_row(n: int, rate: float, window: float, res: dict) -> dict[str, Any]:
+def _realtime_row(n: int, rate: float, window: float, layout: str, res: dict) -> dict[str, Any]:
     ps = res.get("plant_stats") or {}
     lat = ps.get("latency_ms") or {}
     nb = percentiles(neighbour_latencies_ms(res.get("agent_stats") or {}))
     usage = res.get("usage") or {}
-    agents = [u for r, u in usage.items() if r.startswith("agent")]
+    agents = [u for r, u in usage.items() if r not in ("plant", "machine")]
     plant = usage.get("plant", {})
     row = {
         "n": n, "rate_hz": rate, "window_s": window, "exit_code": res["exit_code"],
@@ -459,10 +546,11 @@ def _realtime_row(n: int, rate: float, window: float, res: dict) -> dict[str, An
         "agent_cpu_pct_mean": float(np.mean([a["cpu_pct"] for a in agents if a["cpu_pct"] is not None])) if agents else None,
         "agent_cpu_pct_max": max((a["cpu_pct"] for a in agents if a["cpu_pct"] is not None), default=None),
         "agent_rss_mb_mean": float(np.mean([a["rss_mb"] for a in agents])) if agents else None,
+        **_layout_fields(n, layout, res),
     }
     period_ms = 1e3 / rate
     row["machine_cpu_pct"] = usage.get("machine", {}).get("cpu_pct")
-    ours = sum(u["cpu_s"] / u["wall_s"] for r, u in usage.items() if r != "machine" and u.get("wall_s"))
+    ours = _ours_cpu_rate(usage)
     row["other_cpu_pct"] = row["machine_cpu_pct"] - 100.0 * ours if row["machine_cpu_pct"] is not None else None
     row["holds"] = bool(res["exit_code"] == 0 and row["latency_p99_ms"] is not None and row["latency_p99_ms"] < period_ms
                         and row["missed_deadlines"] == 0 and not row["overruns"])
@@ -491,6 +579,8 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise UserError(f"cannot read scenario {args.scenario}: {exc.strerror}") from None
     load_scenario(args.scenario)  # validates (ScenarioError: one line)
+    layout = args.layout or (HOSTED if args.quick else "key")
+    rows = plan_rows(cfg, layout)
     out = args.out or Path(f"runs/bench-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
 
@@ -498,36 +588,41 @@ def run(args: argparse.Namespace) -> int:
         print(msg, file=sys.stderr, flush=True)
 
     bench: dict[str, Any] = {"machine": machine(), "command": "loadshare bench " + " ".join(sys.argv[2:]),
-                             "scenario": args.scenario, "config": cfg}
+                             "scenario": args.scenario, "config": {**cfg, "layout": layout, "rows": rows}}
     t_start = time.monotonic()
     floors: dict[int, dict] = {}
     if "floor" not in args.skip:
         log("floor: UDP round trip, in-process reference")
         bench["floor"] = {"udp_rtt_us": udp_rtt_us(cfg["udp_pings"]), "reference": {}}
-        for n in sorted(set(cfg["lockstep_n"])):
+        for n in sorted({n for n, _ in rows["lockstep"]}):
             floors[n] = reference_floor(args.scenario, n, cfg["lockstep_s"])
             bench["floor"]["reference"][str(n)] = floors[n]
     if "lockstep" not in args.skip:
         log("lockstep")
         bench["lockstep"] = []
-        for n in cfg["lockstep_n"]:
-            res = _swarm(args.scenario, out / f"lockstep-n{n}", n, cfg["lockstep_s"], True, log)
-            bench["lockstep"].append(_lockstep_row(n, res, floors.get(n)))
+        for n, layout in rows["lockstep"]:
+            res = _swarm(args.scenario, out / f"lockstep-n{n}-{layout}", n, cfg["lockstep_s"], True, layout, log)
+            bench["lockstep"].append(_lockstep_row(n, layout, res, floors.get(n)))
             _save(out, bench)
     if "realtime" not in args.skip:
         log("real time")
         bench["realtime"] = []
-        for rate in cfg["rates_hz"]:
-            scen = out / f"scenario-{rate:g}hz.toml"
-            scen.write_text(scenario_text_with_rate(src, rate))
-            if load_scenario(scen).control.rate_hz != rate:
-                raise UserError(f"could not set control.rate_hz = {rate:g} in {args.scenario}")
-            for n in cfg["realtime_n"]:
-                res = _swarm(str(scen), out / f"realtime-{rate:g}hz-n{n}", n, cfg["window_s"], False, log,
-                             args.agent_arg)
-                bench["realtime"].append(_realtime_row(n, rate, cfg["window_s"], res))
-                _save(out, bench)
-        bench["largest_realtime_n"] = {f"{r:g}": largest_holding(bench["realtime"], r) for r in cfg["rates_hz"]}
+        scenarios: dict[float, Path] = {}
+        for rate, n, layout in rows["realtime"]:
+            if rate not in scenarios:
+                scenarios[rate] = out / f"scenario-{rate:g}hz.toml"
+                scenarios[rate].write_text(scenario_text_with_rate(src, rate))
+                if load_scenario(scenarios[rate]).control.rate_hz != rate:
+                    raise UserError(f"could not set control.rate_hz = {rate:g} in {args.scenario}")
+            res = _swarm(str(scenarios[rate]), out / f"realtime-{rate:g}hz-n{n}-{layout}", n, cfg["window_s"], False,
+                         layout, log, args.agent_arg)
+            bench["realtime"].append(_realtime_row(n, rate, cfg["window_s"], layout, res))
+            _save(out, bench)
+        rates = sorted({r for r, _, _ in rows["realtime"]})
+        bench["largest_realtime_n"] = {f"{r:g}": largest_holding(bench["realtime"], r, HOSTED) for r in rates}
+        if any(lay == PER_AGENT for _, _, lay in rows["realtime"]):
+            bench["largest_realtime_n_per_agent"] = {f"{r:g}": largest_holding(bench["realtime"], r, PER_AGENT)
+                                                     for r in rates}
     bench["machine"]["loadavg_end"] = _loadavg()
     bench["bench_wall_s"] = time.monotonic() - t_start
     _save(out, bench)
