@@ -7,14 +7,24 @@ private ports, the plant subprocess and free ports come from the public testing 
 
 from __future__ import annotations
 
+import math
 import select
 import time
 from pathlib import Path
 
 from loadshare.bridge.mav import mavutil
-from loadshare.tools.pytest_plugin import PlantProcess, free_port_block, isolated_scenario, write_scenario
+from loadshare.tools.pytest_plugin import (
+    Motion,
+    PlantProcess,
+    TelemetryProbe,
+    free_port_block,
+    isolated_scenario,
+    write_scenario,
+)
+from loadshare.tools.scenario_text import with_keys
 
-__all__ = ["write_scenario", "PlantProcess", "Client", "Driver", "free_port_block", "isolated_scenario", "SCENARIOS"]
+__all__ = ["write_scenario", "PlantProcess", "Client", "Driver", "free_port_block", "isolated_scenario", "SCENARIOS",
+           "EAST", "with_initial_attitude", "fly_leg"]
 
 
 class Client:
@@ -149,3 +159,27 @@ class Driver:
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
+
+
+EAST = (math.cos(math.pi / 4), 0.0, 0.0, -math.sin(math.pi / 4))
+"""Payload attitude [w, x, y, z] (paper frame, z up) whose AMs head east (MAVLink yaw +90°)."""
+
+
+def with_initial_attitude(src: Path, dst_dir: Path, attitude) -> Path:
+    """A copy of scenario ``src`` in ``dst_dir`` with ``[payload] initial_attitude`` set (the AMs' heading follows it)."""
+    dst = Path(dst_dir) / f"heading-{src.name}"
+    dst.write_text(with_keys(src.read_text(), "payload", {"initial_attitude": "[" + ", ".join(repr(float(x)) for x in attitude) + "]"}))
+    return dst
+
+
+def fly_leg(probe: TelemetryProbe, expected_ned_mps, every=None, settle_s: float = 0.5, window_s: float = 2.0,
+            tol_mps: float = 0.1) -> Motion:
+    """After ``settle_s`` of simulated time, the vehicle's motion over ``window_s`` must be ``expected_ned_mps``.
+
+    ``every`` keeps the client's command going while waiting (called at 10 Hz of wall time).
+    """
+    __tracebackhide__ = True
+    start = probe.wait_sim(settle_s, every=every)
+    motion = probe.motion(start, probe.wait_sim(window_s, every=every))
+    motion.assert_velocity(expected_ned_mps, tol_mps)
+    return motion

@@ -361,6 +361,8 @@ class Sample:
     """From the latest HEARTBEAT (None before one)."""
     custom_mode: int | None
     """HEARTBEAT custom_mode (None before one)."""
+    landed_state: int | None
+    """EXTENDED_SYS_STATE landed_state (``mavlink.MAV_LANDED_STATE_*``; None before one)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -397,6 +399,7 @@ class Motion:
 
     def assert_velocity(self, expected_ned_mps: Sequence[float], tol_mps: float = 0.1) -> None:
         """Fail unless the mean velocity is ``expected_ned_mps`` within ``tol_mps`` (vector norm)."""
+        __tracebackhide__ = True  # pytest: the failure shows the caller's line
         e = np.asarray(expected_ned_mps, dtype=float)
         v = self.mean_velocity_ned_mps
         if not (self.dt_s > 0 and np.linalg.norm(v - e) <= tol_mps):
@@ -405,6 +408,7 @@ class Motion:
 
     def assert_still(self, tol_m: float = 0.02) -> None:
         """Fail if the vehicle moved more than ``tol_m`` [m]."""
+        __tracebackhide__ = True
         if not np.linalg.norm(self.displacement_ned_m) <= tol_m:
             raise AssertionError(f"expected the vehicle to stay within {tol_m:g} m, but it {self.describe()}")
 
@@ -436,6 +440,7 @@ class TelemetryProbe:
         self._yaw: float | None = None
         self._armed: bool | None = None
         self._mode: int | None = None
+        self._landed: int | None = None
         self._t = 0.0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name=f"probe-{endpoint.index}", daemon=True)
@@ -463,23 +468,33 @@ class TelemetryProbe:
             elif kind == "HEARTBEAT" and msg.get_srcComponent() == 1:
                 self._armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
                 self._mode = msg.custom_mode
+            elif kind == "EXTENDED_SYS_STATE":
+                self._landed = msg.landed_state
             elif kind == "STATUSTEXT":
                 self.texts.append((self._t, msg.text))
             elif kind == "LOCAL_POSITION_NED":
                 self._t = msg.time_boot_ms / 1000.0
                 self.samples.append(Sample(self._t, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz),
-                                           self._yaw, self._armed, self._mode))
+                                           self._yaw, self._armed, self._mode, self._landed))
                 self._lock.notify_all()
 
-    def _wait(self, cond: Callable[[], bool], wall_s: float, what: Callable[[], str]) -> None:
+    def _wait(self, cond: Callable[[], bool], wall_s: float, what: Callable[[], str],
+              every: Callable[[], None] | None = None, period_s: float = 0.1) -> None:
+        __tracebackhide__ = True
         deadline = time.monotonic() + wall_s
-        with self._lock:
-            while not cond():
+        next_call = time.monotonic()
+        while True:
+            if every is not None and time.monotonic() >= next_call:
+                every()
+                next_call = time.monotonic() + period_s
+            with self._lock:
+                if cond():
+                    return
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise AssertionError(f"vehicle {self.endpoint.index} ({self.endpoint.pymavlink_udpout_url}): "
-                                         f"{what()} within {wall_s:g} s of wall time")
-                self._lock.wait(min(left, 0.2))
+                                         f"{what()} (waited {wall_s:g} s of wall time)")
+                self._lock.wait(min(left, period_s if every is not None else 0.2))
 
     def latest(self, wall_s: float = 10.0) -> Sample:
         """The newest sample (waits up to ``wall_s`` for a first one)."""
@@ -487,11 +502,22 @@ class TelemetryProbe:
         with self._lock:
             return self.samples[-1]
 
-    def wait_sim(self, seconds: float, wall_s: float | None = None) -> Sample:
+    def wait_sim(self, seconds: float, wall_s: float | None = None, every: Callable[[], None] | None = None,
+                 period_s: float = 0.1) -> Sample:
         """Wait until simulated time has advanced ``seconds`` past the newest sample; the sample then.
 
-        ``wall_s`` bounds the wall time (default 10 s + 3 × ``seconds``): a frozen clock fails
-        with the time it stood at and what the vehicle said.
+        Parameters
+        ----------
+        seconds : float
+            Simulated time to wait [s].
+        wall_s : float, optional
+            Bound on the wall time (default 10 s + 3 × ``seconds``): a frozen clock fails with
+            the time it stood at and what the vehicle said.
+        every : callable, optional
+            Called about every ``period_s`` wall seconds while waiting (keep a setpoint stream
+            going, e.g. ``lambda: mav.set_position_target_local_ned_send(...)``).
+        period_s : float
+            Period of ``every`` [s, wall].
         """
         t0 = self.latest().t_s
         bound = 10.0 + 3.0 * seconds if wall_s is None else wall_s
@@ -501,9 +527,30 @@ class TelemetryProbe:
             return (f"simulated time did not advance by {seconds:g} s: it stood at t = {self.samples[-1].t_s:.3f} s "
                     f"(started at {t0:.3f} s)" + (f"; vehicle said: {said}" if said else ""))
 
-        self._wait(lambda: self.samples[-1].t_s >= t0 + seconds - 1e-9, bound, frozen)
+        self._wait(lambda: self.samples[-1].t_s >= t0 + seconds - 1e-9, bound, frozen, every, period_s)
         with self._lock:
             return self.samples[-1]
+
+    def wait_for(self, cond: Callable[[Sample], bool], what: str, wall_s: float = 20.0,
+                 every: Callable[[], None] | None = None, period_s: float = 0.5) -> Sample:
+        """The first new sample for which ``cond(sample)`` is true (``what`` names it in the failure).
+
+        ``every`` is called about every ``period_s`` wall seconds while waiting (repeat a
+        command until it shows, e.g. a mode change).
+        """
+        start = len(self.samples)
+
+        def seen() -> bool:
+            return any(cond(x) for x in self.samples[start:])
+
+        def came() -> str:
+            last = self.samples[-1] if self.samples else None
+            said = " | ".join(t for _, t in self.texts[-5:])
+            return f"expected {what}, but the last sample was {last}" + (f"; vehicle said: {said}" if said else "")
+
+        self._wait(seen, wall_s, came, every, period_s)
+        with self._lock:
+            return next(x for x in self.samples[start:] if cond(x))
 
     def motion(self, start: Sample, end: Sample | None = None) -> Motion:
         """How the vehicle moved from ``start`` to ``end`` (default: the newest sample)."""
