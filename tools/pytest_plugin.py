@@ -262,6 +262,22 @@ class PlantProcess:
         self.reader.poll()
         return self.reader.events
 
+    def wait_event(self, name: str, wall_s: float = 30.0, **match: Any) -> dict[str, Any]:
+        """The first event ``name`` whose fields equal ``match``; fails after ``wall_s`` with what came."""
+        __tracebackhide__ = True
+        deadline = time.monotonic() + wall_s
+        while True:
+            for e in self.events():
+                if e["event"] == name and all(e.get(k) == v for k, v in match.items()):
+                    return e
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                got = sorted({e["event"] for e in self.events()})
+                state = (f"the plant exited with status {self.proc.returncode}" if self.proc.poll() is not None
+                         else f"none within {wall_s:g} s")
+                raise AssertionError(f"expected plant event {name!r} {match or ''}: {state}; events seen: {got}; "
+                                     f"plant log ({self.log_path}) tail:\n{self.log_tail()}")
+            time.sleep(0.05)
+
     def wait(self, timeout: float) -> int:
         """Wait for the process to end by itself; its exit status."""
         return self.proc.wait(timeout)
@@ -604,18 +620,8 @@ class RunningPlant:
 
     def wait_event(self, name: str, wall_s: float = 30.0, **match: Any) -> dict[str, Any]:
         """The first event ``name`` whose fields equal ``match``; fails after ``wall_s`` with what came."""
-        deadline = time.monotonic() + wall_s
-        while True:
-            for e in self.events(name):
-                if all(e.get(k) == v for k, v in match.items()):
-                    return e
-            if self.process.proc.poll() is not None or time.monotonic() > deadline:
-                got = sorted({e["event"] for e in self.events()})
-                state = (f"the plant exited with status {self.process.proc.returncode}"
-                         if self.process.proc.poll() is not None else f"none within {wall_s:g} s")
-                raise AssertionError(f"expected plant event {name!r} {match or ''}: {state}; events seen: {got}; "
-                                     f"plant log ({self.process.log_path}) tail:\n{self.process.log_tail()}")
-            time.sleep(0.05)
+        __tracebackhide__ = True
+        return self.process.wait_event(name, wall_s, **match)
 
     @property
     def alive(self) -> bool:
@@ -683,15 +689,13 @@ def start_plant(records: Path, scenario: Path | str | None = None, *, n: int | N
         if value is not None:
             argv += [opt, str(value)]
     proc = PlantProcess(path, *argv, *args, log_path=records / "plant.log", events_path=records / "plant.events.jsonl")
-    plant = RunningPlant(proc, path, 0, "", clock, [], records)
     try:
-        start = plant.wait_event("start", start_timeout_s)
+        start = proc.wait_event("start", start_timeout_s)
     except AssertionError:
         proc.stop()
         raise
-    plant.n, plant.dialect = int(start["n"]), str(start["dialect"])
-    plant.vehicles = _endpoints(path, plant.n)
-    return plant
+    n = int(start["n"])
+    return RunningPlant(proc, path, n, str(start["dialect"]), clock, _endpoints(path, n), records)
 
 
 def _endpoints(scenario: Path, n: int) -> list[VehicleEndpoint]:

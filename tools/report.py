@@ -105,7 +105,8 @@ def write_report(run_dir: Path, summary: dict[str, Any], reference: dict[str, An
         lines += ["## Deviation from the in-process reference", ""]
         lines += [f"- {k}: {format_value(v)}" for k, v in dev.items()]
         lines.append("")
-    extra = {k: summary[k] for k in ("mode", "wall_s", "realtime_factor", "interrupted") if k in summary}
+    extra = {k: summary[k] for k in ("mode", "wall_s", "realtime_factor", "startup_s", "agent_hosts", "agents_per_host",
+                                     "interrupted") if k in summary}
     if extra:
         lines += ["## Run", ""] + [f"- {k}: {format_value(v)}" for k, v in extra.items()] + [""]
     lines += ["## Figures", "", "![state evolution](states.png)", "", "![AM trajectories](trajectories.png)", ""]
