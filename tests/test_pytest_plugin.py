@@ -1,0 +1,83 @@
+"""The testing API's own parts (tools/pytest_plugin.py, tools/scenario_text.py), without a plant."""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import subprocess
+import sys
+import tomllib
+
+import numpy as np
+import pytest
+from plant_helpers import SCENARIOS
+
+from loadshare.bridge.scenario import load_scenario
+from loadshare.tools.pytest_plugin import Motion, Sample, body_to_ned, free_port_block, isolated_scenario
+from loadshare.tools.scenario_text import with_keys
+
+
+def _sample(t, p, yaw=0.0):
+    return Sample(t, p, (0.0, 0.0, 0.0), yaw, True, 0, None)
+
+
+def test_port_blocks_of_parallel_processes_never_overlap():
+    code = ("import json; from loadshare.tools.pytest_plugin import free_port_block; "
+            "print(json.dumps([free_port_block(40, tcp=True) for _ in range(5)]))")
+    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True) for _ in range(6)]
+    bases = sorted(b for p in procs for b in json.loads(p.communicate(timeout=120)[0]))
+    assert len(bases) == 30
+    assert all(b2 - b1 >= 40 for b1, b2 in zip(bases, bases[1:], strict=False)), bases
+    assert all(20000 <= b and b + 40 <= 32768 for b in bases)
+
+
+def test_port_block_is_free_for_udp_and_tcp():
+    base = free_port_block(8, tcp=True)
+    for port in range(base, base + 8):
+        for kind in (socket.SOCK_DGRAM, socket.SOCK_STREAM):
+            s = socket.socket(socket.AF_INET, kind)
+            s.bind(("127.0.0.1", port))
+            s.close()
+
+
+def test_isolated_copy_of_a_scenario_with_a_network_table_keeps_it_valid(tmp_path):
+    src = SCENARIOS / "free-formation.toml"
+    dst = isolated_scenario(src, tmp_path)
+    doc = tomllib.loads(dst.read_text())
+    net = doc["network"]
+    assert net["dialect"] == tomllib.loads(src.read_text())["network"]["dialect"]
+    assert net["gcs_port"] == 0 and net["local_base_port"] - net["offboard_base_port"] == 17
+    assert doc["agent"] == tomllib.loads(src.read_text())["agent"]  # other tables untouched
+    sc = load_scenario(dst)
+    assert sc.network.offboard_base_port == net["offboard_base_port"]
+
+
+def test_with_keys_replaces_adds_and_appends_tables():
+    text = "# top\n[payload]\ninitial_attitude = [1.0,\n  0.0, 0.0, 0.0]  # q\nmass_kg = 8.0\n[control]\nkp = 1.0\n"
+    out = with_keys(text, "payload", {"initial_attitude": "[0.5, 0.5, 0.5, 0.5]", "present": "false"})
+    doc = tomllib.loads(out)
+    assert doc["payload"] == {"initial_attitude": [0.5] * 4, "mass_kg": 8.0, "present": False}
+    assert doc["control"] == {"kp": 1.0} and out.startswith("# top\n")
+    assert tomllib.loads(with_keys(text, "network", {"gcs_port": "0"}))["network"] == {"gcs_port": 0}
+
+
+def test_motion_says_what_was_expected_and_what_came():
+    m = Motion(_sample(1.0, (0.0, 0.0, -10.0)), _sample(3.0, (0.0, 0.0, -10.0)), ("payload held: 1 of 8 vehicles active",))
+    with pytest.raises(AssertionError) as exc:
+        m.assert_velocity((1.0, 0.0, 0.0))
+    msg = str(exc.value)
+    assert "expected velocity N +1.00 E +0.00 D +0.00 m/s" in msg
+    assert "moved N +0.000 E +0.000 D +0.000 m in 2.00 s of simulated time (t = 1.00 → 3.00 s)" in msg
+    assert "payload held: 1 of 8 vehicles active" in msg
+    m.assert_still()
+    moved = Motion(_sample(1.0, (0.0, 0.0, -10.0)), _sample(3.0, (2.02, 0.0, -10.0)))
+    moved.assert_velocity((1.0, 0.0, 0.0))
+    with pytest.raises(AssertionError, match="stay within 0.02 m"):
+        moved.assert_still()
+
+
+def test_body_velocity_turns_with_the_heading_only():
+    np.testing.assert_allclose(body_to_ned(1.0, 0.0, 0.0, 0.0), (1.0, 0.0, 0.0), atol=1e-12)
+    np.testing.assert_allclose(body_to_ned(1.0, 0.0, 0.0, math.pi / 2), (0.0, 1.0, 0.0), atol=1e-12)
+    np.testing.assert_allclose(body_to_ned(0.0, 1.0, 0.5, math.pi / 2), (-1.0, 0.0, 0.5), atol=1e-12)
