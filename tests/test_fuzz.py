@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import random
-import re
 import socket
 import subprocess
 import sys
@@ -19,6 +18,7 @@ import zenoh
 from fuzz import FrameFuzzer, garbage_states
 from plant_helpers import SCENARIOS, isolated_scenario
 
+from loadshare.bridge.events import read_events
 from loadshare.bridge.neighbours import state_key
 from loadshare.bridge.ports import layout
 from loadshare.bridge.scenario import load_scenario
@@ -33,9 +33,9 @@ DURATION_S = 30  # long enough that every frame arrives while the swarm flies
 STEPS = int(DURATION_S * 100)
 
 
-def _summary_fields(log: Path) -> dict[str, str]:
-    lines = [x for x in log.read_text().splitlines() if "event=summary" in x]
-    return dict(re.findall(r"(\w+)=(\S+)", lines[-1])) if lines else {}
+def _summary_fields(out: Path, agent: int) -> dict:
+    """Agent ``agent``'s summary counters (its ``summary`` event, gathered into summary.json by ``loadshare run``)."""
+    return json.loads((out / "summary.json").read_text())["agents"].get(str(agent), {})
 
 
 class _Progress:
@@ -91,8 +91,8 @@ def fuzzed_run(tmp_path_factory):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
-        log = out / "plant.log"
-        if log.exists() and "event=gate_open" in log.read_text():
+        events = out / "plant.events.jsonl"
+        if events.exists() and any(e["event"] == "gate_open" for e in read_events(events)):
             break
         assert proc.poll() is None, proc.communicate()
         time.sleep(0.05)
@@ -159,7 +159,7 @@ def test_agents_survive_garbage_on_their_mavlink_input(fuzzed_run):
     r = fuzzed_run
     assert r["proc"].returncode == 0, r["stderr"][-3000:]
     for i in range(N):
-        f = _summary_fields(r["out"] / f"agent{i}.log")
+        f = _summary_fields(r["out"], i)
         assert f.get("stop") == "end_of_scenario", f
         # every step answered: at least one sample per step (stamp 0 may be answered more than
         # once, the gate repeats it, but how often depends on who became active last)
@@ -170,7 +170,7 @@ def test_agents_survive_garbage_on_their_mavlink_input(fuzzed_run):
 
 def test_agents_drop_garbage_on_their_zenoh_keys(fuzzed_run):
     r = fuzzed_run
-    f = _summary_fields(r["out"] / "agent1.log")  # the stranger is connected to agent 1 (neighbours 0 and 2)
+    f = _summary_fields(r["out"], 1)  # the stranger is connected to agent 1 (neighbours 0 and 2)
     dropped = sum(int(v) for k, v in f.items() if k.startswith("bus_dropped_"))
     assert dropped >= 0.5 * ZENOH_MESSAGES * 2 / N, f
     assert int(f["samples"]) >= STEPS and int(f["wait_missed"]) == 0, f

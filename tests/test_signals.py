@@ -15,6 +15,7 @@ import pytest
 from plant_helpers import SCENARIOS, isolated_scenario
 from test_run import _leftover_processes
 
+from loadshare.bridge.events import read_events
 from loadshare.bridge.mav import mavutil
 from loadshare.bridge.records import load_truth
 
@@ -80,9 +81,9 @@ def test_sigterm_mid_run_flushes_everything(tmp_path):
 def test_signal_during_startup_stops_cleanly(tmp_path, sig):
     proc, out = _start(tmp_path)
     # the plant and agents exist, the start gate is not open yet
-    _wait(lambda: (out / "plant.log").exists() and (out / "agent0.log").exists(), proc)
+    _wait(lambda: (out / "plant.log").exists() and (out / "agents0.log").exists(), proc)
     time.sleep(0.3)
-    assert "event=gate_open" not in (out / "plant.log").read_text()
+    assert not any(e["event"] == "gate_open" for e in read_events(out / "plant.events.jsonl"))
     proc.send_signal(sig)
     _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, stderr[-2000:]
