@@ -590,22 +590,25 @@ class TelemetryProbe:
 # ---------------------------------------------------------------------- a running plant
 
 
+@dataclasses.dataclass
 class RunningPlant:
     """A started plant: its vehicles, records, events and probes (see :func:`start_plant`)."""
 
-    def __init__(self, process: PlantProcess, scenario: Path, n: int, dialect: str, clock: str,
-                 vehicles: list[VehicleEndpoint], records: Path):
-        self.process = process
-        self.scenario = scenario
-        """The (private-port) scenario file it runs."""
-        self.n = n
-        self.dialect = dialect
-        self.clock = clock
-        self.vehicles = vehicles
-        """One endpoint per vehicle, by index."""
-        self.records = records
-        """Directory with plant.log, plant.events.jsonl, truth.csv, vehicle{i}.tlog, plant_stats.json."""
-        self._probes: list[TelemetryProbe] = []
+    process: PlantProcess
+    """The plant subprocess."""
+    scenario: Path
+    """The (private-port) scenario file it runs."""
+    n: int
+    """Number of vehicles."""
+    dialect: str
+    """'px4' or 'ardupilot'."""
+    clock: str
+    """The ``clock`` it was started with (:data:`CLOCKS`)."""
+    vehicles: list[VehicleEndpoint]
+    """One endpoint per vehicle, by index."""
+    records: Path
+    """Directory with plant.log, plant.events.jsonl, truth.csv, vehicle{i}.tlog, plant_stats.json."""
+    _probes: list[TelemetryProbe] = dataclasses.field(default_factory=list, repr=False)
 
     def probe(self, index: int) -> TelemetryProbe:
         """A :class:`TelemetryProbe` on vehicle ``index`` (closed with the plant)."""
