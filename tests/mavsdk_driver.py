@@ -6,7 +6,8 @@ stdin, one per line, and answers each with one JSON line on stdout:
 client cannot hang the test (:class:`MavsdkDriver` kills it on timeout).
 
 Commands (``{"do": NAME, ...}``): ``connect`` {timeout_s} -> sysid; ``status`` -> armed,
-in_air, flight_mode, heading_deg, position_ned, velocity_ned; ``arm``; ``takeoff``;
+in_air, flight_mode, heading_deg, position_ned, velocity_ned; ``arm`` {timeout_s} (retried while
+refused) -> attempts; ``takeoff``;
 ``offboard_start`` (zero NED velocity first, as MAVSDK requires); ``velocity_ned`` {n, e, d}
 (yaw held at the current heading); ``velocity_body`` {f, r, d}; ``offboard_stop``; ``quit``.
 """
@@ -25,6 +26,7 @@ from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from mavsdk.plugins.action import ActionError
 from mavsdk.plugins.offboard import VelocityBodyYawspeed, VelocityNedYaw
 
 __all__ = ["MavsdkDriver"]
@@ -47,8 +49,8 @@ class MavsdkDriver:
         self.proc = subprocess.Popen([sys.executable, __file__, url], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                      stderr=self._log, text=True, bufsize=1)
 
-    def do(self, command: str, timeout_s: float = 30.0, **fields: Any) -> dict[str, Any]:
-        """Send one command; its answer (fails the test with the answer's error or on timeout)."""
+    def do(self, command: str, wait_s: float = 30.0, **fields: Any) -> dict[str, Any]:
+        """Send one command (``fields`` go with it); its answer within ``wait_s`` (fails the test with the error)."""
         __tracebackhide__ = True
         self.proc.stdin.write(json.dumps({"do": command, **fields}) + "\n")
         self.proc.stdin.flush()
@@ -59,10 +61,10 @@ class MavsdkDriver:
 
         t = threading.Thread(target=read, daemon=True)
         t.start()
-        t.join(timeout_s)
+        t.join(wait_s)
         if not box or not box[0]:
             self.close()
-            raise AssertionError(f"MAVSDK did not answer {command!r} within {timeout_s:g} s; its log:\n"
+            raise AssertionError(f"MAVSDK did not answer {command!r} within {wait_s:g} s; its log:\n"
                                  + self.log_path.read_text(errors="replace")[-2000:])
         answer = json.loads(box[0])
         if not answer.get("ok"):
@@ -124,8 +126,18 @@ async def _serve(url: str) -> None:
                                heading_deg=e.yaw_deg,
                                position_ned=[pv.position.north_m, pv.position.east_m, pv.position.down_m],
                                velocity_ned=[pv.velocity.north_m_s, pv.velocity.east_m_s, pv.velocity.down_m_s])
-                elif do == "arm":
-                    await act.arm()
+                elif do == "arm":  # retried while refused (a booting autopilot refuses until it is ready)
+                    deadline = loop.time() + float(cmd.get("timeout_s", 60.0))
+                    out["attempts"] = 0
+                    while True:
+                        out["attempts"] += 1
+                        try:
+                            await act.arm()
+                            break
+                        except ActionError:  # refused: try again until the deadline
+                            if loop.time() > deadline:
+                                raise
+                            await asyncio.sleep(1.0)
                 elif do == "takeoff":
                     await act.takeoff()
                 elif do == "offboard_start":

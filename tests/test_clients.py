@@ -74,8 +74,9 @@ def test_pymavlink_flies_an_ardupilot_vehicle_in_guided_in_ned_and_body_frames(l
             m.arducopter_arm()
             drain()
 
-        probe.wait_for(lambda s: s.custom_mode == CopterMode.GUIDED, "GUIDED", every=guided, period_s=2.0)
-        probe.wait_for(lambda s: s.armed, "armed in GUIDED", every=arm, period_s=2.0)
+        probe.wait_for(lambda s: s.custom_mode == CopterMode.GUIDED, "GUIDED", wall_s=40, every=guided, period_s=2.0)
+        # re-sent while refused: a booting ArduPilot refuses to arm until its EKF is ready
+        probe.wait_for(lambda s: s.armed, "armed in GUIDED", wall_s=60, every=arm, period_s=2.0)
         _airborne(probe, lambda: (m.mav.command_long_send(m.target_system, m.target_component,
                                                           mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 5.0),
                                   drain()))
@@ -133,7 +134,7 @@ def test_mavproxy_flies_an_ardupilot_vehicle_with_arm_throttle_mode_guided_and_v
     try:
         probe.wait_for(lambda s: s.custom_mode == CopterMode.GUIDED, "GUIDED after 'mode GUIDED'", wall_s=40,
                        every=lambda: mp.type("mode GUIDED"), period_s=3.0)
-        probe.wait_for(lambda s: s.armed, "armed after 'arm throttle'", wall_s=30,
+        probe.wait_for(lambda s: s.armed, "armed after 'arm throttle'", wall_s=60,
                        every=lambda: mp.type("arm throttle"), period_s=3.0)
         _airborne(probe, lambda: mp.type("takeoff 5"))
         yaw = probe.latest().yaw_rad

@@ -39,7 +39,7 @@ def _fly_with_mavsdk(plant, tmp_path, flown: int, idle: int) -> None:
         assert mav.do("connect")["sysid"] == flown + 1
         st = mav.do("status")
         assert st["heading_deg"] == pytest.approx(90.0, abs=0.5)
-        mav.do("arm")
+        mav.do("arm", timeout_s=60.0, wait_s=70.0)
         probe.wait_for(lambda s: s.armed, "the vehicle armed")
         if not mav.do("status")["in_air"]:  # a vehicle that starts on the ground takes off first, as with PX4 SITL
             mav.do("takeoff")
