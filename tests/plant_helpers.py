@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import select
+import socket
 import time
 from pathlib import Path
 
