@@ -37,7 +37,6 @@ A neighbour that has not arrived (or is stale) drops its edge term. See docs/age
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import resource
@@ -48,9 +47,9 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from loadshare.agents import lifecycle as lifecycle_module
 from loadshare.agents.control import AgentController, Observation
 from loadshare.agents.faults import bus_class
+from loadshare.agents.lifecycle import Status, make_lifecycle
 from loadshare.agents.logs import EventLog
 from loadshare.bridge.frames import C_FLIP, frd_to_paper_body, mavlink_quat_to_paper, ned_to_paper_world, quat_rotmat
 from loadshare.bridge.mav import NOT_A_SAMPLE_MS, mavlink, msg_name, result_name
@@ -123,25 +122,6 @@ class _Sample:
     """Own position [m, world NED], None if not received."""
 
 
-# Transitional (CONTRACTS.md, "Agent lifecycle"): agent-lifecycle replaces Lifecycle(...) with
-# make_lifecycle(dialect, ..., end_state=...) and adds Status.system_status / Status.texts. Until
-# both branches are merged the agent builds whichever this lifecycle module offers.
-_STATUS_FIELDS = frozenset(f.name for f in dataclasses.fields(lifecycle_module.Status))
-
-
-def _make_lifecycle(dialect: str, sc: Scenario):
-    ag = sc.agent
-    make = getattr(lifecycle_module, "make_lifecycle", None)
-    if make is None:
-        return lifecycle_module.Lifecycle(dialect, takeoff_alt_m=ag.takeoff_alt_m, arm_timeout_s=ag.arm_timeout_s)
-    return make(dialect, takeoff_alt_m=ag.takeoff_alt_m, arm_timeout_s=ag.arm_timeout_s,
-                end_state=getattr(ag, "end_state", "hold"))
-
-
-def _make_status(**fields):
-    return lifecycle_module.Status(**{k: v for k, v in fields.items() if k in _STATUS_FIELDS})
-
-
 class Agent:
     """One agent: its vehicle link, lifecycle, neighbour bus and control loop (event-driven).
 
@@ -201,7 +181,6 @@ class Agent:
         self._next_service = 0.0
         self._next_stream = 0.0
         self._pending = False  # an unanswered ATTITUDE_QUATERNION sample
-        self._leaving = False
         self._wait: tuple[_Sample, dict[int, int], float] | None = None  # sample, pending neighbours, deadline
         self._wait_input = False  # MAVLink input deferred while waiting
         self._seq = 0
@@ -421,7 +400,9 @@ class Agent:
         self._start_flying(now)
 
     def _start_flying(self, now: float) -> None:
-        self.lc = _make_lifecycle(self._dialect, self.sc)
+        ag = self.sc.agent
+        self.lc = make_lifecycle(self._dialect, takeoff_alt_m=ag.takeoff_alt_m, arm_timeout_s=ag.arm_timeout_s,
+                                 end_state=ag.end_state)
         self.state = "flying"
         self._next_stream = 0.0
         self._service(now, False)
@@ -443,8 +424,8 @@ class Agent:
             if self._z_start is None:
                 self._z_start = float(pos[2])
             alt = -(float(pos[2]) - self._z_start)
-        return _make_status(now=now, armed=v.armed, custom_mode=v.custom_mode, system_status=v.system_status,
-                            landed_state=v.landed_state, altitude_m=alt, texts=texts)
+        return Status(now=now, armed=v.armed, custom_mode=v.custom_mode, system_status=v.system_status,
+                      landed_state=v.landed_state, altitude_m=alt, texts=texts)
 
     def _take_texts(self) -> list[tuple[int, str]]:
         """STATUSTEXTs received since the last call (each logged)."""
@@ -459,13 +440,14 @@ class Agent:
     def _vehicle_silent(self, now: float) -> bool:
         """Heartbeat checks; True when the agent finished because the vehicle went silent."""
         silent = now - self.link.view.heartbeat_wall
-        if self._leaving and silent > VEHICLE_GONE_S:
+        leaving = self.lc.stopping
+        if leaving and silent > VEHICLE_GONE_S:
             self.log.warning("vehicle_gone", seconds=round(silent, 1), phase=self.lc.phase)
             self._end(0)  # e.g. the plant ended the scenario and exited: nothing left to command
             return True
         if silent > self.opts.heartbeat_timeout_s:
             self.log.warning("heartbeat_lost", seconds=round(silent, 1))
-            if self._leaving:
+            if leaving:
                 self._end(0)  # the vehicle went away while we were leaving: nothing left to command
             else:
                 self._end(2, f"vehicle sysid {self.id + 1} on {self.opts.url}: no HEARTBEAT for "
@@ -483,15 +465,12 @@ class Agent:
             self.log.sim_time_s = link.view.attitude.time_boot_ms / 1000.0
         for pc in link.take_finished():
             for ev, fields in lc.command_result(pc.name, pc.result, now):
-                if "result" in fields:
-                    fields = {**fields, "result": result_name(fields["result"])}
                 self.log.event(ev, **fields)
         texts = self._take_texts()
         if self._vehicle_silent(now):
             return
         if self.stop_reason is not None:
-            lc.request_stop()
-            self._leaving = True
+            lc.request_stop(self.stop_reason)
         step = lc.update(self._status(now, texts))
         self._next_service = now + (SERVICE_ACTIVE_S if lc.active else SERVICE_IDLE_S)
         for ev, fields in step.log:
@@ -534,17 +513,15 @@ class Agent:
 
     def _after_sample(self, now: float) -> None:
         """After a sample outside a lifecycle pass: the scenario's end is the lifecycle's next."""
-        if self.stop_reason == "end_of_scenario" and not self._leaving:
-            self.lc.request_stop()
-            self._leaving = True
-            self._next_service = now
+        if self.stop_reason == "end_of_scenario":
+            self.lc.request_stop(self.stop_reason)
+            self._next_service = now  # the lifecycle leaves at once
 
     def _after_step(self, now: float) -> None:
         """After a lifecycle step (and its sample): scenario end, lifecycle end."""
         lc = self.lc
-        if self.stop_reason == "end_of_scenario" and not self._leaving:
-            lc.request_stop()
-            self._leaving = True
+        if self.stop_reason == "end_of_scenario":
+            lc.request_stop(self.stop_reason)
         if lc.finished:
             if lc.phase == "failed":
                 stopping = "active" in lc.history or self.stop_reason is not None

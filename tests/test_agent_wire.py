@@ -347,7 +347,8 @@ def test_waits_for_the_first_heartbeat_with_progress_then_connects(tmp_path):
         wait_until(lambda: events.exists() and "waiting_heartbeat" in events.read_text(), 30, "a progress line")
         assert agent.poll() is None, agent.communicate()[1]
         veh.start()
-        wait_until(lambda: veh.custom_mode == PX4_OFFBOARD, 30, "OFFBOARD after the late vehicle")
+        wait_until(lambda: veh.custom_mode == PX4_OFFBOARD and len(veh.setpoints) > 60, 30,
+                   "OFFBOARD and setpoints after the late vehicle")
         rc, err = stop_agent(agent)
     finally:
         if agent.poll() is None:
@@ -363,7 +364,8 @@ def test_waits_for_the_first_heartbeat_with_progress_then_connects(tmp_path):
     connected = next(e for e in ev if e["event"] == "connected")
     assert connected["neighbours"] == "freshest" and connected["dialect"] == "px4"
     assert ev[-1]["event"] == "exit" and ev[-1]["code"] == 0
-    assert [e["phase"] for e in ev if e["event"] == "phase"][:4] == ["prestream", "arm", "offboard", "active"]
+    phases = [e["phase"] for e in ev if e["event"] == "phase"]
+    assert "active" in phases and phases.index("active") < phases.index("stop_zero"), phases
 
 
 @pytest.mark.parametrize(

@@ -113,7 +113,7 @@ def test_agent_with_key_refuses_an_unsigned_vehicle(tmp_path):
     plant = PlantProcess(path, "--lockstep", log_path=tmp_path / "plant.log")
     try:
         proc = subprocess.run(CLI + ["agent", "--id", "0", "--scenario", str(path), "--mavlink-key", str(tmp_path / "k.hex"),
-                                     "--mavlink", f"udpin:127.0.0.1:{off}", "--heartbeat-timeout", "2"],
+                                     "--mavlink", f"udpin:127.0.0.1:{off}", "--connect-timeout", "2"],
                               capture_output=True, text=True, timeout=60)
     finally:
         plant.stop()
