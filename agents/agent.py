@@ -220,7 +220,9 @@ class Agent:
     def start(self, now: float) -> None:
         """Open the MAVLink link and start waiting for the vehicle's first HEARTBEAT."""
         try:
-            self.link = MavlinkLink(self.opts.url, self.id + 1)
+            # lockstep: the plant steps only once every setpoint is in, so one burst per loop turn
+            # costs nothing and spares it a wake-up per datagram; real time sends at once (latency)
+            self.link = MavlinkLink(self.opts.url, self.id + 1, batch_sends=self.opts.lockstep)
         except LinkError as exc:
             self._finish(2, str(exc))
             return
@@ -231,6 +233,14 @@ class Agent:
         self._t_connect = now
         self._next_progress = now + CONNECT_PROGRESS_S
         self._update_deadline(now)
+
+    def flush(self) -> None:
+        """Send what this turn of the loop produced (setpoints, commands, heartbeat)."""
+        if self.link is not None and not self.done:
+            try:
+                self.link.flush()
+            except OSError as exc:
+                self._fail(f"MAVLink connection {self.opts.url!r} failed: {exc}")
 
     def request_stop(self, reason: str) -> None:
         """Leave (signal): before the vehicle answered at all, stop at once; otherwise via the lifecycle."""

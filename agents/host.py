@@ -116,6 +116,7 @@ class Host:
                 for a in list(alive):
                     a.request_stop(self.signal_name)
                     self._settle(a, time.monotonic())
+                    a.flush()
                 continue
             deadline = min(a.deadline for a in alive)
             timeout = max(0.0, deadline - time.monotonic()) if deadline < math.inf else None
@@ -139,6 +140,9 @@ class Host:
                 if not a.done:
                     a.on_timer(now)
                     self._settle(a, now)
+            for a in list(alive):  # one burst per turn: the vehicle side wakes once, not per datagram
+                a.flush()
+                self._track(a)
 
     def _settle(self, a: Agent, now: float) -> None:
         self._track(a)

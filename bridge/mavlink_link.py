@@ -263,9 +263,13 @@ class MavlinkLink:
         Target system id (vehicle i → i + 1); also this link's own source system.
     heartbeat_period_s : float or None
         Own HEARTBEAT period [s, wall] once :meth:`start_heartbeat` was called (default 1).
+    batch_sends : bool
+        Keep what is sent until :meth:`flush` (an event loop flushes every link once per turn, so
+        a vehicle process receives one burst per turn instead of waking once per datagram).
+        Default False: every send goes out at once.
     """
 
-    def __init__(self, url: str, sysid: int, *, heartbeat_period_s: float = 1.0):
+    def __init__(self, url: str, sysid: int, *, heartbeat_period_s: float = 1.0, batch_sends: bool = False):
         self.url = url
         self.sysid = int(sysid)
         try:
@@ -292,6 +296,21 @@ class MavlinkLink:
         # frame from a stranger cannot swallow the vehicle's next datagram (tests/test_fuzz.py)
         self._udp = isinstance(self.conn, mavutil.mavudp)
         self._parser = None
+        self._out: list[bytes] = []
+        if batch_sends:
+            self.conn.mav.file = self  # pymavlink's encoder writes its frames through write() below
+
+    def write(self, buf: bytes) -> None:
+        """The encoder's file: hold the frame for :meth:`flush` (``batch_sends``)."""
+        self._out.append(buf)
+
+    def flush(self) -> None:
+        """Send the held frames, in order, one datagram each (nothing to do without ``batch_sends``)."""
+        if self._out:
+            out, self._out = self._out, []
+            write = self.conn.write
+            for buf in out:
+                write(buf)
 
     def fileno(self) -> int | None:
         """The descriptor to wait on for incoming traffic (None: poll instead, e.g. some serial ports)."""
@@ -510,6 +529,10 @@ class MavlinkLink:
         raise self.no_heartbeat_error(timeout_s)
 
     def close(self) -> None:
-        """Close the connection (no more heartbeats)."""
+        """Send what is held, then close the connection (no more heartbeats)."""
         self._next_heartbeat = math.inf
+        try:
+            self.flush()
+        except OSError:
+            pass  # the peer is gone: nothing to deliver to
         self.conn.close()
