@@ -401,3 +401,34 @@ def test_unknown_autopilot_is_refused(tmp_path):
     assert proc.returncode != 0
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "neither PX4 (12) nor ArduPilot (3)" in lines[0], proc.stderr
+
+
+def test_hosted_agents_fail_alone_and_the_host_names_who_failed(tmp_path):
+    """Two agents in one process: agent 1's vehicle never answers (--connect-timeout), agent 0 flies
+    on regardless until SIGTERM, leaves to HOLD, and the process exits 2 naming agent 1 only."""
+    base = 25575
+    sc = write_scenario(tmp_path, "wire-host", "px4", base)
+    events = tmp_path / "agents.events.jsonl"
+    veh = FakeVehicle("px4", base)
+    veh.start()
+    agent = subprocess.Popen([sys.executable, "-m", "loadshare.tools.cli", "agent", "--id", "0", "--id", "1",
+                              "--scenario", str(sc), "--realtime", "--connect-timeout", "2",
+                              "--mavlink", f"udpin:127.0.0.1:{base}", "--mavlink", f"udpin:127.0.0.1:{base + 1}",
+                              "--events", str(events)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_until(lambda: events.exists() and '"exit"' in events.read_text(), 30, "agent 1's exit")
+        n0 = len(veh.setpoints)
+        time.sleep(1.0)
+        assert len(veh.setpoints) > n0 + 10, "agent 0 must keep flying after agent 1 failed"
+        rc, err = stop_agent(agent)
+        wait_until(lambda: veh.custom_mode == PX4_HOLD, 5, "HOLD after SIGTERM")
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+        veh.stop()
+    assert rc == 2, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("loadshare: error: agent 1: no HEARTBEAT from vehicle sysid 2") and "agent 0" not in last, err
+    ev = read_events(events)
+    assert sorted((e["agent"], e["code"]) for e in ev if e["event"] == "exit") == [(0, 0), (1, 2)]
+    assert [e["agent"] for e in ev if e["event"] == "connected"] == [0]
