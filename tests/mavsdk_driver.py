@@ -122,7 +122,7 @@ async def _serve(url: str) -> None:
                     e = await _first(tel.subscribe_attitude_euler())
                     pv = await _first(tel.subscribe_position_velocity_ned())
                     out.update(armed=await _first(tel.subscribe_armed()), in_air=await _first(tel.subscribe_in_air()),
-                               flight_mode=str(await _first(tel.subscribe_flight_mode())).split(".")[-1],
+                               flight_mode=(await _first(tel.subscribe_flight_mode())).name,
                                heading_deg=e.yaw_deg,
                                position_ned=[pv.position.north_m, pv.position.east_m, pv.position.down_m],
                                velocity_ned=[pv.velocity.north_m_s, pv.velocity.east_m_s, pv.velocity.down_m_s])

@@ -213,6 +213,11 @@ async def main(port):
         s = await m.first_autopilot(timeout_s=20.0)
         tel, act, off = TelemetryAsync(s), ActionAsync(s), OffboardAsync(s)
         await asyncio.wait_for(first(tel.subscribe_position_velocity_ned()), 10)
+        async def armable():  # a booting autopilot refuses to arm until its checks pass
+            async for h in tel.subscribe_health():
+                if h.is_armable:
+                    return
+        await asyncio.wait_for(armable(), 30)
         await act.arm()
         await off.set_velocity_ned(VelocityNedYaw(0.0, 1.0, 0.0, 0.0))  # MAVSDK streams it from here
         await asyncio.sleep(0.5)
@@ -257,9 +262,9 @@ def test_ground_start_climbs_and_lands_on_the_ground(tmp_path):
         p = PlainClient(c, "px4")
         p.engage()
         assert p.lpn[-1].z == pytest.approx(0.0, abs=1e-6)  # on the ground (NED origin height)
-        p.fly(1.5, (0.0, 0.0, -1.0))  # up
+        p.fly(6.0, (0.0, 0.0, -1.0))  # up: PX4 lifts off 3.4 s after the first upward setpoint (spool-up, ramp)
         up = p.lpn[-1].z
-        p.fly(3.0, (0.0, 0.0, 1.0))  # down, longer than the climb
+        p.fly(6.0, (0.0, 0.0, 1.0))  # down, longer than the climb
         down = p.lpn[-1]
     finally:
         c.close()
