@@ -4,7 +4,7 @@ PX4 multi-vehicle SITL layout, extended so that any n up to 250 has no collision
 
 * vehicle i sends its offboard link to ``host:offboard_port(i)`` — 14540+i — from
   its own local port ``local_port(i)`` — 14580+i; an agent listens with
-  ``udpin:0.0.0.0:<offboard_port(i)>`` (MAVSDK ``udpin://0.0.0.0:14540``);
+  ``udpin:<host>:<offboard_port(i)>`` (127.0.0.1 by default; MAVSDK ``udpin://127.0.0.1:14540``);
 * every vehicle streams to the GCS port (14550) as well.
 
 PX4 sends every instance ≥ 10 to 14549; we keep one port per vehicle instead.
@@ -62,7 +62,7 @@ class PortLayout:
 
     def agent_url(self, i: int) -> str:
         """Default pymavlink connection string of agent i (PX4-style offboard link)."""
-        return f"udpin:0.0.0.0:{self.offboard[i]}"
+        return f"udpin:{self.host}:{self.offboard[i]}"
 
     def zenoh_endpoint(self, i: int) -> str:
         """Zenoh endpoint of agent i's peer."""

@@ -101,7 +101,7 @@ def test_agents_fly_the_formation_on_the_plant(tmp_path, dialect, position_sourc
     assert len(tr.t) == sc.steps + 1
 
     # the lifecycle of the dialect ran, one setpoint per sample, no sample without neighbours
-    want = "prestream,arm,offboard,active" if dialect == "px4" else "guided,arm,landed_check,active"
+    want = "prestream,arm,offboard,active" if dialect == "px4" else "standby,guided,arm,landed_check,active"
     for i, e in enumerate(errs):
         summary = [ln for ln in e.splitlines() if ln.startswith("event=summary")]
         assert len(summary) == 1, e

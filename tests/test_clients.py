@@ -20,6 +20,7 @@ import math
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -88,7 +89,10 @@ def test_pymavlink_flies_an_ardupilot_vehicle_in_guided_in_ned_and_body_frames(l
                 (mavlink.MAV_FRAME_BODY_NED, (0.0, 1.0, 0.0), tuple(body_to_ned(0.0, 1.0, 0.0, yaw)))]
         for frame, (vx, vy, vz), expected in legs:
             def send(frame=frame, vx=vx, vy=vy, vz=vz) -> None:
-                m.mav.set_position_target_local_ned_send(0, m.target_system, m.target_component, frame, VELOCITY_ONLY,
+                # stamped with the client's own clock, as MAVSDK and MAVProxy do (a constant 0 cannot be
+                # told from a lockstep client answering the held stamp 0: plant/clock.py)
+                stamp = int(time.monotonic() * 1000) & 0xFFFFFFFF
+                m.mav.set_position_target_local_ned_send(stamp, m.target_system, m.target_component, frame, VELOCITY_ONLY,
                                                          0, 0, 0, vx, vy, vz, 0, 0, 0, 0, 0)
                 drain()
 

@@ -10,7 +10,7 @@ def test_px4_layout_for_small_swarms():
     lay = PortLayout(NetworkConfig(), 8)
     assert [lay.offboard_port(i) for i in range(8)] == list(range(14540, 14548))
     assert [lay.local_port(i) for i in range(8)] == list(range(14580, 14588))
-    assert lay.agent_url(3) == "udpin:0.0.0.0:14543"
+    assert lay.agent_url(3) == "udpin:127.0.0.1:14543"
     assert lay.zenoh_endpoint(2) == "tcp/127.0.0.1:7449"
 
 
