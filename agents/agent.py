@@ -253,6 +253,10 @@ class Agent:
 
     def on_readable(self, now: float) -> None:
         """The MAVLink socket is readable: parse everything queued and act on it."""
+        self._read_link(now)
+
+    def _read_link(self, now: float) -> None:
+        """Parse what the link has queued and act on it; a broken link ends the agent."""
         try:
             new_att = self.link.read(now)
         except LinkError as exc:
@@ -278,12 +282,7 @@ class Agent:
             return
         self.link.tick(now)
         if self.link.fileno() is None:
-            try:
-                new_att = self.link.read(now)
-            except LinkError as exc:
-                self._fail(str(exc))
-                return
-            self._on_input(now, new_att)
+            self._read_link(now)
             if self.done:
                 return
         st = self.state
