@@ -143,6 +143,7 @@ async def _serve(url: str) -> None:
                 elif do == "offboard_start":
                     yaw = (await _first(tel.subscribe_attitude_euler())).yaw_deg
                     await off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, yaw))
+                    await asyncio.sleep(0.5)  # MAVSDK streams it; PX4 wants a live stream before OFFBOARD
                     await off.start()
                     out["active"] = await off.is_active()
                 elif do == "velocity_ned":

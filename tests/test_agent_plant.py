@@ -9,6 +9,7 @@ processes, Zenoh on loopback, MAVLink on non-default UDP ports.
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -101,11 +102,12 @@ def test_agents_fly_the_formation_on_the_plant(tmp_path, dialect, position_sourc
     assert len(tr.t) == sc.steps + 1
 
     # the lifecycle of the dialect ran, one setpoint per sample, no sample without neighbours
-    want = "prestream,arm,offboard,active" if dialect == "px4" else "standby,guided,arm,landed_check,active"
+    # 'standby' only when the agent heard the vehicle while it still booted
+    want = "prestream,arm,offboard,active" if dialect == "px4" else "guided,arm,landed_check,active"
     for i, e in enumerate(errs):
         summary = [ln for ln in e.splitlines() if ln.startswith("event=summary")]
         assert len(summary) == 1, e
-        assert f"phases={want},stop_zero,hold" in summary[0], summary[0]
+        assert re.search(f"phases=(standby,)?{want},stop_zero,hold", summary[0]), summary[0]
         assert f"vehicle={i}" in summary[0] and "stop=end_of_scenario" in summary[0], summary[0]
         fields = dict(kv.split("=", 1) for kv in summary[0].split() if "=" in kv)
         # exactly one setpoint per sample; every lockstep step answered (stamp-0 gate samples on top)
