@@ -11,8 +11,10 @@ vehicle becomes active or inactive (:meth:`Clock.note_active`) or its link is cu
 Time: step ``k`` (0, 1, …, counted from plant start) is simulation time t_k = k·Ts [s] and
 stamp round(t_k·1000) [ms] (time_boot_ms). Phases: ``held`` (before the start gate: the
 payload is held, every vehicle moves with its own applied velocity), ``running`` (the
-experiment: from the gate step k_g for ``steps`` steps), ``linger`` (time frozen until every
-vehicle left offboard/guided, at most ``linger_s``), ``done``. The gate opens at the first step
+experiment: from the gate step k_g for ``steps`` steps), ``linger`` (until every vehicle left
+offboard/guided, at most ``linger_s``: lockstep time frozen; real time keeps running without
+truth rows, as a real autopilot's clock does, so clients that count the scenario's duration from
+their own first sample reach their end), ``done``. The gate opens at the first step
 at which every vehicle is active.
 
 **Real time.** Step k is due at base + k·Ts/speed [s wall]; a lag over :data:`OVERRUN_S` is
@@ -383,6 +385,8 @@ class Clock:
         acts, self._out = self._out, []
         if self.phase == LINGER:
             self._linger(now, acts)
+            if self.phase == LINGER and not self.lockstep:
+                self._realtime(now, acts)
         elif self.phase != DONE:
             if self.phase == HELD and all(self.active):
                 self._open_gate(now, acts)
@@ -404,7 +408,7 @@ class Clock:
         if self.phase == DONE or self._out:
             return now
         if self.phase == LINGER:
-            return self._linger_until
+            return self._linger_until if self.lockstep else min(self._linger_until, self._due())
         if not self.lockstep:
             return min(self._next_held_text, self._due()) if self.phase == HELD else self._due()
         if self.phase == HELD:
@@ -437,7 +441,9 @@ class Clock:
                 self._recent_set.discard(self._recent[0])
             self._recent.append(stamp)
             self._recent_set.add(stamp)
-        acts.append(Publish(self.k, stamp, True, self._ticks * self.ts, self.experiment_t))
+        # after the end no truth rows (experiment_t None); in real time time still runs there
+        acts.append(Publish(self.k, stamp, True, self._ticks * self.ts,
+                            None if self.phase == LINGER else self.experiment_t))
         self._ticks += 1
         self._published = True
         self._want_since = now
@@ -463,8 +469,11 @@ class Clock:
         if now - due > OVERRUN_S:
             acts.append(Note("overrun", {"t": self.t, "behind_s": now - due}))
             self._base_wall, self._base_k = now, self.k
+        ending = self.phase != LINGER
         self._publish_step(now, acts)
-        if self.phase != LINGER:
+        if self.phase != LINGER or not ending:
+            # the experiment's last step is not integrated; after it, in real time, the clock
+            # keeps running as a real autopilot's does until every client left (linger)
             self._advance(now, acts)
 
     def _due(self) -> float:
