@@ -305,12 +305,13 @@ class Clock:
                     return APPLY
                 self.paced[i] = False
                 self._out.append(Note("rejoin", {"vehicle": i, "t": self.t}))
+                self._refresh(i)
             # only an active vehicle's setpoint answers (its client controls it): a lifecycle
             # stream stamped like the held stamp before activation does not
             if active and not self.answered[i]:
                 self.answered[i] = True
                 self._n_answered += 1
-            self._refresh(i)
+                self._waited.discard(i)
             return ANSWER
         self._echoes[i] = 0
         if not active or self.paced[i]:
