@@ -349,7 +349,7 @@ class Clock:
                 self._n_answered -= 1
             self._non_echo[i] = 0
         self._refresh(i)
-        if self.phase == HELD:
+        if self.phase == HELD and not all(self.active):  # (all active: the gate opens at once)
             if active:
                 self._out.append(Text(i, _INFO, self._held_text()))
             if self.payload:

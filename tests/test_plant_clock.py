@@ -109,6 +109,7 @@ def test_lockstep_held_at_zero_while_the_swarm_answers_then_steps_to_the_end():
     r.run(0.05)
     gate = _of(r.acts, GateOpen)
     assert len(gate) == 1 and gate[0].k == 0 and gate[0].t == 0.0
+    assert not _notes(r.acts, "payload_held")  # the last one opens the gate: nothing is held any more
     # the gate's stamp answered while held answers the experiment's first step: it steps at once
     steps = [a for a in r.acts if isinstance(a, (Publish, Advance)) and getattr(a, "step", True)]
     assert [type(a).__name__ for a in steps[:4]] == ["Publish", "Advance", "Publish", "Advance"]
