@@ -46,6 +46,7 @@ from loadshare.plant.clock import (
     Publish,
     Text,
 )
+from loadshare.plant.dialect import BootProfile
 from loadshare.plant.dynamics import Plant
 from loadshare.plant.faults import LinkFaults
 from loadshare.plant.stats import LoopStats
@@ -265,6 +266,7 @@ class PlantServer:
         lay = layout(sc)
         host = sc.network.host
         limit = max(50.0, 2.0 * sc.control.max_speed_mps)
+        boot = BootProfile(sc.plant.boot, sc.plant.boot_ready_s or None)
         for i in range(sc.n):
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             try:
@@ -282,7 +284,8 @@ class PlantServer:
             if key is not None:
                 link.sign_with(key)
             self.links.append(link)
-            self.vehicles.append(Vehicle(i, sc.network.dialect, link.mav, limit, log=self.notes))
+            self.vehicles.append(Vehicle(i, sc.network.dialect, link.mav, limit, log=self.notes, boot=boot,
+                                         start=sc.plant.start, payload=sc.payload.present))
             self.sel.register(sock, selectors.EVENT_READ, i)
 
     def wall(self) -> float:
@@ -609,8 +612,6 @@ def _scenario(args: argparse.Namespace) -> Scenario:
         raise UserError(f"--lockstep-timeout {args.lockstep_timeout} must be > 0")
     if not (math.isfinite(args.linger) and args.linger >= 0):
         raise UserError(f"--linger {args.linger} must be >= 0")
-    if sc.plant.start == "ground" and sc.payload.present:
-        raise UserError("plant.start = 'ground' needs payload.present = false (a payload on the ground is not modelled)")
     try:
         for i in range(sc.n):
             signing.key_for(sc, i)
