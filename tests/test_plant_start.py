@@ -54,11 +54,15 @@ class PlainClient:
                     self.lpn.append(m)
 
     def engage(self) -> None:
-        """PX4: setpoint stream, arm, OFFBOARD; ArduPilot: arm, GUIDED (each ACKed ACCEPTED)."""
+        """PX4: setpoint stream, arm (retried while the booting autopilot refuses), OFFBOARD;
+        ArduPilot: arm, GUIDED (each ACKed ACCEPTED at last)."""
         self.c.heartbeat()
         if self.dialect == "px4":
             self.fly(0.6)
-        assert self.c.command(ARM, 1).result == ACCEPTED
+        deadline = time.monotonic() + 20
+        while (ack := self.c.command(ARM, 1)) is not None and ack.result != ACCEPTED and time.monotonic() < deadline:
+            self.fly(0.5)
+        assert ack is not None and ack.result == ACCEPTED
         mode = (1, 6, 0) if self.dialect == "px4" else (1, 4)
         assert self.c.command(SET_MODE, *mode).result == ACCEPTED
 
@@ -212,7 +216,9 @@ async def main(port):
         await m.add_any_connection(f"udpin://127.0.0.1:{port}")
         s = await m.first_autopilot(timeout_s=20.0)
         tel, act, off = TelemetryAsync(s), ActionAsync(s), OffboardAsync(s)
-        await asyncio.wait_for(first(tel.subscribe_position_velocity_ned()), 10)
+        async for h in tel.subscribe_health():  # as MAVSDK's own examples: wait until armable
+            if h.is_global_position_ok and h.is_home_position_ok and h.is_armable:
+                break
         await act.arm()
         await off.set_velocity_ned(VelocityNedYaw(0.0, 1.0, 0.0, 0.0))  # MAVSDK streams it from here
         await asyncio.sleep(0.5)
@@ -257,12 +263,12 @@ def test_ground_start_climbs_and_lands_on_the_ground(tmp_path):
         p = PlainClient(c, "px4")
         p.engage()
         assert p.lpn[-1].z == pytest.approx(0.0, abs=1e-6)  # on the ground (NED origin height)
-        p.fly(1.5, (0.0, 0.0, -1.0))  # up
+        p.fly(7.0, (0.0, 0.0, -1.0))  # up (PX4 lifts off about 4.4 s after the first upward setpoint)
         up = p.lpn[-1].z
-        p.fly(3.0, (0.0, 0.0, 1.0))  # down, longer than the climb
+        p.fly(1.5 - up, (0.0, 0.0, 1.0))  # down, longer than the climb
         down = p.lpn[-1]
     finally:
         c.close()
         assert proc.stop() == 0
-    assert up < -1.0
+    assert up < -2.0
     assert down.z == pytest.approx(0.0, abs=1e-6) and down.vz == pytest.approx(0.0, abs=1e-6)
