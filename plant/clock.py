@@ -28,7 +28,8 @@ at Ts/speed of wall time; otherwise they follow the answers at once. Details:
   at the gate's stamp answer the experiment's first step (the state is the same).
 * A setpoint from an active lockstep vehicle that echoes an earlier stamp is *stale* (dropped:
   applying it would make the run depend on timing); one that echoes no stamp of the last
-  :data:`RECENT_STAMPS` steps counts towards :data:`PACE_AFTER` in a row, after which the vehicle
+  :data:`RECENT_STAMPS` steps, or the same earlier stamp as its previous setpoint, counts
+  towards :data:`PACE_AFTER` in a row, after which the vehicle
   is *paced*: its client does not echo stamps (MAVSDK, MAVProxy, a plain pymavlink script), it
   is no longer waited for, its setpoints apply on receipt, and time runs in real time while it
   is active (``paced_realtime`` note + a STATUSTEXT). :data:`REJOIN_AFTER` setpoints in a row that
@@ -43,8 +44,11 @@ at Ts/speed of wall time; otherwise they follow the answers at once. Details:
   an active lockstep vehicle that answered the current stamp (a client that streams its own
   stamps, the dialect's own takeoff or landing).
 
-A client whose setpoints carry time_boot_ms = 0 cannot be told from a lockstep client while
-time stands at 0; once time ran it is judged by the stamps it echoes like any other.
+While a stamp stands still, a client that streams setpoints with it by itself (a plain client
+sending time_boot_ms = 0 while time stands at 0) is told from a lockstep client by counting: a
+lockstep client answers each sample at most once, and the standing sample is re-sent to a vehicle
+that answered it only every :data:`RESERVE_ANSWERED_S`; :data:`PACE_AFTER` echoes beyond the
+samples sent pace it like a client without echo.
 """
 
 from __future__ import annotations
@@ -77,6 +81,8 @@ __all__ = [
     "PACE_AFTER",
     "RECENT_STAMPS",
     "REJOIN_AFTER",
+    "SAMPLES_IN_FLIGHT",
+    "RESERVE_ANSWERED_S",
 ]
 
 HELD, RUNNING, LINGER, DONE = "held", "running", "linger", "done"
@@ -96,6 +102,12 @@ RECENT_STAMPS = 256
 """Lockstep: how many published stamps count as echoes (older or unknown stamps are not)."""
 REJOIN_AFTER = 3
 """Lockstep: setpoints in a row that echo the current stamp before a paced vehicle is waited for again."""
+SAMPLES_IN_FLIGHT = 3
+"""Lockstep: samples a client may have received and not yet answered that count (a lockstep client
+answers each sample at most once; more setpoints with a standing stamp are a client's own stream)."""
+RESERVE_ANSWERED_S = 0.25
+"""Lockstep: a standing stamp's sample is re-sent to a vehicle that answered it every this many wall
+seconds (to the others every tick), so a client that streams the stamp by itself shows (> 4 Hz)."""
 
 _INFO = mavlink.MAV_SEVERITY_INFO
 _WARNING = mavlink.MAV_SEVERITY_WARNING
@@ -249,6 +261,10 @@ class Clock:
         """Lockstep: the client does not echo stamps; paced in real time, not waited for."""
         self._non_echo = [0] * n
         self._echoes = [0] * n  # paced vehicle: its setpoints in a row that echoed the current stamp
+        self._last_stamp = [-1] * n  # stamp of the vehicle's previous setpoint
+        self._credit = [0] * n  # samples of the current stamp sent and not answered yet (capped)
+        self._extra = [0] * n  # setpoints echoing the current stamp beyond the samples sent
+        self._sample_wall = [-math.inf] * n  # wall time the current stamp's sample last went out
         self._waited: set[int] = set()  # active, not answered, responsive, not paced, not cut
         self._n_answered = 0  # active vehicles that answered the current stamp
         self._paced_active: set[int] = set()
@@ -298,6 +314,7 @@ class Clock:
             self._refresh(i)
         if stamp_ms == self.stamp_ms:
             self._non_echo[i] = 0
+            self._last_stamp[i] = stamp_ms
             if self.paced[i]:
                 # a stamp of its own clock may equal ours by chance: rejoin after a run of echoes
                 self._echoes[i] += 1
@@ -306,6 +323,15 @@ class Clock:
                 self.paced[i] = False
                 self._out.append(Note("rejoin", {"vehicle": i, "t": self.t}))
                 self._refresh(i)
+            if active and not self.paced[i]:
+                if self._credit[i] > 0:
+                    self._credit[i] -= 1
+                else:
+                    # more echoes than samples sent: a client streaming this stamp by itself
+                    # (e.g. time_boot_ms = 0 while time stands at 0), not answering samples
+                    self._extra[i] += 1
+                    if self._extra[i] >= PACE_AFTER:
+                        return self._pace_vehicle(i)
             # only an active vehicle's setpoint answers (its client controls it): a lifecycle
             # stream stamped like the held stamp before activation does not
             if active and not self.answered[i]:
@@ -318,19 +344,43 @@ class Clock:
             # an inactive vehicle (u = 0) takes its client's lifecycle stream, so a restarted
             # agent can prove its stream and re-enter offboard mid-run; a paced one its commands
             return APPLY
-        if stamp_ms == NOT_A_SAMPLE_MS or stamp_ms in self._recent_set:
-            # an answer to an earlier step, or a lifecycle stream (an agent entering or leaving
-            # control) that says it answers no sample: not the sign of a client without echo
+        repeat, self._last_stamp[i] = stamp_ms == self._last_stamp[i], stamp_ms
+        if stamp_ms == NOT_A_SAMPLE_MS or (stamp_ms in self._recent_set and not repeat):
+            # a (first) answer to an earlier step, or a lifecycle stream (an agent entering or
+            # leaving control) that says it answers no sample: not the sign of a client without
+            # echo. The same old stamp again and again is one (a plain client's time_boot_ms = 0).
             self._non_echo[i] = 0
             return STALE
         self._non_echo[i] += 1
         if self._non_echo[i] < PACE_AFTER:
             return STALE
+        return self._pace_vehicle(i)
+
+    def _pace_vehicle(self, i: int) -> str:
+        """Vehicle ``i``'s client does not answer samples: pace it in real time, say so."""
         self.paced[i] = True
+        self._non_echo[i] = self._extra[i] = 0
+        if self.answered[i]:
+            self.answered[i] = False
+            self._n_answered -= 1
         self._refresh(i)
         self._out.append(Note("paced_realtime", {"vehicle": i, "t": self.t}))
         self._out.append(Text(i, _WARNING, "Lockstep: stamps not echoed, paced in real time"))
         return APPLY
+
+    def on_sample(self, i: int, now: float) -> None:
+        """The server sent vehicle ``i`` the current stamp's sample (ATTITUDE_QUATERNION) at ``now``."""
+        self._credit[i] = min(self._credit[i] + 1, SAMPLES_IN_FLIGHT)
+        self._sample_wall[i] = now
+
+    def resend_sample(self, i: int, now: float) -> bool:
+        """Should a service tick at a standing stamp send vehicle ``i`` the sample again?
+
+        Every tick until its lockstep client answered it, then every :data:`RESERVE_ANSWERED_S`.
+        """
+        if self.active[i] and self.answered[i] and not self.paced[i]:
+            return now - self._sample_wall[i] >= RESERVE_ANSWERED_S
+        return True
 
     def forget_answers(self) -> None:
         """The state changed without a new stamp (payload released with its initial ω): ask again."""
@@ -343,6 +393,7 @@ class Clock:
             return
         self.active[i] = active
         self._out.append(Note("vehicle_active" if active else "vehicle_inactive", {"vehicle": i, "t": self.t}))
+        self._extra[i] = 0
         if not active:
             if self.answered[i]:
                 self.answered[i] = False
@@ -374,6 +425,8 @@ class Clock:
     def _new_stamp(self) -> None:
         self.answered = [False] * self.n
         self._n_answered = 0
+        self._credit = [0] * self.n
+        self._extra = [0] * self.n
         for i in range(self.n):
             self._refresh(i)
 

@@ -337,8 +337,10 @@ class PlantServer:
             self._note_active(i)
             v.set_schedule_clock(p.sched_s)
             due = v.schedule.due(p.sched_s)
+            # a standing stamp's sample goes again to a client that answered it only now and then (plant/clock.py)
+            sample = p.step or not self.lockstep or self.clock.resend_sample(i, wall)
             for mid in _SAMPLE:
-                if mid in due or (force and v.schedule.interval.get(mid) is not None):
+                if sample and (mid in due or (force and v.schedule.interval.get(mid) is not None)):
                     self._emit(i, mid, views)
             for mid in due:
                 if mid not in _SAMPLE:
@@ -396,6 +398,8 @@ class PlantServer:
                 self.last_hb_wall[i] = self.wall()
             elif msg_id == _ATTITUDE_QUATERNION:
                 self.stats.on_attitude(i, views.time_boot_ms, self.vehicles[i].active)
+                if views.time_boot_ms == self.clock.stamp_ms:
+                    self.clock.on_sample(i, self.wall())
 
     def _wall_heartbeats(self, now: float) -> None:
         """A heartbeat from every vehicle whose last one is a wall second old (time may stand still)."""

@@ -61,11 +61,19 @@ class Runner:
     def update(self):
         acts = self.clock.update(self.now, self.fleet)
         self.acts += acts
+        clock = self.clock
         for a in acts:
-            if isinstance(a, Publish) and a.stamp_ms == self.clock.stamp_ms:  # earlier ones: late answers
-                for i in sorted(self.answer):
-                    if self.clock.active[i]:
-                        assert self.clock.on_setpoint(i, a.stamp_ms) in (ANSWER, APPLY)  # APPLY: paced
+            if not isinstance(a, Publish):
+                continue
+            # as the server: the sample goes out (a standing one only now and then to who answered it)
+            got = [i for i in range(clock.n) if a.step or clock.resend_sample(i, self.now)]
+            if a.stamp_ms != clock.stamp_ms:
+                continue  # an earlier step: late answers are dropped anyway
+            for i in got:
+                clock.on_sample(i, self.now)
+            for i in sorted(self.answer & set(got)):
+                if clock.active[i]:
+                    assert clock.on_setpoint(i, a.stamp_ms) in (ANSWER, APPLY)  # APPLY: paced
         return acts
 
     def run(self, seconds: float, dt: float = 0.001):
@@ -324,3 +332,21 @@ def test_clients_hear_what_the_plant_waits_for():
     r.run(0.1)
     assert clock.phase == RUNNING
     assert any(t.vehicle is None and "released" in t.text for t in _of(r.acts, Text))
+
+
+def test_a_client_streaming_the_held_stamp_itself_is_told_from_a_lockstep_client():
+    """time_boot_ms = 0 from a plain client while time stands at 0: more echoes than samples sent."""
+    fleet = FakeFleet(3)
+    clock = Clock(3, TS, 1000, lockstep=True)
+    activate(clock, 0, 1)
+    r = Runner(clock, fleet, answer={0})  # vehicle 0: a lockstep client, answers each sample it gets
+    fleet.move[0] = fleet.move[1] = True
+    paced_at = None
+    for j in range(50):  # vehicle 1: stamp 0 at 10 Hz, whatever it receives
+        r.run(0.1)
+        assert clock.on_setpoint(1, 0) in (ANSWER, APPLY) or clock.stamp_ms != 0
+        if clock.paced[1] and paced_at is None:
+            paced_at = j
+    assert paced_at is not None and paced_at <= 15  # told apart within about a second and a half
+    assert not clock.paced[0]  # the lockstep client is not mistaken for one
+    assert clock.stamp_ms > 2000  # and time runs for the paced one (in real time)
