@@ -27,13 +27,17 @@ at Ts/speed of wall time; otherwise they follow the answers at once. Details:
 * Answers are per stamp: a new stamp clears them, so answers received while the gate was held
   at the gate's stamp answer the experiment's first step (the state is the same).
 * A setpoint from an active lockstep vehicle that echoes an earlier stamp is *stale* (dropped:
-  applying it would make the run depend on timing); one that echoes no stamp of the last
-  :data:`RECENT_STAMPS` steps, or the same earlier stamp as its previous setpoint, counts
-  towards :data:`PACE_AFTER` in a row, after which the vehicle
-  is *paced*: its client does not echo stamps (MAVSDK, MAVProxy, a plain pymavlink script), it
-  is no longer waited for, its setpoints apply on receipt, and time runs in real time while it
-  is active (``paced_realtime`` note + a STATUSTEXT). :data:`REJOIN_AFTER` setpoints in a row that
-  echo the current stamp put it back into lockstep (``rejoin``).
+  applying it would make the run depend on timing). A setpoint that answers no sample — it
+  echoes no stamp of the last :data:`RECENT_STAMPS` steps, the same earlier stamp as its previous
+  one, or (while a stamp stands still) the current stamp more often than samples were sent — is
+  odd; :data:`PACE_AFTER` odd setpoints (bursts counting once) within :data:`PACE_WINDOW_S` show
+  a client that streams on its own clock (MAVSDK, MAVProxy, a plain pymavlink script, also one
+  sending time_boot_ms = 0). That vehicle is then *paced*: it is no longer waited for, its
+  setpoints apply on receipt, and time runs in real time while it is active
+  (``paced_realtime`` note + a STATUSTEXT). :data:`REJOIN_AFTER` setpoints in a row that echo the
+  current stamp put it back into lockstep (``rejoin``). While a stamp stands still its sample is
+  re-sent to a vehicle that answered it only every :data:`RESERVE_ANSWERED_S` (a lockstep client
+  answers each sample at most once), so such a stream shows.
 * Watchdog: a vehicle waited for longer than ``watchdog_s`` of wall time is unresponsive (not
   waited for, ``watchdog`` note + STATUSTEXT) until its next setpoint (``rejoin``).
 * Before the gate, time stands still at the current stamp (re-served every Ts of wall time)
@@ -44,11 +48,6 @@ at Ts/speed of wall time; otherwise they follow the answers at once. Details:
   an active lockstep vehicle that answered the current stamp (a client that streams its own
   stamps, the dialect's own takeoff or landing).
 
-While a stamp stands still, a client that streams setpoints with it by itself (a plain client
-sending time_boot_ms = 0 while time stands at 0) is told from a lockstep client by counting: a
-lockstep client answers each sample at most once, and the standing sample is re-sent to a vehicle
-that answered it only every :data:`RESERVE_ANSWERED_S`; :data:`PACE_AFTER` echoes beyond the
-samples sent pace it like a client without echo.
 """
 
 from __future__ import annotations
@@ -79,6 +78,8 @@ __all__ = [
     "DONE",
     "OVERRUN_S",
     "PACE_AFTER",
+    "ODD_DEBOUNCE_S",
+    "PACE_WINDOW_S",
     "RECENT_STAMPS",
     "REJOIN_AFTER",
     "SAMPLES_IN_FLIGHT",
@@ -97,7 +98,12 @@ STALE = "stale"
 OVERRUN_S = 0.5
 """Real time: a lag behind the schedule larger than this [s wall] is dropped, not caught up."""
 PACE_AFTER = 5
-"""Lockstep: setpoints in a row that echo no recent stamp before a vehicle is paced in real time."""
+"""Lockstep: setpoints that answer no sample (at least :data:`ODD_DEBOUNCE_S` apart, within
+:data:`PACE_WINDOW_S`) before a vehicle is paced in real time."""
+ODD_DEBOUNCE_S = 0.1
+"""Lockstep: such setpoints closer together than this [s wall] count once (a burst is no stream)."""
+PACE_WINDOW_S = 2.0
+"""Lockstep: the :data:`PACE_AFTER` setpoints that pace a vehicle lie within this many wall seconds."""
 RECENT_STAMPS = 256
 """Lockstep: how many published stamps count as echoes (older or unknown stamps are not)."""
 REJOIN_AFTER = 3
@@ -259,11 +265,10 @@ class Clock:
         """Lockstep watchdog fired; not waited for until its next setpoint."""
         self.paced = [False] * n
         """Lockstep: the client does not echo stamps; paced in real time, not waited for."""
-        self._non_echo = [0] * n
+        self._odd_times: list[deque[float]] = [deque(maxlen=PACE_AFTER) for _ in range(n)]
         self._echoes = [0] * n  # paced vehicle: its setpoints in a row that echoed the current stamp
         self._last_stamp = [-1] * n  # stamp of the vehicle's previous setpoint
         self._credit = [0] * n  # samples of the current stamp sent and not answered yet (capped)
-        self._extra = [0] * n  # setpoints echoing the current stamp beyond the samples sent
         self._sample_wall = [-math.inf] * n  # wall time the current stamp's sample last went out
         self._waited: set[int] = set()  # active, not answered, responsive, not paced, not cut
         self._n_answered = 0  # active vehicles that answered the current stamp
@@ -300,8 +305,8 @@ class Clock:
 
     # ------------------------------------------------------------------ inputs
 
-    def on_setpoint(self, i: int, stamp_ms: int) -> str:
-        """Vehicle ``i`` received a setpoint stamped ``stamp_ms`` [ms].
+    def on_setpoint(self, i: int, stamp_ms: int, now: float) -> str:
+        """Vehicle ``i`` received a setpoint stamped ``stamp_ms`` [ms] at wall time ``now`` [s].
 
         Returns :data:`ANSWER`, :data:`APPLY` or :data:`STALE` (drop it).
         """
@@ -312,54 +317,63 @@ class Clock:
             self.unresponsive[i] = False
             self._out.append(Note("rejoin", {"vehicle": i, "t": self.t}))
             self._refresh(i)
+        repeat, self._last_stamp[i] = stamp_ms == self._last_stamp[i], stamp_ms
         if stamp_ms == self.stamp_ms:
-            self._non_echo[i] = 0
-            self._last_stamp[i] = stamp_ms
-            if self.paced[i]:
-                # a stamp of its own clock may equal ours by chance: rejoin after a run of echoes
-                self._echoes[i] += 1
-                if self._echoes[i] < REJOIN_AFTER:
-                    return APPLY
-                self.paced[i] = False
-                self._out.append(Note("rejoin", {"vehicle": i, "t": self.t}))
-                self._refresh(i)
-            if active and not self.paced[i]:
-                if self._credit[i] > 0:
-                    self._credit[i] -= 1
-                else:
-                    # more echoes than samples sent: a client streaming this stamp by itself
-                    # (e.g. time_boot_ms = 0 while time stands at 0), not answering samples
-                    self._extra[i] += 1
-                    if self._extra[i] >= PACE_AFTER:
-                        return self._pace_vehicle(i)
-            # only an active vehicle's setpoint answers (its client controls it): a lifecycle
-            # stream stamped like the held stamp before activation does not
-            if active and not self.answered[i]:
-                self.answered[i] = True
-                self._n_answered += 1
-                self._waited.discard(i)
-            return ANSWER
+            return self._echo(i, active, now)
         self._echoes[i] = 0
         if not active or self.paced[i]:
             # an inactive vehicle (u = 0) takes its client's lifecycle stream, so a restarted
             # agent can prove its stream and re-enter offboard mid-run; a paced one its commands
             return APPLY
-        repeat, self._last_stamp[i] = stamp_ms == self._last_stamp[i], stamp_ms
         if stamp_ms == NOT_A_SAMPLE_MS or (stamp_ms in self._recent_set and not repeat):
             # a (first) answer to an earlier step, or a lifecycle stream (an agent entering or
             # leaving control) that says it answers no sample: not the sign of a client without
             # echo. The same old stamp again and again is one (a plain client's time_boot_ms = 0).
-            self._non_echo[i] = 0
             return STALE
-        self._non_echo[i] += 1
-        if self._non_echo[i] < PACE_AFTER:
-            return STALE
-        return self._pace_vehicle(i)
+        return self._pace_vehicle(i) if self._odd(i, now) else STALE
+
+    def _echo(self, i: int, active: bool, now: float) -> str:
+        """A setpoint of vehicle ``i`` stamped with the current stamp."""
+        if self.paced[i]:
+            # a stamp of its own clock may equal ours by chance: rejoin after a run of echoes
+            self._echoes[i] += 1
+            if self._echoes[i] < REJOIN_AFTER:
+                return APPLY
+            self.paced[i] = False
+            self._out.append(Note("rejoin", {"vehicle": i, "t": self.t}))
+            self._refresh(i)
+        if active:
+            if self._credit[i] > 0:
+                self._credit[i] -= 1
+            elif self._odd(i, now):
+                # more echoes than samples sent, again and again: a client streaming this stamp
+                # by itself (e.g. time_boot_ms = 0 while time stands at 0), not answering samples
+                return self._pace_vehicle(i)
+        # only an active vehicle's setpoint answers (its client controls it): a lifecycle
+        # stream stamped like the held stamp before activation does not
+        if active and not self.answered[i]:
+            self.answered[i] = True
+            self._n_answered += 1
+            self._waited.discard(i)
+        return ANSWER
+
+    def _odd(self, i: int, now: float) -> bool:
+        """Note a setpoint that answers no sample; True once they say the client streams by itself.
+
+        Setpoints closer than :data:`ODD_DEBOUNCE_S` count once, so a lockstep client answering a
+        backlog of samples at once does not count as a stream; :data:`PACE_AFTER` within
+        :data:`PACE_WINDOW_S` do.
+        """
+        times = self._odd_times[i]
+        if times and now - times[-1] < ODD_DEBOUNCE_S:
+            return False
+        times.append(now)
+        return len(times) == PACE_AFTER and now - times[0] <= PACE_WINDOW_S
 
     def _pace_vehicle(self, i: int) -> str:
         """Vehicle ``i``'s client does not answer samples: pace it in real time, say so."""
         self.paced[i] = True
-        self._non_echo[i] = self._extra[i] = 0
+        self._odd_times[i].clear()
         if self.answered[i]:
             self.answered[i] = False
             self._n_answered -= 1
@@ -393,12 +407,11 @@ class Clock:
             return
         self.active[i] = active
         self._out.append(Note("vehicle_active" if active else "vehicle_inactive", {"vehicle": i, "t": self.t}))
-        self._extra[i] = 0
+        self._odd_times[i].clear()
         if not active:
             if self.answered[i]:
                 self.answered[i] = False
                 self._n_answered -= 1
-            self._non_echo[i] = 0
         self._refresh(i)
         if self.phase == HELD and not all(self.active):  # (all active: the gate opens at once)
             if active:
@@ -426,7 +439,6 @@ class Clock:
         self.answered = [False] * self.n
         self._n_answered = 0
         self._credit = [0] * self.n
-        self._extra = [0] * self.n
         for i in range(self.n):
             self._refresh(i)
 

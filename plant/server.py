@@ -474,7 +474,7 @@ class PlantServer:
         veh = self.vehicles[i]
         stamp = int(m.time_boot_ms)
         self.stats.on_setpoint(i, stamp)
-        verdict = self.clock.on_setpoint(i, stamp)
+        verdict = self.clock.on_setpoint(i, stamp, self.wall())
         if verdict == STALE:
             # lockstep: an answer to an earlier sample is late; applying it would make the run
             # depend on timing, so it is dropped

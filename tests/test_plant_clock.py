@@ -73,7 +73,7 @@ class Runner:
                 clock.on_sample(i, self.now)
             for i in sorted(self.answer & set(got)):
                 if clock.active[i]:
-                    assert clock.on_setpoint(i, a.stamp_ms) in (ANSWER, APPLY)  # APPLY: paced
+                    assert clock.on_setpoint(i, a.stamp_ms, self.now) in (ANSWER, APPLY)  # APPLY: paced
         return acts
 
     def run(self, seconds: float, dt: float = 0.001):
@@ -105,14 +105,14 @@ def test_lockstep_held_at_zero_while_the_swarm_answers_then_steps_to_the_end():
     assert clock.phase == HELD and clock.stamp_ms == 0 and not r.steps()
     assert len(serves) == pytest.approx(10, abs=1) and not any(p.step for p in serves)
     activate(clock, 0)
-    clock.on_setpoint(0, 0)
+    clock.on_setpoint(0, 0, r.now)
     fleet.move[0] = True  # its answer commands a velocity: still no time, it is a lockstep client
     r.run(0.2)
     assert clock.stamp_ms == 0 and not r.steps()
     assert _notes(r.acts, "vehicle_active") == [{"vehicle": 0, "t": 0.0}]
     assert {"active": 1, "n": 2} in _notes(r.acts, "payload_held")
     activate(clock, 1)
-    clock.on_setpoint(1, 0)
+    clock.on_setpoint(1, 0, r.now)
     r.acts = []
     r.run(0.05)
     gate = _of(r.acts, GateOpen)
@@ -155,23 +155,27 @@ def test_a_client_that_does_not_echo_is_paced_in_real_time():
     clock = Clock(3, TS, 1000, lockstep=True)
     r = Runner(clock, fleet, answer={0})
     activate(clock, 0)
-    clock.on_setpoint(0, 0)
+    clock.on_setpoint(0, 0, r.now)
     activate(clock, 1)  # a MAVSDK-like client: streams its own time_boot_ms at 20 Hz
     r.run(0.05)
-    verdicts = [clock.on_setpoint(1, 123_457 + 50 * j) for j in range(PACE_AFTER)]
+    verdicts = []
+    for j in range(PACE_AFTER):
+        verdicts.append(clock.on_setpoint(1, 123_457 + 110 * j, r.now))
+        r.run(0.11)
     assert verdicts == [STALE] * (PACE_AFTER - 1) + [APPLY]
-    assert clock.paced[1] and _notes(clock.update(r.now, fleet), "paced_realtime") == [{"vehicle": 1, "t": 0.0}]
-    assert clock.on_setpoint(1, 999) == APPLY  # from now on its setpoints apply on receipt
+    assert clock.paced[1] and _notes(r.acts, "paced_realtime") == [{"vehicle": 1, "t": 0.0}]
+    assert clock.on_setpoint(1, 999, r.now) == APPLY  # from now on its setpoints apply on receipt
     fleet.move[1] = True
     r.acts = []
+    start = clock.stamp_ms
     r.run(1.0)
     # time runs before the gate for it, in real time; the lockstep vehicle 0 still answers each step
     advances = r.steps()
     assert len(advances) == pytest.approx(100, abs=2) and all(a.held for a in advances)
-    assert clock.stamp_ms == pytest.approx(1000, abs=20)
+    assert clock.stamp_ms - start == pytest.approx(1000, abs=20)
     # one stamp of its own clock that equals ours by chance does not make it a lockstep client
-    assert clock.on_setpoint(1, clock.stamp_ms) == APPLY and clock.paced[1]
-    assert clock.on_setpoint(1, 5) == APPLY
+    assert clock.on_setpoint(1, clock.stamp_ms, r.now) == APPLY and clock.paced[1]
+    assert clock.on_setpoint(1, 5, r.now) == APPLY
     # echoing the current stamp REJOIN_AFTER times in a row puts it back into lockstep
     r.answer.add(1)
     r.acts = []
@@ -186,10 +190,11 @@ def test_paced_vehicle_keeps_the_experiment_in_real_time():
     r = Runner(clock, fleet, answer={0})
     r.run(0.01)
     for j in range(PACE_AFTER):
-        clock.on_setpoint(1, NOT_A_SAMPLE_MS - 1 - j)
-    r.acts = []
+        clock.on_setpoint(1, NOT_A_SAMPLE_MS - 1 - j, r.now)
+        r.run(0.11)
+    before = len(r.steps())
     r.run(2.0)
-    assert len(r.steps()) == pytest.approx(200, abs=3)  # not as fast as vehicle 0 answers
+    assert len(r.steps()) - before == pytest.approx(200, abs=3)  # not as fast as vehicle 0 answers
     paced_texts = [t for t in r.acts if isinstance(t, Text) and t.vehicle == 1]
     assert paced_texts and "real time" in paced_texts[0].text
 
@@ -202,12 +207,16 @@ def test_stale_and_lifecycle_setpoints_are_not_a_client_without_echo():
     r.run(0.5)
     now = clock.stamp_ms
     assert now > 100
-    for _ in range(3 * PACE_AFTER):
-        assert clock.on_setpoint(1, now - 50) == STALE  # an earlier step: late, dropped
-        assert clock.on_setpoint(1, NOT_A_SAMPLE_MS) == STALE  # an agent's lifecycle stream
+    for j in range(3 * PACE_AFTER):
+        assert clock.on_setpoint(1, now - 50 - 10 * j, r.now + j) == STALE  # an earlier step: late, dropped
+        assert clock.on_setpoint(1, NOT_A_SAMPLE_MS, r.now + j) == STALE  # an agent's lifecycle stream
+    assert not clock.paced[1]
+    # a backlog of samples answered at once (the same old stamp again and again) counts once
+    for _ in range(50):
+        clock.on_setpoint(1, now - 30, r.now + 20)
     assert not clock.paced[1]
     activate(clock, 1, active=False)
-    assert clock.on_setpoint(1, 7) == APPLY  # an inactive vehicle takes its client's stream
+    assert clock.on_setpoint(1, 7, r.now) == APPLY  # an inactive vehicle takes its client's stream
 
 
 def test_watchdog_stops_waiting_for_a_silent_vehicle_until_it_answers():
@@ -229,7 +238,7 @@ def test_watchdog_stops_waiting_for_a_silent_vehicle_until_it_answers():
     r.run(0.5)
     assert len(r.steps()) > 20  # no longer waited for
     t = clock.t
-    clock.on_setpoint(1, clock.stamp_ms)
+    clock.on_setpoint(1, clock.stamp_ms, r.now)
     assert _notes(clock.update(r.now, fleet), "rejoin") == [{"vehicle": 1, "t": t}]
     assert not clock.unresponsive[1]
 
@@ -265,8 +274,8 @@ def test_answers_are_per_stamp_and_dropped_when_a_vehicle_leaves():
     clock = Clock(2, TS, 100, lockstep=True)
     activate(clock, 0)
     clock.update(0.0, fleet)
-    assert clock.on_setpoint(1, 0) == ANSWER and not clock.answered[1]  # inactive: not an answer
-    assert clock.on_setpoint(0, 0) == ANSWER and clock.answered[0]
+    assert clock.on_setpoint(1, 0, 0.0) == ANSWER and not clock.answered[1]  # inactive: not an answer
+    assert clock.on_setpoint(0, 0, 0.0) == ANSWER and clock.answered[0]
     activate(clock, 0, active=False)
     acts = clock.update(0.001, fleet)
     assert not clock.answered[0] and _notes(acts, "vehicle_inactive") == [{"vehicle": 0, "t": 0.0}]
@@ -277,13 +286,13 @@ def test_forget_answers_after_a_release_that_changes_the_state():
     clock = Clock(1, TS, 100, lockstep=True)
     clock.update(0.0, fleet)
     activate(clock, 0)
-    clock.on_setpoint(0, 0)
+    clock.on_setpoint(0, 0, 0.001)
     acts = clock.update(0.001, fleet)
     assert _of(acts, GateOpen) and not _of(acts, Advance)  # decided at the next update
     clock.forget_answers()
     acts = clock.update(0.002, fleet)
     assert not _of(acts, Advance)  # waits for a fresh answer to the released state
-    clock.on_setpoint(0, 0)
+    clock.on_setpoint(0, 0, 0.003)
     assert _of(clock.update(0.003, fleet), Advance)
 
 
@@ -294,7 +303,7 @@ def test_realtime_paces_steps_holds_the_payload_and_ends():
     r.run(0.5)
     # speed 2: a step every 5 ms of wall time; the payload is held before the gate
     assert len(r.steps()) == pytest.approx(100, abs=1) and all(a.held for a in r.steps())
-    assert clock.on_setpoint(0, 12345) == APPLY
+    assert clock.on_setpoint(0, 12345, r.now) == APPLY
     activate(clock, 0, 1)
     r.acts = []
     r.run(1.0)
@@ -344,7 +353,7 @@ def test_a_client_streaming_the_held_stamp_itself_is_told_from_a_lockstep_client
     paced_at = None
     for j in range(50):  # vehicle 1: stamp 0 at 10 Hz, whatever it receives
         r.run(0.1)
-        assert clock.on_setpoint(1, 0) in (ANSWER, APPLY) or clock.stamp_ms != 0
+        assert clock.on_setpoint(1, 0, r.now) in (ANSWER, APPLY, STALE)
         if clock.paced[1] and paced_at is None:
             paced_at = j
     assert paced_at is not None and paced_at <= 15  # told apart within about a second and a half
