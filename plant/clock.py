@@ -483,7 +483,7 @@ class Clock:
             return now
         if self._waited:
             since = self._want_since if self._want_since is not None else now
-            return min(wake, since + self.watchdog_s, self._next_serve if self.phase == HELD else math.inf)
+            return min(wake, since + self.watchdog_s)
         return min(wake, self._advance_at())
 
     # ------------------------------------------------------------------ phases
@@ -552,9 +552,8 @@ class Clock:
         elif self._want_since is None:
             self._want_since = now
         if self._waited:
+            # wait for the answers (heartbeats go on); the step's sample is not sent again
             self._watchdog(now, acts)
-            if self.phase == HELD:
-                self._serve_tick(now, acts)
             return
         if now >= self._advance_at():
             self._advance(now, acts)

@@ -171,17 +171,22 @@ def test_lockstep_paced_client_does_not_freeze_the_swarm(tmp_path):
                         log_path=tmp_path / "plant.log")
     clients = [Client(off + i) for i in range(3)]
     try:
+        clients[2].heartbeat()
         PlainClient(clients[0], "px4").engage()
         PlainClient(clients[1], "px4").engage()
         east = {1: (0.0, 0.5, 0.0)}
-        lpn = _serve(clients, {0}, east, _for(2.5))
+        lpn = _serve(clients, {0}, {**east, 2: (0.0, 0.0, 0.0)}, _for(2.5))
         ms = [m for m in lpn[1] if m.time_boot_ms > 500]
         a, b = ms[0], ms[-1]
         v_east = (b.y - a.y) / ((b.time_boot_ms - a.time_boot_ms) / 1000.0)
         assert (b.time_boot_ms - a.time_boot_ms) > 1000  # time ran before the gate, in about real time
         stamps0 = {m.time_boot_ms for m in lpn[0]}
         assert len(stamps0) > 100  # the lockstep client got (and answered) every step
-        PlainClient(clients[2], "px4").engage()  # the last vehicle: the gate opens, 1 s of experiment
+        # the last vehicle (its setpoint stream is running) arms and enters OFFBOARD while the others are
+        # served: the gate opens, then 1 s of experiment
+        clients[2].mav.command_long_send(3, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        _serve(clients, {0}, {**east, 2: (0.0, 0.0, 0.0)}, _for(0.3))
+        clients[2].mav.command_long_send(3, 1, SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
         _serve(clients, {0, 2}, east, lambda: any(e["event"] == "end" for e in read_events(events)), timeout=30)
     finally:
         for c in clients:
