@@ -221,9 +221,12 @@ async def main(port):
         await m.add_any_connection(f"udpin://127.0.0.1:{port}")
         s = await m.first_autopilot(timeout_s=20.0)
         tel, act, off = TelemetryAsync(s), ActionAsync(s), OffboardAsync(s)
-        async for h in tel.subscribe_health():  # as MAVSDK's own examples: wait until armable
-            if h.is_global_position_ok and h.is_home_position_ok and h.is_armable:
-                break
+        await asyncio.wait_for(first(tel.subscribe_position_velocity_ned()), 10)
+        async def armable():  # a booting autopilot refuses to arm until its checks pass
+            async for h in tel.subscribe_health():
+                if h.is_armable:
+                    return
+        await asyncio.wait_for(armable(), 30)
         await act.arm()
         await off.set_velocity_ned(VelocityNedYaw(0.0, 1.0, 0.0, 0.0))  # MAVSDK streams it from here
         await asyncio.sleep(0.5)
@@ -268,9 +271,9 @@ def test_ground_start_climbs_and_lands_on_the_ground(tmp_path):
         p = PlainClient(c, "px4")
         p.engage()
         assert p.lpn[-1].z == pytest.approx(0.0, abs=1e-6)  # on the ground (NED origin height)
-        p.fly(7.0, (0.0, 0.0, -1.0))  # up (PX4 lifts off about 4.4 s after the first upward setpoint)
+        p.fly(6.0, (0.0, 0.0, -1.0))  # up: PX4 lifts off 3.4 s after the first upward setpoint (spool-up, ramp)
         up = p.lpn[-1].z
-        p.fly(1.5 - up, (0.0, 0.0, 1.0))  # down, longer than the climb
+        p.fly(6.0, (0.0, 0.0, 1.0))  # down, longer than the climb
         down = p.lpn[-1]
     finally:
         c.close()
