@@ -278,5 +278,5 @@ def test_ground_start_climbs_and_lands_on_the_ground(tmp_path):
     finally:
         c.close()
         assert proc.stop() == 0
-    assert up < -2.0
+    assert up < -1.0  # climbed (after the dialect's lift-off delay)
     assert down.z == pytest.approx(0.0, abs=1e-6) and down.vz == pytest.approx(0.0, abs=1e-6)
