@@ -265,6 +265,9 @@ class Clock:
         """Lockstep watchdog fired; not waited for until its next setpoint."""
         self.paced = [False] * n
         """Lockstep: the client does not echo stamps; paced in real time, not waited for."""
+        self.lifecycle = [False] * n
+        """Lockstep: the client's last setpoint was a lifecycle command (``NOT_A_SAMPLE_MS``)."""
+        self._all_active_since: float | None = None  # wall time every vehicle was active (gate pending)
         self._odd_times: list[deque[float]] = [deque(maxlen=PACE_AFTER) for _ in range(n)]
         self._echoes = [0] * n  # paced vehicle: its setpoints in a row that echoed the current stamp
         self._last_stamp = [-1] * n  # stamp of the vehicle's previous setpoint
@@ -313,7 +316,11 @@ class Clock:
         if not self.lockstep:
             return APPLY
         active = self.active[i]
-        if self.unresponsive[i]:
+        lifecycle = stamp_ms == NOT_A_SAMPLE_MS
+        if lifecycle != self.lifecycle[i]:
+            self.lifecycle[i] = lifecycle
+            self._refresh(i)
+        if self.unresponsive[i] and not lifecycle:
             self.unresponsive[i] = False
             self._out.append(Note("rejoin", {"vehicle": i, "t": self.t}))
             self._refresh(i)
@@ -321,14 +328,15 @@ class Clock:
         if stamp_ms == self.stamp_ms:
             return self._echo(i, active, now)
         self._echoes[i] = 0
-        if not active or self.paced[i]:
+        if not active or self.paced[i] or lifecycle:
             # an inactive vehicle (u = 0) takes its client's lifecycle stream, so a restarted
-            # agent can prove its stream and re-enter offboard mid-run; a paced one its commands
+            # agent can prove its stream and re-enter offboard mid-run; a paced one its commands;
+            # an active one a lifecycle command (zero velocity while it takes or leaves control,
+            # a climb): it says it answers no sample, so it is not waited for meanwhile
             return APPLY
-        if stamp_ms == NOT_A_SAMPLE_MS or (stamp_ms in self._recent_set and not repeat):
-            # a (first) answer to an earlier step, or a lifecycle stream (an agent entering or
-            # leaving control) that says it answers no sample: not the sign of a client without
-            # echo. The same old stamp again and again is one (a plain client's time_boot_ms = 0).
+        if stamp_ms in self._recent_set and not repeat:
+            # a (first) answer to an earlier step: late. The same old stamp again and again is
+            # no answer (a plain client's time_boot_ms = 0)
             return STALE
         return self._pace_vehicle(i) if self._odd(i, now) else STALE
 
@@ -406,6 +414,9 @@ class Clock:
         if active == self.active[i]:
             return
         self.active[i] = active
+        self.lifecycle[i] = False
+        if not active:
+            self._all_active_since = None
         self._out.append(Note("vehicle_active" if active else "vehicle_inactive", {"vehicle": i, "t": self.t}))
         self._odd_times[i].clear()
         if not active:
@@ -426,7 +437,8 @@ class Clock:
 
     def _refresh(self, i: int) -> None:
         """Recompute what vehicle ``i``'s flags imply (the wait set, the paced active vehicles)."""
-        if self.active[i] and not self.answered[i] and not self.unresponsive[i] and not self.paced[i] and not self.cut[i]:
+        if (self.active[i] and not self.answered[i] and not self.unresponsive[i] and not self.paced[i]
+                and not self.cut[i] and not self.lifecycle[i]):
             self._waited.add(i)
         else:
             self._waited.discard(i)
@@ -450,7 +462,7 @@ class Clock:
         if self.phase == LINGER:
             self._linger(now, acts)
         elif self.phase != DONE:
-            if self.phase == HELD and all(self.active):
+            if self.phase == HELD and all(self.active) and self._gate_ready(now, acts):
                 self._open_gate(now, acts)
                 if self.lockstep:
                     # publish the gate's step; decide on its answers at the next update, after
@@ -475,6 +487,8 @@ class Clock:
             return min(self._next_held_text, self._due()) if self.phase == HELD else self._due()
         if self.phase == HELD:
             wake = min(self._next_held_text, self._next_need_check)
+            if self._all_active_since is not None:
+                wake = min(wake, self._all_active_since + self.watchdog_s)
             if not self._need:
                 return min(wake, self._next_serve)
         else:
@@ -487,6 +501,31 @@ class Clock:
         return min(wake, self._advance_at())
 
     # ------------------------------------------------------------------ phases
+
+    def _gate_ready(self, now: float, acts: list) -> bool:
+        """Every vehicle is active: lockstep also waits until each answers samples (or is paced).
+
+        A lockstep client that is active but still on its lifecycle stream (an agent confirming
+        its mode, or climbing after takeoff) is not in control yet; the experiment starts when it
+        is. Bounded by ``watchdog_s``: who has not answered by then is declared unresponsive.
+        """
+        if not self.lockstep:
+            return True
+        pending = [i for i in range(self.n)
+                   if not (self.answered[i] or self.paced[i] or self.unresponsive[i] or self.cut[i])]
+        if not pending:
+            return True
+        if self._all_active_since is None:
+            self._all_active_since = now
+        waited = now - self._all_active_since
+        if waited <= self.watchdog_s:
+            return False
+        for i in pending:
+            self.unresponsive[i] = True
+            self._refresh(i)
+            acts.append(Note("watchdog", {"vehicle": i, "t": self.t, "waited_s": waited}))
+            acts.append(Text(i, _WARNING, f"Plant: vehicle {i + 1} stopped answering setpoints"))
+        return True
 
     def _open_gate(self, now: float, acts: list) -> None:
         self.gate_k = self.k

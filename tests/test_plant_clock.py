@@ -209,8 +209,18 @@ def test_stale_and_lifecycle_setpoints_are_not_a_client_without_echo():
     assert now > 100
     for j in range(3 * PACE_AFTER):
         assert clock.on_setpoint(1, now - 50 - 10 * j, r.now + j) == STALE  # an earlier step: late, dropped
-        assert clock.on_setpoint(1, NOT_A_SAMPLE_MS, r.now + j) == STALE  # an agent's lifecycle stream
     assert not clock.paced[1]
+    # an agent's lifecycle stream (taking or leaving control, a climb): applied, not waited for
+    for j in range(3 * PACE_AFTER):
+        assert clock.on_setpoint(1, NOT_A_SAMPLE_MS, r.now + j) == APPLY
+    assert not clock.paced[1] and clock.lifecycle[1]
+    r.answer = {0}
+    steps = len(r.steps())
+    r.run(0.2)
+    assert len(r.steps()) > steps  # not waited for
+    r.answer = {0, 1}  # it answers samples again: a lockstep vehicle, waited for
+    r.run(0.1)
+    assert not clock.lifecycle[1] and not clock.paced[1]
     # a backlog of samples answered at once (the same old stamp again and again) counts once
     for _ in range(50):
         clock.on_setpoint(1, now - 30, r.now + 20)
@@ -359,3 +369,27 @@ def test_a_client_streaming_the_held_stamp_itself_is_told_from_a_lockstep_client
     assert paced_at is not None and paced_at <= 15  # told apart within about a second and a half
     assert not clock.paced[0]  # the lockstep client is not mistaken for one
     assert clock.stamp_ms > 2000  # and time runs for the paced one (in real time)
+
+
+def test_lockstep_gate_waits_until_every_vehicle_answers():
+    """All active is not enough in lockstep: an agent still confirming its mode (lifecycle stream)
+    or climbing is not in control; the gate opens when it answers, or after the watchdog."""
+    fleet = FakeFleet(2)
+    clock = Clock(2, TS, 100, lockstep=True, watchdog_s=1.0)
+    activate(clock, 0, 1)
+    r = Runner(clock, fleet, answer={0})
+    for _ in range(5):
+        clock.on_setpoint(1, NOT_A_SAMPLE_MS, r.now)
+        r.run(0.1)
+    assert clock.phase == HELD and not _of(r.acts, GateOpen) and clock.stamp_ms == 0
+    r.answer.add(1)  # it takes control: answers the held sample
+    r.run(0.05)
+    assert _of(r.acts, GateOpen) and clock.phase == RUNNING
+    # a vehicle that never answers: the gate opens after the watchdog, without it
+    clock = Clock(2, TS, 100, lockstep=True, watchdog_s=1.0)
+    activate(clock, 0, 1)
+    r = Runner(clock, fleet, answer={0})
+    r.run(0.9)
+    assert clock.phase == HELD
+    r.run(0.3)
+    assert clock.gate_k is not None and [n["vehicle"] for n in _notes(r.acts, "watchdog")] == [1]
