@@ -507,25 +507,28 @@ class Clock:
 
         A lockstep client that is active but still on its lifecycle stream (an agent confirming
         its mode, or climbing after takeoff) is not in control yet; the experiment starts when it
-        is. Bounded by ``watchdog_s``: who has not answered by then is declared unresponsive.
+        is. A silent one is waited for ``watchdog_s``, then declared unresponsive.
         """
         if not self.lockstep:
             return True
         pending = [i for i in range(self.n)
                    if not (self.answered[i] or self.paced[i] or self.unresponsive[i] or self.cut[i])]
-        if not pending:
-            return True
+        silent = [i for i in pending if not self.lifecycle[i]]  # the others are busy, not gone
+        if not silent:
+            self._all_active_since = None
+            return not pending
         if self._all_active_since is None:
             self._all_active_since = now
         waited = now - self._all_active_since
         if waited <= self.watchdog_s:
             return False
-        for i in pending:
+        for i in silent:
             self.unresponsive[i] = True
             self._refresh(i)
             acts.append(Note("watchdog", {"vehicle": i, "t": self.t, "waited_s": waited}))
             acts.append(Text(i, _WARNING, f"Plant: vehicle {i + 1} stopped answering setpoints"))
-        return True
+        self._all_active_since = None
+        return len(silent) == len(pending)
 
     def _open_gate(self, now: float, acts: list) -> None:
         self.gate_k = self.k

@@ -378,10 +378,11 @@ def test_lockstep_gate_waits_until_every_vehicle_answers():
     clock = Clock(2, TS, 100, lockstep=True, watchdog_s=1.0)
     activate(clock, 0, 1)
     r = Runner(clock, fleet, answer={0})
-    for _ in range(5):
+    for _ in range(15):  # longer than the watchdog: it is busy, not gone
         clock.on_setpoint(1, NOT_A_SAMPLE_MS, r.now)
         r.run(0.1)
     assert clock.phase == HELD and not _of(r.acts, GateOpen) and clock.stamp_ms == 0
+    assert not _notes(r.acts, "watchdog")
     r.answer.add(1)  # it takes control: answers the held sample
     r.run(0.05)
     assert _of(r.acts, GateOpen) and clock.phase == RUNNING
