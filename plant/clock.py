@@ -29,12 +29,17 @@ at Ts/speed of wall time; otherwise they follow the answers at once. Details:
 * Answers are per stamp: a new stamp clears them, so answers received while the gate was held
   at the gate's stamp answer the experiment's first step (the state is the same).
 * A setpoint from an active lockstep vehicle that echoes an earlier stamp is *stale* (dropped:
-  applying it would make the run depend on timing); one that echoes no stamp of the last
-  :data:`RECENT_STAMPS` steps counts towards :data:`PACE_AFTER` in a row, after which the vehicle
-  is *paced*: its client does not echo stamps (MAVSDK, MAVProxy, a plain pymavlink script), it
-  is no longer waited for, its setpoints apply on receipt, and time runs in real time while it
-  is active (``paced_realtime`` note + a STATUSTEXT). :data:`REJOIN_AFTER` setpoints in a row that
-  echo the current stamp put it back into lockstep (``rejoin``).
+  applying it would make the run depend on timing). A setpoint that answers no sample — it
+  echoes no stamp of the last :data:`RECENT_STAMPS` steps, the same earlier stamp as its previous
+  one, or (while a stamp stands still) the current stamp more often than samples were sent — is
+  odd; :data:`PACE_AFTER` odd setpoints (bursts counting once) within :data:`PACE_WINDOW_S` show
+  a client that streams on its own clock (MAVSDK, MAVProxy, a plain pymavlink script, also one
+  sending time_boot_ms = 0). That vehicle is then *paced*: it is no longer waited for, its
+  setpoints apply on receipt, and time runs in real time while it is active
+  (``paced_realtime`` note + a STATUSTEXT). :data:`REJOIN_AFTER` setpoints in a row that echo the
+  current stamp put it back into lockstep (``rejoin``). While a stamp stands still its sample is
+  re-sent to a vehicle that answered it only every :data:`RESERVE_ANSWERED_S` (a lockstep client
+  answers each sample at most once), so such a stream shows.
 * Watchdog: a vehicle waited for longer than ``watchdog_s`` of wall time is unresponsive (not
   waited for, ``watchdog`` note + STATUSTEXT) until its next setpoint (``rejoin``).
 * Before the gate, time stands still at the current stamp (re-served every Ts of wall time)
@@ -45,8 +50,6 @@ at Ts/speed of wall time; otherwise they follow the answers at once. Details:
   an active lockstep vehicle that answered the current stamp (a client that streams its own
   stamps, the dialect's own takeoff or landing).
 
-A client whose setpoints carry time_boot_ms = 0 cannot be told from a lockstep client while
-time stands at 0; once time ran it is judged by the stamps it echoes like any other.
 """
 
 from __future__ import annotations
@@ -77,8 +80,12 @@ __all__ = [
     "DONE",
     "OVERRUN_S",
     "PACE_AFTER",
+    "ODD_DEBOUNCE_S",
+    "PACE_WINDOW_S",
     "RECENT_STAMPS",
     "REJOIN_AFTER",
+    "SAMPLES_IN_FLIGHT",
+    "RESERVE_ANSWERED_S",
 ]
 
 HELD, RUNNING, LINGER, DONE = "held", "running", "linger", "done"
@@ -93,11 +100,22 @@ STALE = "stale"
 OVERRUN_S = 0.5
 """Real time: a lag behind the schedule larger than this [s wall] is dropped, not caught up."""
 PACE_AFTER = 5
-"""Lockstep: setpoints in a row that echo no recent stamp before a vehicle is paced in real time."""
+"""Lockstep: setpoints that answer no sample (at least :data:`ODD_DEBOUNCE_S` apart, within
+:data:`PACE_WINDOW_S`) before a vehicle is paced in real time."""
+ODD_DEBOUNCE_S = 0.1
+"""Lockstep: such setpoints closer together than this [s wall] count once (a burst is no stream)."""
+PACE_WINDOW_S = 2.0
+"""Lockstep: the :data:`PACE_AFTER` setpoints that pace a vehicle lie within this many wall seconds."""
 RECENT_STAMPS = 256
 """Lockstep: how many published stamps count as echoes (older or unknown stamps are not)."""
 REJOIN_AFTER = 3
 """Lockstep: setpoints in a row that echo the current stamp before a paced vehicle is waited for again."""
+SAMPLES_IN_FLIGHT = 3
+"""Lockstep: samples a client may have received and not yet answered that count (a lockstep client
+answers each sample at most once; more setpoints with a standing stamp are a client's own stream)."""
+RESERVE_ANSWERED_S = 0.25
+"""Lockstep: a standing stamp's sample is re-sent to a vehicle that answered it every this many wall
+seconds (to the others every tick), so a client that streams the stamp by itself shows (> 4 Hz)."""
 
 _INFO = mavlink.MAV_SEVERITY_INFO
 _WARNING = mavlink.MAV_SEVERITY_WARNING
@@ -249,8 +267,14 @@ class Clock:
         """Lockstep watchdog fired; not waited for until its next setpoint."""
         self.paced = [False] * n
         """Lockstep: the client does not echo stamps; paced in real time, not waited for."""
-        self._non_echo = [0] * n
+        self.lifecycle = [False] * n
+        """Lockstep: the client's last setpoint was a lifecycle command (``NOT_A_SAMPLE_MS``)."""
+        self._all_active_since: float | None = None  # wall time every vehicle was active (gate pending)
+        self._odd_times: list[deque[float]] = [deque(maxlen=PACE_AFTER) for _ in range(n)]
         self._echoes = [0] * n  # paced vehicle: its setpoints in a row that echoed the current stamp
+        self._last_stamp = [-1] * n  # stamp of the vehicle's previous setpoint
+        self._credit = [0] * n  # samples of the current stamp sent and not answered yet (capped)
+        self._sample_wall = [-math.inf] * n  # wall time the current stamp's sample last went out
         self._waited: set[int] = set()  # active, not answered, responsive, not paced, not cut
         self._n_answered = 0  # active vehicles that answered the current stamp
         self._paced_active: set[int] = set()
@@ -286,52 +310,101 @@ class Clock:
 
     # ------------------------------------------------------------------ inputs
 
-    def on_setpoint(self, i: int, stamp_ms: int) -> str:
-        """Vehicle ``i`` received a setpoint stamped ``stamp_ms`` [ms].
+    def on_setpoint(self, i: int, stamp_ms: int, now: float) -> str:
+        """Vehicle ``i`` received a setpoint stamped ``stamp_ms`` [ms] at wall time ``now`` [s].
 
         Returns :data:`ANSWER`, :data:`APPLY` or :data:`STALE` (drop it).
         """
         if not self.lockstep:
             return APPLY
         active = self.active[i]
-        if self.unresponsive[i]:
+        lifecycle = stamp_ms == NOT_A_SAMPLE_MS
+        if lifecycle != self.lifecycle[i]:
+            self.lifecycle[i] = lifecycle
+            self._refresh(i)
+        if self.unresponsive[i] and not lifecycle:
             self.unresponsive[i] = False
             self._out.append(Note("rejoin", {"vehicle": i, "t": self.t}))
             self._refresh(i)
+        repeat, self._last_stamp[i] = stamp_ms == self._last_stamp[i], stamp_ms
         if stamp_ms == self.stamp_ms:
-            self._non_echo[i] = 0
-            if self.paced[i]:
-                # a stamp of its own clock may equal ours by chance: rejoin after a run of echoes
-                self._echoes[i] += 1
-                if self._echoes[i] < REJOIN_AFTER:
-                    return APPLY
-                self.paced[i] = False
-                self._out.append(Note("rejoin", {"vehicle": i, "t": self.t}))
-            # only an active vehicle's setpoint answers (its client controls it): a lifecycle
-            # stream stamped like the held stamp before activation does not
-            if active and not self.answered[i]:
-                self.answered[i] = True
-                self._n_answered += 1
-            self._refresh(i)
-            return ANSWER
+            return self._echo(i, active, now)
         self._echoes[i] = 0
-        if not active or self.paced[i]:
+        if not active or self.paced[i] or lifecycle:
             # an inactive vehicle (u = 0) takes its client's lifecycle stream, so a restarted
-            # agent can prove its stream and re-enter offboard mid-run; a paced one its commands
+            # agent can prove its stream and re-enter offboard mid-run; a paced one its commands;
+            # an active one a lifecycle command (zero velocity while it takes or leaves control,
+            # a climb): it says it answers no sample, so it is not waited for meanwhile
             return APPLY
-        if stamp_ms == NOT_A_SAMPLE_MS or stamp_ms in self._recent_set:
-            # an answer to an earlier step, or a lifecycle stream (an agent entering or leaving
-            # control) that says it answers no sample: not the sign of a client without echo
-            self._non_echo[i] = 0
+        if stamp_ms in self._recent_set and not repeat:
+            # a (first) answer to an earlier step: late. The same old stamp again and again is
+            # no answer (a plain client's time_boot_ms = 0)
             return STALE
-        self._non_echo[i] += 1
-        if self._non_echo[i] < PACE_AFTER:
-            return STALE
+        return self._pace_vehicle(i) if self._odd(i, now) else STALE
+
+    def _echo(self, i: int, active: bool, now: float) -> str:
+        """A setpoint of vehicle ``i`` stamped with the current stamp."""
+        if self.paced[i]:
+            # a stamp of its own clock may equal ours by chance: rejoin after a run of echoes
+            self._echoes[i] += 1
+            if self._echoes[i] < REJOIN_AFTER:
+                return APPLY
+            self.paced[i] = False
+            self._out.append(Note("rejoin", {"vehicle": i, "t": self.t}))
+            self._refresh(i)
+        if active:
+            if self._credit[i] > 0:
+                self._credit[i] -= 1
+            elif self._odd(i, now):
+                # more echoes than samples sent, again and again: a client streaming this stamp
+                # by itself (e.g. time_boot_ms = 0 while time stands at 0), not answering samples
+                return self._pace_vehicle(i)
+        # only an active vehicle's setpoint answers (its client controls it): a lifecycle
+        # stream stamped like the held stamp before activation does not
+        if active and not self.answered[i]:
+            self.answered[i] = True
+            self._n_answered += 1
+            self._waited.discard(i)
+        return ANSWER
+
+    def _odd(self, i: int, now: float) -> bool:
+        """Note a setpoint that answers no sample; True once they say the client streams by itself.
+
+        Setpoints closer than :data:`ODD_DEBOUNCE_S` count once, so a lockstep client answering a
+        backlog of samples at once does not count as a stream; :data:`PACE_AFTER` within
+        :data:`PACE_WINDOW_S` do.
+        """
+        times = self._odd_times[i]
+        if times and now - times[-1] < ODD_DEBOUNCE_S:
+            return False
+        times.append(now)
+        return len(times) == PACE_AFTER and now - times[0] <= PACE_WINDOW_S
+
+    def _pace_vehicle(self, i: int) -> str:
+        """Vehicle ``i``'s client does not answer samples: pace it in real time, say so."""
         self.paced[i] = True
+        self._odd_times[i].clear()
+        if self.answered[i]:
+            self.answered[i] = False
+            self._n_answered -= 1
         self._refresh(i)
         self._out.append(Note("paced_realtime", {"vehicle": i, "t": self.t}))
         self._out.append(Text(i, _WARNING, "Lockstep: stamps not echoed, paced in real time"))
         return APPLY
+
+    def on_sample(self, i: int, now: float) -> None:
+        """The server sent vehicle ``i`` the current stamp's sample (ATTITUDE_QUATERNION) at ``now``."""
+        self._credit[i] = min(self._credit[i] + 1, SAMPLES_IN_FLIGHT)
+        self._sample_wall[i] = now
+
+    def resend_sample(self, i: int, now: float) -> bool:
+        """Should a service tick at a standing stamp send vehicle ``i`` the sample again?
+
+        Every tick until its lockstep client answered it, then every :data:`RESERVE_ANSWERED_S`.
+        """
+        if self.active[i] and self.answered[i] and not self.paced[i]:
+            return now - self._sample_wall[i] >= RESERVE_ANSWERED_S
+        return True
 
     def forget_answers(self) -> None:
         """The state changed without a new stamp (payload released with its initial ω): ask again."""
@@ -343,14 +416,17 @@ class Clock:
         if active == self.active[i]:
             return
         self.active[i] = active
+        self.lifecycle[i] = False
+        if not active:
+            self._all_active_since = None
         self._out.append(Note("vehicle_active" if active else "vehicle_inactive", {"vehicle": i, "t": self.t}))
+        self._odd_times[i].clear()
         if not active:
             if self.answered[i]:
                 self.answered[i] = False
                 self._n_answered -= 1
-            self._non_echo[i] = 0
         self._refresh(i)
-        if self.phase == HELD:
+        if self.phase == HELD and not all(self.active):  # (all active: the gate opens at once)
             if active:
                 self._out.append(Text(i, _INFO, self._held_text()))
             if self.payload:
@@ -363,7 +439,8 @@ class Clock:
 
     def _refresh(self, i: int) -> None:
         """Recompute what vehicle ``i``'s flags imply (the wait set, the paced active vehicles)."""
-        if self.active[i] and not self.answered[i] and not self.unresponsive[i] and not self.paced[i] and not self.cut[i]:
+        if (self.active[i] and not self.answered[i] and not self.unresponsive[i] and not self.paced[i]
+                and not self.cut[i] and not self.lifecycle[i]):
             self._waited.add(i)
         else:
             self._waited.discard(i)
@@ -375,6 +452,7 @@ class Clock:
     def _new_stamp(self) -> None:
         self.answered = [False] * self.n
         self._n_answered = 0
+        self._credit = [0] * self.n
         for i in range(self.n):
             self._refresh(i)
 
@@ -388,7 +466,7 @@ class Clock:
             if self.phase == LINGER and not self.lockstep:
                 self._realtime(now, acts)
         elif self.phase != DONE:
-            if self.phase == HELD and all(self.active):
+            if self.phase == HELD and all(self.active) and self._gate_ready(now, acts):
                 self._open_gate(now, acts)
                 if self.lockstep:
                     # publish the gate's step; decide on its answers at the next update, after
@@ -413,6 +491,8 @@ class Clock:
             return min(self._next_held_text, self._due()) if self.phase == HELD else self._due()
         if self.phase == HELD:
             wake = min(self._next_held_text, self._next_need_check)
+            if self._all_active_since is not None:
+                wake = min(wake, self._all_active_since + self.watchdog_s)
             if not self._need:
                 return min(wake, self._next_serve)
         else:
@@ -421,10 +501,38 @@ class Clock:
             return now
         if self._waited:
             since = self._want_since if self._want_since is not None else now
-            return min(wake, since + self.watchdog_s, self._next_serve if self.phase == HELD else math.inf)
+            return min(wake, since + self.watchdog_s)
         return min(wake, self._advance_at())
 
     # ------------------------------------------------------------------ phases
+
+    def _gate_ready(self, now: float, acts: list) -> bool:
+        """Every vehicle is active: lockstep also waits until each answers samples (or is paced).
+
+        A lockstep client that is active but still on its lifecycle stream (an agent confirming
+        its mode, or climbing after takeoff) is not in control yet; the experiment starts when it
+        is. A silent one is waited for ``watchdog_s``, then declared unresponsive.
+        """
+        if not self.lockstep:
+            return True
+        pending = [i for i in range(self.n)
+                   if not (self.answered[i] or self.paced[i] or self.unresponsive[i] or self.cut[i])]
+        silent = [i for i in pending if not self.lifecycle[i]]  # the others are busy, not gone
+        if not silent:
+            self._all_active_since = None
+            return not pending
+        if self._all_active_since is None:
+            self._all_active_since = now
+        waited = now - self._all_active_since
+        if waited <= self.watchdog_s:
+            return False
+        for i in silent:
+            self.unresponsive[i] = True
+            self._refresh(i)
+            acts.append(Note("watchdog", {"vehicle": i, "t": self.t, "waited_s": waited}))
+            acts.append(Text(i, _WARNING, f"Plant: vehicle {i + 1} stopped answering setpoints"))
+        self._all_active_since = None
+        return len(silent) == len(pending)
 
     def _open_gate(self, now: float, acts: list) -> None:
         self.gate_k = self.k
@@ -495,9 +603,8 @@ class Clock:
         elif self._want_since is None:
             self._want_since = now
         if self._waited:
+            # wait for the answers (heartbeats go on); the step's sample is not sent again
             self._watchdog(now, acts)
-            if self.phase == HELD:
-                self._serve_tick(now, acts)
             return
         if now >= self._advance_at():
             self._advance(now, acts)

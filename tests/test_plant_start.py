@@ -54,11 +54,15 @@ class PlainClient:
                     self.lpn.append(m)
 
     def engage(self) -> None:
-        """PX4: setpoint stream, arm, OFFBOARD; ArduPilot: arm, GUIDED (each ACKed ACCEPTED)."""
+        """PX4: setpoint stream, arm (retried while the booting autopilot refuses), OFFBOARD;
+        ArduPilot: arm, GUIDED (each ACKed ACCEPTED at last)."""
         self.c.heartbeat()
         if self.dialect == "px4":
             self.fly(0.6)
-        assert self.c.command(ARM, 1).result == ACCEPTED
+        deadline = time.monotonic() + 20
+        while (ack := self.c.command(ARM, 1)) is not None and ack.result != ACCEPTED and time.monotonic() < deadline:
+            self.fly(0.5)
+        assert ack is not None and ack.result == ACCEPTED
         mode = (1, 6, 0) if self.dialect == "px4" else (1, 4)
         assert self.c.command(SET_MODE, *mode).result == ACCEPTED
 
@@ -167,17 +171,22 @@ def test_lockstep_paced_client_does_not_freeze_the_swarm(tmp_path):
                         log_path=tmp_path / "plant.log")
     clients = [Client(off + i) for i in range(3)]
     try:
+        clients[2].heartbeat()
         PlainClient(clients[0], "px4").engage()
         PlainClient(clients[1], "px4").engage()
         east = {1: (0.0, 0.5, 0.0)}
-        lpn = _serve(clients, {0}, east, _for(2.5))
+        lpn = _serve(clients, {0}, {**east, 2: (0.0, 0.0, 0.0)}, _for(2.5))
         ms = [m for m in lpn[1] if m.time_boot_ms > 500]
         a, b = ms[0], ms[-1]
         v_east = (b.y - a.y) / ((b.time_boot_ms - a.time_boot_ms) / 1000.0)
         assert (b.time_boot_ms - a.time_boot_ms) > 1000  # time ran before the gate, in about real time
         stamps0 = {m.time_boot_ms for m in lpn[0]}
         assert len(stamps0) > 100  # the lockstep client got (and answered) every step
-        PlainClient(clients[2], "px4").engage()  # the last vehicle: the gate opens, 1 s of experiment
+        # the last vehicle (its setpoint stream is running) arms and enters OFFBOARD while the others are
+        # served: the gate opens, then 1 s of experiment
+        clients[2].mav.command_long_send(3, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        _serve(clients, {0}, {**east, 2: (0.0, 0.0, 0.0)}, _for(0.3))
+        clients[2].mav.command_long_send(3, 1, SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
         _serve(clients, {0, 2}, east, lambda: any(e["event"] == "end" for e in read_events(events)), timeout=30)
     finally:
         for c in clients:
@@ -269,5 +278,5 @@ def test_ground_start_climbs_and_lands_on_the_ground(tmp_path):
     finally:
         c.close()
         assert proc.stop() == 0
-    assert up < -1.0
+    assert up < -1.0  # climbed (after the dialect's lift-off delay)
     assert down.z == pytest.approx(0.0, abs=1e-6) and down.vz == pytest.approx(0.0, abs=1e-6)
