@@ -134,7 +134,7 @@ class Px4(Dialect):
     def set_mode(self, v, mode: int) -> Reply:
         main, _ = px4_main_sub(mode)
         if mode == Px4Mode.OFFBOARD:
-            if not v.stream_alive():
+            if not v.stream_alive(max_age_s=v.param("COM_OF_LOSS_T")):
                 v.count("offboard_refused")
                 return Reply(TEMPORARILY_REJECTED, ((CRITICAL, NOT_AVAILABLE.format("Offboard")),))
             v.enter_mode(mode)

@@ -393,20 +393,21 @@ class Vehicle:
         """HEARTBEAT base_mode."""
         return self.ap.base_mode(self)
 
-    def stream_alive(self, wall: float | None = None, t: float | None = None) -> bool:
-        """PX4 proof of life: the last two valid setpoints ≤ 0.5 s apart and the last ≤ 0.5 s old.
+    def stream_alive(self, wall: float | None = None, t: float | None = None, max_age_s: float = 1.0) -> bool:
+        """PX4's offboard signal check: a valid setpoint arrived within ``max_age_s`` (COM_OF_LOSS_T).
 
-        Checked on the wall clock, or on sim time when sim time advanced between them
-        (so a frozen lockstep clock does not fake a stream). Default: the latest call's clocks.
+        PX4 (``OffboardChecks``) accepts OFFBOARD when an offboard control message is at most
+        COM_OF_LOSS_T old — one setpoint suffices, which is what MAVSDK's
+        ``set_velocity_ned(); start()`` relies on. Checked on the wall clock, or on sim time when
+        sim time advanced since (a frozen lockstep clock ages nothing, so a stream sent before
+        the gate stays alive only while it keeps coming). Default: the latest call's clocks.
         """
         wall = self._wall if wall is None else wall
         t = self.t if t is None else t
-        if len(self._sp_hist) < 2:
+        if not self._sp_hist:
             return False
-        (w0, s0), (w1, s1) = self._sp_hist
-        if w1 - w0 <= 0.5 and wall - w1 <= 0.5:
-            return True
-        return 0.0 < s1 - s0 <= 0.5 and t - s1 <= 0.5
+        w1, s1 = self._sp_hist[-1]
+        return wall - w1 <= max_age_s or 0.0 < t - s1 <= max_age_s
 
     def param(self, name: str) -> float:
         """Current value of parameter ``name``."""
