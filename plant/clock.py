@@ -64,6 +64,7 @@ __all__ = [
     "Fleet",
     "Publish",
     "Advance",
+    "Resend",
     "GateOpen",
     "End",
     "LingerDone",
@@ -148,6 +149,13 @@ class Advance:
     k: int
     held: bool
     """The payload is still held (its attitude does not move)."""
+
+
+@dataclass(frozen=True)
+class Resend:
+    """Send vehicle ``vehicle`` the current step's sample again (it became active after it went out)."""
+
+    vehicle: int
 
 
 @dataclass(frozen=True)
@@ -273,6 +281,7 @@ class Clock:
         self._last_stamp = [-1] * n  # stamp of the vehicle's previous setpoint
         self._credit = [0] * n  # samples of the current stamp sent and not answered yet (capped)
         self._sample_wall = [-math.inf] * n  # wall time the current stamp's sample last went out
+        self._needs_sample: set[int] = set()  # active since the step's sample went out: resend it
         self._waited: set[int] = set()  # active, not answered, responsive, not paced, not cut
         self._n_answered = 0  # active vehicles that answered the current stamp
         self._paced_active: set[int] = set()
@@ -394,6 +403,7 @@ class Clock:
         """The server sent vehicle ``i`` the current stamp's sample (ATTITUDE_QUATERNION) at ``now``."""
         self._credit[i] = min(self._credit[i] + 1, SAMPLES_IN_FLIGHT)
         self._sample_wall[i] = now
+        self._needs_sample.discard(i)
 
     def resend_sample(self, i: int, now: float) -> bool:
         """Should a service tick at a standing stamp send vehicle ``i`` the sample again?
@@ -424,6 +434,8 @@ class Clock:
                 self.answered[i] = False
                 self._n_answered -= 1
         self._refresh(i)
+        if active and self._published and self.lockstep:
+            self._needs_sample.add(i)  # it may have ignored the step's sample while inactive
         if self.phase == HELD and not all(self.active):  # (all active: the gate opens at once)
             if active:
                 self._out.append(Text(i, _INFO, self._held_text()))
@@ -479,7 +491,7 @@ class Clock:
 
     def wake_at(self, now: float) -> float:
         """Wall time [s] by which :meth:`update` has something to do even if nothing arrives."""
-        if self.phase == DONE or self._out:
+        if self.phase == DONE or self._out or self._needs_sample:
             return now
         if self.phase == LINGER:
             return self._linger_until
@@ -548,6 +560,7 @@ class Clock:
         acts.append(Publish(self.k, stamp, True, self._ticks * self.ts, self.experiment_t))
         self._ticks += 1
         self._published = True
+        self._needs_sample.clear()
         self._want_since = now
         if self.phase == RUNNING and self.k - self.gate_k >= self.steps:
             acts.append(End(self.t, self.steps))
@@ -594,7 +607,10 @@ class Clock:
         elif self._want_since is None:
             self._want_since = now
         if self._waited:
-            # wait for the answers (heartbeats go on); the step's sample is not sent again
+            # wait for the answers (heartbeats go on); the step's sample goes again only to a
+            # vehicle that became active after it went out
+            acts.extend(Resend(i) for i in sorted(self._needs_sample & self._waited))
+            self._needs_sample.clear()
             self._watchdog(now, acts)
             return
         if now >= self._advance_at():

@@ -44,6 +44,7 @@ from loadshare.plant.clock import (
     LingerDone,
     Note,
     Publish,
+    Resend,
     Text,
 )
 from loadshare.plant.dialect import BootProfile
@@ -254,8 +255,8 @@ class PlantServer:
                            linger_s=linger_s, payload=sc.payload.present, now=self.wall())
         self.fleet = _FleetView(self)
         self._views = self._views_at(0)
-        self._perform = {Publish: self._publish, Advance: self._advance, GateOpen: self._gate_open, End: self._end,
-                         LingerDone: self._linger_done, Note: self._note, Text: self._text}
+        self._perform = {Publish: self._publish, Advance: self._advance, Resend: self._resend, GateOpen: self._gate_open,
+                         End: self._end, LingerDone: self._linger_done, Note: self._note, Text: self._text}
         lay = layout(sc)
         host = sc.network.host
         self.notes("start", n=sc.n, dialect=sc.network.dialect, clock="lockstep" if lockstep else "realtime",
@@ -349,6 +350,13 @@ class PlantServer:
             link.send_pending()  # at once: this vehicle's client computes while the next ones are encoded
             if link.tlog:
                 link.tlog.flush()
+
+    def _resend(self, r: Resend) -> None:
+        """The current step's sample again to one vehicle (unless its client stopped the stream)."""
+        v = self.vehicles[r.vehicle]
+        for mid in _SAMPLE:
+            if v.schedule.interval.get(mid) is not None:
+                self._emit(r.vehicle, mid, self._views)
 
     def _advance(self, a: Advance) -> None:
         """Integrate one control period with every vehicle's applied velocity."""

@@ -21,6 +21,7 @@ from loadshare.plant.clock import (
     LingerDone,
     Note,
     Publish,
+    Resend,
     Text,
 )
 
@@ -63,6 +64,11 @@ class Runner:
         self.acts += acts
         clock = self.clock
         for a in acts:
+            if isinstance(a, Resend):  # the current sample again to one vehicle
+                clock.on_sample(a.vehicle, self.now)
+                if a.vehicle in self.answer:
+                    clock.on_setpoint(a.vehicle, clock.stamp_ms, self.now)
+                continue
             if not isinstance(a, Publish):
                 continue
             # as the server: the sample goes out (a standing one only now and then to who answered it)
@@ -394,3 +400,20 @@ def test_lockstep_gate_waits_until_every_vehicle_answers():
     assert clock.phase == HELD
     r.run(0.3)
     assert clock.gate_k is not None and [n["vehicle"] for n in _notes(r.acts, "watchdog")] == [1]
+
+
+def test_a_vehicle_active_after_the_step_went_out_gets_its_sample_again():
+    fleet = FakeFleet(2)
+    clock = Clock(2, TS, 10_000, lockstep=True)
+    activate(clock, 0, 1)
+    r = Runner(clock, fleet, answer={0, 1})
+    r.run(0.2)
+    activate(clock, 1, active=False)
+    r.answer = {0}
+    r.run(0.1)  # steps go on without it
+    activate(clock, 1)  # back (e.g. a restarted agent): it ignored this step's sample while inactive
+    r.answer = {0, 1}
+    r.acts = []
+    r.run(0.1)
+    assert [a.vehicle for a in _of(r.acts, Resend)] == [1]
+    assert len(r.steps()) > 5 and not _notes(r.acts, "watchdog")
