@@ -570,9 +570,8 @@ class PlantServer:
             except (KeyError, ValueError):
                 pass
             link.close()
-        for i, v in enumerate(self.vehicles):
-            if v.counters:
-                self.notes("counters", vehicle=i, counters=dict(sorted(v.counters.items())))
+        for i, v in enumerate(self.vehicles):  # every vehicle, also one with nothing to count
+            self.notes("counters", vehicle=i, counters=dict(sorted(v.counters.items())))
 
 
 # ---------------------------------------------------------------------- CLI
