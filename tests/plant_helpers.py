@@ -10,9 +10,12 @@ from __future__ import annotations
 import math
 import select
 import socket
+import subprocess
+import sys
 import time
 from pathlib import Path
 
+from loadshare.bridge.events import read_events
 from loadshare.bridge.mav import mavutil
 from loadshare.tools.pytest_plugin import (
     Motion,
@@ -196,3 +199,38 @@ def fly_leg(probe: TelemetryProbe, expected_ned_mps, every=None, settle_s: float
     motion = probe.motion(start, probe.wait_sim(window_s, every=every))
     motion.assert_velocity(expected_ned_mps, tol_mps)
     return motion
+
+
+def run_lockstep_swarm(scenario: Path, out: Path, hosts: list[list[int]], *, watch=None,
+                       plant_timeout_s: float = 90.0) -> tuple[list[list[dict]], list[str]]:
+    """Plant (``--lockstep --out out``) + one ``loadshare agent`` process per id group, run to the end.
+
+    ``hosts``: the agent ids of each agent process (``[[0], [1], [2]]`` one per agent, ``[[0, 1, 2]]``
+    hosted). ``watch(procs)`` runs while the swarm flies. Asserts every process exited 0; returns each
+    group's events and stderr.
+    """
+    cli = [sys.executable, "-m", "loadshare.tools.cli"]
+    out.mkdir(parents=True, exist_ok=True)
+    plant = subprocess.Popen([*cli, "plant", str(scenario), "--lockstep", "--out", str(out)],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    agents = []
+    for k, ids in enumerate(hosts):
+        argv = [*cli, "agent", "--scenario", str(scenario), "--lockstep", "--events", str(out / f"agents{k}.jsonl")]
+        argv += [a for i in ids for a in ("--id", str(i))]
+        agents.append(subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
+    errs = []
+    try:
+        if watch is not None:
+            watch([plant, *agents])
+        _, perr = plant.communicate(timeout=plant_timeout_s)
+        for a in agents:
+            errs.append(a.communicate(timeout=30)[1])
+    finally:
+        for p in [plant, *agents]:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+    assert plant.returncode == 0, perr
+    for ids, a, e in zip(hosts, agents, errs, strict=True):
+        assert a.returncode == 0, f"agents {ids}:\n{e}"
+    return [read_events(out / f"agents{k}.jsonl") for k in range(len(hosts))], errs

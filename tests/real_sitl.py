@@ -140,9 +140,9 @@ class Watcher:
             self.conns.append(c)
 
     def _request_streams(self, conn, sysid: int) -> None:
-        for msg_id, hz in ((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5.0),):
-            conn.mav.command_long_send(sysid, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 1e6 / hz,
-                                       0, 0, 0, 0, 0)
+        """GLOBAL_POSITION_INT at 5 Hz on this link (ArduCopter's SERIAL1 streams little by default)."""
+        conn.mav.command_long_send(sysid, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                   mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 1e6 / 5.0, 0, 0, 0, 0, 0)
 
     def poll(self, seconds: float) -> None:
         """Read everything for ``seconds``."""

@@ -42,7 +42,7 @@ def test_agents_take_off_and_hold_the_triangle_from_the_ground(tmp_path, dialect
     world = rotate(tr.q[-1], tr.r[-1])  # [m, world NWU, from the frame origin]
     pairs = [float(np.linalg.norm((world[a] - world[b])[:2])) for a, b in ((0, 1), (1, 2), (0, 2))]
     assert all(abs(d - 4.0) < 0.05 for d in pairs), f"expected the 4 m triangle at the end, got pair distances {pairs}"
-    assert np.all(world[:, 2] - world[0, 2] == pytest.approx(0.0, abs=0.2))
+    assert world[:, 2] == pytest.approx(np.full(3, world[0, 2]), abs=0.2), f"expected one height, got {world[:, 2]}"
     events = [e for f in sorted(out.glob("agents*.events.jsonl")) for e in read_events(f)]
     for i in range(3):
         phases = [e["phase"] for e in events if e["event"] == "phase" and e["agent"] == i]

@@ -12,7 +12,6 @@ Real processes, real UDP sockets, pymavlink and Zenoh sessions on 127.0.0.1.
 
 from __future__ import annotations
 
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -20,9 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from plant_helpers import free_port_block
+from plant_helpers import free_port_block, run_lockstep_swarm
 
-from loadshare.bridge.events import read_events
 from loadshare.bridge.neighbours import alive_key
 from loadshare.bridge.records import load_truth
 from loadshare.bridge.scenario import load_scenario
@@ -68,35 +66,9 @@ dialect = "px4"
     return path
 
 
-def run_swarm(scenario: Path, out: Path, hosts: list[list[int]], *, watch=None) -> list[dict]:
-    """Plant (lockstep) + one ``loadshare agent`` process per id group; returns each group's events.
-
-    ``watch(procs)`` runs while the swarm flies (e.g. to look at the bus from outside).
-    """
-    out.mkdir(parents=True)
-    plant = subprocess.Popen([*CLI, "plant", str(scenario), "--lockstep", "--out", str(out)],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    agents = []
-    for k, ids in enumerate(hosts):
-        argv = [*CLI, "agent", "--scenario", str(scenario), "--lockstep", "--events", str(out / f"agents{k}.jsonl")]
-        argv += [a for i in ids for a in ("--id", str(i))]
-        agents.append(subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
-    errs = []
-    try:
-        if watch is not None:
-            watch([plant, *agents])
-        _, perr = plant.communicate(timeout=90)
-        for a in agents:
-            errs.append(a.communicate(timeout=30)[1])
-    finally:
-        for p in [plant, *agents]:
-            if p.poll() is None:
-                p.kill()
-                p.communicate()
-    assert plant.returncode == 0, perr
-    for ids, a, e in zip(hosts, agents, errs, strict=True):
-        assert a.returncode == 0, f"agents {ids}:\n{e}"
-    return [read_events(out / f"agents{k}.jsonl") for k in range(len(hosts))]
+def run_swarm(scenario: Path, out: Path, hosts: list[list[int]], *, watch=None) -> list[list[dict]]:
+    """Each agent process's events of a lockstep run (:func:`plant_helpers.run_lockstep_swarm`)."""
+    return run_lockstep_swarm(scenario, out, hosts, watch=watch)[0]
 
 
 def summaries(events: list[dict]) -> dict[int, dict]:

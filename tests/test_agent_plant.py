@@ -10,12 +10,11 @@ processes, Zenoh on loopback, MAVLink on non-default UDP ports.
 from __future__ import annotations
 
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from plant_helpers import run_lockstep_swarm
 
 from loadshare.agents.control import AgentController, Observation
 from loadshare.bridge.records import load_truth
@@ -65,31 +64,6 @@ attitude_source = "{attitude_source}"
     return path
 
 
-def run_swarm(tmp: Path, scenario: Path, n: int) -> tuple[Path, list[str]]:
-    out = tmp / "out"
-    cli = [sys.executable, "-m", "loadshare.tools.cli"]
-    plant = subprocess.Popen([*cli, "plant", str(scenario), "--lockstep", "--out", str(out)],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    agents = [subprocess.Popen([*cli, "agent", "--id", str(i), "--scenario", str(scenario), "--lockstep",
-                                "--mavlink", f"udpin:127.0.0.1:{load_scenario(scenario).network.offboard_base_port + i}"],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-              for i in range(n)]
-    errs = []
-    try:
-        _, perr = plant.communicate(timeout=60)
-        for a in agents:
-            errs.append(a.communicate(timeout=30)[1])
-    finally:
-        for p in [plant, *agents]:
-            if p.poll() is None:
-                p.kill()
-                p.communicate()
-    assert plant.returncode == 0, perr
-    for i, (a, e) in enumerate(zip(agents, errs, strict=False)):
-        assert a.returncode == 0, f"agent {i}:\n{e}"
-    return out / "truth.csv", errs
-
-
 @pytest.mark.parametrize(
     "dialect, position_source, attitude_source, base",
     [("px4", "local", "telemetry", 25600), ("ardupilot", "global", "scenario", 25610)],
@@ -97,8 +71,8 @@ def run_swarm(tmp: Path, scenario: Path, n: int) -> tuple[Path, list[str]]:
 def test_agents_fly_the_formation_on_the_plant(tmp_path, dialect, position_source, attitude_source, base):
     path = write_scenario(tmp_path, f"agent-plant-{dialect}", dialect, base, position_source, attitude_source)
     sc = load_scenario(path)
-    truth_path, errs = run_swarm(tmp_path, path, sc.n)
-    tr = load_truth(truth_path)
+    _, errs = run_lockstep_swarm(path, tmp_path / "out", [[i] for i in range(sc.n)], plant_timeout_s=60.0)
+    tr = load_truth(tmp_path / "out" / "truth.csv")
     assert len(tr.t) == sc.steps + 1
 
     # the lifecycle of the dialect ran, one setpoint per sample, no sample without neighbours
