@@ -167,7 +167,7 @@ class Agent:
         self.bus: NeighbourBus | None = None
         self.lc = None
         self.counters = {
-            "samples": 0, "setpoints": 0, "lifecycle_setpoints": 0, "keepalives": 0, "duplicates": 0,
+            "samples": 0, "setpoints": 0, "lifecycle_setpoints": 0, "keepalives": 0, "duplicates": 0, "answers_repeated": 0,
             "wait_late": 0, "wait_missed": 0, "not_fresh": 0, "no_position": 0, "position_stamp_mismatch": 0,
         }
         self._stats: dict | None = {"publish": []} if options.stats_path is not None else None
@@ -186,6 +186,7 @@ class Agent:
         self._seq = 0
         self._last_published: int | None = None
         self._last_stamp: int | None = None
+        self._answered: int | None = None  # stamp of the last sample answered with a setpoint
         self._first_stamp: int | None = None
         self._z_start: float | None = None
         self._degraded = False
@@ -572,7 +573,13 @@ class Agent:
         att = view.attitude
         stamp = att.time_boot_ms
         if stamp == self._last_stamp and stamp != 0:
-            self.counters["duplicates"] += 1  # a repeated stamp is not a new sample (stamp 0: frozen lockstep)
+            # a repeated stamp is not a new sample (stamp 0: frozen lockstep). The lockstep plant
+            # repeats a sample whose answer has not come (UDP lost it): give the same answer again
+            self.counters["duplicates"] += 1
+            if self._answered == stamp:
+                self.link.send_velocity(stamp, self._last_v)
+                self._last_send = now
+                self.counters["answers_repeated"] += 1
             return
         if self._first_stamp is None:
             self._first_stamp = stamp
@@ -673,6 +680,7 @@ class Agent:
             self.counters["setpoints_withheld"] += 1
             return
         self.link.send_velocity(stamp, v_ned)
+        self._answered = stamp
         self._last_v = v_ned
         self._last_send = time.monotonic()
         self.counters["samples"] += 1

@@ -40,6 +40,9 @@ at Ts/speed of wall time; otherwise they follow the answers at once. Details:
   current stamp put it back into lockstep (``rejoin``). While a stamp stands still its sample is
   re-sent to a vehicle that answered it only every :data:`RESERVE_ANSWERED_S` (a lockstep client
   answers each sample at most once), so such a stream shows.
+* Loss: UDP may drop a sample or its answer. A waited-for vehicle gets the step's sample again
+  every :data:`RESEND_S` until it answers; a lockstep client answers a repeated sample with the
+  answer it gave (same stamp, same setpoint), so a lost datagram costs wall time, not the step.
 * Watchdog: a vehicle waited for longer than ``watchdog_s`` of wall time is unresponsive (not
   waited for, ``watchdog`` note + STATUSTEXT) until its next setpoint (``rejoin``).
 * Before the gate, time stands still at the current stamp (re-served every Ts of wall time)
@@ -87,6 +90,7 @@ __all__ = [
     "REJOIN_AFTER",
     "SAMPLES_IN_FLIGHT",
     "RESERVE_ANSWERED_S",
+    "RESEND_S",
 ]
 
 HELD, RUNNING, LINGER, DONE = "held", "running", "linger", "done"
@@ -117,6 +121,11 @@ answers each sample at most once; more setpoints with a standing stamp are a cli
 RESERVE_ANSWERED_S = 0.25
 """Lockstep: a standing stamp's sample is re-sent to a vehicle that answered it every this many wall
 seconds (to the others every tick), so a client that streams the stamp by itself shows (> 4 Hz)."""
+
+RESEND_S = 0.2
+"""Lockstep: a waited-for vehicle that has not answered the step's sample this many wall seconds
+after it went out gets it again (UDP may lose the sample or the answer, e.g. when a flood fills a
+socket's receive buffer; a lockstep client answers a repeated sample with its answer again)."""
 
 _INFO = mavlink.MAV_SEVERITY_INFO
 _WARNING = mavlink.MAV_SEVERITY_WARNING
@@ -155,7 +164,8 @@ class Advance:
 
 @dataclass(frozen=True)
 class Resend:
-    """Send vehicle ``vehicle`` the current step's sample again (it became active after it went out)."""
+    """Send vehicle ``vehicle`` the current step's sample again (it became active after it went out,
+    or its sample or answer was lost: :data:`RESEND_S`)."""
 
     vehicle: int
 
@@ -513,7 +523,8 @@ class Clock:
             return now
         if self._waited:
             since = self._want_since if self._want_since is not None else now
-            return min(wake, since + self.watchdog_s)
+            resend = min(self._sample_wall[i] for i in self._waited) + RESEND_S
+            return min(wake, since + self.watchdog_s, resend)
         return min(wake, self._advance_at())
 
     # ------------------------------------------------------------------ phases
@@ -620,6 +631,10 @@ class Clock:
             # vehicle that became active after it went out
             acts.extend(Resend(i) for i in sorted(self._needs_sample & self._waited))
             self._needs_sample.clear()
+            for i in sorted(self._waited):  # a lost sample or answer: the sample again
+                if now - self._sample_wall[i] >= RESEND_S:
+                    self._sample_wall[i] = now
+                    acts.append(Resend(i))
             self._watchdog(now, acts)
             return
         if now >= self._advance_at():

@@ -354,6 +354,7 @@ class PlantServer:
     def _resend(self, r: Resend) -> None:
         """The current step's sample again to one vehicle (unless its client stopped the stream)."""
         v = self.vehicles[r.vehicle]
+        v.counters["sample_resent"] += 1
         for mid in _SAMPLE:
             if v.schedule.interval.get(mid) is not None:
                 self._emit(r.vehicle, mid, self._views)

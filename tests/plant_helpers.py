@@ -44,6 +44,8 @@ class Client:
         self.port = port
         self.texts: list[str] = []
         """Every STATUSTEXT seen by :meth:`recv`."""
+        self.latest: dict[str, object] = {}
+        """The newest message of each type that :meth:`drain` read."""
 
     @property
     def mav(self):
@@ -68,22 +70,47 @@ class Client:
 
     def heartbeat(self, timeout: float = 20.0, ready: bool = True):
         """The vehicle's HEARTBEAT; with ``ready``, the first one after its boot, once its position
-        estimate is ready (GPS_RAW_INT 3D fix), as a real client waits for a booting autopilot."""
+        estimate is ready (GPS_RAW_INT 3D fix), as a real client waits for a booting autopilot.
+        Reads the backlog first (:meth:`drain`)."""
+        self.latest.clear()
+        self.drain()  # what waited is old (and a full buffer would lose the answers to come)
         deadline = time.monotonic() + timeout
         cond = (lambda h: h.system_status >= mavutil.mavlink.MAV_STATE_STANDBY) if ready else None
-        hb = self.recv(["HEARTBEAT"], timeout, cond=cond)
+        hb = self.latest.get("HEARTBEAT")  # the newest one that waited, if it says enough
+        if hb is None or (cond is not None and not cond(hb)):
+            hb = self.recv(["HEARTBEAT"], timeout, cond=cond)
         if hb is None:
             raise TimeoutError(f"no heartbeat on port {self.port}")
         self.m.target_system, self.m.target_component = hb.get_srcSystem(), 1
         if ready:
-            fix = self.recv(["GPS_RAW_INT"], deadline - time.monotonic(),
-                            cond=lambda g: g.fix_type >= mavutil.mavlink.GPS_FIX_TYPE_3D_FIX)
+            def fixed(g):
+                return g.fix_type >= mavutil.mavlink.GPS_FIX_TYPE_3D_FIX
+
+            fix = self.latest.get("GPS_RAW_INT")
+            if fix is None or not fixed(fix):
+                fix = self.recv(["GPS_RAW_INT"], deadline - time.monotonic(), cond=fixed)
             if fix is None:
                 raise TimeoutError(f"vehicle on port {self.port} not ready")
         return hb
 
+    def drain(self) -> int:
+        """Read what waits in the socket (STATUSTEXTs are kept in :attr:`texts`); returns how many messages.
+
+        A client that did not read for a while has a full receive buffer (``net.core.rmem_max`` caps
+        it at 208 KB on a stock Linux, ~2 s of a vehicle's streams): the kernel drops what comes next,
+        e.g. the answer to a command sent now. A GCS reads all the time; this catches up first.
+        """
+        n = 0
+        while (msg := self.m.recv_match(blocking=False)) is not None:
+            n += 1
+            self.latest[msg.get_type()] = msg
+            if msg.get_type() == "STATUSTEXT":
+                self.texts.append(msg.text)
+        return n
+
     def command(self, cmd: int, *params: float, timeout: float = 5.0, target=None, use_int: bool = False):
-        """Send COMMAND_LONG (or COMMAND_INT) and return its COMMAND_ACK (or None)."""
+        """Send COMMAND_LONG (or COMMAND_INT) and return its COMMAND_ACK (or None); reads the backlog first."""
+        self.drain()
         p = list(params) + [0.0] * (7 - len(params))
         ts, tc = target if target else (self.m.target_system, 1)
         if use_int:

@@ -74,10 +74,15 @@ class FakeVehicle(threading.Thread):
         Start on the ground (ArduPilot: needs NAV_TAKEOFF).
     arm_failures : int
         Number of arm commands answered FAILED before one is accepted.
+    repeat_samples : bool
+        Send every telemetry sample a second time half a period later (as the lockstep plant does
+        when an answer was lost).
     """
 
-    def __init__(self, dialect: str, port: int, sysid: int = 1, *, landed: bool = False, arm_failures: int = 0):
+    def __init__(self, dialect: str, port: int, sysid: int = 1, *, landed: bool = False, arm_failures: int = 0,
+                 repeat_samples: bool = False):
         super().__init__(daemon=True)
+        self.repeat_samples = repeat_samples
         self.dialect = dialect
         self.sysid = sysid
         self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=sysid, source_component=1)
@@ -167,6 +172,7 @@ class FakeVehicle(threading.Thread):
 
     def run(self) -> None:
         next_hb = next_tel = next_ext = 0.0
+        repeat: tuple[float, int] | None = None  # (when, stamp) of the sample to send again
         last = time.monotonic()
         while not self._halt.is_set():
             now = time.monotonic()
@@ -178,11 +184,15 @@ class FakeVehicle(threading.Thread):
             if now >= next_hb:
                 self._heartbeat()
                 next_hb = now + 0.2
+            if repeat is not None and now >= repeat[0]:
+                self._sample(repeat[1])
+                repeat = None
             if now >= next_tel:
                 stamp = self.now_ms()
-                self.conn.mav.local_position_ned_send(stamp, 1.0, 2.0, self.z, 0, 0, 0)
-                self.conn.mav.attitude_quaternion_send(stamp, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+                self._sample(stamp)
                 next_tel = now + 0.02
+                if self.repeat_samples:
+                    repeat = (now + 0.01, stamp)
             if now >= next_ext:
                 self.conn.mav.extended_sys_state_send(0, self.landed_state)
                 next_ext = now + 0.2
@@ -192,6 +202,10 @@ class FakeVehicle(threading.Thread):
             except OSError:
                 pass  # agent socket not up yet (ECONNREFUSED on loopback)
             time.sleep(0.002)
+
+    def _sample(self, stamp: int) -> None:
+        self.conn.mav.local_position_ned_send(stamp, 1.0, 2.0, self.z, 0, 0, 0)
+        self.conn.mav.attitude_quaternion_send(stamp, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
     def commands(self) -> list[tuple]:
         with self.lock:
@@ -266,6 +280,35 @@ def test_px4_streams_setpoints_before_offboard_then_holds(tmp_path):
     assert len(summary) == 1 and "vehicle=0" in summary[0] and "stop=SIGTERM" in summary[0], err
     # neighbour 1 never runs: its edge is dropped with a warning and the agent keeps flying
     assert "event=neighbours_missing vehicle=0" in err and "missing=[1]" in err, err
+
+
+def test_a_repeated_sample_is_answered_again_with_the_same_setpoint(tmp_path):
+    """The lockstep plant re-sends a sample whose answer it did not get (UDP lost it): the agent
+    answers a repeated stamp with the setpoint it gave, and computes nothing new for it."""
+    base = 25580
+    sc = write_scenario(tmp_path, "wire-repeat", "px4", base)
+    veh = FakeVehicle("px4", base, repeat_samples=True)
+    veh.start()
+    agent = start_agent(sc, "--mavlink", f"udpin:127.0.0.1:{base}")
+    try:
+        wait_until(lambda: veh.custom_mode == PX4_OFFBOARD and len(veh.setpoints) > 120, 30, "OFFBOARD and setpoints")
+        rc, err = stop_agent(agent)
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+        veh.stop()
+    assert rc == 0, err
+    by_stamp: dict[int, list[tuple]] = {}
+    for s in veh.setpoints:
+        if s["mode"] == PX4_OFFBOARD and s["stamp"] != 2**32 - 1:
+            by_stamp.setdefault(s["stamp"], []).append(s["v"])
+    twice = {k: v for k, v in by_stamp.items() if len(v) == 2}
+    assert len(twice) >= 20, f"{len(twice)} of {len(by_stamp)} stamps answered twice"
+    assert all(len(v) <= 2 for v in by_stamp.values()), "a stamp sent twice is answered at most twice"
+    assert all(v[0] == v[1] for v in twice.values()), "the repeated answer must be the same setpoint"
+    summary = next(ln for ln in err.splitlines() if ln.startswith("event=summary"))
+    fields = dict(f.split("=", 1) for f in summary.split() if "=" in f)
+    assert int(fields["answers_repeated"]) >= len(twice) and int(fields["samples"]) == int(fields["setpoints"]), summary
 
 
 def test_lockstep_agent_without_neighbours_waits_once_then_keeps_the_rate(tmp_path):

@@ -12,6 +12,7 @@ from loadshare.plant.clock import (
     HELD,
     LINGER,
     PACE_AFTER,
+    RESEND_S,
     RUNNING,
     STALE,
     Advance,
@@ -417,3 +418,28 @@ def test_a_vehicle_active_after_the_step_went_out_gets_its_sample_again():
     r.run(0.1)
     assert [a.vehicle for a in _of(r.acts, Resend)] == [1]
     assert len(r.steps()) > 5 and not _notes(r.acts, "watchdog")
+
+
+def test_a_lost_sample_or_answer_is_recovered_by_a_resend_before_the_watchdog():
+    """UDP lost vehicle 1's sample (or its answer): the clock sends it the step's sample again every
+    RESEND_S of wall time until it answers; the others get nothing twice, nothing is integrated
+    meanwhile, and the watchdog does not fire."""
+    fleet = FakeFleet(2)
+    clock = Clock(2, TS, 10_000, lockstep=True, watchdog_s=5.0)
+    activate(clock, 0, 1)
+    r = Runner(clock, fleet, answer={0, 1})
+    r.run(0.2)
+    r.answer = {0}  # vehicle 1's answer to the next step is lost, and to the first re-sent sample too
+    r.acts = []
+    k = clock.k
+    r.run(RESEND_S * 0.9)
+    assert not _of(r.acts, Resend) and clock.k == k + 1  # waiting, nothing re-sent yet
+    assert clock.wake_at(r.now) <= r.now + 0.15 * RESEND_S  # it wakes for the resend, not for the watchdog's 5 s
+    r.run(RESEND_S)
+    resent = _of(r.acts, Resend)
+    assert [a.vehicle for a in resent] == [1] and clock.k == k + 1
+    r.answer = {0, 1}  # the next re-sent sample is answered
+    r.acts = []
+    r.run(RESEND_S * 1.1)
+    assert [a.vehicle for a in _of(r.acts, Resend)] == [1]
+    assert clock.k > k + 5 and not _notes(r.acts, "watchdog")

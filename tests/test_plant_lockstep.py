@@ -213,6 +213,48 @@ def test_lockstep_repeatable_and_records(tmp_path):
     assert res.stdout.count("SET_POSITION_TARGET_LOCAL_NED") >= 150  # both directions recorded
 
 
+def _stamped(i, s, _lpn):
+    """A setpoint that depends on the stamp, so a step answered late or not at all shows in the truth."""
+    return (0.1 * i + 0.002 * (s % 97), 0.2 - 0.05 * i, -0.1 + 0.001 * (s % 13), 8)
+
+
+def _lossy_run(tmp_path: Path, tag: str, lose: set[tuple[int, int]]) -> tuple[Path, list[dict]]:
+    """A scripted lockstep run whose client does not answer the first sample of each (vehicle, stamp)
+    in ``lose`` (as if UDP lost the sample or the answer); returns the records and the plant's events."""
+    out = tmp_path / tag
+    out.mkdir()
+    _, proc, clients = _start(out, "--duration", "1.0", "--out", str(out / "rec"), n=3)
+    pending = set(lose)
+
+    def command(i, s, lpn):
+        if (i, s) in pending:
+            pending.discard((i, s))
+            return None
+        return _stamped(i, s, lpn)
+
+    try:
+        d = Driver(clients, "px4", command)
+        d.engage()
+        d.run(lambda d: proc.proc.poll() is not None, timeout=90)
+        assert proc.wait(30) == 0
+    finally:
+        _stop(proc, clients)
+    assert not pending, f"the run never sent the samples {sorted(pending)}"
+    return out / "rec", list(read_events(out / "plant.events.jsonl"))
+
+
+def test_a_lost_answer_costs_a_resent_sample_not_the_step(tmp_path):
+    """UDP may lose a sample or its answer: the lockstep plant sends a waited-for vehicle the step's
+    sample again (RESEND_S), the answer to it counts, and the trajectory is the one of a lossless run."""
+    clean, _ = _lossy_run(tmp_path, "clean", set())
+    lossy, events = _lossy_run(tmp_path, "lossy", {(1, 300), (1, 310), (2, 700)})
+    assert (lossy / "truth.csv").read_bytes() == (clean / "truth.csv").read_bytes()
+    assert not [e for e in events if e["event"] == "watchdog"], "a lost answer must not wait for the watchdog"
+    counters = {e["vehicle"]: e["counters"] for e in events if e["event"] == "counters"}
+    assert counters[1].get("sample_resent", 0) >= 2 and counters[2].get("sample_resent", 0) >= 1, counters
+    assert counters[0].get("sample_resent", 0) == 0, counters
+
+
 def test_records_survive_sigkill(tmp_path):
     out = tmp_path / "rec"
     _, proc, clients = _start(tmp_path, "--duration", "30", "--out", str(out))
