@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -95,8 +96,6 @@ class AmViews:
         Attitude [w, x, y, z], body FRD → world NED (shared by all AMs).
     rates : numpy.ndarray, shape (3,)
         Body rates [rad/s, body FRD].
-    euler : tuple of float
-        roll, pitch, yaw [rad], intrinsic ZYX of ``q``.
     pos : numpy.ndarray, shape (n, 3)
         AM positions [m, world NED].
     vel : numpy.ndarray, shape (n, 3)
@@ -106,9 +105,13 @@ class AmViews:
     time_boot_ms: int
     q: np.ndarray
     rates: np.ndarray
-    euler: tuple[float, float, float]
     pos: np.ndarray
     vel: np.ndarray
+
+    @cached_property
+    def euler(self) -> tuple[float, float, float]:
+        """roll, pitch, yaw [rad], intrinsic ZYX of ``q`` (computed once, when a message needs it)."""
+        return euler_zyx_from_quat(self.q)
 
 
 def am_views(
@@ -131,8 +134,11 @@ def am_views(
     """
     q_m = paper_quat_to_mavlink(q_ib)
     pos = np.asarray(payload_ned, dtype=float) + paper_world_to_ned(rotate(q_ib, r))
-    vel = paper_world_to_ned(rotate(q_ib, np.asarray(v) + np.cross(omega, r)))
-    return AmViews(int(time_boot_ms), q_m, paper_body_to_frd(omega), euler_zyx_from_quat(q_m), pos, vel)
+    wx, wy, wz = (float(x) for x in omega)
+    # ω × r_i for every row as one product with the cross-product matrix (np.cross costs ~17 µs)
+    w_cross_t = np.array(((0.0, wz, -wy), (-wz, 0.0, wx), (wy, -wx, 0.0)))
+    vel = paper_world_to_ned(rotate(q_ib, np.asarray(v) + np.asarray(r, dtype=float) @ w_cross_t))
+    return AmViews(int(time_boot_ms), q_m, paper_body_to_frd(omega), pos, vel)
 
 
 def _latlon(north_m: float, east_m: float) -> tuple[int, int]:

@@ -135,12 +135,13 @@ def setpoint_to_body(
         raise SetpointError(f"setpoint type_mask {type_mask} is not velocity-only (plant supports velocity)")
     if (type_mask & mavlink.POSITION_TARGET_TYPEMASK_FORCE_SET) and (type_mask & _ACCEL_IGNORED) != _ACCEL_IGNORED:
         raise SetpointError("setpoint FORCE with accelerations is not supported")
-    v = np.array(vel, dtype=float)
-    if not np.all(np.isfinite(v)):
+    vx, vy, vz = (float(x) for x in vel)  # checked on floats: numpy calls cost µs each per setpoint
+    if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz)):
         raise SetpointError("setpoint velocity is not finite")
-    speed = float(np.linalg.norm(v))
+    speed = math.hypot(vx, vy, vz)
     if speed > limit_mps:
         raise SetpointError(f"setpoint speed {speed:.3g} m/s exceeds {limit_mps:g} m/s")
+    v = np.array((vx, vy, vz))
     if frame in frames.ned:
         v_ned = v
     elif frame in frames.heading:
