@@ -10,6 +10,7 @@ agent sent. The agent runs as a real subprocess (``python -m loadshare.tools.cli
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import subprocess
 import sys
@@ -83,6 +84,7 @@ class FakeVehicle(threading.Thread):
                  repeat_samples: bool = False):
         super().__init__(daemon=True)
         self.repeat_samples = repeat_samples
+        self.port = port
         self.dialect = dialect
         self.sysid = sysid
         self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=sysid, source_component=1)
@@ -218,6 +220,20 @@ def start_agent(scenario: Path, *extra: str, clock: str = "--realtime") -> subpr
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+@contextlib.contextmanager
+def flying(veh: FakeVehicle, scenario: Path, *extra: str, clock: str = "--realtime"):
+    """Start the fake vehicle and an agent for it on the vehicle's port; yields the agent process.
+    On the way out the agent is killed if it is still running and the vehicle stops."""
+    veh.start()
+    agent = start_agent(scenario, "--mavlink", f"udpin:127.0.0.1:{veh.port}", *extra, clock=clock)
+    try:
+        yield agent
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+        veh.stop()
+
+
 def wait_until(pred, timeout: float, what: str):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -242,16 +258,10 @@ def test_px4_streams_setpoints_before_offboard_then_holds(tmp_path):
     base = 25540
     sc = write_scenario(tmp_path, "wire-px4", "px4", base)
     veh = FakeVehicle("px4", base)
-    veh.start()
-    agent = start_agent(sc, "--mavlink", f"udpin:127.0.0.1:{base}")
-    try:
+    with flying(veh, sc) as agent:
         wait_until(lambda: veh.custom_mode == PX4_OFFBOARD and len(veh.setpoints) > 60, 30, "OFFBOARD and setpoints")
         rc, err = stop_agent(agent)
         wait_until(lambda: veh.custom_mode == PX4_HOLD, 5, "HOLD after SIGTERM")
-    finally:
-        if agent.poll() is None:
-            agent.kill()
-        veh.stop()
     assert rc == 0, err
     cmds = veh.commands()
     seq = [(c[2], tuple(round(x) for x in c[3][:3])) for c in cmds]
@@ -288,15 +298,9 @@ def test_a_repeated_sample_is_answered_again_with_the_same_setpoint(tmp_path):
     base = 25580
     sc = write_scenario(tmp_path, "wire-repeat", "px4", base)
     veh = FakeVehicle("px4", base, repeat_samples=True)
-    veh.start()
-    agent = start_agent(sc, "--mavlink", f"udpin:127.0.0.1:{base}")
-    try:
+    with flying(veh, sc) as agent:
         wait_until(lambda: veh.custom_mode == PX4_OFFBOARD and len(veh.setpoints) > 120, 30, "OFFBOARD and setpoints")
         rc, err = stop_agent(agent)
-    finally:
-        if agent.poll() is None:
-            agent.kill()
-        veh.stop()
     assert rc == 0, err
     by_stamp: dict[int, list[tuple]] = {}
     for s in veh.setpoints:
@@ -315,17 +319,11 @@ def test_lockstep_agent_without_neighbours_waits_once_then_keeps_the_rate(tmp_pa
     base = 25565
     sc = write_scenario(tmp_path, "wire-lockstep", "px4", base, lockstep_wait_s=0.5)
     veh = FakeVehicle("px4", base)
-    veh.start()
-    agent = start_agent(sc, "--mavlink", f"udpin:127.0.0.1:{base}", clock="--lockstep")
-    try:
+    with flying(veh, sc, clock="--lockstep") as agent:
         wait_until(lambda: veh.custom_mode == PX4_OFFBOARD, 30, "OFFBOARD")
         t_active = time.monotonic() - veh.t0
         time.sleep(2.5)
         rc, err = stop_agent(agent)
-    finally:
-        if agent.poll() is None:
-            agent.kill()
-        veh.stop()
     assert rc == 0, err
     answered = [s for s in veh.setpoints if t_active + 1.0 < s["t"] < t_active + 2.5 and s["stamp"] != 2**32 - 1]
     # after the first bounded wait (0.5 s) the missing neighbour no longer stalls each sample:
@@ -338,17 +336,11 @@ def test_ardupilot_landed_guided_arm_retry_takeoff_then_velocity(tmp_path):
     base = 25545
     sc = write_scenario(tmp_path, "wire-apm", "ardupilot", base)
     veh = FakeVehicle("ardupilot", base, landed=True, arm_failures=2)
-    veh.start()
-    agent = start_agent(sc, "--mavlink", f"udpin:127.0.0.1:{base}")
-    try:
+    with flying(veh, sc) as agent:
         wait_until(lambda: len([s for s in veh.setpoints if s["landed"] == ml.MAV_LANDED_STATE_IN_AIR]) > 30,
                    40, "velocity setpoints in the air")
         rc, err = stop_agent(agent, signal.SIGINT)  # Ctrl-C
         wait_until(lambda: veh.custom_mode == 5, 5, "LOITER after SIGTERM")
-    finally:
-        if agent.poll() is None:
-            agent.kill()
-        veh.stop()
     assert rc == 0, err
     cmds = veh.commands()
     seq = [(c[2], round(c[3][0]), round(c[3][1])) for c in cmds]
