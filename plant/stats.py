@@ -4,8 +4,12 @@ For every vehicle the plant notes the wall time at which it sent the ATTITUDE_QU
 of a control step and the wall time at which the setpoint stamped with that step arrived:
 the difference is the telemetry-to-setpoint latency seen at the plant. A step whose
 setpoint had not arrived when the next step's attitude went out is a missed deadline
-(only counted while the vehicle is active, i.e. armed in OFFBOARD/GUIDED). At exit the
-plant writes the summary to ``plant_stats.json`` in its ``--out`` directory.
+(only counted while the vehicle is active, i.e. armed in OFFBOARD/GUIDED, and once the swarm's
+loop runs: from the ``loop`` mark, the first moment after the gate at which every active
+vehicle's client has answered a sample — before it, a client still confirming its mode streams
+lifecycle setpoints, which answer no sample and are no deadline; a client that never answers
+keeps the window from starting, so its run does not hold). At exit the plant writes the summary
+to ``plant_stats.json`` in its ``--out`` directory.
 """
 
 from __future__ import annotations
@@ -56,6 +60,10 @@ class LoopStats:
         self.missed = [0] * n
         self.in_loop = [False] * n
         """Vehicle answered a sample inside the measured window."""
+        self.active = [False] * n
+        """Vehicle was active when its last attitude went out."""
+        self.looping = False
+        """Every active vehicle's client answers samples (the ``loop`` mark): deadlines count."""
         self.late = 0
         """Setpoints that arrived after the next attitude had gone out (counted in ``missed`` already)."""
         self.marks: dict[str, float] = {}
@@ -68,8 +76,9 @@ class LoopStats:
         """Vehicle ``i`` sent the ATTITUDE_QUATERNION stamped ``stamp_ms`` [ms]."""
         if stamp_ms == self.sent_stamp[i] and self.pending[i]:
             return  # a repeat (lockstep gate: stamp 0 is sent every tick) keeps the first send time
-        if self.pending[i] and active and self.counting:
+        if self.pending[i] and active and self.counting and self.looping:
             self.missed[i] += 1
+        self.active[i] = active
         self.sent_stamp[i] = stamp_ms
         self.sent_wall[i] = time.monotonic() if now is None else now
         self.pending[i] = active
@@ -84,10 +93,14 @@ class LoopStats:
             self.pending[i] = False
             if self.counting:
                 self.latency_s.append((time.monotonic() if now is None else now) - self.sent_wall[i])
-                self.in_loop[i] = True
+                if not self.in_loop[i]:
+                    self.in_loop[i] = True
+                    if not self.looping and all(a or not act for a, act in zip(self.in_loop, self.active, strict=True)):
+                        self.looping = True
+                        self.mark("loop")
 
     def mark(self, name: str) -> None:
-        """Remember the wall time [s, monotonic] of an event (``gate_open``, ``end``)."""
+        """Remember the wall time [s, monotonic] of an event (``gate_open``, ``loop``, ``end``, ``leaving``)."""
         self.marks[name] = time.monotonic()
         self.cpu_marks[name] = _cpu_s()
         if name == "gate_open":
@@ -112,6 +125,10 @@ class LoopStats:
         if "gate_open" in self.marks:
             last = self.marks.get("leaving", self.marks.get("end"))
             out["measured_wall_s"] = (last if last is not None else time.monotonic()) - self.marks["gate_open"]
+        if "loop" in self.marks:
+            last = self.marks.get("leaving", self.marks.get("end"))
+            out["loop_after_gate_s"] = self.marks["loop"] - self.marks["gate_open"]
+            out["deadline_window_s"] = (last if last is not None else time.monotonic()) - self.marks["loop"]
         if "gate_open" in self.marks and "end" in self.marks:
             wall = self.marks["end"] - self.marks["gate_open"]
             out["stepping_wall_s"] = wall

@@ -117,23 +117,40 @@ def test_loop_stats_latency_and_missed_deadline():
     s.on_attitude(0, 5, active=True, now=0.6)  # missed before the gate: not counted
     s.on_setpoint(0, 5, now=0.601)  # before the gate: no latency recorded
     s.mark("gate_open")
-    s.on_attitude(0, 10, active=True, now=1.000)
+    s.on_attitude(0, 10, active=True, now=1.000)  # a step's attitudes go out to every vehicle first
+    s.on_attitude(1, 10, active=True, now=1.000)
     s.on_attitude(0, 10, active=True, now=1.005)  # repeat of the same stamp keeps the first send time
     s.on_setpoint(0, 10, now=1.002)
     s.on_setpoint(0, 10, now=1.003)  # duplicate answer: counted once
-    s.on_attitude(1, 10, active=True, now=1.000)
-    s.on_attitude(1, 20, active=True, now=1.010)  # vehicle 1 never answered 10
+    s.on_setpoint(1, 2**32 - 1, now=1.005)  # vehicle 1's client still confirms its mode (lifecycle stream)
+    s.on_attitude(1, 20, active=True, now=1.010)  # 10 unanswered, but the swarm's loop does not run yet
+    assert s.missed == [0, 0] and not s.looping
     s.on_setpoint(1, 10, now=1.011)  # too late: not a latency of stamp 20
+    s.on_setpoint(1, 20, now=1.012)  # every active client answers samples: deadlines count from here
+    assert s.looping and "loop" in s.marks
+    s.on_attitude(1, 30, active=True, now=1.020)
+    s.on_attitude(1, 40, active=True, now=1.030)  # vehicle 1 never answered 30
+    s.on_setpoint(1, 30, now=1.031)  # too late: not a latency of stamp 40
     s.on_attitude(0, 20, active=False, now=1.010)
     s.on_attitude(0, 30, active=False, now=1.020)  # inactive: no deadline
-    assert [round(x, 6) for x in s.latency_s] == [0.002]
+    assert [round(x, 6) for x in s.latency_s] == [0.002, 0.002]
     assert s.missed == [0, 1]
-    s.on_setpoint(1, 2**32 - 1, now=1.015)  # lifecycle stream of a client not yet in the loop: ignored
-    assert s.counting
-    s.on_setpoint(0, 2**32 - 1, now=1.02)  # a client that was in the loop left it: the window ends
-    s.on_attitude(1, 30, active=True, now=1.03)
-    s.on_attitude(1, 40, active=True, now=1.04)
+    s.on_setpoint(0, 2**32 - 1, now=1.04)  # a client that was in the loop left it: the window ends
+    s.on_attitude(1, 50, active=True, now=1.05)
+    s.on_attitude(1, 60, active=True, now=1.06)
     assert s.missed == [0, 1] and "leaving" in s.marks
+    summary = s.summary(0.01, 6)
+    assert summary["loop_after_gate_s"] >= 0 and summary["deadline_window_s"] >= 0
+
+
+def test_loop_stats_a_client_that_never_answers_keeps_the_window_from_starting():
+    s = LoopStats(2)
+    s.mark("gate_open")
+    for k in range(5):
+        s.on_attitude(0, 10 * k, active=True, now=1.0 + 0.01 * k)
+        s.on_attitude(1, 10 * k, active=True, now=1.0 + 0.01 * k)  # vehicle 1 is silent
+        s.on_setpoint(0, 10 * k, now=1.001 + 0.01 * k)
+    assert not s.looping and "deadline_window_s" not in s.summary(0.01, 5)
 
 
 def test_markdown_table_has_every_row():

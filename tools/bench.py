@@ -540,6 +540,7 @@ def _realtime_row(n: int, rate: float, window: float, layout: str, res: dict) ->
         "n": n, "rate_hz": rate, "window_s": window, "exit_code": res["exit_code"],
         "latency_p50_ms": lat.get("p50"), "latency_p99_ms": lat.get("p99"), "latency_max_ms": lat.get("max"),
         "samples": lat.get("count"), "missed_deadlines": ps.get("missed_deadlines"), "overruns": res.get("overruns"),
+        "loop_after_gate_s": ps.get("loop_after_gate_s"), "deadline_window_s": ps.get("deadline_window_s"),
         "neighbour_latency_p50_ms": nb["p50"], "neighbour_latency_p99_ms": nb["p99"],
         "neighbour_latency_max_ms": nb["max"],
         "plant_cpu_pct": plant.get("cpu_pct"), "plant_rss_mb": plant.get("rss_mb"),
@@ -552,8 +553,10 @@ def _realtime_row(n: int, rate: float, window: float, layout: str, res: dict) ->
     row["machine_cpu_pct"] = usage.get("machine", {}).get("cpu_pct")
     ours = _ours_cpu_rate(usage)
     row["other_cpu_pct"] = row["machine_cpu_pct"] - 100.0 * ours if row["machine_cpu_pct"] is not None else None
+    # deadlines count while the swarm's loop runs (plant/stats.py): it must have run for most of the window
+    looped = row["deadline_window_s"] is not None and row["deadline_window_s"] >= 0.8 * window
     row["holds"] = bool(res["exit_code"] == 0 and row["latency_p99_ms"] is not None and row["latency_p99_ms"] < period_ms
-                        and row["missed_deadlines"] == 0 and not row["overruns"])
+                        and row["missed_deadlines"] == 0 and not row["overruns"] and looped)
     return row
 
 
