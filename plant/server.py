@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import logging
 import math
 import selectors
@@ -649,6 +650,9 @@ def run(args: argparse.Namespace) -> int:
             server.notes("signal", signal=signal.Signals(signum).name)
 
         old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        # everything built so far (modules, the scenario, the vehicles) lives as long as the process:
+        # out of the collector's reach, its full collections no longer walk it in the loop
+        gc.freeze()
         try:
             return server.run()
         finally:
