@@ -44,7 +44,10 @@ at Ts/speed of wall time; otherwise they follow the answers at once. Details:
   every :data:`RESEND_S` until it answers; a lockstep client answers a repeated sample with the
   answer it gave (same stamp, same setpoint), so a lost datagram costs wall time, not the step.
 * Watchdog: a vehicle waited for longer than ``watchdog_s`` of wall time is unresponsive (not
-  waited for, ``watchdog`` note + STATUSTEXT) until its next setpoint (``rejoin``).
+  waited for, ``watchdog`` note + STATUSTEXT) until its next setpoint (``rejoin``). Time in which
+  the plant itself did not run (an update more than :data:`STALL_S` after the wake-up it asked
+  for; it asks at least every :data:`MAX_SLEEP_S` while the watchdog waits) does not count:
+  ``stall`` note, and the answers that came meanwhile are read first.
 * Before the gate, time stands still at the current stamp (re-served every Ts of wall time)
   while nothing needs it: a lockstep swarm that answers the held stamp starts the experiment
   from exactly the scenario's state, however long its members take to become active. Time runs
@@ -91,6 +94,8 @@ __all__ = [
     "SAMPLES_IN_FLIGHT",
     "RESERVE_ANSWERED_S",
     "RESEND_S",
+    "STALL_S",
+    "MAX_SLEEP_S",
 ]
 
 HELD, RUNNING, LINGER, DONE = "held", "running", "linger", "done"
@@ -126,6 +131,14 @@ RESEND_S = 0.2
 """Lockstep: a waited-for vehicle that has not answered the step's sample this many wall seconds
 after it went out gets it again (UDP may lose the sample or the answer, e.g. when a flood fills a
 socket's receive buffer; a lockstep client answers a repeated sample with its answer again)."""
+
+STALL_S = 1.0
+"""Lockstep: an :meth:`Clock.update` later than this [s wall] after the time :meth:`Clock.wake_at`
+asked for means the plant itself did not run (suspended, starved of CPU); the watchdog does not
+count that time, since the plant could not hear the answers meanwhile (``stall`` note)."""
+MAX_SLEEP_S = 0.25
+"""Lockstep: while the watchdog waits, the clock asks to be woken at least this often [s wall], so
+a stall of the plant shows as a late wake-up."""
 
 _INFO = mavlink.MAV_SEVERITY_INFO
 _WARNING = mavlink.MAV_SEVERITY_WARNING
@@ -304,6 +317,7 @@ class Clock:
         self._want_since: float | None = None  # wall time since which the clock wants to step
         self._last_advance = now - self._pace
         self._next_serve = now
+        self._promised = math.inf  # the wake-up time wake_at last asked for
 
     # ------------------------------------------------------------------ state
 
@@ -483,6 +497,9 @@ class Clock:
     def update(self, now: float, fleet: Fleet) -> list:
         """Everything due at wall time ``now``, in order (actions, notes, texts)."""
         acts, self._out = self._out, []
+        late, self._promised = now - self._promised, math.inf
+        if late > STALL_S and self.lockstep:
+            self._stalled(late, acts)
         if self.phase == LINGER:
             self._linger(now, acts)
             if self.phase == LINGER and not self.lockstep:
@@ -505,6 +522,21 @@ class Clock:
 
     def wake_at(self, now: float) -> float:
         """Wall time [s] by which :meth:`update` has something to do even if nothing arrives."""
+        wake = self._wake_at(now)
+        if self.lockstep and (self._want_since is not None or self._all_active_since is not None):
+            wake = min(wake, now + MAX_SLEEP_S)  # a watchdog wait runs: a stall must show
+        self._promised = max(wake, now)  # (-inf: at once)
+        return wake
+
+    def _stalled(self, late: float, acts: list) -> None:
+        """The plant did not run for ``late`` wall seconds: the watchdog's waits do not count them."""
+        if self._want_since is not None:
+            self._want_since += late
+        if self._all_active_since is not None:
+            self._all_active_since += late
+        acts.append(Note("stall", {"t": self.t, "wall_s": late}))
+
+    def _wake_at(self, now: float) -> float:
         if self.phase == DONE or self._out or self._needs_sample:
             return now
         if self.phase == LINGER:

@@ -11,6 +11,7 @@ from loadshare.plant.clock import (
     DONE,
     HELD,
     LINGER,
+    MAX_SLEEP_S,
     PACE_AFTER,
     RESEND_S,
     RUNNING,
@@ -443,3 +444,31 @@ def test_a_lost_sample_or_answer_is_recovered_by_a_resend_before_the_watchdog():
     r.run(RESEND_S * 1.1)
     assert [a.vehicle for a in _of(r.acts, Resend)] == [1]
     assert clock.k > k + 5 and not _notes(r.acts, "watchdog")
+
+
+def test_a_stall_of_the_plant_itself_does_not_count_for_the_watchdog():
+    """The plant process did not run for 6 s (suspended, starved) while it waited for an answer that
+    was on its way: on waking it notes the stall and does not declare the vehicle unresponsive; a
+    vehicle that stays silent while the plant runs still is, after watchdog_s."""
+    fleet = FakeFleet(2)
+    clock = Clock(2, TS, 10_000, lockstep=True, watchdog_s=5.0)
+    activate(clock, 0, 1)
+    r = Runner(clock, fleet, answer={0, 1})
+    r.run(0.2)
+    r.answer = {0}  # vehicle 1's answer is in flight
+    r.acts = []
+    r.run(0.05)
+    assert clock.wake_at(r.now) <= r.now + MAX_SLEEP_S  # a watchdog wait asks to be woken soon
+    r.now += 6.0  # ... and the plant is not scheduled for 6 s
+    acts = clock.update(r.now, fleet)
+    stall = _notes(acts, "stall")
+    assert len(stall) == 1 and stall[0]["wall_s"] > 6.0 - MAX_SLEEP_S and not _notes(acts, "watchdog")
+    assert clock.on_setpoint(1, clock.stamp_ms, r.now) == ANSWER  # what waited in its socket
+    r.answer = {0, 1}
+    r.acts = []
+    r.run(0.1)
+    assert len(r.steps()) > 5 and not _notes(r.acts, "watchdog")
+    r.answer = {0}  # now vehicle 1 falls silent while the plant runs
+    r.acts = []
+    r.run(5.3)
+    assert [w["vehicle"] for w in _notes(r.acts, "watchdog")] == [1] and not _notes(r.acts, "stall")
