@@ -142,7 +142,8 @@ def run(args: argparse.Namespace) -> int:
                 raise UserError(f"cannot open the Zenoh neighbour bus: {exc}") from None
         agents = [Agent(sc, i, options[i], log=lg, inbox=inbox, zenoh_session=session,
                         zenoh_config=None if shared else configs[i]) for i, lg in zip(ids, logs, strict=True)]
-        gc.freeze()  # the long-lived setup out of the collector's reach (see plant/server.py)
+        gc.collect()  # the start-up's garbage first, then the long-lived setup out of the
+        gc.freeze()  # collector's reach (see plant/server.py)
         Host(agents, inbox).run()
     finally:
         if session is not None:

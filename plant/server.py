@@ -652,6 +652,7 @@ def run(args: argparse.Namespace) -> int:
         old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
         # everything built so far (modules, the scenario, the vehicles) lives as long as the process:
         # out of the collector's reach, its full collections no longer walk it in the loop
+        gc.collect()  # (garbage of the start-up first: frozen, it would stay)
         gc.freeze()
         try:
             return server.run()
