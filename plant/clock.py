@@ -307,6 +307,7 @@ class Clock:
         self._credit = [0] * n  # samples of the current stamp sent and not answered yet (capped)
         self._sample_wall = [-math.inf] * n  # wall time the current stamp's sample last went out
         self._needs_sample: set[int] = set()  # active since the step's sample went out: resend it
+        self._resend_due = math.inf  # wall time of the next look for a sample to send again (RESEND_S)
         self._waited: set[int] = set()  # active, not answered, responsive, not paced, not cut
         self._n_answered = 0  # active vehicles that answered the current stamp
         self._paced_active: set[int] = set()
@@ -555,8 +556,7 @@ class Clock:
             return now
         if self._waited:
             since = self._want_since if self._want_since is not None else now
-            resend = min(self._sample_wall[i] for i in self._waited) + RESEND_S
-            return min(wake, since + self.watchdog_s, resend)
+            return min(wake, since + self.watchdog_s, self._resend_due)
         return min(wake, self._advance_at())
 
     # ------------------------------------------------------------------ phases
@@ -611,6 +611,7 @@ class Clock:
         self._published = True
         self._needs_sample.clear()
         self._want_since = now
+        self._resend_due = now + RESEND_S
         if self.phase == RUNNING and self.k - self.gate_k >= self.steps:
             acts.append(End(self.t, self.steps))
             self.phase = LINGER
@@ -663,10 +664,12 @@ class Clock:
             # vehicle that became active after it went out
             acts.extend(Resend(i) for i in sorted(self._needs_sample & self._waited))
             self._needs_sample.clear()
-            for i in sorted(self._waited):  # a lost sample or answer: the sample again
-                if now - self._sample_wall[i] >= RESEND_S:
-                    self._sample_wall[i] = now
-                    acts.append(Resend(i))
+            if now >= self._resend_due:  # a lost sample or answer: the sample again
+                for i in sorted(self._waited):
+                    if now - self._sample_wall[i] >= RESEND_S:
+                        self._sample_wall[i] = now
+                        acts.append(Resend(i))
+                self._resend_due = min(self._sample_wall[i] for i in self._waited) + RESEND_S
             self._watchdog(now, acts)
             return
         if now >= self._advance_at():

@@ -122,13 +122,13 @@ class LoopStats:
             "cpu_system_s": ru.ru_stime,
             "max_rss_kb": ru.ru_maxrss,
         }
+        last = self.marks.get("leaving", self.marks.get("end"))
+        last = time.monotonic() if last is None else last  # end of the measured window
         if "gate_open" in self.marks:
-            last = self.marks.get("leaving", self.marks.get("end"))
-            out["measured_wall_s"] = (last if last is not None else time.monotonic()) - self.marks["gate_open"]
+            out["measured_wall_s"] = last - self.marks["gate_open"]
         if "loop" in self.marks:
-            last = self.marks.get("leaving", self.marks.get("end"))
             out["loop_after_gate_s"] = self.marks["loop"] - self.marks["gate_open"]
-            out["deadline_window_s"] = (last if last is not None else time.monotonic()) - self.marks["loop"]
+            out["deadline_window_s"] = last - self.marks["loop"]
         if "gate_open" in self.marks and "end" in self.marks:
             wall = self.marks["end"] - self.marks["gate_open"]
             out["stepping_wall_s"] = wall

@@ -181,12 +181,14 @@ def test_invalid_setpoints_refused_vehicle_holds(tmp_path):
     assert counters["setpoint_rejected"] >= 60
 
 
-def _scripted_run(tmp_path: Path, tag: str) -> Path:
+def _scripted_run(tmp_path: Path, tag: str, command=None, *, n: int = 4, duration_s: float = 1.5) -> Path:
+    """A lockstep run answered by a scripted client (``Driver``); returns its records directory
+    (the plant's events are in ``tmp_path/tag/plant.events.jsonl``)."""
     out = tmp_path / tag
-    (tmp_path / tag).mkdir()
-    _, proc, clients = _start(tmp_path / tag, "--duration", "1.5", "--out", str(out / "rec"), n=4)
+    out.mkdir()
+    _, proc, clients = _start(out, "--duration", str(duration_s), "--out", str(out / "rec"), n=n)
     try:
-        d = Driver(clients, "px4", lambda i, s, l: (0.1 * i, 0.2 - 0.05 * i, -0.1, 1 if i % 2 else 8))
+        d = Driver(clients, "px4", command or (lambda i, s, l: (0.1 * i, 0.2 - 0.05 * i, -0.1, 1 if i % 2 else 8)))
         d.engage()
         d.run(lambda d: proc.proc.poll() is not None, timeout=90)
         assert proc.wait(30) == 0
@@ -221,9 +223,6 @@ def _stamped(i, s, _lpn):
 def _lossy_run(tmp_path: Path, tag: str, lose: set[tuple[int, int]]) -> tuple[Path, list[dict]]:
     """A scripted lockstep run whose client does not answer the first sample of each (vehicle, stamp)
     in ``lose`` (as if UDP lost the sample or the answer); returns the records and the plant's events."""
-    out = tmp_path / tag
-    out.mkdir()
-    _, proc, clients = _start(out, "--duration", "1.0", "--out", str(out / "rec"), n=3)
     pending = set(lose)
 
     def command(i, s, lpn):
@@ -232,15 +231,9 @@ def _lossy_run(tmp_path: Path, tag: str, lose: set[tuple[int, int]]) -> tuple[Pa
             return None
         return _stamped(i, s, lpn)
 
-    try:
-        d = Driver(clients, "px4", command)
-        d.engage()
-        d.run(lambda d: proc.proc.poll() is not None, timeout=90)
-        assert proc.wait(30) == 0
-    finally:
-        _stop(proc, clients)
+    rec = _scripted_run(tmp_path, tag, command, n=3, duration_s=1.0)
     assert not pending, f"the run never sent the samples {sorted(pending)}"
-    return out / "rec", list(read_events(out / "plant.events.jsonl"))
+    return rec, list(read_events(tmp_path / tag / "plant.events.jsonl"))
 
 
 def test_a_lost_answer_costs_a_resent_sample_not_the_step(tmp_path):
