@@ -3,7 +3,8 @@
 One :class:`Host` serves N :class:`~loadshare.agents.agent.Agent` objects (N = 1 by default)
 in one thread: a ``selectors`` loop over every agent's MAVLink socket, the one inbox
 descriptor that the Zenoh subscriber callbacks of all hosted buses write to
-(:class:`~loadshare.bridge.neighbours.Inbox`, at most one write until drained) and a
+(:class:`~loadshare.bridge.neighbours.Inbox`, at most one write until drained, none for the
+posts of this thread's own publishes) and a
 signal wake-up descriptor. Timers (heartbeats, command retransmissions, lifecycle streams,
 neighbour-wait deadlines, connect progress) are each agent's :attr:`Agent.deadline`; the
 loop sleeps until the earliest one or until a descriptor is readable. Nothing is handed to
@@ -57,6 +58,7 @@ class Host:
         """Loop passes (one select each)."""
         self._stop_all = False
         self._alive: list[Agent] = []
+        self._acted: dict[int, Agent] = {}  # agents called in the current loop turn (their output is flushed)
 
     # ---- signals: the handler only names the signal; the wake-up fd makes select return
 
@@ -96,6 +98,7 @@ class Host:
             for a in self.agents:
                 a.start(now)
                 self._track(a)
+                self._acted[a.id] = a  # its first heartbeat goes with the first turn
             self._loop()
         finally:
             self._sel.unregister(self.inbox.fileno())
@@ -123,6 +126,7 @@ class Host:
             events = sel.select(timeout)
             self.iterations += 1
             now = time.monotonic()
+            acted = self._acted
             for key, _ in events:
                 what = key.data
                 if what == "inbox":
@@ -134,23 +138,36 @@ class Host:
                     if not a.done:
                         a.on_readable(now)
                         self._track(a)
+                        acted[a.id] = a
                 self._notify(now)
             now = time.monotonic()
             for a in [a for a in alive if a.deadline <= now]:
                 if not a.done:
                     a.on_timer(now)
+                    acted[a.id] = a
                     self._settle(a, now)
-            for a in list(alive):  # one burst per turn: the vehicle side wakes once, not per datagram
+            # one burst per turn (the vehicle side wakes once, not per datagram), from the agents
+            # that did something this turn, in id order
+            for i in sorted(acted):
+                a = acted[i]
                 a.flush()
                 self._track(a)
+            acted.clear()
 
     def _settle(self, a: Agent, now: float) -> None:
         self._track(a)
         self._notify(now)
 
     def _notify(self, now: float) -> None:
-        """Give every bus that took something in to its agent."""
-        touched = self.inbox.touched
+        """Give every bus that took something in to its agent.
+
+        A hosted agent's publish reaches its hosted neighbours' callbacks in this thread (Zenoh
+        delivers within a session at once); those posts wake nobody and are dispatched here.
+        """
+        inbox = self.inbox
+        if inbox.queued:
+            inbox.dispatch(clear=False)
+        touched = inbox.touched
         while touched:
             bus = touched.pop(0)
             bus.changed = False
@@ -158,6 +175,9 @@ class Host:
             if a is not None and a.bus is bus and not a.done:
                 a.on_bus(now)
                 self._track(a)
+                self._acted[a.id] = a
+            if not touched and inbox.queued:  # an agent's answer published again
+                inbox.dispatch(clear=False)
 
     def _drain_signal(self) -> None:
         try:

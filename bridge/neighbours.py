@@ -50,6 +50,7 @@ import struct
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
+from threading import get_ident
 
 import numpy as np
 import zenoh
@@ -237,7 +238,14 @@ class Inbox:
     :meth:`post` (any thread) appends ``(handler, a, b, c)`` and writes the descriptor only if
     it is not signalled already; :meth:`dispatch` (the consumer) clears it and runs every queued
     ``handler(a, b, c)`` in arrival order. Use :meth:`fileno` in a selector (Linux: an
-    ``eventfd``; elsewhere a pipe).
+    ``eventfd``; elsewhere a pipe). A post from the consumer thread itself (Zenoh delivers a
+    publish to the subscribers of the same session at once, in the publisher's thread) only
+    queues: the consumer checks :attr:`queued` after its own work, no descriptor round trip.
+
+    Parameters
+    ----------
+    consumer : int, optional
+        ``threading.get_ident()`` of the consumer thread (default: the constructing thread).
 
     Attributes
     ----------
@@ -248,7 +256,8 @@ class Inbox:
         Descriptor writes so far (≤ the number of posts).
     """
 
-    def __init__(self):
+    def __init__(self, consumer: int | None = None):
+        self._consumer = get_ident() if consumer is None else consumer
         self._event = hasattr(os, "eventfd")
         if self._event:
             self._rfd = self._wfd = os.eventfd(0, os.EFD_NONBLOCK | os.EFD_CLOEXEC)
@@ -267,14 +276,19 @@ class Inbox:
         return self._rfd
 
     @property
+    def signalled(self) -> bool:
+        """True when a post wrote (or is writing) the descriptor and no dispatch read it yet."""
+        return self._signalled
+
+    @property
     def queued(self) -> bool:
         """True when work waits for :meth:`dispatch`."""
         return bool(self._q)
 
     def post(self, handler, a, b, c) -> None:
-        """Queue ``handler(a, b, c)`` for the consumer (called from Zenoh's threads)."""
+        """Queue ``handler(a, b, c)`` for the consumer (called from Zenoh's threads or the consumer's)."""
         self._q.append((handler, a, b, c))
-        if not self._signalled and not self._closed:
+        if not self._signalled and not self._closed and get_ident() != self._consumer:
             self._signalled = True
             self.wakeups += 1
             try:
@@ -285,15 +299,21 @@ class Inbox:
             except OSError:
                 pass  # closed under a late callback: nothing waits any more
 
-    def dispatch(self) -> int:
-        """Clear the descriptor, then run the queued work (consumer thread); returns how many ran."""
-        try:
-            os.read(self._rfd, 8 if self._event else 4096)
-        except (BlockingIOError, OSError):
-            pass
-        # cleared after the read: a post between the read and here writes again (spurious
-        # wake-up at worst); cleared before the read, a post in between would be lost
-        self._signalled = False
+    def dispatch(self, clear: bool = True) -> int:
+        """Clear the descriptor, then run the queued work (consumer thread); returns how many ran.
+
+        ``clear=False`` (the consumer after its own work, the descriptor not readable as far as it
+        knows) leaves the descriptor and its flag alone: a foreign post's write is then read by the
+        dispatch its wake-up causes.
+        """
+        if clear:
+            try:
+                os.read(self._rfd, 8 if self._event else 4096)
+            except (BlockingIOError, OSError):
+                pass
+            # cleared after the read: a post between the read and here writes again (spurious
+            # wake-up at worst); cleared before the read, a post in between would be lost
+            self._signalled = False
         q = self._q
         n = 0
         while q:
@@ -548,8 +568,9 @@ class NeighbourBus:
 
     def _sync(self) -> None:
         """Apply what the callbacks queued so far (any bus of the inbox)."""
-        if self.inbox.queued:
-            self.inbox.dispatch()
+        inbox = self.inbox
+        if inbox.queued:
+            inbox.dispatch(clear=inbox.signalled)  # own posts only: no descriptor to read
 
     # ------------------------------------------------------------------ API
 

@@ -1,7 +1,8 @@
 """Ground-truth time series: one CSV format shared by the reference run and the plant.
 
 File ``truth.csv``: a header line, then one row per control sample, written and
-flushed as the run goes (a killed run leaves every complete row readable).
+flushed as the run goes (a killed run leaves every complete row readable; the plant
+flushes a few times a wall second, after the vehicles' tlogs).
 Columns, all in the paper's frames (``loadshare.bridge.frames``):
 
 ==================  ==============================================================
@@ -12,7 +13,7 @@ Columns, all in the paper's frames (``loadshare.bridge.frames``):
 ``v{i}_x/y/z``      AM i velocity ṙ_i [m/s, body FLU]
 ==================  ==============================================================
 
-Floats are written with 17 significant digits, so a file reproduces the
+Floats are written as Python's shortest round-trip ``repr``, so a file reproduces the
 in-memory trajectory exactly.
 """
 
@@ -75,39 +76,44 @@ class Trajectory:
 
 
 class TruthRecorder:
-    """Append rows to a truth CSV, flushing every ``flush_every`` rows.
+    """Append rows to a truth CSV, writing them out every ``flush_every`` rows.
 
-    Use as a context manager; ``close`` flushes.
+    Rows wait in memory until then (or until :meth:`flush`), so that nothing but the
+    owner's flushes puts rows into the file: the plant flushes its tlogs first, and a
+    killed plant never leaves truth rows that its tlogs do not hold. Use as a context
+    manager; ``close`` flushes.
     """
 
-    def __init__(self, path: str | Path, n: int, flush_every: int = 1):
+    def __init__(self, path: str | Path, n: int, flush_every: int | None = 1):
         self.path = Path(path)
         self.n = n
-        self.flush_every = max(1, int(flush_every))
-        self._f: io.TextIOBase = open(self.path, "w", encoding="ascii", buffering=1 << 16)
+        self.flush_every = None if flush_every is None else max(1, int(flush_every))
+        """Rows per automatic write-out (None: only :meth:`flush` writes)."""
+        self._f: io.TextIOBase = open(self.path, "w", encoding="ascii")
         self._f.write(",".join(truth_columns(n)) + "\n")
         self._f.flush()
-        self._pending = 0
+        self._rows: list[str] = []
         self.rows_written = 0
 
     def write(self, t: float, q: np.ndarray, omega: np.ndarray, r: np.ndarray, v: np.ndarray) -> None:
         """Append one sample (units and frames as in the module docstring)."""
-        vals = np.concatenate([[t], q, omega, np.ravel(r), np.ravel(v)])
-        self._f.write(",".join(f"{x:.17g}" for x in vals) + "\n")
+        vals = np.concatenate([[t], q, omega, np.ravel(r), np.ravel(v)]).tolist()
+        self._rows.append(",".join(map(repr, vals)))
         self.rows_written += 1
-        self._pending += 1
-        if self._pending >= self.flush_every:
+        if self.flush_every is not None and len(self._rows) >= self.flush_every:
             self.flush()
 
     def flush(self) -> None:
-        """Push buffered rows to the OS."""
+        """Push the rows held so far to the OS."""
+        if self._rows:
+            self._f.write("\n".join(self._rows) + "\n")
+            self._rows.clear()
         self._f.flush()
-        self._pending = 0
 
     def close(self) -> None:
         """Flush and close."""
         if not self._f.closed:
-            self._f.flush()
+            self.flush()
             self._f.close()
 
     def __enter__(self) -> "TruthRecorder":
@@ -125,7 +131,10 @@ def load_truth(path: str | Path) -> Trajectory:
     ValueError
         If the header is not a truth header.
     """
-    lines = Path(path).read_text(encoding="ascii").splitlines()
+    text = Path(path).read_text(encoding="ascii")
+    lines = text.splitlines()
+    if lines and not text.endswith("\n"):
+        lines.pop()  # a row is complete only with its newline (a killed run may leave a torn one)
     if not lines or not lines[0].startswith("t_s,qw"):
         raise ValueError(f"{path} is not a truth file (header {lines[:1]})")
     header = lines[0].split(",")

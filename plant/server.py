@@ -59,6 +59,8 @@ __all__ = ["add_arguments", "run", "PlantServer", "Notes"]
 log = logging.getLogger("loadshare.plant")
 
 _MAX_PEERS = 8
+_RECORD_FLUSH_S = 0.1
+"""Wall seconds between flushes of the tlogs and truth.csv (one write per file, not one per step)."""
 _HEARTBEAT_WALL_S = 1.0
 _MAX_DATAGRAM = 1472
 """Bytes of MAVLink frames packed into one UDP datagram at most (an Ethernet MTU less IP/UDP headers)."""
@@ -248,7 +250,8 @@ class PlantServer:
         except OSError:
             self.close()
             raise
-        self.truth = TruthRecorder(out_dir / "truth.csv", sc.n, flush_every=1) if out_dir else None
+        self.truth = TruthRecorder(out_dir / "truth.csv", sc.n, flush_every=None) if out_dir else None
+        self._next_record_flush = -math.inf  # wall time [s] of the next flush of the tlogs and truth rows
         self.last_hb_wall = [-math.inf] * sc.n
         self._hb_check = -math.inf  # wall time of the next look for a vehicle due a wall-clock heartbeat
         self._sig_text_wall = [-math.inf] * sc.n
@@ -325,9 +328,6 @@ class PlantServer:
             fault_t = p.experiment_t if self.lockstep else t  # docs/faults.md
             if fault_t is not None:
                 self._apply_cuts(fault_t)
-        if p.step and p.experiment_t is not None and self.truth:
-            s = self.plant.state
-            self.truth.write(p.experiment_t, s.q, s.omega, s.r, s.v)
         views = self._views = self._views_at(p.stamp_ms)
         heights = -views.pos[:, 2]  # the ground is the NED origin's height (z = 0)
         force = self.lockstep and p.step
@@ -347,10 +347,22 @@ class PlantServer:
             for mid in due:
                 if mid not in _SAMPLE:
                     self._emit(i, mid, views)
-            link = self.links[i]
-            link.send_pending()  # at once: this vehicle's client computes while the next ones are encoded
+            self.links[i].send_pending()  # at once: this vehicle's client computes while the next ones are encoded
+        # the records after the sends: they are not on the clients' path
+        if p.step and p.experiment_t is not None and self.truth:
+            s = self.plant.state
+            self.truth.write(p.experiment_t, s.q, s.omega, s.r, s.v)
+        if wall >= self._next_record_flush:
+            self._flush_records(wall)
+
+    def _flush_records(self, wall: float) -> None:
+        """Push the tlogs, then the truth rows, to the OS (a killed plant's truth never outruns its tlogs)."""
+        self._next_record_flush = wall + _RECORD_FLUSH_S
+        for link in self.links:
             if link.tlog:
                 link.tlog.flush()
+        if self.truth:
+            self.truth.flush()
 
     def _resend(self, r: Resend) -> None:
         """The current step's sample again to one vehicle (unless its client stopped the stream)."""
@@ -562,6 +574,9 @@ class PlantServer:
 
     def close(self) -> None:
         """Flush records and release the sockets."""
+        for link in self.links:  # the tlogs first, as in every flush
+            if link.tlog and not link.tlog.closed:
+                link.tlog.flush()
         if self.truth:
             self.truth.close()
         if self.stats_path is not None:

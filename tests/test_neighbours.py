@@ -210,8 +210,12 @@ def test_inbox_wakes_its_consumer_once_until_drained():
     inbox = Inbox()
     ran = []
     try:
-        for k in range(3):
-            inbox.post(lambda a, b, c: ran.append((a, b, c)), k, "x", None)
+        def producer():  # Zenoh's thread
+            for k in range(3):
+                inbox.post(lambda a, b, c: ran.append((a, b, c)), k, "x", None)
+        t = threading.Thread(target=producer)
+        t.start()
+        t.join()
         assert inbox.wakeups == 1  # one descriptor write for three posts
         assert select.select([inbox], [], [], 0)[0], "the descriptor must be readable"
         assert inbox.dispatch() == 3 and ran == [(0, "x", None), (1, "x", None), (2, "x", None)]
@@ -220,6 +224,29 @@ def test_inbox_wakes_its_consumer_once_until_drained():
         threading.Timer(0.05, inbox.post, args=(lambda a, b, c: ran.append(a), "late", None, None)).start()
         assert inbox.wait(5.0) and inbox.dispatch() == 1 and ran[-1] == "late"
         assert inbox.wakeups == 2
+    finally:
+        inbox.close()
+
+
+def test_inbox_posts_of_the_consumer_thread_queue_without_a_wakeup():
+    """A hosted agent's publish reaches its hosted neighbours in its own thread: no descriptor round trip."""
+    inbox = Inbox()
+    ran = []
+    try:
+        inbox.post(lambda a, b, c: ran.append(a), "own", None, None)
+        assert inbox.queued and inbox.wakeups == 0 and not inbox.signalled
+        assert not select.select([inbox], [], [], 0)[0], "an own post must not make the descriptor readable"
+        assert inbox.dispatch(clear=False) == 1 and ran == ["own"]
+        # a foreign post still wakes the consumer, also while own posts are queued
+        inbox.post(lambda a, b, c: ran.append(a), "own2", None, None)
+        t = threading.Thread(target=inbox.post, args=(lambda a, b, c: ran.append(a), "foreign", None, None))
+        t.start()
+        t.join()
+        assert inbox.wakeups == 1 and select.select([inbox], [], [], 0)[0]
+        assert inbox.dispatch(clear=False) == 2 and ran[-2:] == ["own2", "foreign"]
+        assert select.select([inbox], [], [], 0)[0], "clear=False leaves the foreign write for the wake-up's dispatch"
+        assert inbox.dispatch() == 0
+        assert not select.select([inbox], [], [], 0)[0] and not inbox.signalled
     finally:
         inbox.close()
 

@@ -248,24 +248,35 @@ def test_a_lost_answer_costs_a_resent_sample_not_the_step(tmp_path):
     assert counters[0].get("sample_resent", 0) == 0, counters
 
 
+def _rows_on_disk(path) -> int:
+    try:
+        return max(0, path.read_text().count("\n") - 1)
+    except OSError:
+        return 0
+
+
 def test_records_survive_sigkill(tmp_path):
+    """The plant flushes its records a few times a wall second (tlogs first): whatever reached the
+    files before a SIGKILL stays readable, and the tlogs hold every step the truth holds."""
     out = tmp_path / "rec"
     _, proc, clients = _start(tmp_path, "--duration", "30", "--out", str(out))
     try:
         d = Driver(clients, "px4", lambda i, s, l: (0.0, 0.0, 0.0, 1))
         d.engage()
-        d.run(lambda d: any(m.time_boot_ms >= 300 for m in d.of_type(0, "LOCAL_POSITION_NED")), timeout=60)
+        d.run(lambda d: _rows_on_disk(out / "truth.csv") >= 30, timeout=60)
         os.kill(proc.proc.pid, signal.SIGKILL)
         proc.wait(10)
     finally:
         _stop(proc, clients)
     traj = load_truth(out / "truth.csv")
     assert len(traj.t) >= 30
-    mlog = mavutil.mavlink_connection(str(out / "vehicle1.tlog"))
-    count = 0
-    while mlog.recv_match(type="ATTITUDE_QUATERNION") is not None:
-        count += 1
-    assert count >= 30
+    last_ms = round(traj.t[-1] * 1000)  # experiment time of the last row = the stamp of its step (gate at 0)
+    for i in range(3):
+        mlog = mavutil.mavlink_connection(str(out / f"vehicle{i}.tlog"))
+        stamps = []
+        while (m := mlog.recv_match(type="ATTITUDE_QUATERNION")) is not None:
+            stamps.append(int(m.time_boot_ms))
+        assert len(stamps) >= 30 and max(stamps) >= last_ms, (i, len(stamps), max(stamps, default=None), last_ms)
 
 
 def test_stopped_streams_stay_stopped_and_each_step_is_one_datagram(tmp_path):

@@ -103,3 +103,22 @@ def test_truth_file_round_trip_and_torn_row(tmp_path, nominal_run):
         f.write("0.5,1.0,0.2")  # a torn last line, as a kill leaves it
     back = load_truth(path)
     np.testing.assert_array_equal(back.rows(), tr.rows()[:10])
+
+
+def test_truth_rows_reach_the_file_only_when_flushed_and_a_row_without_newline_is_torn(tmp_path, nominal_run):
+    """The plant writes truth rows out on its own flushes (after its tlogs), never by itself."""
+    sc, tr = nominal_run
+    path = tmp_path / "truth.csv"
+    rec = TruthRecorder(path, sc.n, flush_every=None)
+    try:
+        for k in range(5):
+            rec.write(tr.t[k], tr.q[k], tr.omega[k], tr.r[k], tr.v[k])
+        assert len(load_truth(path).t) == 0, "rows must wait for flush()"
+        rec.flush()
+        np.testing.assert_array_equal(load_truth(path).rows(), tr.rows()[:5])
+    finally:
+        rec.close()
+    # a last row cut inside its last number has every comma, but no newline
+    text = path.read_text()
+    path.write_text(text + text.splitlines()[-1][:-3])
+    np.testing.assert_array_equal(load_truth(path).rows(), tr.rows()[:5])
