@@ -123,6 +123,12 @@ def quat_canonical(q: np.ndarray) -> np.ndarray:
 _ROTMAT_LAST: dict[bytes, np.ndarray] = {}
 
 
+def _xyzw(q: np.ndarray) -> np.ndarray:
+    """``[w, x, y, z]`` → scipy's ``[x, y, z, w]`` (what ``scalar_first=True`` does, without its
+    ``np.roll``: 13 instead of 22 µs a ``Rotation``, same numbers)."""
+    return np.array((q[1], q[2], q[3], q[0]))
+
+
 def quat_rotmat(q_ab: np.ndarray) -> np.ndarray:
     """Rotation matrix ``R_A<-B`` (3×3) of the unit quaternion ``q_AB = [w, x, y, z]``.
 
@@ -134,7 +140,7 @@ def quat_rotmat(q_ab: np.ndarray) -> np.ndarray:
     key = q.tobytes()
     m = _ROTMAT_LAST.get(key)
     if m is None:
-        m = Rotation.from_quat(q, scalar_first=True).as_matrix()
+        m = Rotation.from_quat(_xyzw(q)).as_matrix()
         _ROTMAT_LAST.clear()
         _ROTMAT_LAST[key] = m
     return m.copy()
@@ -194,9 +200,7 @@ def ned_to_paper_world(v_ned: np.ndarray) -> np.ndarray:
 
 def euler_zyx_from_quat(q_ned_frd: np.ndarray) -> tuple[float, float, float]:
     """Roll, pitch, yaw [rad] (intrinsic Z-Y-X, as MAVLink ATTITUDE) of ``q`` body FRD → NED."""
-    yaw, pitch, roll = Rotation.from_quat(
-        np.asarray(q_ned_frd, dtype=float), scalar_first=True
-    ).as_euler("ZYX")
+    yaw, pitch, roll = Rotation.from_quat(_xyzw(np.asarray(q_ned_frd, dtype=float))).as_euler("ZYX")
     return float(roll), float(pitch), float(yaw)
 
 

@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from loadshare.bridge import frames as fr
 
@@ -69,3 +70,15 @@ def test_normalize_rejects_zero_and_nan():
         fr.quat_normalize([0, 0, 0, 0])
     with pytest.raises(ValueError):
         fr.quat_normalize([float("nan"), 0, 0, 1])
+
+
+def test_rotation_helpers_equal_scipys_scalar_first_form_bit_for_bit():
+    """quat_rotmat / euler_zyx_from_quat reorder to [x, y, z, w] themselves: the same numbers as scipy's scalar_first."""
+    rng = np.random.default_rng(7)
+    for _ in range(2000):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        fr._ROTMAT_LAST.clear()
+        assert (fr.quat_rotmat(q) == Rotation.from_quat(q, scalar_first=True).as_matrix()).all()
+        yaw, pitch, roll = Rotation.from_quat(q, scalar_first=True).as_euler("ZYX")
+        assert fr.euler_zyx_from_quat(q) == (roll, pitch, yaw)
