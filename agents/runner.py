@@ -25,6 +25,7 @@ from loadshare.agents.agent import Agent, AgentOptions
 from loadshare.agents.faults import agent_fault_options
 from loadshare.agents.host import Host
 from loadshare.agents.logs import EventLog
+from loadshare.bridge.affinity import parse_cpus, pin
 from loadshare.bridge.errors import UserError
 from loadshare.bridge.events import EventWriter, NullEvents
 from loadshare.bridge.neighbours import Inbox
@@ -61,6 +62,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--realtime-wait", type=float, default=0.0, metavar="F",
                         help="real time: wait at most F control periods for the neighbours' same-step messages "
                              "(default 0: the freshest states at once; > 0 only helps with the real-time plant)")
+    parser.add_argument("--cpus", default=None, metavar="LIST",
+                        help="run this process on these CPU cores only, e.g. 1 (Linux; see loadshare run --pin-cpus)")
     parser.add_argument("--events", type=Path, default=None, metavar="FILE",
                         help="append the agents' structured events to FILE (JSON lines, each with 'agent')")
     parser.add_argument("--stats-dir", type=Path, default=None, metavar="DIR",
@@ -121,6 +124,7 @@ def _options(sc: Scenario, ids: list[int], args) -> dict[int, AgentOptions]:
 
 def run(args: argparse.Namespace) -> int:
     """Run the hosted agents until each scenario ends or a signal arrives; 0 when every one stopped cleanly."""
+    cpus = parse_cpus(args.cpus) if args.cpus is not None else None
     sc = scenario_from_args(args.scenario, args)
     ids = parse_ids(args.id, args.ids, sc)
     _positive("--heartbeat-timeout", args.heartbeat_timeout)
@@ -144,6 +148,8 @@ def run(args: argparse.Namespace) -> int:
                         zenoh_config=None if shared else configs[i]) for i, lg in zip(ids, logs, strict=True)]
         gc.collect()  # the start-up's garbage first, then the long-lived setup out of the
         gc.freeze()  # collector's reach (see plant/server.py)
+        if cpus is not None:
+            pin(cpus)  # the loop's thread, after the shared session started its own threads: those stay free
         Host(agents, inbox).run()
     finally:
         if session is not None:

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from loadshare.bridge import signing
+from loadshare.bridge.affinity import parse_cpus, pin
 from loadshare.bridge.errors import UserError
 from loadshare.bridge.events import EventWriter, NullEvents
 from loadshare.bridge.mav import MAV_COMP_ID_AUTOPILOT, mavlink, new_parser, parse_datagram
@@ -605,6 +606,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=float, default=1.0, help="real-time factor (sim s per wall s), default 1")
     p.add_argument("--dialect", choices=("px4", "ardupilot"), default=None, help="autopilot to imitate (default: scenario)")
     p.add_argument("--out", type=Path, default=None, help="directory for truth.csv and vehicle{i}.tlog (default: none)")
+    p.add_argument("--cpus", default=None, metavar="LIST",
+                   help="run the plant on these CPU cores only, e.g. 0 or 0,2 (Linux; see loadshare run --pin-cpus)")
     p.add_argument("--events", type=Path, default=None, metavar="FILE",
                    help="append the plant's events to FILE as JSON lines (default: log only)")
     p.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
@@ -650,6 +653,8 @@ def _scenario(args: argparse.Namespace) -> Scenario:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``loadshare plant``."""
+    if args.cpus is not None:
+        pin(parse_cpus(args.cpus))  # first: every thread started later inherits the cores
     _setup_logging(args.log_level)
     sc = _scenario(args)
     events = EventWriter(args.events, "plant") if args.events else NullEvents()

@@ -411,6 +411,8 @@ def test_waits_for_the_first_heartbeat_with_progress_then_connects(tmp_path):
         (["--id", "0", "--heartbeat-timeout", "-1"], "--heartbeat-timeout"),
         (["--id", "0", "--duration", "-1"], "--duration -1.0 is out of range (allowed: > 0 and <= 86400)"),
         (["--id", "3", "--n", "3"], "--id 3 is out of range"),
+        (["--id", "0", "--cpus", "4096"], "--cpus '4096': core(s) [4096] not available here"),
+        (["--id", "0", "--cpus", "one"], "--cpus 'one': expected core numbers like 0 or 0,2"),
     ],
 )
 def test_bad_arguments_are_one_clear_line(tmp_path, capsys, args, needle):

@@ -98,6 +98,9 @@ def test_layout_label():
     assert layout_label({"layout": "hosted", "agents_per_host": [8]}) == "hosted 1×8"
     assert layout_label({"layout": "per-agent", "agents_per_host": [1] * 8}) == "per-agent 8×1"
     assert layout_label({"layout": "hosted", "agents_per_host": [3, 3, 2]}) == "hosted 3 (3/3/2)"
+    pinned = {"plant": [0], "agent_hosts": [[1]]}
+    assert layout_label({"layout": "hosted", "agents_per_host": [8], "cpu_pinning": pinned}) == "hosted 1×8 pinned"
+    assert layout_label({"layout": "hosted", "agents_per_host": [8], "cpu_pinning": None}) == "hosted 1×8"
     assert layout_label({"layout": "hosted"}) == "hosted"
 
 

@@ -13,6 +13,8 @@ from pathlib import Path
 import pytest
 from plant_helpers import SCENARIOS, isolated_scenario
 
+from loadshare.bridge.affinity import available_cpus, parse_cpus, plan_pinning
+from loadshare.bridge.errors import UserError
 from loadshare.bridge.events import read_events
 from loadshare.bridge.mav import mavutil
 from loadshare.bridge.records import load_truth
@@ -81,6 +83,7 @@ def test_nominal_run_says_which_host_layout_ran(nominal_run):
     assert all(a["stop"] == "end_of_scenario" for a in s["agents"].values()), s["agents"]
     assert sorted(s["vehicles"], key=int) == [str(i) for i in range(8)]
     assert 0 < s["startup_s"] < 90
+    assert s["cpu_pinning"] is None  # pinned only with --pin-cpus
 
 
 @integration
@@ -232,3 +235,55 @@ def test_vehicle_counters_come_from_the_plants_counters_events():
     events = [{"event": "counters", "source": "plant", "wall_unix_s": 1.0, "vehicle": 0, "counters": {"setpoints": 5}},
               {"event": "counters", "source": "plant", "wall_unix_s": 1.0, "vehicle": 3, "counters": {"stale_setpoint": 2}}]
     assert vehicle_counters(events) == {"0": {"setpoints": 5}, "3": {"stale_setpoint": 2}}
+
+
+def test_pinning_plan_gives_the_plant_the_first_core_and_the_hosts_the_others_in_turn():
+    assert plan_pinning(1, [0, 1]) == ((0,), [(1,)])
+    assert plan_pinning(3, [0, 1]) == ((0,), [(1,), (1,), (1,)])
+    assert plan_pinning(3, [2, 5, 7]) == ((2,), [(5,), (7,), (5,)])
+    with pytest.raises(UserError, match="needs at least 2 cores"):
+        plan_pinning(1, [3])
+
+
+def test_cpu_lists_are_checked_with_one_line_errors():
+    first = available_cpus()[0]
+    assert parse_cpus(f"{first}") == (first,) and parse_cpus(f"{first},{first}") == (first,)
+    for bad, msg in (("x", "expected core numbers"), ("", "expected core numbers"), ("4096", "not available here")):
+        with pytest.raises(UserError, match=msg):
+            parse_cpus(bad)
+
+
+def _cpus_allowed(pid: int) -> str | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("Cpus_allowed_list:"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        return None
+    return None
+
+
+@integration
+@pytest.mark.skipif(len(available_cpus()) < 2, reason="pinning separates processes onto two cores; this machine has one")
+def test_pin_cpus_runs_the_plant_and_the_agent_host_on_different_cores(tmp_path):
+    sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", tmp_path)
+    out = tmp_path / "out"
+    proc = subprocess.Popen(CLI + ["run", str(sc), "--out", str(out), "--quiet", "--realtime", "--pin-cpus", "--n", "3",
+                                   "--duration", "3", "--no-reference"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    plant_cpus, agent_cpus = plan_pinning(1, available_cpus())
+    want = {"plant": str(plant_cpus[0]), "agent": str(agent_cpus[0][0])}
+    seen: dict[str, str] = {}  # the latest reading (a process pins itself once it has started)
+    deadline = time.monotonic() + 60
+    while proc.poll() is None and time.monotonic() < deadline and seen != want:
+        for pid in _leftover_processes(out):
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+            role = "plant" if b"plant" in cmd else "agent" if b"agent" in cmd else None
+            allowed = _cpus_allowed(pid)
+            if role and allowed:
+                seen[role] = allowed
+        time.sleep(0.1)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0, stderr[-2000:]
+    assert seen == want, seen
+    s = json.loads((out / "summary.json").read_text())
+    assert s["cpu_pinning"] == {"plant": list(plant_cpus), "agent_hosts": [list(agent_cpus[0])]}

@@ -96,7 +96,7 @@ def test_signal_during_startup_stops_cleanly(tmp_path, sig):
 
 def test_plant_sigkill_leaves_every_record_readable(tmp_path):
     proc, out = _start(tmp_path)
-    _wait(lambda: _rows(out) > 100, proc)
+    _wait(lambda: _rows(out) > 100, proc)  # header + 100 rows on disk (the plant flushes every 0.1 s)
     plant = [p for p in os.listdir("/proc") if p.isdigit() and _is_plant(int(p), out)]
     assert len(plant) == 1
     os.kill(int(plant[0]), signal.SIGKILL)
@@ -104,7 +104,7 @@ def test_plant_sigkill_leaves_every_record_readable(tmp_path):
     assert proc.returncode == 1
     assert "run failed: plant exited with status -9" in stderr
     tr = load_truth(out / "truth.csv")  # every complete row readable
-    assert len(tr.t) > 100
+    assert len(tr.t) >= 100  # at least what was on disk before the kill
     for i in range(N):
         stamps = _tlog_stamps(out / f"vehicle{i}.tlog")  # read to the end without an error
         assert max(stamps) >= round(tr.t[-1] * 1000) - 10, (i, max(stamps), tr.t[-1])

@@ -82,6 +82,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="real-time window in simulated seconds (default 60, --quick 5)")
     p.add_argument("--agent-arg", action="append", default=[], metavar="ARG",
                    help="extra argument for every agent of the real-time runs (e.g. --agent-arg=--realtime-wait=0)")
+    p.add_argument("--pin-cpus", action="store_true",
+                   help="every run with loadshare run --pin-cpus (plant and agent hosts on separate cores; rows say 'pinned')")
     p.add_argument("--skip", action="append", default=[], choices=("floor", "lockstep", "realtime"),
                    help="leave a part out (repeatable)")
     p.add_argument("--layout", choices=("key", HOSTED, PER_AGENT, "both"), default=None,
@@ -116,7 +118,7 @@ def layout_label(row: dict) -> str:
     if not per:
         return row.get("layout") or "–"
     shape = f"{len(per)}×{per[0]}" if len(set(per)) == 1 else f"{len(per)} ({'/'.join(map(str, per))})"
-    return f"{row.get('layout', '?')} {shape}"
+    return f"{row.get('layout', '?')} {shape}" + (" pinned" if row.get("cpu_pinning") else "")
 
 
 # ---------------------------------------------------------------------- pure helpers
@@ -449,7 +451,7 @@ def reference_floor(scenario: str, n: int, duration_s: float) -> dict[str, float
 
 
 def _swarm(scenario: str, out: Path, n: int, duration_s: float, lockstep: bool, layout: str, log,
-           agent_args: list[str] = ()) -> dict[str, Any]:
+           agent_args: list[str] = (), run_args: list[str] = ()) -> dict[str, Any]:
     """One ``loadshare run`` in a subprocess, sampled from /proc; its records and usage."""
     out.mkdir(parents=True, exist_ok=True)
     argv = [sys.executable, "-m", "loadshare.tools.cli", "run", scenario, "--n", str(n), "--duration", f"{duration_s:g}",
@@ -457,7 +459,7 @@ def _swarm(scenario: str, out: Path, n: int, duration_s: float, lockstep: bool, 
             "--startup-timeout", "400", f"--agent-arg=--stats-dir={out}"]
     if layout == PER_AGENT:
         argv += ["--agent-hosts", str(n)]
-    argv += [f"--agent-arg={a}" for a in agent_args]
+    argv += [f"--agent-arg={a}" for a in agent_args] + list(run_args)
     log(f"  {'lockstep' if lockstep else 'realtime'} n={n} {layout} {duration_s:g} s -> {out}")
     window = _SteppingWindow(out / "plant.events.jsonl")
     t0, t0_unix = time.monotonic(), time.time()
@@ -499,6 +501,7 @@ def _layout_fields(n: int, layout: str, res: dict) -> dict[str, Any]:
     usage = res.get("usage") or {}
     agents = [u for r, u in usage.items() if r not in ("plant", "machine")]
     return {"layout": layout, "agent_hosts": s.get("agent_hosts"), "agents_per_host": s.get("agents_per_host"),
+            "cpu_pinning": s.get("cpu_pinning"),
             "startup_s": res.get("startup_s"), "total_rss_mb": res.get("total_rss_mb"),
             "agent_rss_mb_per_agent": sum(a["rss_mb"] for a in agents) / n if agents else None}
 
@@ -584,6 +587,7 @@ def run(args: argparse.Namespace) -> int:
     load_scenario(args.scenario)  # validates (ScenarioError: one line)
     layout = args.layout or (HOSTED if args.quick else "key")
     rows = plan_rows(cfg, layout)
+    run_args = ["--pin-cpus"] if args.pin_cpus else []
     out = args.out or Path(f"runs/bench-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
 
@@ -604,7 +608,8 @@ def run(args: argparse.Namespace) -> int:
         log("lockstep")
         bench["lockstep"] = []
         for n, layout in rows["lockstep"]:
-            res = _swarm(args.scenario, out / f"lockstep-n{n}-{layout}", n, cfg["lockstep_s"], True, layout, log)
+            res = _swarm(args.scenario, out / f"lockstep-n{n}-{layout}", n, cfg["lockstep_s"], True, layout, log,
+                         run_args=run_args)
             bench["lockstep"].append(_lockstep_row(n, layout, res, floors.get(n)))
             _save(out, bench)
     if "realtime" not in args.skip:
@@ -618,7 +623,7 @@ def run(args: argparse.Namespace) -> int:
                 if load_scenario(scenarios[rate]).control.rate_hz != rate:
                     raise UserError(f"could not set control.rate_hz = {rate:g} in {args.scenario}")
             res = _swarm(str(scenarios[rate]), out / f"realtime-{rate:g}hz-n{n}-{layout}", n, cfg["window_s"], False,
-                         layout, log, args.agent_arg)
+                         layout, log, args.agent_arg, run_args)
             bench["realtime"].append(_realtime_row(n, rate, cfg["window_s"], layout, res))
             _save(out, bench)
         rates = sorted({r for r, _, _ in rows["realtime"]})

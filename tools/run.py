@@ -46,6 +46,7 @@ from typing import IO, Any
 
 import numpy as np
 
+from loadshare.bridge.affinity import available_cpus, plan_pinning
 from loadshare.bridge.errors import UserError
 from loadshare.bridge.events import EventReader
 from loadshare.bridge.ports import layout
@@ -81,6 +82,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-reference", action="store_true", help="skip the in-process reference comparison")
     p.add_argument("--agent-hosts", type=int, default=None, metavar="K",
                    help="agent host processes (default: one per CPU core but one, at most n; K = n: one process per agent)")
+    p.add_argument("--pin-cpus", action="store_true",
+                   help="pin the plant to the first core and each agent host to one of the others (Linux; helps real "
+                        "time: the processes no longer wait for each other's core; lockstep runs slower pinned)")
     p.add_argument("--agent-arg", action="append", default=[], metavar="ARG",
                    help="extra argument for every agent process (repeatable; e.g. --agent-arg=--realtime-wait=0)")
 
@@ -296,6 +300,8 @@ class Swarm:
         self.hosts = plan_agent_hosts(sc.n, args.agent_hosts, os.cpu_count(),
                                       isolated=[sc.faults.kill_agent] if sc.faults.kill_agent >= 0 else [])
         """Agent ids of each agent host process k (``agents{k}``)."""
+        self.pinning = plan_pinning(len(self.hosts), available_cpus()) if getattr(args, "pin_cpus", False) else None
+        """(plant cores, cores of each agent host) with ``--pin-cpus``, else None."""
         self.gate_wall: float | None = None
         """``time.monotonic()`` of the plant's start gate (None before)."""
         self.gate_unix: float | None = None
@@ -325,9 +331,13 @@ class Swarm:
 
     def agent_argv(self, ids: Sequence[int], events: Path) -> list[str]:
         """Command line of an agent host process for agents ``ids`` writing its events to ``events``."""
-        return ([sys.executable, "-m", "loadshare.tools.cli", "agent"] + [x for i in ids for x in ("--id", str(i))]
+        argv = ([sys.executable, "-m", "loadshare.tools.cli", "agent"] + [x for i in ids for x in ("--id", str(i))]
                 + ["--scenario", self.file, self._mode(), "--events", str(events)]
                 + self._overrides() + list(self.args.agent_arg))
+        if self.pinning is not None:
+            k = next((k for k, g in enumerate(self.hosts) if tuple(g) == tuple(ids)), 0)
+            argv += ["--cpus", ",".join(map(str, self.pinning[1][k % len(self.pinning[1])]))]
+        return argv
 
     def spawn_agents(self, name: str, ids: Sequence[int]) -> Child:
         """Start an agent host process ``name`` for agents ``ids`` (log ``name.log``, events ``name.events.jsonl``)."""
@@ -354,6 +364,8 @@ class Swarm:
             plant_argv += ["--speed", repr(self.args.speed)]
         if self.args.dialect:
             plant_argv += ["--dialect", self.args.dialect]
+        if self.pinning is not None:
+            plant_argv += ["--cpus", ",".join(map(str, self.pinning[0]))]
         self.plant = self._spawn("plant", plant_argv, events)
         for k, ids in enumerate(self.hosts):
             self.agents.append(self.spawn_agents(f"agents{k}", ids))
@@ -427,6 +439,8 @@ class Swarm:
     def layout(self) -> dict[str, Any]:
         """``agent_hosts``, ``agents_per_host``, ``agent_host_ids`` of summary.json: the layout that ran."""
         return {"agent_hosts": len(self.hosts), "agents_per_host": [len(g) for g in self.hosts],
+                "cpu_pinning": None if self.pinning is None else {"plant": list(self.pinning[0]),
+                                                                  "agent_hosts": [list(c) for c in self.pinning[1]]},
                 "agent_host_ids": [list(g) for g in self.hosts]}
 
 
