@@ -11,7 +11,7 @@ then writes into ``--out DIR``:
 * ``summary.json`` — the reference run's metric keys plus ``mode``, ``wall_s``,
   ``realtime_factor``, ``startup_s``, ``vehicles`` (per-vehicle setpoint counts and losses),
   ``agents`` (each agent's summary counters), ``agent_hosts`` / ``agents_per_host`` /
-  ``agent_host_ids`` (the layout that ran), ``deviation_from_reference`` and
+  ``agent_host_ids`` / ``cpu_pinning`` (the layout that ran), ``deviation_from_reference`` and
   ``reference_metrics`` (the in-process reference of the same scenario, computed in the
   same invocation), ``interrupted``;
 * ``truth.csv`` (the plant's ground truth), ``vehicle{i}.tlog`` (one per vehicle
@@ -83,8 +83,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--agent-hosts", type=int, default=None, metavar="K",
                    help="agent host processes (default: one per CPU core but one, at most n; K = n: one process per agent)")
     p.add_argument("--pin-cpus", action="store_true",
-                   help="pin the plant to the first core and each agent host to one of the others (Linux; helps real "
-                        "time: the processes no longer wait for each other's core; lockstep runs slower pinned)")
+                   help="pin the plant to the first core and each agent host's loop to one of the others (Linux; real "
+                        "time: lower median latency, the processes no longer wait for each other's core)")
     p.add_argument("--agent-arg", action="append", default=[], metavar="ARG",
                    help="extra argument for every agent process (repeatable; e.g. --agent-arg=--realtime-wait=0)")
 
@@ -437,7 +437,7 @@ class Swarm:
                 return
 
     def layout(self) -> dict[str, Any]:
-        """``agent_hosts``, ``agents_per_host``, ``agent_host_ids`` of summary.json: the layout that ran."""
+        """``agent_hosts``, ``agents_per_host``, ``cpu_pinning``, ``agent_host_ids`` of summary.json: the layout that ran."""
         return {"agent_hosts": len(self.hosts), "agents_per_host": [len(g) for g in self.hosts],
                 "cpu_pinning": None if self.pinning is None else {"plant": list(self.pinning[0]),
                                                                   "agent_hosts": [list(c) for c in self.pinning[1]]},
