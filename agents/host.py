@@ -165,10 +165,12 @@ class Host:
         delivers within a session at once); those posts wake nobody and are dispatched here.
         """
         inbox = self.inbox
-        if inbox.queued:
-            inbox.dispatch(clear=False)
         touched = inbox.touched
-        while touched:
+        while True:
+            if inbox.queued:  # also what an agent's answer below published again
+                inbox.dispatch(clear=False)
+            if not touched:
+                return
             bus = touched.pop(0)
             bus.changed = False
             a = self._by_id.get(bus.agent_id)
@@ -176,8 +178,6 @@ class Host:
                 a.on_bus(now)
                 self._track(a)
                 self._acted[a.id] = a
-            if not touched and inbox.queued:  # an agent's answer published again
-                inbox.dispatch(clear=False)
 
     def _drain_signal(self) -> None:
         try:

@@ -19,7 +19,7 @@ from collections.abc import Sequence
 
 from loadshare.bridge.errors import UserError
 
-__all__ = ["parse_cpus", "pin", "available_cpus", "plan_pinning"]
+__all__ = ["parse_cpus", "format_cpus", "pin", "available_cpus", "plan_pinning"]
 
 
 def available_cpus() -> list[int]:
@@ -44,6 +44,11 @@ def parse_cpus(text: str) -> tuple[int, ...]:
     return cpus
 
 
+def format_cpus(cpus: Sequence[int]) -> str:
+    """The ``--cpus`` text of ``cpus`` (inverse of :func:`parse_cpus`): (0, 2) → ``"0,2"``."""
+    return ",".join(map(str, cpus))
+
+
 def pin(cpus: Sequence[int]) -> None:
     """Run this process (the calling thread and the threads it starts later) on ``cpus`` only."""
     if not hasattr(os, "sched_setaffinity"):
@@ -51,7 +56,7 @@ def pin(cpus: Sequence[int]) -> None:
     try:
         os.sched_setaffinity(0, set(cpus))
     except OSError as exc:
-        raise UserError(f"--cpus {','.join(map(str, cpus))}: {exc.strerror}") from None
+        raise UserError(f"--cpus {format_cpus(cpus)}: {exc.strerror}") from None
 
 
 def plan_pinning(hosts: int, cpus: Sequence[int]) -> tuple[tuple[int, ...], list[tuple[int, ...]]]:

@@ -241,11 +241,7 @@ class Inbox:
     ``eventfd``; elsewhere a pipe). A post from the consumer thread itself (Zenoh delivers a
     publish to the subscribers of the same session at once, in the publisher's thread) only
     queues: the consumer checks :attr:`queued` after its own work, no descriptor round trip.
-
-    Parameters
-    ----------
-    consumer : int, optional
-        ``threading.get_ident()`` of the consumer thread (default: the constructing thread).
+    The consumer is the thread that constructs the inbox.
 
     Attributes
     ----------
@@ -256,8 +252,8 @@ class Inbox:
         Descriptor writes so far (≤ the number of posts).
     """
 
-    def __init__(self, consumer: int | None = None):
-        self._consumer = get_ident() if consumer is None else consumer
+    def __init__(self):
+        self._consumer = get_ident()
         self._event = hasattr(os, "eventfd")
         if self._event:
             self._rfd = self._wfd = os.eventfd(0, os.EFD_NONBLOCK | os.EFD_CLOEXEC)

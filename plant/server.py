@@ -310,9 +310,11 @@ class PlantServer:
             if now >= self._hb_check:
                 self._wall_heartbeats(now)
             self._send_pending()
+            if now >= self._next_record_flush:
+                self._flush_records(now)
             if clock.done:
                 break
-            self.poll(min(clock.wake_at(now), self._hb_check) - self.wall())
+            self.poll(min(clock.wake_at(now), self._hb_check, self._next_record_flush) - self.wall())
         return 0
 
     def _send_pending(self) -> None:
@@ -353,11 +355,10 @@ class PlantServer:
         if p.step and p.experiment_t is not None and self.truth:
             s = self.plant.state
             self.truth.write(p.experiment_t, s.q, s.omega, s.r, s.v)
-        if wall >= self._next_record_flush:
-            self._flush_records(wall)
 
     def _flush_records(self, wall: float) -> None:
-        """Push the tlogs, then the truth rows, to the OS (a killed plant's truth never outruns its tlogs)."""
+        """Push the tlogs, then the truth rows, to the OS (a killed plant's truth never outruns its tlogs);
+        a timer of the loop, so frames received while time stands still reach the files too."""
         self._next_record_flush = wall + _RECORD_FLUSH_S
         for link in self.links:
             if link.tlog:

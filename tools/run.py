@@ -46,7 +46,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from loadshare.bridge.affinity import available_cpus, plan_pinning
+from loadshare.bridge.affinity import available_cpus, format_cpus, plan_pinning
 from loadshare.bridge.errors import UserError
 from loadshare.bridge.events import EventReader
 from loadshare.bridge.ports import layout
@@ -300,8 +300,10 @@ class Swarm:
         self.hosts = plan_agent_hosts(sc.n, args.agent_hosts, os.cpu_count(),
                                       isolated=[sc.faults.kill_agent] if sc.faults.kill_agent >= 0 else [])
         """Agent ids of each agent host process k (``agents{k}``)."""
-        self.pinning = plan_pinning(len(self.hosts), available_cpus()) if getattr(args, "pin_cpus", False) else None
+        self.pinning = plan_pinning(len(self.hosts), available_cpus()) if args.pin_cpus else None
         """(plant cores, cores of each agent host) with ``--pin-cpus``, else None."""
+        self._host_cpus = {} if self.pinning is None else dict(zip(self.hosts, self.pinning[1], strict=True))
+        """Agent ids of a host → its cores (a restarted host keeps the cores of its group)."""
         self.gate_wall: float | None = None
         """``time.monotonic()`` of the plant's start gate (None before)."""
         self.gate_unix: float | None = None
@@ -334,10 +336,8 @@ class Swarm:
         argv = ([sys.executable, "-m", "loadshare.tools.cli", "agent"] + [x for i in ids for x in ("--id", str(i))]
                 + ["--scenario", self.file, self._mode(), "--events", str(events)]
                 + self._overrides() + list(self.args.agent_arg))
-        if self.pinning is not None:
-            k = next((k for k, g in enumerate(self.hosts) if tuple(g) == tuple(ids)), 0)
-            argv += ["--cpus", ",".join(map(str, self.pinning[1][k % len(self.pinning[1])]))]
-        return argv
+        cpus = self._host_cpus.get(tuple(ids))
+        return argv + (["--cpus", format_cpus(cpus)] if cpus is not None else [])
 
     def spawn_agents(self, name: str, ids: Sequence[int]) -> Child:
         """Start an agent host process ``name`` for agents ``ids`` (log ``name.log``, events ``name.events.jsonl``)."""
@@ -365,7 +365,7 @@ class Swarm:
         if self.args.dialect:
             plant_argv += ["--dialect", self.args.dialect]
         if self.pinning is not None:
-            plant_argv += ["--cpus", ",".join(map(str, self.pinning[0]))]
+            plant_argv += ["--cpus", format_cpus(self.pinning[0])]
         self.plant = self._spawn("plant", plant_argv, events)
         for k, ids in enumerate(self.hosts):
             self.agents.append(self.spawn_agents(f"agents{k}", ids))
