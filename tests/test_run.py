@@ -213,6 +213,16 @@ def test_default_host_count_leaves_the_plant_a_core_and_never_exceeds_n():
     assert default_agent_hosts(3, 16) == 3
 
 
+def test_default_host_count_in_real_time_is_one_per_core_unless_pinned():
+    assert default_agent_hosts(8, 2, realtime=True) == 2
+    assert default_agent_hosts(8, 4, realtime=True) == 4
+    assert default_agent_hosts(3, 16, realtime=True) == 3
+    assert default_agent_hosts(8, None, realtime=True) == 1
+    assert default_agent_hosts(8, 2, realtime=True, pinned=True) == 1  # the plant keeps its pinned core
+    assert plan_agent_hosts(8, None, 2, realtime=True) == [(0, 1, 2, 3), (4, 5, 6, 7)]
+    assert plan_agent_hosts(8, None, 2, realtime=False) == [tuple(range(8))]
+
+
 def test_host_plan_is_balanced_contiguous_and_covers_every_agent_once():
     assert plan_agent_hosts(8, 1, 2) == [tuple(range(8))]
     assert plan_agent_hosts(8, 3, 2) == [(0, 1, 2), (3, 4, 5), (6, 7)]
@@ -287,3 +297,17 @@ def test_pin_cpus_runs_the_plant_and_the_agent_host_on_different_cores(tmp_path)
     assert seen == want, seen
     s = json.loads((out / "summary.json").read_text())
     assert s["cpu_pinning"] == {"plant": list(plant_cpus), "agent_hosts": [list(agent_cpus[0])]}
+
+
+@integration
+def test_realtime_run_serves_its_agents_from_one_host_per_core(tmp_path):
+    sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", tmp_path)
+    out = tmp_path / "out"
+    proc = subprocess.run(CLI + ["run", str(sc), "--out", str(out), "--quiet", "--realtime", "--n", "4",
+                                 "--duration", "2", "--no-reference"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    k = default_agent_hosts(4, os.cpu_count(), realtime=True)
+    assert s["mode"] == "realtime" and s["agent_hosts"] == k, (s["mode"], s["agent_hosts"], k)
+    assert sorted(i for ids in s["agent_host_ids"] for i in ids) == [0, 1, 2, 3]
+    assert set(s["exit_codes"]) == {"plant"} | {f"agents{j}" for j in range(k)}

@@ -81,7 +81,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="fail when simulated time does not advance for S wall seconds (default 60)")
     p.add_argument("--no-reference", action="store_true", help="skip the in-process reference comparison")
     p.add_argument("--agent-hosts", type=int, default=None, metavar="K",
-                   help="agent host processes (default: one per CPU core but one, at most n; K = n: one process per agent)")
+                   help="agent host processes (default: one per CPU core in real time, one per core but one in "
+                        "lockstep or with --pin-cpus; at most n; K = n: one process per agent)")
     p.add_argument("--pin-cpus", action="store_true",
                    help="pin the plant to the first core and each agent host's loop to one of the others (Linux; real "
                         "time: lower median latency, the processes no longer wait for each other's core)")
@@ -89,16 +90,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="extra argument for every agent process (repeatable; e.g. --agent-arg=--realtime-wait=0)")
 
 
-def default_agent_hosts(n: int, cpus: int | None) -> int:
-    """Agent host processes for ``n`` agents on a machine with ``cpus`` cores: one per core but one, at least 1.
+def default_agent_hosts(n: int, cpus: int | None, realtime: bool = False, pinned: bool = False) -> int:
+    """Agent host processes for ``n`` agents on a machine with ``cpus`` cores (at least 1, at most n).
 
-    The plant steps every vehicle and waits for all of them, so it keeps a core of its own;
-    each other core runs one event loop serving its share of the agents.
+    Lockstep (and ``--pin-cpus``): one per core but one. The plant steps every vehicle and waits
+    for all of them, the agents wait for the plant: the two take turns, and a second host only
+    adds cross-process bus traffic (2-core machine, n = 8: 4.5–4.95× real time with one host,
+    3.8–4.1× with two). Pinning gives the plant a core of its own.
+
+    Real time: one per core. The plant sleeps most of each period and the hosts serve their
+    agents side by side (2-core machine, 30 s runs, n = 8 at 100 Hz: median latency 2.7 → 1.75
+    ms, p99 4.9 → 3.4 ms, misses 3–19 → 0–1; n = 64 at 50 Hz: misses 3 937 → 528; three hosts
+    are worse again; docs/benchmarks.md).
     """
-    return max(1, min(n, (cpus or 1) - 1))
+    per_core = (cpus or 1) if realtime and not pinned else (cpus or 1) - 1
+    return max(1, min(n, per_core))
 
 
-def plan_agent_hosts(n: int, hosts: int | None, cpus: int | None, isolated: Sequence[int] = ()) -> list[tuple[int, ...]]:
+def plan_agent_hosts(n: int, hosts: int | None, cpus: int | None, isolated: Sequence[int] = (),
+                     realtime: bool = False, pinned: bool = False) -> list[tuple[int, ...]]:
     """The agent ids of each agent host process, ordered by their first id.
 
     Parameters
@@ -112,6 +122,8 @@ def plan_agent_hosts(n: int, hosts: int | None, cpus: int | None, isolated: Sequ
         Cores of the machine (``os.cpu_count()``).
     isolated : sequence of int
         Agents that run alone in their own process (a fault kills and restarts them).
+    realtime, pinned : bool
+        The run's mode and ``--pin-cpus`` (they choose the default, :func:`default_agent_hosts`).
 
     Returns
     -------
@@ -123,7 +135,7 @@ def plan_agent_hosts(n: int, hosts: int | None, cpus: int | None, isolated: Sequ
     shared = [i for i in range(n) if i not in alone]
     groups: list[tuple[int, ...]] = [(i,) for i in alone]
     if shared:
-        k = default_agent_hosts(len(shared), cpus) if hosts is None else max(1, min(hosts, len(shared)))
+        k = default_agent_hosts(len(shared), cpus, realtime, pinned) if hosts is None else max(1, min(hosts, len(shared)))
         size, extra = divmod(len(shared), k)
         at = 0
         for j in range(k):
@@ -298,7 +310,8 @@ class Swarm:
         self.retired: list[Child] = []
         """Agent host processes killed by a fault (their events still count)."""
         self.hosts = plan_agent_hosts(sc.n, args.agent_hosts, os.cpu_count(),
-                                      isolated=[sc.faults.kill_agent] if sc.faults.kill_agent >= 0 else [])
+                                      isolated=[sc.faults.kill_agent] if sc.faults.kill_agent >= 0 else [],
+                                      realtime=not args.lockstep, pinned=args.pin_cpus)
         """Agent ids of each agent host process k (``agents{k}``)."""
         self.pinning = plan_pinning(len(self.hosts), available_cpus()) if args.pin_cpus else None
         """(plant cores, cores of each agent host) with ``--pin-cpus``, else None."""
