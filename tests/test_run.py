@@ -311,3 +311,20 @@ def test_realtime_run_serves_its_agents_from_one_host_per_core(tmp_path):
     assert s["mode"] == "realtime" and s["agent_hosts"] == k, (s["mode"], s["agent_hosts"], k)
     assert sorted(i for ids in s["agent_host_ids"] for i in ids) == [0, 1, 2, 3]
     assert set(s["exit_codes"]) == {"plant"} | {f"agents{j}" for j in range(k)}
+
+
+@integration
+def test_a_run_into_a_reused_out_directory_reads_only_its_own_events(tmp_path):
+    sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    # what an earlier run left: a gate hours ago and an agent host whose agent failed
+    (out / "plant.events.jsonl").write_text('{"event":"gate_open","source":"plant","wall_unix_s":1.0,"t":0.0}\n')
+    (out / "agents0.events.jsonl").write_text('{"event":"exit","source":"agents","wall_unix_s":1.0,"agent":0,"code":3}\n')
+    proc = subprocess.run(CLI + ["run", str(sc), "--out", str(out), "--quiet", "--n", "3", "--duration", "1",
+                                 "--no-reference"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["startup_s"] is not None and 0 < s["startup_s"] < 120, s["startup_s"]
+    plant_events = [json.loads(line) for line in (out / "plant.events.jsonl").read_text().splitlines()]
+    assert plant_events[0]["event"] == "start" and [e["event"] for e in plant_events].count("gate_open") == 1

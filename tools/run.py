@@ -360,6 +360,9 @@ class Swarm:
     def _spawn(self, name: str, argv: list[str], events: Path, agents: tuple[int, ...] = ()) -> Child:
         log_path = self.out / f"{name}.log"
         log = open(log_path, "w", encoding="utf-8", buffering=1)
+        # processes append to their events file: one left in a reused --out by an earlier run would
+        # be read as this run's (its gate, its agents' exit codes)
+        events.write_text("", encoding="utf-8")
         log.write("# " + shlex.join(argv) + "\n")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         proc = subprocess.Popen(
