@@ -13,7 +13,11 @@ One invocation measures, on the machine it runs on:
    message latency (agents' ``--stats-dir`` records: publish → subscriber receipt), CPU and
    RSS of the plant and the agents (``/proc/<pid>/stat`` and ``status`` while running);
 4. the largest n that holds real time at each rate (p99 below one control period, no
-   missed deadline, no overrun).
+   missed deadline, no overrun);
+5. **micro** — the cost of every operation of one lockstep step, timed alone in this process
+   (:mod:`loadshare.tools.micro`: pymavlink encode and parse, the plant's setpoint handling and
+   dynamics, the control law, the neighbour bus, a datagram), their sum for the key lockstep
+   n beside that row's measured CPU per step: what the step spends around its operations.
 
 Every row runs in one of two agent layouts: ``hosted`` (``loadshare run``'s own choice of
 agent host processes for this machine) or ``per-agent`` (``--agent-hosts n``: one process
@@ -50,12 +54,13 @@ from loadshare.bridge.errors import UserError
 from loadshare.bridge.events import EventReader, read_events
 from loadshare.bridge.scenario import load_scenario
 from loadshare.plant.stats import percentiles
+from loadshare.tools import micro
 from loadshare.tools.reference import run_reference
 from loadshare.tools.scenario_text import with_keys
 
 __all__ = [
     "add_arguments", "run", "parse_proc_stat", "parse_proc_status", "neighbour_latencies_ms",
-    "largest_holding", "markdown_table", "scenario_text_with_rate", "plan_rows", "layout_label",
+    "largest_holding", "markdown_table", "scenario_text_with_rate", "plan_rows", "layout_label", "micro_part",
 ]
 
 HOSTED, PER_AGENT = "hosted", "per-agent"
@@ -84,7 +89,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="extra argument for every agent of the real-time runs (e.g. --agent-arg=--realtime-wait=0)")
     p.add_argument("--pin-cpus", action="store_true",
                    help="every run with loadshare run --pin-cpus (plant and agent hosts on separate cores; rows say 'pinned')")
-    p.add_argument("--skip", action="append", default=[], choices=("floor", "lockstep", "realtime"),
+    p.add_argument("--skip", action="append", default=[], choices=("floor", "lockstep", "realtime", "micro"),
                    help="leave a part out (repeatable)")
     p.add_argument("--layout", choices=("key", HOSTED, PER_AGENT, "both"), default=None,
                    help="agent layouts: key = hosted everywhere and one process per agent next to it in the key rows "
@@ -231,6 +236,8 @@ def markdown_table(bench: dict) -> str:
             for rate, n in sorted(bench.get(key, {}).items()):
                 lines.append(f"Largest n holding real time at {rate} Hz{what}: {_fmt(n)}.")
         lines.append("")
+    if bench.get("micro"):
+        lines += micro.markdown_table(bench["micro"])
     return "\n".join(lines)
 
 
@@ -563,6 +570,18 @@ def _realtime_row(n: int, rate: float, window: float, layout: str, res: dict) ->
     return row
 
 
+def micro_part(scenario: str, lockstep_rows: list[dict], number: int = 2000) -> dict[str, Any]:
+    """``bench["micro"]``: operation costs [µs] for the key lockstep n, their step budget [ms] and,
+    when the bench ran that lockstep row (hosted), its measured CPU per step beside it."""
+    n = KEY_ROWS["lockstep"][0]
+    sc = load_scenario(scenario).with_n(n)
+    costs = micro.measure(sc, number)
+    row = next((r for r in lockstep_rows if r["n"] == n and r.get("layout") == HOSTED
+                and r.get("cpu_ms_per_step") is not None), None)
+    return {"n": n, "control_period_s": sc.control_period_s, "costs_us": costs, "budget_ms": micro.step_budget(costs, n),
+            "measured": None if row is None else {"cpu_ms_per_step": row["cpu_ms_per_step"], "layout": layout_label(row)}}
+
+
 def _save(out: Path, bench: dict) -> None:
     """Write bench.json and bench.md (after every measurement: an interrupted bench keeps what it has)."""
     (out / "bench.json").write_text(json.dumps(bench, indent=2) + "\n")
@@ -612,6 +631,10 @@ def run(args: argparse.Namespace) -> int:
                          run_args=run_args)
             bench["lockstep"].append(_lockstep_row(n, layout, res, floors.get(n)))
             _save(out, bench)
+    if "micro" not in args.skip:
+        log("micro: the operations of one step, timed alone")
+        bench["micro"] = micro_part(args.scenario, bench.get("lockstep", []))
+        _save(out, bench)
     if "realtime" not in args.skip:
         log("real time")
         bench["realtime"] = []
