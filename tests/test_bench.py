@@ -12,6 +12,7 @@ from loadshare.tools.bench import (
     FULL,
     QUICK,
     largest_holding,
+    lateness_summary,
     layout_label,
     machine_busy_ticks,
     markdown_table,
@@ -21,6 +22,7 @@ from loadshare.tools.bench import (
     plan_rows,
     role_of,
     scenario_text_with_rate,
+    timer_lateness_ms,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -174,3 +176,17 @@ def test_markdown_table_has_every_row():
 def test_bench_help():
     r = subprocess.run([sys.executable, "-m", "loadshare.tools.cli", "bench", "--help"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "--quick" in r.stdout
+
+
+def test_lateness_summary_counts_the_wakeups_later_than_each_threshold():
+    w = lateness_summary([0.1, 0.2, 2.5, 6.0, 11.0])
+    assert w["over_ms"] == {"2": 3, "5": 2, "10": 1}
+    assert w["max"] == 11.0 and w["min"] == 0.1 and w["p50"] == 2.5 and w["count"] == 5
+
+
+def test_timer_floor_wakes_once_per_period_never_before_its_mark():
+    w = timer_lateness_ms(0.2, period_s=0.02)
+    assert 5 <= w["count"] <= 10  # one wake-up per 20 ms mark in 0.2 s (fewer after a stall)
+    assert w["min"] >= 0.0  # time.sleep never returns before the mark it slept to
+    text = markdown_table({"floor": {"udp_rtt_us": {}, "reference": {}, "timer_lateness_ms": w, "timer_s": 0.2}})
+    assert "machine stalls" in text and f"> 10 ms: {w['over_ms']['10']}" in text

@@ -3,8 +3,10 @@
 One invocation measures, on the machine it runs on:
 
 1. **floor** — the in-process reference run (:func:`loadshare.tools.reference.run_reference`)
-   of the scenario for every n (sim/wall ratio) and a raw UDP loopback round trip between
-   two Python processes (p50/p99);
+   of the scenario for every n (sim/wall ratio), a raw UDP loopback round trip between
+   two Python processes (p50/p99) and the machine's own stalls: how late a lone process that
+   sleeps to every 10 ms mark wakes up (:func:`timer_lateness_ms`; a stall longer than a
+   period misses a deadline whatever the swarm does);
 2. **lockstep** — ``loadshare run --lockstep`` for every n: sim/wall ratio of the stepping
    phase (the plant's ``plant_stats.json``; the run's own ``realtime_factor`` includes the
    stop) and its ratio to the in-process floor of the same n, CPU per control step;
@@ -61,15 +63,17 @@ from loadshare.tools.scenario_text import with_keys
 __all__ = [
     "add_arguments", "run", "parse_proc_stat", "parse_proc_status", "neighbour_latencies_ms",
     "largest_holding", "markdown_table", "scenario_text_with_rate", "plan_rows", "layout_label", "micro_part",
+    "lateness_summary", "timer_lateness_ms",
 ]
 
 HOSTED, PER_AGENT = "hosted", "per-agent"
 """Agent layouts of a row: ``loadshare run``'s own host count, or ``--agent-hosts n``."""
 
 FULL = {"lockstep_n": [3, 8, 16, 32, 64, 128], "lockstep_s": 10.0, "realtime_n": [3, 8, 16, 32, 64],
-        "rates_hz": [50.0, 100.0], "window_s": 60.0, "udp_pings": 5000}
+        "rates_hz": [50.0, 100.0], "window_s": 60.0, "udp_pings": 5000,
+        "timer_s": 60.0}
 QUICK = {"lockstep_n": [8], "lockstep_s": 3.0, "realtime_n": [8], "rates_hz": [100.0],
-         "window_s": 5.0, "udp_pings": 1000}
+         "window_s": 5.0, "udp_pings": 1000, "timer_s": 5.0}
 
 KEY_ROWS = {"lockstep": [8], "realtime": [(100.0, 8), (50.0, 64)]}
 """Rows measured in both layouts by default: lockstep n = 8, real time n = 8 at 100 Hz and n = 64 at 50 Hz."""
@@ -204,6 +208,12 @@ def markdown_table(bench: dict) -> str:
         u = fl.get("udp_rtt_us", {})
         lines += ["| floor | value |", "|---|---|",
                   f"| UDP loopback round trip, two processes, p50 / p99 [µs] | {_fmt(u.get('p50'), 0)} / {_fmt(u.get('p99'), 0)} |"]
+        w = fl.get("timer_lateness_ms")
+        if w:
+            over = ", ".join(f"> {t} ms: {c}" for t, c in w["over_ms"].items())
+            lines.append(f"| machine stalls: a lone process waking every {1e3 * TIMER_PERIOD_S:g} ms for {_fmt(fl.get('timer_s'), 0)} s, "
+                         f"lateness p50 / p99 / p99.9 / max [ms] (wake-ups later than …) | {_fmt(w.get('p50'), 3)} / "
+                         f"{_fmt(w.get('p99'), 3)} / {_fmt(w.get('p99.9'), 3)} / {_fmt(w.get('max'))} ({over}) |")
         for n, r in sorted(fl.get("reference", {}).items(), key=lambda kv: int(kv[0])):
             lines.append(f"| in-process reference n = {n}: sim/wall | {_fmt(r.get('realtime_factor'))} |")
         lines.append("")
@@ -446,6 +456,39 @@ def udp_rtt_us(pings: int) -> dict[str, float | None]:
             child.wait()
 
 
+TIMER_PERIOD_S = 0.01
+"""Period of the timer floor: the 100 Hz control period."""
+LATE_MS = (2.0, 5.0, 10.0)
+"""Lateness thresholds [ms] counted by :func:`lateness_summary`."""
+
+
+def lateness_summary(late_ms) -> dict[str, Any]:
+    """min / p50 / p99 / p99.9 / max of wake-up lateness [ms] and the counts later than each of :data:`LATE_MS`."""
+    out: dict[str, Any] = percentiles(late_ms, (50.0, 99.0, 99.9))
+    out["min"] = min(late_ms) if len(late_ms) else None
+    out["over_ms"] = {f"{t:g}": sum(1 for x in late_ms if x > t) for t in LATE_MS}
+    return out
+
+
+def timer_lateness_ms(duration_s: float, period_s: float = TIMER_PERIOD_S) -> dict[str, Any]:
+    """How late this process wakes from ``time.sleep`` to each ``period_s`` mark over ``duration_s``.
+
+    Nothing else of the bench runs meanwhile: the figures are the machine's own scheduling stalls
+    (a virtual machine's vCPU descheduled, other tenants), the floor under any real-time row.
+    """
+    late: list[float] = []
+    t_end = time.monotonic() + duration_s
+    mark = time.monotonic() + period_s
+    while mark < t_end:
+        time.sleep(max(0.0, mark - time.monotonic()))
+        now = time.monotonic()
+        late.append(1e3 * (now - mark))
+        mark += period_s
+        if now > mark:  # overslept a whole period: the next mark from now (one count per stall)
+            mark = now + period_s
+    return lateness_summary(late)
+
+
 def reference_floor(scenario: str, n: int, duration_s: float) -> dict[str, float]:
     """Wall time and sim/wall ratio of the in-process reference run of ``scenario`` with n AMs."""
 
@@ -620,6 +663,9 @@ def run(args: argparse.Namespace) -> int:
     if "floor" not in args.skip:
         log("floor: UDP round trip, in-process reference")
         bench["floor"] = {"udp_rtt_us": udp_rtt_us(cfg["udp_pings"]), "reference": {}}
+        if "realtime" not in args.skip:
+            bench["floor"]["timer_lateness_ms"] = timer_lateness_ms(cfg["timer_s"])
+            bench["floor"]["timer_s"] = cfg["timer_s"]
         for n in sorted({n for n, _ in rows["lockstep"]}):
             floors[n] = reference_floor(args.scenario, n, cfg["lockstep_s"])
             bench["floor"]["reference"][str(n)] = floors[n]
