@@ -11,6 +11,7 @@ from loadshare.plant.stats import LoopStats, percentiles
 from loadshare.tools.bench import (
     FULL,
     QUICK,
+    _lockstep_row,
     largest_holding,
     lateness_summary,
     layout_label,
@@ -190,3 +191,16 @@ def test_timer_floor_wakes_once_per_period_never_before_its_mark():
     assert w["min"] >= 0.0  # time.sleep never returns before the mark it slept to
     text = markdown_table({"floor": {"udp_rtt_us": {}, "reference": {}, "timer_lateness_ms": w, "timer_s": 0.2}})
     assert "machine stalls" in text and f"> 10 ms: {w['over_ms']['10']}" in text
+
+
+def test_lockstep_row_cpu_per_step_of_all_processes_and_of_the_plant():
+    res = {"exit_code": 0, "plant_stats": {"realtime_factor": 4.0, "steps": 1000, "stepping_wall_s": 2.5},
+           "summary": {"realtime_factor": 3.5, "agent_hosts": 1, "agents_per_host": [8]},
+           "usage": {"plant": {"cpu_s": 1.0, "wall_s": 2.0, "rss_mb": 80.0},
+                     "agents0": {"cpu_s": 1.5, "wall_s": 2.0, "rss_mb": 90.0},
+                     "machine": {"cpu_s": 3.0, "wall_s": 2.0, "cpu_pct": 150.0}}}
+    row = _lockstep_row(8, "hosted", res, {"realtime_factor": 80.0})
+    # CPU rates 0.5 + 0.75 per wall second over 2.5 s of stepping for 1000 steps
+    assert row["cpu_ms_per_step"] == pytest.approx(1e3 * 1.25 * 2.5 / 1000)
+    assert row["plant_cpu_ms_per_step"] == pytest.approx(1e3 * 0.5 * 2.5 / 1000)
+    assert row["ratio_to_floor"] == pytest.approx(0.05) and row["other_cpu_pct"] == pytest.approx(25.0)

@@ -39,13 +39,17 @@ def test_measure_times_every_operation_on_real_objects():
 
 
 def test_bench_micro_part_sets_the_sum_beside_the_measured_lockstep_row():
-    rows = [{"n": 8, "layout": "hosted", "agents_per_host": [8], "cpu_ms_per_step": 2.5},
+    rows = [{"n": 8, "layout": "hosted", "agents_per_host": [8], "cpu_ms_per_step": 2.5, "plant_cpu_ms_per_step": 1.2},
             {"n": 8, "layout": "per-agent", "agents_per_host": [1] * 8, "cpu_ms_per_step": 9.0}]
     part = micro_part(SCENARIO, rows, number=20)
-    assert part["n"] == 8 and part["measured"] == {"cpu_ms_per_step": 2.5, "layout": "hosted 1×8"}
+    assert part["n"] == 8 and part["measured"] == {"cpu_ms_per_step": 2.5, "layout": "hosted 1×8",
+                                                   "plant_cpu_ms_per_step": 1.2}
     assert part["budget_ms"] == micro.step_budget(part["costs_us"], 8)
     text = markdown_table({"micro": part})
     assert all(what in text for _, _, what in micro.OPERATIONS.values())
     around = 2.5 - part["budget_ms"]["total_ms"]
     assert f"| around the operations (event loops, wake-ups, records, lifecycle) | {around:.3f} |" in text
+    b = part["budget_ms"]
+    assert f"| … of it in the plant: measured 1.200 − operations {b['plant_ms']:.3f} | {1.2 - b['plant_ms']:.3f} |" in text
+    assert f"| … in the agent hosts: measured 1.300 − operations {b['agents_ms']:.3f} | {1.3 - b['agents_ms']:.3f} |" in text
     assert micro_part(SCENARIO, rows[1:], number=20)["measured"] is None  # no hosted row: nothing beside it

@@ -577,6 +577,9 @@ def _lockstep_row(n: int, layout: str, res: dict, floor: dict | None) -> dict[st
         cpu_rate = _ours_cpu_rate(usage)
         row["cpu_ms_per_step"] = 1e3 * cpu_rate * wall / steps
         row["cpu_ms_per_step_per_am"] = row["cpu_ms_per_step"] / n
+        plant = usage.get("plant")
+        if plant and plant.get("wall_s"):
+            row["plant_cpu_ms_per_step"] = 1e3 * plant["cpu_s"] / plant["wall_s"] * wall / steps
         if "machine" in usage:
             row["other_cpu_pct"] = usage["machine"]["cpu_pct"] - 100.0 * cpu_rate
     return row
@@ -622,7 +625,8 @@ def micro_part(scenario: str, lockstep_rows: list[dict], number: int = 2000) -> 
     row = next((r for r in lockstep_rows if r["n"] == n and r.get("layout") == HOSTED
                 and r.get("cpu_ms_per_step") is not None), None)
     return {"n": n, "control_period_s": sc.control_period_s, "costs_us": costs, "budget_ms": micro.step_budget(costs, n),
-            "measured": None if row is None else {"cpu_ms_per_step": row["cpu_ms_per_step"], "layout": layout_label(row)}}
+            "measured": None if row is None else {"cpu_ms_per_step": row["cpu_ms_per_step"], "layout": layout_label(row),
+                                                  "plant_cpu_ms_per_step": row.get("plant_cpu_ms_per_step")}}
 
 
 def _save(out: Path, bench: dict) -> None:

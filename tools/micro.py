@@ -238,7 +238,8 @@ def step_budget(costs: dict[str, float], n: int) -> dict[str, float]:
 
 
 def markdown_table(micro: dict) -> list[str]:
-    """Lines of the micro part's tables (``bench["micro"]``: ``n``, ``costs_us``, ``budget_ms``, ``measured``)."""
+    """Lines of the micro part's tables (``bench["micro"]``: ``n``, ``costs_us``, ``budget_ms``, ``measured``;
+    ``measured["plant_cpu_ms_per_step"]``, when known, splits what goes around the operations by process)."""
     costs, n = micro.get("costs_us", {}), micro.get("n")
     lines = ["| operation [µs per call] | process | per | µs |", "|---|---|---|---|"]
     for key, (proc, unit, what) in OPERATIONS.items():
@@ -254,8 +255,15 @@ def markdown_table(micro: dict) -> list[str]:
         if m:
             lines += [f"| measured in the lockstep row (all processes) | {m['cpu_ms_per_step']:.3f} |",
                       f"| around the operations (event loops, wake-ups, records, lifecycle) | "
-                      f"{m['cpu_ms_per_step'] - b['total_ms']:.3f} |",
-                      f"| 20× real time allows (one {1e3 * micro['control_period_s']:.0f} ms period / 20, wall) | "
-                      f"{1e3 * micro['control_period_s'] / 20:.3f} |"]
+                      f"{m['cpu_ms_per_step'] - b['total_ms']:.3f} |"]
+            plant = m.get("plant_cpu_ms_per_step")
+            if plant is not None:
+                agents = m["cpu_ms_per_step"] - plant
+                lines += [f"| … of it in the plant: measured {plant:.3f} − operations {b['plant_ms']:.3f} | "
+                          f"{plant - b['plant_ms']:.3f} |",
+                          f"| … in the agent hosts: measured {agents:.3f} − operations {b['agents_ms']:.3f} | "
+                          f"{agents - b['agents_ms']:.3f} |"]
+            lines.append(f"| 20× real time allows (one {1e3 * micro['control_period_s']:.0f} ms period / 20, wall) | "
+                         f"{1e3 * micro['control_period_s'] / 20:.3f} |")
     lines.append("")
     return lines
