@@ -244,6 +244,8 @@ class PlantServer:
         self.links: list[_Link] = []
         self.vehicles: list[Vehicle] = []
         self.truth = None
+        self.record_error: str | None = None
+        """Why a record could not be written at exit (the CLI then fails with this line), else None."""
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
         try:
@@ -582,7 +584,11 @@ class PlantServer:
         if self.truth:
             self.truth.close()
         if self.stats_path is not None:
-            self.stats.write(self.stats_path, self.ts, self.sc.steps)
+            try:
+                self.stats.write(self.stats_path, self.ts, self.sc.steps)
+            except OSError as exc:  # e.g. --out removed meanwhile: the sockets are still released below
+                self.record_error = f"cannot write {self.stats_path}: {exc.strerror or exc}"
+                log.error("event=record_error %s", self.record_error)
         for link in self.links:
             try:
                 self.sel.unregister(link.sock)
@@ -676,10 +682,13 @@ def run(args: argparse.Namespace) -> int:
         gc.collect()  # (garbage of the start-up first: frozen, it would stay)
         gc.freeze()
         try:
-            return server.run()
+            code = server.run()
         finally:
             server.close()
             for s, h in old.items():
                 signal.signal(s, h)
+        if server.record_error is not None:
+            raise UserError(server.record_error)
+        return code
     finally:
         events.close()

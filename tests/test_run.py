@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -328,3 +329,24 @@ def test_a_run_into_a_reused_out_directory_reads_only_its_own_events(tmp_path):
     assert s["startup_s"] is not None and 0 < s["startup_s"] < 120, s["startup_s"]
     plant_events = [json.loads(line) for line in (out / "plant.events.jsonl").read_text().splitlines()]
     assert plant_events[0]["event"] == "start" and [e["event"] for e in plant_events].count("gate_open") == 1
+
+
+@integration
+def test_a_run_whose_out_directory_vanishes_ends_with_one_line(tmp_path):
+    sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", tmp_path)
+    out = tmp_path / "out"
+    proc = subprocess.Popen(CLI + ["run", str(sc), "--out", str(out), "--quiet", "--n", "3", "--duration", "20",
+                                   "--no-reference"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    events = out / "plant.events.jsonl"
+    deadline = time.monotonic() + 90
+    while proc.poll() is None and time.monotonic() < deadline:
+        if events.exists() and '"gate_open"' in events.read_text():
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before its swarm was up"
+    shutil.rmtree(out)  # while the swarm flies: the processes keep their open files, new ones fail
+    _, stderr = proc.communicate(timeout=180)
+    lines = stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, (proc.returncode, stderr[-2000:])
+    assert lines[0].startswith(f"loadshare: error: cannot write the run's records into {out}: "), lines[0]
+    assert "run failed: plant exited with status 2" in lines[0]  # the plant could not write its stats either

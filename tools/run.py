@@ -529,7 +529,11 @@ def run(args: argparse.Namespace) -> int:
                 c = bad[0]
                 failure = f"{c.label()} exited with status {c.proc.returncode}; last log lines:\n{c.tail()}"
         startup = swarm.gate_unix - t_start_unix if swarm.gate_unix is not None else None
-        summary = _report(sc, out, swarm, args, wall, startup, interrupted, failure)
+        try:
+            summary = _report(sc, out, swarm, args, wall, startup, interrupted, failure)
+        except OSError as exc:  # e.g. the output directory was removed while the run went on
+            why = f"; run failed: {failure.splitlines()[0]}" if failure else ""
+            raise UserError(f"cannot write the run's records into {out}: {exc.strerror or exc}{why}") from None
     finally:
         for s, h in old.items():
             signal.signal(s, h)
