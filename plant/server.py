@@ -68,9 +68,7 @@ _MAX_DATAGRAM = 1472
 
 _HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 _ATTITUDE_QUATERNION = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
-_LOCAL_POSITION_NED = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
-_SAMPLE = (_LOCAL_POSITION_NED, _ATTITUDE_QUATERNION)
-"""A control step's sample, in this order (position first: a client samples on the attitude)."""
+_SAMPLE = telemetry.SAMPLE_MESSAGES
 _SETPOINT = "SET_POSITION_TARGET_LOCAL_NED"
 
 
@@ -313,7 +311,8 @@ class PlantServer:
                 self._wall_heartbeats(now)
             self._send_pending()
             if now >= self._next_record_flush:
-                self._flush_records(now)
+                self._next_record_flush = now + _RECORD_FLUSH_S
+                self._flush_records()
             if clock.done:
                 break
             self.poll(min(clock.wake_at(now), self._hb_check, self._next_record_flush) - self.wall())
@@ -358,12 +357,11 @@ class PlantServer:
             s = self.plant.state
             self.truth.write(p.experiment_t, s.q, s.omega, s.r, s.v)
 
-    def _flush_records(self, wall: float) -> None:
+    def _flush_records(self) -> None:
         """Push the tlogs, then the truth rows, to the OS (a killed plant's truth never outruns its tlogs);
-        a timer of the loop, so frames received while time stands still reach the files too."""
-        self._next_record_flush = wall + _RECORD_FLUSH_S
+        a timer of the loop, so frames received while time stands still reach the files too, and at exit."""
         for link in self.links:
-            if link.tlog:
+            if link.tlog and not link.tlog.closed:
                 link.tlog.flush()
         if self.truth:
             self.truth.flush()
@@ -578,9 +576,7 @@ class PlantServer:
 
     def close(self) -> None:
         """Flush records and release the sockets."""
-        for link in self.links:  # the tlogs first, as in every flush
-            if link.tlog and not link.tlog.closed:
-                link.tlog.flush()
+        self._flush_records()
         if self.truth:
             self.truth.close()
         if self.stats_path is not None:

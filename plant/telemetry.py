@@ -34,6 +34,7 @@ __all__ = [
     "am_views",
     "build",
     "DEFAULT_RATES_HZ",
+    "SAMPLE_MESSAGES",
     "ONE_SHOT",
     "SENSORS",
 ]
@@ -56,6 +57,9 @@ SENSORS = (
 )
 
 #: Default stream rates [Hz] per message id (sim time).
+#: A control step's sample, in the order it is sent (position first: a client samples on the attitude).
+SAMPLE_MESSAGES = (_ML.MAVLINK_MSG_ID_LOCAL_POSITION_NED, _ML.MAVLINK_MSG_ID_ATTITUDE_QUATERNION)
+
 DEFAULT_RATES_HZ: dict[int, float] = {
     _ML.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
     _ML.MAVLINK_MSG_ID_SYS_STATUS: 5.0,

@@ -556,9 +556,14 @@ def _layout_fields(n: int, layout: str, res: dict) -> dict[str, Any]:
             "agent_rss_mb_per_agent": sum(a["rss_mb"] for a in agents) / n if agents else None}
 
 
+def _cpu_rate(u: dict) -> float:
+    """CPU seconds per wall second of one process's usage over the sampled window (0 without a window)."""
+    return u["cpu_s"] / u["wall_s"] if u.get("wall_s") else 0.0
+
+
 def _ours_cpu_rate(usage: dict) -> float:
     """CPU seconds per wall second of the plant and the agent hosts over the sampled window."""
-    return sum(u["cpu_s"] / u["wall_s"] for r, u in usage.items() if r != "machine" and u.get("wall_s"))
+    return sum(_cpu_rate(u) for r, u in usage.items() if r != "machine")
 
 
 def _lockstep_row(n: int, layout: str, res: dict, floor: dict | None) -> dict[str, Any]:
@@ -577,9 +582,8 @@ def _lockstep_row(n: int, layout: str, res: dict, floor: dict | None) -> dict[st
         cpu_rate = _ours_cpu_rate(usage)
         row["cpu_ms_per_step"] = 1e3 * cpu_rate * wall / steps
         row["cpu_ms_per_step_per_am"] = row["cpu_ms_per_step"] / n
-        plant = usage.get("plant")
-        if plant and plant.get("wall_s"):
-            row["plant_cpu_ms_per_step"] = 1e3 * plant["cpu_s"] / plant["wall_s"] * wall / steps
+        if "plant" in usage:
+            row["plant_cpu_ms_per_step"] = 1e3 * _cpu_rate(usage["plant"]) * wall / steps
         if "machine" in usage:
             row["other_cpu_pct"] = usage["machine"]["cpu_pct"] - 100.0 * cpu_rate
     return row
@@ -665,7 +669,7 @@ def run(args: argparse.Namespace) -> int:
     t_start = time.monotonic()
     floors: dict[int, dict] = {}
     if "floor" not in args.skip:
-        log("floor: UDP round trip, in-process reference")
+        log("floor: UDP round trip, machine stalls (with the real-time part), in-process reference")
         bench["floor"] = {"udp_rtt_us": udp_rtt_us(cfg["udp_pings"]), "reference": {}}
         if "realtime" not in args.skip:
             bench["floor"]["timer_lateness_ms"] = timer_lateness_ms(cfg["timer_s"])

@@ -43,14 +43,14 @@ OPERATIONS: dict[str, tuple[str, str, str]] = {
     "plant_encode_sample": ("plant", "AM", "encode ATTITUDE_QUATERNION + LOCAL_POSITION_NED (telemetry.build, pymavlink send)"),
     "plant_parse_setpoint": ("plant", "AM", "parse a SET_POSITION_TARGET_LOCAL_NED datagram (parse_datagram)"),
     "plant_apply_setpoint": ("plant", "AM", "apply the setpoint (Vehicle.handle: checks, frame conversion)"),
-    "udp_datagram": ("plant", "AM", "one datagram sendto + recvfrom on 127.0.0.1, no wake-up (each side: one per AM)"),
+    "udp_datagram": ("both", "AM", "one datagram sendto + recvfrom on 127.0.0.1, no wake-up (each side: one per AM)"),
     "agent_parse_sample": ("agent", "AM", "parse the sample datagram, two frames (parse_datagram)"),
     "agent_frames": ("agent", "AM", "sample frames: q, ω, R(q), neighbour edges, v_NED = C R u"),
     "agent_control": ("agent", "AM", "control law (AgentController.step)"),
     "agent_bus": ("agent", "AM", "publish own state, delivered to 2 hosted neighbours (Zenoh put, callbacks, Inbox)"),
     "agent_encode_setpoint": ("agent", "AM", "encode SET_POSITION_TARGET_LOCAL_NED (pymavlink send)"),
 }
-"""key → (process, per 'step' or per 'AM', what is timed)."""
+"""key → (process: 'plant', 'agent' or 'both', per 'step' or per 'AM', what is timed)."""
 
 
 def time_call_us(fn: Callable[[], Any], number: int, rounds: int = 7) -> float:
@@ -100,30 +100,25 @@ def measure(sc: Scenario, number: int = 2000) -> dict[str, float]:
     plant_mav = mavlink.MAVLink(sink, srcSystem=1, srcComponent=1)
     veh = Vehicle(0, "px4", plant_mav, sc.control.max_speed_mps)
     build = telemetry.build
-    sample_ids = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION)
 
-    def encode_sample() -> None:
-        for mid in sample_ids:
+    def send_sample() -> bytes:  # what the plant's publish encodes for one vehicle
+        for mid in telemetry.SAMPLE_MESSAGES:
             plant_mav.send(build(plant_mav, mid, veh, views, 0, 0))
-        sink.frames.clear()
+        return sink.take()
 
-    out["plant_encode_sample"] = time_call_us(encode_sample, number)
-    for mid in sample_ids:
-        plant_mav.send(build(plant_mav, mid, veh, views, 0, 0))
-    sample_datagram = sink.take()
+    out["plant_encode_sample"] = time_call_us(send_sample, number)
+    sample_datagram = send_sample()
 
     agent_mav = mavlink.MAVLink(sink, srcSystem=1, srcComponent=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER)
 
-    def encode_setpoint() -> None:
+    def send_setpoint() -> bytes:  # the arguments of MavlinkLink.send_velocity
         agent_mav.set_position_target_local_ned_send(
             0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, VELOCITY_TYPE_MASK, 0.0, 0.0, 0.0, 0.1, -0.2, 0.05,
             0.0, 0.0, 0.0, 0.0, 0.0)
-        sink.frames.clear()
+        return sink.take()
 
-    out["agent_encode_setpoint"] = time_call_us(encode_setpoint, number)
-    agent_mav.set_position_target_local_ned_send(
-        0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, VELOCITY_TYPE_MASK, 0.0, 0.0, 0.0, 0.1, -0.2, 0.05, 0.0, 0.0, 0.0, 0.0, 0.0)
-    setpoint_datagram = sink.take()
+    out["agent_encode_setpoint"] = time_call_us(send_setpoint, number)
+    setpoint_datagram = send_setpoint()
 
     plant_parser = new_parser(1, 1)
     out["plant_parse_setpoint"] = time_call_us(lambda: parse_datagram(plant_parser, setpoint_datagram), number)
@@ -225,12 +220,8 @@ def step_budget(costs: dict[str, float], n: int) -> dict[str, float]:
         c = costs.get(key)
         if c is None:
             continue
-        times = n if unit == "AM" else 1
-        if key == "udp_datagram":
-            per["plant"] += n * c
-            per["agent"] += n * c
-        else:
-            per[proc] += times * c
+        for side in per if proc == "both" else (proc,):
+            per[side] += (n if unit == "AM" else 1) * c
     mav = n * sum(costs.get(k, 0.0) for k in ("plant_encode_sample", "plant_parse_setpoint", "agent_parse_sample",
                                                "agent_encode_setpoint"))
     return {"plant_ms": per["plant"] / 1e3, "agents_ms": per["agent"] / 1e3,
