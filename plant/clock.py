@@ -18,8 +18,31 @@ their own first sample reach their end), ``done``. The gate opens at the first s
 at which every vehicle is active.
 
 **Real time.** Step k is due at base + k·Ts/speed [s wall]; a lag over :data:`OVERRUN_S` is
-dropped (``overrun`` note, base moved). At a due step: publish it, then integrate it to k+1
-with the velocities applied at that moment (so setpoints take effect from the next step).
+dropped (``overrun`` note, base moved). At a due step k+1: integrate the period k → k+1 with the
+velocities applied at that moment, then publish k+1. A setpoint answering sample k that arrived
+within its period is therefore applied to the whole period k, as in lockstep and in the
+in-process reference (stamps aligned); one that missed the period's end (a missed deadline)
+applies from the next period. Before the gate the state stands still (nothing is integrated:
+the experiment starts from exactly the scenario's state) while time runs, unless a vehicle
+needs it (as in lockstep: its applied velocity is not zero without it being controlled by a
+client that answers our samples — the dialect's takeoff, a third-party client's stream).
+
+**Start gate in real time: every vehicle controlled.** Active (armed in OFFBOARD/GUIDED) is not
+enough: a client that takes control only once a HEARTBEAT shows the mode (our agents, as real
+autopilots need) streams lifecycle setpoints until then, and a payload released meanwhile falls
+uncontrolled. From MAVLink alone the plant knows a vehicle is *controlled* once it received
+
+* (causal rule) a setpoint that echoes the stamp (time_boot_ms) of a sample sent on that link
+  *after* the first HEARTBEAT showing the activated mode went out: the client read that
+  HEARTBEAT before the sample on the same socket, so the answer was computed by a client that
+  already controls; or
+* (fallback, third-party clients such as MAVSDK or MAVProxy, whose setpoints echo none of our
+  samples) a setpoint echoing no recent sample (lifecycle stamps ``NOT_A_SAMPLE_MS`` excepted)
+  that arrived :data:`CONTROL_RTT_S` or more after that HEARTBEAT went out: by then a client that
+  waits for the HEARTBEAT has heard it (the round trip of a loopback or LAN link).
+
+The gate opens at the first due step at which every vehicle is controlled (or its link cut),
+``controlled`` note per vehicle (``rule`` echo / round_trip).
 
 **Lockstep.** After publishing step k the clock waits for every *waited* vehicle (active,
 responsive, not paced, link not cut) to answer stamp k (a setpoint stamped with it), then
@@ -96,6 +119,7 @@ __all__ = [
     "RESEND_S",
     "STALL_S",
     "MAX_SLEEP_S",
+    "CONTROL_RTT_S",
 ]
 
 HELD, RUNNING, LINGER, DONE = "held", "running", "linger", "done"
@@ -139,6 +163,13 @@ count that time, since the plant could not hear the answers meanwhile (``stall``
 MAX_SLEEP_S = 0.25
 """Lockstep: while the watchdog waits, the clock asks to be woken at least this often [s wall], so
 a stall of the plant shows as a late wake-up."""
+
+CONTROL_RTT_S = 0.1
+"""Real time: a setpoint that echoes none of our samples counts as control this many wall seconds
+after the vehicle's first HEARTBEAT in the activated mode went out (the fallback of the start gate
+for third-party clients). A bound on a client's round trip on loopback or a LAN: the agents'
+sample → setpoint latency at the plant is p99 7.4 ms, max 11 ms on a loaded 2-core machine
+(``plant_stats.json`` of a real-time paper-nominal run); 0.1 s is ten control periods at 100 Hz."""
 
 _INFO = mavlink.MAV_SEVERITY_INFO
 _WARNING = mavlink.MAV_SEVERITY_WARNING
@@ -284,6 +315,11 @@ class Clock:
         """Vehicle is armed and in OFFBOARD/GUIDED, as the server last noted."""
         self.cut = [False] * n
         """Vehicle's link is cut (fault injection): it cannot answer."""
+        self.controlled = [False] * n
+        """Real time: the vehicle's client controls it (module docstring: the start gate)."""
+        self._active_hb: list[float | None] = [None] * n  # wall time of the first activated HEARTBEAT sent
+        self._control_stamp: list[int | None] = [None] * n  # stamp of the first sample sent after it
+        self._echo_controlled = [False] * n  # controlled by the causal rule (answers our samples)
         self._published = False  # step k published as a control step
         self._ticks = 0  # publishes so far (the stream schedule clock)
         self._next_held_text = now
@@ -350,6 +386,9 @@ class Clock:
         Returns :data:`ANSWER`, :data:`APPLY` or :data:`STALE` (drop it).
         """
         if not self.lockstep:
+            repeat, self._last_stamp[i] = stamp_ms == self._last_stamp[i], stamp_ms
+            if self.active[i] and not self.controlled[i]:
+                self._check_control(i, stamp_ms, repeat, now)
             return APPLY
         active = self.active[i]
         lifecycle = stamp_ms == NOT_A_SAMPLE_MS
@@ -426,11 +465,37 @@ class Clock:
         self._out.append(Text(i, _WARNING, "Lockstep: stamps not echoed, paced in real time"))
         return APPLY
 
+    def _check_control(self, i: int, stamp_ms: int, repeat: bool, now: float) -> None:
+        """Real time: does this setpoint of active vehicle ``i`` show that its client controls it?"""
+        hb = self._active_hb[i]
+        if hb is None or stamp_ms == NOT_A_SAMPLE_MS:
+            return
+        if stamp_ms in self._recent_set and not repeat:  # echoes one of our samples
+            first = self._control_stamp[i]
+            if first is None or stamp_ms < first:
+                return  # answers a sample sent before the activated HEARTBEAT: not proof
+            rule = "echo"
+            self._echo_controlled[i] = True
+        elif now - hb >= CONTROL_RTT_S:
+            rule = "round_trip"
+        else:
+            return
+        self.controlled[i] = True
+        self._out.append(Note("controlled", {"vehicle": i, "t": self.t, "rule": rule,
+                                             "after_heartbeat_s": now - hb}))
+
+    def on_heartbeat(self, i: int, now: float) -> None:
+        """The server sent vehicle ``i``'s HEARTBEAT at wall time ``now`` (its mode as :attr:`active` says)."""
+        if self.active[i] and self._active_hb[i] is None:
+            self._active_hb[i] = now
+
     def on_sample(self, i: int, now: float) -> None:
         """The server sent vehicle ``i`` the current stamp's sample (ATTITUDE_QUATERNION) at ``now``."""
         self._credit[i] = min(self._credit[i] + 1, SAMPLES_IN_FLIGHT)
         self._sample_wall[i] = now
         self._needs_sample.discard(i)
+        if self._active_hb[i] is not None and self._control_stamp[i] is None:
+            self._control_stamp[i] = self.stamp_ms
 
     def resend_sample(self, i: int, now: float) -> bool:
         """Should a service tick at a standing stamp send vehicle ``i`` the sample again?
@@ -452,6 +517,8 @@ class Clock:
             return
         self.active[i] = active
         self.lifecycle[i] = False
+        self.controlled[i] = self._echo_controlled[i] = False  # control is shown anew after each activation
+        self._active_hb[i] = self._control_stamp[i] = None
         if not active:
             self._all_active_since = None
         self._out.append(Note("vehicle_active" if active else "vehicle_inactive", {"vehicle": i, "t": self.t}))
@@ -504,21 +571,22 @@ class Clock:
         if self.phase == LINGER:
             self._linger(now, acts)
             if self.phase == LINGER and not self.lockstep:
-                self._realtime(now, acts)
+                self._realtime(now, acts, fleet)
         elif self.phase != DONE:
-            if self.phase == HELD and all(self.active) and self._gate_ready(now, acts):
-                self._open_gate(now, acts)
-                if self.lockstep:
+            if self.lockstep:
+                if self.phase == HELD and all(self.active) and self._gate_ready(now, acts):
+                    self._open_gate(now, acts)
                     # publish the gate's step; decide on its answers at the next update, after
                     # the server released the payload (which may call forget_answers)
                     self._publish_step(now, acts)
                     return acts
-            if self.phase == HELD:
-                self._held_texts(now, acts)
-            if self.lockstep:
+                if self.phase == HELD:
+                    self._held_texts(now, acts)
                 self._lockstep(now, fleet, acts)
             else:
-                self._realtime(now, acts)
+                if self.phase == HELD:
+                    self._held_texts(now, acts)
+                self._realtime(now, acts, fleet)
         return acts
 
     def wake_at(self, now: float) -> float:
@@ -627,22 +695,33 @@ class Clock:
         # a step taken early (lockstep answers) restarts the cadence from now
         self._last_advance = due if 0.0 <= now - due < self._pace else now
 
-    def _realtime(self, now: float, acts: list) -> None:
+    def _realtime(self, now: float, acts: list, fleet: Fleet) -> None:
         due = self._due()
         if now < due:
             return
         if now - due > OVERRUN_S:
             acts.append(Note("overrun", {"t": self.t, "behind_s": now - due}))
-            self._base_wall, self._base_k = now, self.k
-        ending = self.phase != LINGER
+            self._base_wall, self._base_k = now, self.k + (1 if self._published else 0)
+        if self._published:
+            # the period k → k+1 is over: integrate it with what is applied now (the answers to
+            # sample k that arrived within it); before the gate only while a vehicle needs time
+            if self.phase != HELD or self._time_needed(fleet):
+                acts.append(Advance(self.k, self.phase == HELD))
+            self.k += 1
+            self._published = False
+        if self.phase == HELD and self._controlled_all():
+            self._open_gate(now, acts)  # the state the gate's sample shows is the released one
         self._publish_step(now, acts)
-        if self.phase != LINGER or not ending:
-            # the experiment's last step is not integrated; after it, in real time, the clock
-            # keeps running as a real autopilot's does until every client left (linger)
-            self._advance(now, acts)
+        # after the experiment's last step, the clock keeps running as a real autopilot's does
+        # until every client left (linger); those steps have no truth rows
+
+    def _controlled_all(self) -> bool:
+        """Real time: every vehicle is active and controlled by its client (or its link is cut)."""
+        return all(a and (c or x) for a, c, x in zip(self.active, self.controlled, self.cut, strict=True))
 
     def _due(self) -> float:
-        return self._base_wall + (self.k - self._base_k) * self._pace
+        """Wall time at which the next real-time step is due (the current one if not published yet)."""
+        return self._base_wall + (self.k + (1 if self._published else 0) - self._base_k) * self._pace
 
     def _lockstep(self, now: float, fleet: Fleet, acts: list) -> None:
         if self.phase == HELD:
@@ -695,12 +774,20 @@ class Clock:
         return -math.inf if fast else self._last_advance + self._pace
 
     def _time_needed(self, fleet: Fleet) -> bool:
-        """Before the gate: does some vehicle need time to run (see the module docstring)?"""
+        """Before the gate: does some vehicle need time to run (see the module docstring)?
+
+        Lockstep: a vehicle moving without being an active lockstep vehicle that answered the
+        current stamp, or an active paced one. Real time: a vehicle moving without its client
+        answering our samples since its activation (the causal rule of the gate).
+        """
         if self._paced_active:
             return True
         for i in range(self.n):
-            lockstep_answered = self.active[i] and self.answered[i] and not self.paced[i]
-            if not lockstep_answered and fleet.moving(i):
+            if self.lockstep:
+                waits = self.active[i] and self.answered[i] and not self.paced[i]
+            else:
+                waits = self.active[i] and self._echo_controlled[i]
+            if not waits and fleet.moving(i):
                 return True
         return False
 

@@ -378,6 +378,9 @@ class PlantServer:
         """Integrate one control period with every vehicle's applied velocity."""
         if self.faults is not None and self.faults.delays() and self.clock.gate_k is not None and self.lockstep:
             self._deliver_delayed(a.k - self.clock.gate_k)
+        if not self.lockstep:
+            # real time: the period is over; the answers already in the sockets belong to it
+            self.poll(0.0)
         q = self.plant.state.q
         u = np.array([v.u_applied(q) for v in self.vehicles])
         self.plant.advance(u, self.sc.substeps)
@@ -420,6 +423,8 @@ class PlantServer:
             self._send(i, m)
             if msg_id == _HEARTBEAT:
                 self.last_hb_wall[i] = self.wall()
+                self._note_active(i)  # the clock knows the mode this HEARTBEAT shows
+                self.clock.on_heartbeat(i, self.last_hb_wall[i])
             elif msg_id == _ATTITUDE_QUATERNION:
                 self.stats.on_attitude(i, views.time_boot_ms, self.vehicles[i].active)
                 if views.time_boot_ms == self.clock.stamp_ms:

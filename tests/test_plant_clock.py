@@ -7,6 +7,7 @@ import pytest
 from loadshare.bridge.mav import NOT_A_SAMPLE_MS
 from loadshare.plant.clock import (
     ANSWER,
+    CONTROL_RTT_S,
     APPLY,
     DONE,
     HELD,
@@ -314,23 +315,135 @@ def test_forget_answers_after_a_release_that_changes_the_state():
     assert _of(clock.update(0.003, fleet), Advance)
 
 
-def test_realtime_paces_steps_holds_the_payload_and_ends():
+class RealtimeRunner(Runner):
+    """Drives a real-time clock as the server does: every Publish sends each vehicle its sample; an
+    active vehicle's HEARTBEAT goes out every ``hb_s`` of wall time (the plant's 1 Hz); the 'agents'
+    in ``answer`` echo a sample only once they heard a HEARTBEAT showing their vehicle active
+    (the agents' HEARTBEAT-confirmed mode), before that they stream lifecycle setpoints."""
+
+    def __init__(self, clock: Clock, fleet: FakeFleet, answer=(), hb_s: float = 1.0):
+        super().__init__(clock, fleet)
+        self.answer, self.hb_s = set(answer), hb_s
+        self.next_hb = 0.0
+        self.confirmed: set[int] = set()
+
+    def update(self):
+        clock = self.clock
+        if self.now >= self.next_hb:
+            self.next_hb = self.now + self.hb_s
+            for i in range(clock.n):
+                clock.on_heartbeat(i, self.now)
+                if clock.active[i]:
+                    self.confirmed.add(i)
+                else:
+                    self.confirmed.discard(i)
+        acts = clock.update(self.now, self.fleet)
+        self.acts += acts
+        for a in _of(acts, Publish):
+            for i in range(clock.n):
+                clock.on_sample(i, self.now)
+            for i in sorted(self.answer):
+                stamp = a.stamp_ms if i in self.confirmed else NOT_A_SAMPLE_MS
+                assert clock.on_setpoint(i, stamp, self.now) == APPLY
+        return acts
+
+
+def test_realtime_paces_steps_keeps_the_state_until_every_vehicle_controls_and_ends():
     fleet = FakeFleet(2)
     clock = Clock(2, TS, 50, lockstep=False, speed=2.0, linger_s=0.0)
-    r = Runner(clock, fleet)
+    r = RealtimeRunner(clock, fleet, answer=(0, 1))
     r.run(0.5)
-    # speed 2: a step every 5 ms of wall time; the payload is held before the gate
-    assert len(r.steps()) == pytest.approx(100, abs=1) and all(a.held for a in r.steps())
-    assert clock.on_setpoint(0, 12345, r.now) == APPLY
+    # speed 2: a step every 5 ms of wall time; before the gate time runs, the state stands still
+    assert len(_of(r.acts, Publish)) == pytest.approx(100, abs=1) and not r.steps()
+    fleet.move[1] = True  # moving by itself (a takeoff): the held periods are integrated
+    r.acts = []
+    r.run(0.1)
+    assert len(r.steps()) == pytest.approx(20, abs=1) and all(a.held for a in r.steps())
+    fleet.move[1] = False
     activate(clock, 0, 1)
     r.acts = []
-    r.run(1.0)
+    r.run(1.5)
     gate = _of(r.acts, GateOpen)[0]
-    assert gate.t == pytest.approx(1.0, abs=0.02)
+    # the first HEARTBEAT showing the mode went out at wall 1.0 (sim 2.0): the agents control from then
+    assert gate.wall == pytest.approx(1.0, abs=0.011)
+    assert {n["vehicle"]: n["rule"] for n in _notes(r.acts, "controlled")} == {0: "echo", 1: "echo"}
     pubs = [p for p in _of(r.acts, Publish) if p.experiment_t is not None]
     assert pubs[0].k == gate.k and len(pubs) == 51 and pubs[-1].experiment_t == pytest.approx(0.5)
-    assert len([a for a in r.steps() if not a.held]) == 50
+    released = [a for a in r.steps() if not a.held]
+    assert released[0].k == gate.k and len(released) == 50  # the gate's period first; the last step is the end
     assert _of(r.acts, End) and clock.done
+
+
+def test_realtime_integrates_each_period_at_its_end_with_the_answers_that_came_within_it():
+    fleet = FakeFleet(1)
+    clock = Clock(1, TS, 1000, lockstep=False)
+    r = RealtimeRunner(clock, fleet, answer=(0,))
+    activate(clock, 0)
+    r.run(1.2)
+    assert clock.phase == RUNNING
+    acts = clock.update(r.now + TS, fleet)
+    order = [type(a) for a in acts if isinstance(a, (Advance, Publish))]
+    assert order == [Advance, Publish]  # period k integrated (its answer applied), then sample k+1
+    adv, pub = _of(acts, Advance)[0], _of(acts, Publish)[0]
+    assert pub.k == adv.k + 1
+
+
+def test_realtime_gate_waits_for_an_answer_to_a_sample_sent_after_the_activated_heartbeat():
+    fleet = FakeFleet(2)
+    clock = Clock(2, TS, 100, lockstep=False)
+    clock.update(0.0, fleet)
+    activate(clock, 0, 1)
+    now = 0.0
+    for _ in range(30):  # active, heartbeats not out yet: echoes of samples prove nothing
+        now += TS
+        clock.update(now, fleet)
+        clock.on_sample(0, now)
+        clock.on_sample(1, now)
+        clock.on_setpoint(0, clock.stamp_ms, now)
+        clock.on_setpoint(1, NOT_A_SAMPLE_MS, now)
+    assert clock.phase == HELD and not any(clock.controlled)
+    early = clock.stamp_ms
+    clock.on_heartbeat(0, now)
+    clock.on_heartbeat(1, now)
+    clock.on_setpoint(0, early, now + 0.001)  # the answer to the sample before the heartbeat: not yet
+    for _ in range(30):
+        clock.on_setpoint(1, NOT_A_SAMPLE_MS, now + 0.5)  # lifecycle stamps never count, however late
+    assert not any(clock.controlled)
+    now += TS
+    acts = clock.update(now, fleet)
+    assert not _of(acts, GateOpen)
+    clock.on_sample(0, now)
+    clock.on_sample(1, now)
+    clock.on_setpoint(0, clock.stamp_ms, now + 0.002)
+    assert clock.controlled == [True, False]
+    clock.on_setpoint(1, clock.stamp_ms, now + 0.003)
+    acts = clock.update(now + TS, fleet)
+    assert _of(acts, GateOpen)[0].k == clock.k and _of(acts, Publish)[0].experiment_t == 0.0
+    assert [n["rule"] for n in _notes(acts, "controlled")] == ["echo", "echo"]
+    activate(clock, 1, active=False)  # leaving resets: control is shown anew after the next activation
+    activate(clock, 1)
+    assert clock.controlled == [True, False]
+
+
+@pytest.mark.parametrize("stamps", [[123_456 + 50 * j for j in range(100)], [0] * 100])
+def test_realtime_third_party_client_controls_a_round_trip_after_the_activated_heartbeat(stamps):
+    """MAVSDK / MAVProxy / a plain script: own time_boot_ms (or 0) echoes none of our samples."""
+    fleet = FakeFleet(1)
+    clock = Clock(1, TS, 100, lockstep=False)
+    clock.update(0.0, fleet)
+    activate(clock, 0)
+    clock.on_heartbeat(0, 0.0)
+    now, gate = 0.0, None
+    for stamp in stamps:
+        now += 0.02  # a 50 Hz stream
+        acts = clock.update(now, fleet)
+        clock.on_sample(0, now)
+        clock.on_setpoint(0, stamp, now)
+        gate = gate or (_of(acts, GateOpen) or [None])[0]
+        if not clock.controlled[0]:
+            assert now < CONTROL_RTT_S + 1e-9
+    assert clock.controlled[0] and gate is not None and gate.wall == pytest.approx(CONTROL_RTT_S + 0.02, abs=0.011)
+    assert _notes(clock.update(now, fleet), "controlled") == [] and clock.phase == RUNNING
 
 
 def test_realtime_overrun_drops_the_lag():
@@ -340,7 +453,7 @@ def test_realtime_overrun_drops_the_lag():
     acts = clock.update(2.0, fleet)  # the loop stalled for 2 s
     over = _notes(acts, "overrun")
     assert len(over) == 1 and over[0]["behind_s"] == pytest.approx(1.99)
-    assert len(_of(acts, Advance)) == 1  # no burst of 200 steps
+    assert len(_of(acts, Publish)) == 1 and not _of(acts, Advance)  # no burst of 200 steps (held: no motion)
     assert clock.wake_at(2.0) == pytest.approx(2.0 + TS)
 
 
