@@ -460,7 +460,7 @@ def test_realtime_overrun_drops_the_lag():
 def test_clients_hear_what_the_plant_waits_for():
     fleet = FakeFleet(8)
     clock = Clock(8, TS, 100, lockstep=False, held_text_s=5.0)
-    r = Runner(clock, fleet)
+    r = RealtimeRunner(clock, fleet, answer=range(8))
     activate(clock, 0, 1, 2)
     r.run(12.0)
     texts = _of(r.acts, Text)
@@ -468,8 +468,11 @@ def test_clients_hear_what_the_plant_waits_for():
     assert to_all[-1] == "payload held: 3 of 8 vehicles active" and 3 <= len(to_all) <= 4  # every 5 s
     assert [t.vehicle for t in texts if t.vehicle is not None] == [0, 1, 2]  # on becoming active
     assert all(len(t.text) <= 50 for t in texts)  # one STATUSTEXT each
+    r.run(0.5)
     activate(clock, *range(3, 8))
     r.run(0.1)
+    assert clock.phase == HELD  # active, but their agents take control at the next HEARTBEAT
+    r.run(1.0)
     assert clock.phase == RUNNING
     assert any(t.vehicle is None and "released" in t.text for t in _of(r.acts, Text))
 
