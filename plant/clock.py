@@ -22,8 +22,8 @@ dropped (``overrun`` note, base moved). At a due step k+1: integrate the period 
 velocities applied at that moment, then publish k+1. A setpoint answering sample k that arrived
 within its period is therefore applied to the whole period k, as in lockstep and in the
 in-process reference (stamps aligned); one that missed the period's end (a missed deadline)
-applies from the next period. Before the gate the state stands still (nothing is integrated:
-the experiment starts from exactly the scenario's state) while time runs, unless a vehicle
+applies from the next period. Before the gate of a payload the state stands still (nothing is
+integrated: the experiment starts from exactly the scenario's state) while time runs, unless a vehicle
 needs it (as in lockstep: its applied velocity is not zero without it being controlled by a
 client that answers our samples — the dialect's takeoff, a third-party client's stream).
 
@@ -704,8 +704,8 @@ class Clock:
             self._base_wall, self._base_k = now, self.k + (1 if self._published else 0)
         if self._published:
             # the period k → k+1 is over: integrate it with what is applied now (the answers to
-            # sample k that arrived within it); before the gate only while a vehicle needs time
-            if self.phase != HELD or self._time_needed(fleet):
+            # sample k that arrived within it); a held payload's swarm only while a vehicle needs time
+            if self.phase != HELD or not self.payload or self._time_needed(fleet):
                 acts.append(Advance(self.k, self.phase == HELD))
             self.k += 1
             self._published = False
