@@ -8,8 +8,14 @@ setpoint had not arrived when the next step's attitude went out is a missed dead
 loop runs: from the ``loop`` mark, the first moment after the gate at which every active
 vehicle's client has answered a sample — before it, a client still confirming its mode streams
 lifecycle setpoints, which answer no sample and are no deadline; a client that never answers
-keeps the window from starting, so its run does not hold). At exit the plant writes the summary
-to ``plant_stats.json`` in its ``--out`` directory.
+keeps the window from starting, so its run does not hold). Those are the *steady-state*
+deadlines (``missed_deadlines``, ``missed_per_vehicle``, ``deadlines_per_vehicle``).
+
+The *start-up* deadlines are counted apart, per vehicle (``startup_missed_per_vehicle``,
+``startup_deadlines_per_vehicle``): from the vehicle's first answer to a sample while it is
+active (its client controls it) until the ``loop`` mark — the time in which some but not every
+agent controls, before and just after the start gate. At exit the plant writes the summary to
+``plant_stats.json`` in its ``--out`` directory.
 """
 
 from __future__ import annotations
@@ -58,6 +64,17 @@ class LoopStats:
         self.latency_s = array("d")
         """Telemetry-to-setpoint latencies [s wall] of active vehicles."""
         self.missed = [0] * n
+        """Steady-state missed deadlines per vehicle (from the ``loop`` mark)."""
+        self.deadlines = [0] * n
+        """Steady-state deadlines per vehicle (samples sent to it while active in the window)."""
+        self.startup_missed = [0] * n
+        """Start-up missed deadlines per vehicle (it answers samples, not every vehicle does yet)."""
+        self.startup_deadlines = [0] * n
+        """Start-up deadlines per vehicle."""
+        self.answering = [False] * n
+        """Vehicle answered a sample while active (its client controls it), at any time."""
+        self.ended = False
+        """The ``end`` or ``leaving`` mark passed: no deadline counts any more."""
         self.in_loop = [False] * n
         """Vehicle answered a sample inside the measured window."""
         self.active = [False] * n
@@ -76,8 +93,13 @@ class LoopStats:
         """Vehicle ``i`` sent the ATTITUDE_QUATERNION stamped ``stamp_ms`` [ms]."""
         if stamp_ms == self.sent_stamp[i] and self.pending[i]:
             return  # a repeat (lockstep gate: stamp 0 is sent every tick) keeps the first send time
-        if self.pending[i] and active and self.counting and self.looping:
-            self.missed[i] += 1
+        if active and self.active[i] and not self.ended:  # the previous sample's deadline is due now
+            if self.counting and self.looping:
+                self.deadlines[i] += 1
+                self.missed[i] += self.pending[i]
+            elif self.answering[i] and not self.looping:
+                self.startup_deadlines[i] += 1
+                self.startup_missed[i] += self.pending[i]
         self.active[i] = active
         self.sent_stamp[i] = stamp_ms
         self.sent_wall[i] = time.monotonic() if now is None else now
@@ -91,6 +113,7 @@ class LoopStats:
             self.mark("leaving")
         if self.pending[i] and stamp_ms == self.sent_stamp[i]:
             self.pending[i] = False
+            self.answering[i] = True
             if self.counting:
                 self.latency_s.append((time.monotonic() if now is None else now) - self.sent_wall[i])
                 if not self.in_loop[i]:
@@ -107,6 +130,7 @@ class LoopStats:
             self.counting = True
         elif name in ("end", "leaving"):
             self.counting = False
+            self.ended = True
 
     def summary(self, ts: float, steps_done: int) -> dict:
         """JSON-ready summary; latencies in ms."""
@@ -116,6 +140,9 @@ class LoopStats:
             "latency_ms": lat,
             "missed_deadlines": int(sum(self.missed)),
             "missed_per_vehicle": list(self.missed),
+            "deadlines_per_vehicle": list(self.deadlines),
+            "startup_missed_per_vehicle": list(self.startup_missed),
+            "startup_deadlines_per_vehicle": list(self.startup_deadlines),
             "control_period_s": ts,
             "steps": steps_done,
             "cpu_user_s": ru.ru_utime,

@@ -145,8 +145,36 @@ def test_loop_stats_latency_and_missed_deadline():
     s.on_attitude(1, 50, active=True, now=1.05)
     s.on_attitude(1, 60, active=True, now=1.06)
     assert s.missed == [0, 1] and "leaving" in s.marks
+    assert s.deadlines == [0, 2] and s.startup_missed == [0, 0]
     summary = s.summary(0.01, 6)
+    assert summary["missed_per_vehicle"] == [0, 1] and summary["deadlines_per_vehicle"] == [0, 2]
     assert summary["loop_after_gate_s"] >= 0 and summary["deadline_window_s"] >= 0
+
+
+def test_loop_stats_count_start_up_deadlines_apart_per_vehicle():
+    """Start-up: a vehicle answers samples (controls) while another does not yet; steady: all do."""
+    s = LoopStats(2)
+    s.on_attitude(0, 0, active=True, now=0.00)
+    s.on_attitude(0, 10, active=True, now=0.01)  # vehicle 0 has not answered yet: no deadline of it
+    s.on_setpoint(0, 10, now=0.012)  # vehicle 0 controls (before the gate)
+    s.on_attitude(0, 20, active=True, now=0.02)  # 10 answered in time: a start-up deadline met
+    s.on_attitude(0, 30, active=True, now=0.03)  # 20 unanswered: a start-up miss
+    s.on_attitude(1, 30, active=True, now=0.03)
+    assert s.startup_missed == [1, 0] and s.startup_deadlines == [2, 0]
+    s.mark("gate_open")
+    s.on_setpoint(0, 30, now=0.031)
+    s.on_setpoint(1, 30, now=0.032)  # every vehicle controls: the steady state begins
+    assert s.looping
+    s.on_attitude(0, 40, active=True, now=0.04)
+    s.on_attitude(1, 40, active=True, now=0.04)
+    s.on_attitude(0, 50, active=True, now=0.05)  # 40 unanswered: a steady-state miss
+    s.on_attitude(1, 50, active=True, now=0.05)  # (the loop mark's stamp counts as met)
+    assert s.missed == [1, 1] and s.deadlines == [2, 2] and s.startup_missed == [1, 0]
+    s.mark("end")
+    s.on_attitude(0, 60, active=True, now=0.06)
+    out = s.summary(0.01, 5)
+    assert out["startup_missed_per_vehicle"] == [1, 0] and out["startup_deadlines_per_vehicle"] == [2, 0]
+    assert out["missed_per_vehicle"] == [1, 1] and out["missed_deadlines"] == 2
 
 
 def test_loop_stats_a_client_that_never_answers_keeps_the_window_from_starting():
