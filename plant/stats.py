@@ -148,6 +148,7 @@ class LoopStats:
             "cpu_user_s": ru.ru_utime,
             "cpu_system_s": ru.ru_stime,
             "max_rss_kb": ru.ru_maxrss,
+            "marks_monotonic_s": dict(self.marks),
         }
         last = self.marks.get("leaving", self.marks.get("end"))
         last = time.monotonic() if last is None else last  # end of the measured window

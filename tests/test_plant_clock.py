@@ -7,8 +7,8 @@ import pytest
 from loadshare.bridge.mav import NOT_A_SAMPLE_MS
 from loadshare.plant.clock import (
     ANSWER,
-    CONTROL_RTT_S,
     APPLY,
+    CONTROL_RTT_S,
     DONE,
     HELD,
     LINGER,

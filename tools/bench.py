@@ -5,8 +5,8 @@ One invocation measures, on the machine it runs on:
 1. **floor** — the in-process reference run (:func:`loadshare.tools.reference.run_reference`)
    of the scenario for every n (sim/wall ratio), a raw UDP loopback round trip between
    two Python processes (p50/p99) and the machine's own stalls: how late a lone process that
-   sleeps to every 10 ms mark wakes up (:func:`timer_lateness_ms`; a stall longer than a
-   period misses a deadline whatever the swarm does);
+   sleeps to every 10 ms mark wakes up (:func:`loadshare.tools.stalls.timer_lateness_ms`; a
+   stall longer than a period misses a deadline whatever the swarm does);
 2. **lockstep** — ``loadshare run --lockstep`` for every n: sim/wall ratio of the stepping
    phase (the plant's ``plant_stats.json``; the run's own ``realtime_factor`` includes the
    stop) and its ratio to the in-process floor of the same n, CPU per control step;
@@ -59,6 +59,7 @@ from loadshare.plant.stats import percentiles
 from loadshare.tools import micro
 from loadshare.tools.reference import run_reference
 from loadshare.tools.scenario_text import with_keys
+from loadshare.tools.stalls import TIMER_PERIOD_S, lateness_summary, lateness_text, timer_lateness_ms
 
 __all__ = [
     "add_arguments", "run", "parse_proc_stat", "parse_proc_status", "neighbour_latencies_ms",
@@ -210,10 +211,8 @@ def markdown_table(bench: dict) -> str:
                   f"| UDP loopback round trip, two processes, p50 / p99 [µs] | {_fmt(u.get('p50'), 0)} / {_fmt(u.get('p99'), 0)} |"]
         w = fl.get("timer_lateness_ms")
         if w:
-            over = ", ".join(f"> {t} ms: {c}" for t, c in w["over_ms"].items())
             lines.append(f"| machine stalls: a lone process waking every {1e3 * TIMER_PERIOD_S:g} ms for {_fmt(fl.get('timer_s'), 0)} s, "
-                         f"lateness p50 / p99 / p99.9 / max [ms] (wake-ups later than …) | {_fmt(w.get('p50'), 3)} / "
-                         f"{_fmt(w.get('p99'), 3)} / {_fmt(w.get('p99.9'), 3)} / {_fmt(w.get('max'))} ({over}) |")
+                         f"lateness p50 / p99 / p99.9 / max [ms] (wake-ups later than …) | {lateness_text(w)} |")
         for n, r in sorted(fl.get("reference", {}).items(), key=lambda kv: int(kv[0])):
             lines.append(f"| in-process reference n = {n}: sim/wall | {_fmt(r.get('realtime_factor'))} |")
         lines.append("")
@@ -454,39 +453,6 @@ def udp_rtt_us(pings: int) -> dict[str, float | None]:
         except subprocess.TimeoutExpired:
             child.kill()
             child.wait()
-
-
-TIMER_PERIOD_S = 0.01
-"""Period of the timer floor: the 100 Hz control period."""
-LATE_MS = (2.0, 5.0, 10.0)
-"""Lateness thresholds [ms] counted by :func:`lateness_summary`."""
-
-
-def lateness_summary(late_ms) -> dict[str, Any]:
-    """min / p50 / p99 / p99.9 / max of wake-up lateness [ms] and the counts later than each of :data:`LATE_MS`."""
-    out: dict[str, Any] = percentiles(late_ms, (50.0, 99.0, 99.9))
-    out["min"] = min(late_ms) if len(late_ms) else None
-    out["over_ms"] = {f"{t:g}": sum(1 for x in late_ms if x > t) for t in LATE_MS}
-    return out
-
-
-def timer_lateness_ms(duration_s: float, period_s: float = TIMER_PERIOD_S) -> dict[str, Any]:
-    """How late this process wakes from ``time.sleep`` to each ``period_s`` mark over ``duration_s``.
-
-    Nothing else of the bench runs meanwhile: the figures are the machine's own scheduling stalls
-    (a virtual machine's vCPU descheduled, other tenants), the floor under any real-time row.
-    """
-    late: list[float] = []
-    t_end = time.monotonic() + duration_s
-    mark = time.monotonic() + period_s
-    while mark < t_end:
-        time.sleep(max(0.0, mark - time.monotonic()))
-        now = time.monotonic()
-        late.append(1e3 * (now - mark))
-        mark += period_s
-        if now > mark:  # overslept a whole period: the next mark from now (one count per stall)
-            mark = now + period_s
-    return lateness_summary(late)
 
 
 def reference_floor(scenario: str, n: int, duration_s: float) -> dict[str, float]:
