@@ -17,6 +17,10 @@ Metric keys (units in the names or below):
 ``converged``                attitude and formation settled and the centroid within 1e-3 m of the COM
 
 A time that never settles (the condition fails at the last sample) is ``None``.
+
+:func:`fidelity` says whether a real-time run matches the in-process reference within what real
+time costs (:data:`FIDELITY_KEYS` within :data:`FIDELITY_REL` of the reference's,
+max |Δq| ≤ :data:`FIDELITY_MAX_DQ`, no steady attitude offset: :data:`STEADY_OFFSET_RAD`).
 """
 
 from __future__ import annotations
@@ -37,6 +41,11 @@ __all__ = [
     "settle_time",
     "summarize",
     "deviation",
+    "fidelity",
+    "FIDELITY_KEYS",
+    "FIDELITY_REL",
+    "FIDELITY_MAX_DQ",
+    "STEADY_OFFSET_RAD",
 ]
 
 METRIC_KEYS = (
@@ -52,6 +61,17 @@ METRIC_KEYS = (
 )
 
 CENTROID_TOL_M = 1e-3
+
+FIDELITY_KEYS = ("max_abs_omega_y", "omega_track_10pct_s", "attitude_settle_s", "formation_settle_s")
+"""Metrics a real-time run must reproduce within :data:`FIDELITY_REL` of the reference's (issue 19)."""
+FIDELITY_REL = 0.10
+"""Relative tolerance of :data:`FIDELITY_KEYS` against the reference (what real time may cost)."""
+FIDELITY_MAX_DQ = 0.02
+"""Largest max |Δq| against the reference of a faithful real-time run."""
+STEADY_OFFSET_RAD = 1e-4
+"""Attitude error [rad] a run may keep at its end above the reference's (plus 10 % of the reference's):
+the 1.5e-3 rad that once stayed for ten minutes of a real-time run fails it, the 20-s real-time paper
+runs of the faithful plant end within 6.2e-5 rad of the reference on a loaded 2-core machine."""
 
 
 def _q_error(q: np.ndarray, q_d: np.ndarray) -> np.ndarray:
@@ -140,3 +160,51 @@ def deviation(tr: Trajectory, ref: Trajectory) -> dict[str, float]:
         "max_abs_dr_m": float(np.abs(tr.r[a] - ref.r[b]).max()),
         "samples_compared": int(len(pairs)),
     }
+
+
+def fidelity(run: dict[str, Any], reference: dict[str, Any], tr: Trajectory, ref: Trajectory,
+             sc: Scenario) -> dict[str, Any]:
+    """Does a run match the reference within real time's bounds? ``realtime_fidelity`` of summary.json.
+
+    Parameters
+    ----------
+    run, reference : dict
+        :func:`summarize` of the run and of the reference.
+    tr, ref : Trajectory
+        Their trajectories (for max |Δq| and the final attitude errors).
+    sc : Scenario
+        The scenario.
+
+    Returns
+    -------
+    dict
+        ``within_bounds`` (bool), ``problems`` (one line each), ``checks`` (per check: run,
+        reference / bound, ok) and ``bounds`` (the tolerances used).
+    """
+    checks: dict[str, dict[str, Any]] = {}
+    for k in FIDELITY_KEYS:
+        a, b = run.get(k), reference.get(k)
+        if a is None or b is None:
+            ok = a is None and b is None
+        else:
+            ok = abs(a - b) <= FIDELITY_REL * abs(b) + 1e-12
+        checks[k] = {"run": a, "reference": b, "ok": bool(ok)}
+    dq = deviation(tr, ref)["max_abs_dq"]
+    checks["max_abs_dq"] = {"run": dq, "bound": FIDELITY_MAX_DQ, "ok": bool(dq <= FIDELITY_MAX_DQ)}
+    theta, theta_ref = float(attitude_errors(tr, sc)[-1]), float(attitude_errors(ref, sc)[min(len(ref.t), len(tr.t)) - 1])
+    bound = theta_ref * (1.0 + FIDELITY_REL) + STEADY_OFFSET_RAD
+    checks["final_attitude_error_rad"] = {"run": theta, "reference": theta_ref, "bound": bound, "ok": bool(theta <= bound)}
+    problems = []
+    for k, c in checks.items():
+        if c["ok"]:
+            continue
+        if "reference" in c and k in FIDELITY_KEYS:
+            problems.append(f"{k} = {_num(c['run'])} is not within {FIDELITY_REL:.0%} of the reference's {_num(c['reference'])}")
+        else:
+            problems.append(f"{k} = {_num(c['run'])} exceeds {_num(c['bound'])}")
+    return {"within_bounds": not problems, "problems": problems, "checks": checks,
+            "bounds": {"relative": FIDELITY_REL, "max_abs_dq": FIDELITY_MAX_DQ, "steady_offset_rad": STEADY_OFFSET_RAD}}
+
+
+def _num(v: Any) -> str:
+    return "never" if v is None else f"{v:.4g}"

@@ -19,6 +19,7 @@ from loadshare.bridge.records import load_truth
 from loadshare.bridge.scenario import Scenario, load_scenario
 from loadshare.tools.metrics import METRIC_KEYS
 from loadshare.tools.plots import render_all
+from loadshare.tools.stalls import TIMER_PERIOD_S, lateness_text
 
 __all__ = [
     "metrics_table",
@@ -26,6 +27,7 @@ __all__ = [
     "save_scenario",
     "load_run_scenario",
     "write_report",
+    "deadlines_table",
     "add_plot_arguments",
     "run_plot",
     "add_summary_arguments",
@@ -100,11 +102,23 @@ def write_report(run_dir: Path, summary: dict[str, Any], reference: dict[str, An
     lines = [f"# {summary.get('scenario')} — {summary.get('mode')} run", ""]
     lines.append(metrics_table(summary, reference, markdown=True))
     lines.append("")
+    fid = summary.get("realtime_fidelity")
+    if fid:
+        if fid.get("within_bounds"):
+            lines += ["Real time matches the in-process reference within real time's bounds "
+                      f"(metrics within {fid['bounds']['relative']:.0%}, max |Δq| ≤ {fid['bounds']['max_abs_dq']:g}, "
+                      "no steady attitude offset).", ""]
+        else:
+            lines += ["**Warning: this real-time run deviates from the in-process reference beyond real time's "
+                      "bounds** — read its metrics with the deadlines and machine stalls below:", ""]
+            lines += [f"- {p}" for p in fid.get("problems", [])]
+            lines.append("")
     dev = summary.get("deviation_from_reference")
     if dev:
         lines += ["## Deviation from the in-process reference", ""]
         lines += [f"- {k}: {format_value(v)}" for k, v in dev.items()]
         lines.append("")
+    lines += deadlines_table(summary)
     extra = {k: summary[k] for k in ("mode", "wall_s", "realtime_factor", "startup_s", "agent_hosts", "agents_per_host",
                                      "interrupted") if k in summary}
     if extra:
@@ -113,6 +127,32 @@ def write_report(run_dir: Path, summary: dict[str, Any], reference: dict[str, An
     path = run_dir / "report.md"
     path.write_text("\n".join(lines))
     return path
+
+
+def deadlines_table(summary: dict[str, Any]) -> list[str]:
+    """report.md lines: missed deadlines per window and vehicle next to the machine-stall probe of the run."""
+    dl = summary.get("deadlines")
+    if not dl:
+        return []
+    probe = summary.get("stall_probe") or {}
+    period = probe.get("period_s", TIMER_PERIOD_S)
+    lines = ["## Deadlines and machine stalls", "",
+             "A deadline: a vehicle's setpoint answering a sample must arrive before the next sample goes out. "
+             "Start-up: some but not every vehicle's client controls; steady state: every one does, to the end. "
+             f"Machine stalls: a lone process beside the swarm waking every {1e3 * period:g} ms "
+             "(as `loadshare bench` probes them).", "",
+             "| window | missed / deadlines | missed fraction | missed per vehicle | stall probe: lateness p50 / p99 / "
+             "p99.9 / max [ms] (wake-ups later than …) | probe wall [s] |",
+             "|---|---|---|---|---|---|"]
+    for key, name in (("startup", "start-up"), ("steady", "steady state")):
+        w = dl.get(key) or {}
+        frac = w.get("missed_fraction")
+        p = probe.get(key)
+        lines.append(f"| {name} | {w.get('missed', '–')} / {w.get('deadlines', '–')} | "
+                     f"{'–' if frac is None else f'{frac:.2%}'} | {w.get('missed_per_vehicle', '–')} | "
+                     f"{lateness_text(p) if p else '–'} | {format_value(p.get('wall_s')) if p else '–'} |")
+    lines.append("")
+    return lines
 
 
 def add_plot_arguments(p: argparse.ArgumentParser) -> None:

@@ -13,7 +13,12 @@ then writes into ``--out DIR``:
   ``agents`` (each agent's summary counters), ``agent_hosts`` / ``agents_per_host`` /
   ``agent_host_ids`` / ``cpu_pinning`` (the layout that ran), ``deviation_from_reference`` and
   ``reference_metrics`` (the in-process reference of the same scenario, computed in the
-  same invocation), ``interrupted``;
+  same invocation), ``interrupted``; ``deadlines`` (missed deadlines per vehicle, start-up —
+  some but not every agent controls — and steady state, from the plant's ``plant_stats.json``)
+  and, in real time, ``stall_probe`` (the machine's own stalls in the same windows: a lone
+  process beside the swarm, :mod:`loadshare.tools.stalls`, recorded to ``stall_probe.npy``)
+  and ``realtime_fidelity`` (:func:`loadshare.tools.metrics.fidelity`: the metrics within
+  real time's bounds of the reference's, flagged in report.md when not);
 * ``truth.csv`` (the plant's ground truth), ``vehicle{i}.tlog`` (one per vehicle
   link), ``plant.log`` and ``agents{k}.log`` (human-readable logs), ``plant.events.jsonl``
   and ``agents{k}.events.jsonl`` (the processes' structured events, which is all this
@@ -54,13 +59,15 @@ from loadshare.bridge.records import Trajectory, load_truth
 from loadshare.bridge.scenario import Scenario, add_override_arguments, scenario_from_args
 from loadshare.bridge.signing import SigningKeyError, key_for
 from loadshare.tools.faults import FaultDirector
-from loadshare.tools.metrics import attitude_errors, deviation, edge_errors, summarize
+from loadshare.tools.metrics import attitude_errors, deviation, edge_errors, fidelity, summarize
 from loadshare.tools.plots import render_all
 from loadshare.tools.reference import run_reference
 from loadshare.tools.reference_cli import write_summary
 from loadshare.tools.report import metrics_table, save_scenario, write_report
+from loadshare.tools.stalls import TIMER_PERIOD_S, window_summary
 
-__all__ = ["add_arguments", "run", "Swarm", "default_agent_hosts", "plan_agent_hosts", "vehicle_counters"]
+__all__ = ["add_arguments", "run", "Swarm", "default_agent_hosts", "plan_agent_hosts", "vehicle_counters",
+           "deadline_figures"]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -327,6 +334,9 @@ class Swarm:
         """One line per agent that exited with an error (from its ``exit`` / ``lifecycle_failed`` events)."""
         self.director = FaultDirector(self)
         """Kill/restart faults (tools/faults.py)."""
+        self.probe: subprocess.Popen | None = None
+        """Real time: the machine-stall probe beside the swarm (tools/stalls.py), recording to :attr:`probe_path`."""
+        self.probe_path = out / "stall_probe.npy"
 
     def _overrides(self) -> list[str]:
         a = self.args
@@ -372,7 +382,12 @@ class Swarm:
         return Child(name, proc, log_path, log, EventReader(events), agents)
 
     def start(self) -> None:
-        """Start the plant, then every agent host process."""
+        """Start the plant, then every agent host process (real time: the stall probe first)."""
+        if not self.args.lockstep:
+            self.probe_path.unlink(missing_ok=True)  # one of an earlier run in a reused --out is not this run's
+            self.probe = subprocess.Popen([sys.executable, "-m", "loadshare.tools.stalls", str(self.probe_path)],
+                                          stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                          start_new_session=True, preexec_fn=_die_with_parent)
         events = self.out / "plant.events.jsonl"
         plant_argv = ([sys.executable, "-m", "loadshare.tools.cli", "plant", self.file, self._mode(), "--out", str(self.out),
                        "--events", str(events)] + self._overrides())
@@ -438,6 +453,13 @@ class Swarm:
                 except subprocess.TimeoutExpired:
                     c.proc.kill()
                     c.proc.wait()
+        if self.probe is not None and self.probe.poll() is None:
+            self.probe.send_signal(signal.SIGTERM)  # it writes its record and exits
+            try:
+                self.probe.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                self.probe.kill()
+                self.probe.wait()
         for c in self.children + self.retired:
             c.log.close()
             c.events.poll()
@@ -600,6 +622,44 @@ def _follow(swarm: Swarm, tail: TruthTail, progress: Progress, args: argparse.Na
             return f"simulated time stopped at t = {last_t:.3f} s for {args.stall_timeout:g} s; plant log tail:\n" + (swarm.plant.tail() if swarm.plant else "")
 
 
+def deadline_figures(plant_stats: Path, probe: Path | None) -> dict[str, Any]:
+    """``deadlines`` and ``stall_probe`` of summary.json from the plant's ``plant_stats.json`` and the probe's record.
+
+    ``deadlines``: per window (``startup``: some but not every vehicle's client answers samples;
+    ``steady``: every one does, until the end) the missed deadlines and the deadlines per vehicle,
+    their sums and the missed fraction. ``stall_probe`` (real time): the machine-stall probe's
+    wake-up lateness [ms] in the same windows (start-up: from the run's start to the plant's
+    ``loop`` mark; steady: from it to the end of the deadline window). Empty when the plant left
+    no stats.
+    """
+    try:
+        ps = json.loads(plant_stats.read_text())
+    except (OSError, ValueError):
+        return {}
+    out: dict[str, Any] = {}
+
+    def window(missed: list[int], deadlines: list[int]) -> dict[str, Any]:
+        m, d = int(sum(missed)), int(sum(deadlines))
+        return {"missed": m, "deadlines": d, "missed_fraction": m / d if d else None,
+                "missed_per_vehicle": list(missed), "deadlines_per_vehicle": list(deadlines)}
+
+    if "startup_missed_per_vehicle" in ps:
+        out["deadlines"] = {
+            "control_period_s": ps.get("control_period_s"),
+            "startup": window(ps["startup_missed_per_vehicle"], ps["startup_deadlines_per_vehicle"]),
+            "steady": window(ps["missed_per_vehicle"], ps["deadlines_per_vehicle"]),
+        }
+    if probe is not None:
+        marks = ps.get("marks_monotonic_s") or {}
+        loop = marks.get("loop")
+        last = marks.get("leaving", marks.get("end"))
+        startup = window_summary(probe, None, loop)
+        steady = window_summary(probe, loop, last) if loop is not None else None
+        if startup is not None:
+            out["stall_probe"] = {"period_s": TIMER_PERIOD_S, "startup": startup, "steady": steady}
+    return out
+
+
 def _report(sc: Scenario, out: Path, swarm: Swarm, args: argparse.Namespace, wall: float, startup_s: float | None,
             interrupted: bool, failure: str | None) -> dict[str, Any] | None:
     """Summary, figures and report from whatever the run left."""
@@ -630,12 +690,15 @@ def _report(sc: Scenario, out: Path, swarm: Swarm, args: argparse.Namespace, wal
     }
     if swarm.director.active:
         extra["faults"] = swarm.director.summary(tr, sc, swarm.plant_events("mode"))
+    extra.update(deadline_figures(out / "plant_stats.json", swarm.probe_path if swarm.probe is not None else None))
     ref_metrics = None
     if not args.no_reference:
         ref = run_reference(sc)
         extra["deviation_from_reference"] = deviation(tr, ref)
         ref_metrics = summarize(ref, sc)
         extra["reference_metrics"] = ref_metrics
+        if not args.lockstep:
+            extra["realtime_fidelity"] = fidelity(summarize(tr, sc), ref_metrics, tr, ref, sc)
     summary = write_summary(out, sc, tr, extra)
     render_all(tr, sc, out)
     write_report(out, summary, ref_metrics)
