@@ -67,7 +67,7 @@ from loadshare.tools.report import metrics_table, save_scenario, write_report
 from loadshare.tools.stalls import TIMER_PERIOD_S, window_summary
 
 __all__ = ["add_arguments", "run", "Swarm", "default_agent_hosts", "plan_agent_hosts", "vehicle_counters",
-           "deadline_figures"]
+           "deadline_figures", "REALTIME_WAIT_PERIODS"]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -94,7 +94,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="pin the plant to the first core and each agent host's loop to one of the others (Linux; real "
                         "time: lower median latency, the processes no longer wait for each other's core)")
     p.add_argument("--agent-arg", action="append", default=[], metavar="ARG",
-                   help="extra argument for every agent process (repeatable; e.g. --agent-arg=--realtime-wait=0)")
+                   help="extra argument for every agent process (repeatable; e.g. --agent-arg=--realtime-wait=0: "
+                        f"the freshest neighbour states at once instead of a same-stamp wait of {REALTIME_WAIT_PERIODS:g} "
+                        "periods in real time)")
+
+
+REALTIME_WAIT_PERIODS = 0.5
+"""Real time: bound of the agents' same-stamp neighbour wait [control periods] (``loadshare agent
+--realtime-wait``). Every vehicle of our plant shares one clock, so the neighbours' messages of a
+sample's stamp do come; an agent that took the freshest ones at once (``--realtime-wait 0``) sees a
+neighbour processed after it one period old, and that lag alone keeps the paper's payload at a
+steady attitude offset (5e-5 rad at 60 s, loaded 2-core machine; an in-process loop with the
+same lag gives 5.4e-5 rad; docs/operations.md). With the wait a real-time paper run ends at the
+reference's attitude (1.1e-7 rad after 30 s, max |Δq| 1.2e-6)."""
 
 
 def default_agent_hosts(n: int, cpus: int | None, realtime: bool = False, pinned: bool = False) -> int:
@@ -356,9 +368,10 @@ class Swarm:
 
     def agent_argv(self, ids: Sequence[int], events: Path) -> list[str]:
         """Command line of an agent host process for agents ``ids`` writing its events to ``events``."""
+        wait = [] if self.args.lockstep else [f"--realtime-wait={REALTIME_WAIT_PERIODS:g}"]  # --agent-arg overrides it
         argv = ([sys.executable, "-m", "loadshare.tools.cli", "agent"] + [x for i in ids for x in ("--id", str(i))]
                 + ["--scenario", self.file, self._mode(), "--events", str(events)]
-                + self._overrides() + list(self.args.agent_arg))
+                + self._overrides() + wait + list(self.args.agent_arg))
         cpus = self._host_cpus.get(tuple(ids))
         return argv + (["--cpus", format_cpus(cpus)] if cpus is not None else [])
 
