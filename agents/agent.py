@@ -583,7 +583,10 @@ class Agent:
             return
         if self._first_stamp is None:
             self._first_stamp = stamp
-        if (stamp - self._first_stamp) / 1000.0 >= self.sc.duration_s - 1e-9:
+        # the scenario's duration counts from the loadshare plant's start gate when it says so (an agent
+        # that took control before the others did would stop early), else from the first control sample
+        start = view.released_ms if view.released_ms is not None else self._first_stamp
+        if (stamp - start) / 1000.0 >= self.sc.duration_s - 1e-9:
             self.stop_reason = self.stop_reason or "end_of_scenario"
             return
         self._last_stamp = stamp

@@ -31,6 +31,7 @@ __all__ = [
     "MAV_COMP_ID_ONBOARD_COMPUTER",
     "VELOCITY_TYPE_MASK",
     "NOT_A_SAMPLE_MS",
+    "RELEASE_VALUE_NAME",
     "FORCE_ARM_MAGIC",
     "SET_MODE_ACK_COMMAND",
     "new_parser",
@@ -57,6 +58,12 @@ VELOCITY_TYPE_MASK = (
 
 #: time_boot_ms of setpoints that answer no telemetry sample (lifecycle streams): never a sample stamp.
 NOT_A_SAMPLE_MS = 2**32 - 1
+
+#: NAMED_VALUE_INT name (≤ 10 characters) of the loadshare plant's start gate: its ``value`` is the
+#: time_boot_ms [ms] of the experiment's first step (the payload's release). The plant sends it at the
+#: gate, before the gate's sample, and with every HEARTBEAT after it; an agent counts the scenario's
+#: duration from it. A real autopilot never sends it: the agent then counts from its first control sample.
+RELEASE_VALUE_NAME = "LS_RELEASE"
 
 #: MAV_CMD_COMPONENT_ARM_DISARM param2 values that force arming (PX4 21196, ArduPilot 2989).
 FORCE_ARM_MAGIC = (21196.0, 2989.0)

@@ -34,6 +34,7 @@ from loadshare.bridge.autopilots import DIALECTS
 from loadshare.bridge.mav import (
     MAV_COMP_ID_AUTOPILOT,
     MAV_COMP_ID_ONBOARD_COMPUTER,
+    RELEASE_VALUE_NAME,
     VELOCITY_TYPE_MASK,
     mavlink,
     mavutil,
@@ -134,6 +135,9 @@ class VehicleView:
     global_pos: GlobalPosition | None = None
     statustexts: deque = field(default_factory=lambda: deque(maxlen=32))
     """(severity, text) of the last STATUSTEXTs."""
+    released_ms: int | None = None
+    """The loadshare plant's start gate: time_boot_ms [ms] of the experiment's first step
+    (NAMED_VALUE_INT :data:`~loadshare.bridge.mav.RELEASE_VALUE_NAME`); None from a real autopilot."""
 
     @property
     def armed(self) -> bool:
@@ -489,6 +493,8 @@ class MavlinkLink:
             )
         elif mtype == "STATUSTEXT":
             v.statustexts.append((int(msg.severity), str(msg.text)))
+        elif mtype == "NAMED_VALUE_INT" and msg.name == RELEASE_VALUE_NAME:
+            v.released_ms = int(msg.value)
 
     def dialect(self) -> str | None:
         """'px4' | 'ardupilot' once a HEARTBEAT from (sysid, 1) arrived, else None.

@@ -319,7 +319,7 @@ class Clock:
         """Real time: the vehicle's client controls it (module docstring: the start gate)."""
         self._active_hb: list[float | None] = [None] * n  # wall time of the first activated HEARTBEAT sent
         self._control_stamp: list[int | None] = [None] * n  # stamp of the first sample sent after it
-        self._echo_controlled = [False] * n  # controlled by the causal rule (answers our samples)
+        self._echoing = [False] * n  # real time: the active vehicle's client answers our samples (any since activation)
         self._published = False  # step k published as a control step
         self._ticks = 0  # publishes so far (the stream schedule clock)
         self._next_held_text = now
@@ -468,14 +468,17 @@ class Clock:
     def _check_control(self, i: int, stamp_ms: int, repeat: bool, now: float) -> None:
         """Real time: does this setpoint of active vehicle ``i`` show that its client controls it?"""
         hb = self._active_hb[i]
-        if hb is None or stamp_ms == NOT_A_SAMPLE_MS:
+        if stamp_ms == NOT_A_SAMPLE_MS:
+            return
+        if hb is None:
+            self._echoing[i] = self._echoing[i] or (stamp_ms in self._recent_set and not repeat)
             return
         if stamp_ms in self._recent_set and not repeat:  # echoes one of our samples
+            self._echoing[i] = True  # its motion waits for the gate (it answers the held state)
             first = self._control_stamp[i]
             if first is None or stamp_ms < first:
                 return  # answers a sample sent before the activated HEARTBEAT: not proof
             rule = "echo"
-            self._echo_controlled[i] = True
         elif now - hb >= CONTROL_RTT_S:
             rule = "round_trip"
         else:
@@ -517,7 +520,7 @@ class Clock:
             return
         self.active[i] = active
         self.lifecycle[i] = False
-        self.controlled[i] = self._echo_controlled[i] = False  # control is shown anew after each activation
+        self.controlled[i] = self._echoing[i] = False  # control is shown anew after each activation
         self._active_hb[i] = self._control_stamp[i] = None
         if not active:
             self._all_active_since = None
@@ -778,7 +781,8 @@ class Clock:
 
         Lockstep: a vehicle moving without being an active lockstep vehicle that answered the
         current stamp, or an active paced one. Real time: a vehicle moving without its client
-        answering our samples since its activation (the causal rule of the gate).
+        answering our samples since its activation (a client that answers them, even before it
+        has proven control, commands for the held state: its motion waits for the gate).
         """
         if self._paced_active:
             return True
@@ -786,7 +790,7 @@ class Clock:
             if self.lockstep:
                 waits = self.active[i] and self.answered[i] and not self.paced[i]
             else:
-                waits = self.active[i] and self._echo_controlled[i]
+                waits = self.active[i] and self._echoing[i]
             if not waits and fleet.moving(i):
                 return True
         return False

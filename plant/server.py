@@ -30,7 +30,7 @@ from loadshare.bridge import signing
 from loadshare.bridge.affinity import parse_cpus, pin
 from loadshare.bridge.errors import UserError
 from loadshare.bridge.events import EventWriter, NullEvents
-from loadshare.bridge.mav import MAV_COMP_ID_AUTOPILOT, mavlink, new_parser, parse_datagram
+from loadshare.bridge.mav import MAV_COMP_ID_AUTOPILOT, RELEASE_VALUE_NAME, mavlink, new_parser, parse_datagram
 from loadshare.bridge.ports import layout
 from loadshare.bridge.records import TruthRecorder
 from loadshare.bridge.scenario import Scenario, add_override_arguments, scenario_from_args
@@ -256,6 +256,7 @@ class PlantServer:
         self.last_hb_wall = [-math.inf] * sc.n
         self._hb_check = -math.inf  # wall time of the next look for a vehicle due a wall-clock heartbeat
         self._sig_text_wall = [-math.inf] * sc.n
+        self._release_ms: int | None = None  # time_boot_ms of the start gate (bridge/mav.RELEASE_VALUE_NAME)
         self.clock = Clock(sc.n, self.ts, sc.steps, lockstep=lockstep, speed=speed, watchdog_s=lockstep_timeout_s,
                            linger_s=linger_s, payload=sc.payload.present, now=self.wall())
         self.fleet = _FleetView(self)
@@ -390,6 +391,14 @@ class PlantServer:
         self.stats.mark("gate_open")
         if self.plant.release():
             self.clock.forget_answers()  # the released payload spins: the held answers are outdated
+        self._release_ms = self.clock.stamp_ms
+        for i in range(self.sc.n):  # before the gate's sample: the clients count the experiment from it
+            self._send_release(i)
+
+    def _send_release(self, i: int) -> None:
+        """NAMED_VALUE_INT ``RELEASE_VALUE_NAME`` = the gate's time_boot_ms to vehicle ``i``'s clients (bridge/mav.py)."""
+        self._send(i, self.links[i].mav.named_value_int_encode(self.clock.stamp_ms, RELEASE_VALUE_NAME.encode(),
+                                                                self._release_ms))
 
     def _end(self, e: End) -> None:
         self.notes("end", t=e.t, steps=e.steps)
@@ -425,6 +434,8 @@ class PlantServer:
                 self.last_hb_wall[i] = self.wall()
                 self._note_active(i)  # the clock knows the mode this HEARTBEAT shows
                 self.clock.on_heartbeat(i, self.last_hb_wall[i])
+                if self._release_ms is not None:
+                    self._send_release(i)  # again with every heartbeat: a lost datagram or a late client
             elif msg_id == _ATTITUDE_QUATERNION:
                 self.stats.on_attitude(i, views.time_boot_ms, self.vehicles[i].active)
                 if views.time_boot_ms == self.clock.stamp_ms:

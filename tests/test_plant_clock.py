@@ -409,9 +409,10 @@ def test_realtime_gate_waits_for_an_answer_to_a_sample_sent_after_the_activated_
     for _ in range(30):
         clock.on_setpoint(1, NOT_A_SAMPLE_MS, now + 0.5)  # lifecycle stamps never count, however late
     assert not any(clock.controlled)
+    fleet.move[0] = True  # it commands the held state: its motion waits for the gate too
     now += TS
     acts = clock.update(now, fleet)
-    assert not _of(acts, GateOpen)
+    assert not _of(acts, GateOpen) and not _of(acts, Advance)
     clock.on_sample(0, now)
     clock.on_sample(1, now)
     clock.on_setpoint(0, clock.stamp_ms, now + 0.002)

@@ -54,7 +54,10 @@ def test_realtime_paper_run_is_released_controlled_and_matches_the_reference(tmp
     assert sorted(controlled) == list(range(8))
     assert all(e["wall_unix_s"] <= gate["wall_unix_s"] for e in controlled.values())
     agents = [e for k in range(s["agent_hosts"]) for e in _events(out / f"agents{k}.events.jsonl")]
-    confirmed = {e["agent"]: e["wall_unix_s"] for e in agents if e["event"] == "mode_confirmed"}
+    confirmed: dict[int, float] = {}  # each agent's first confirmation (later ones: leaving at the end)
+    for e in agents:
+        if e["event"] == "mode_confirmed" and e["mode"] in ("offboard", "guided"):
+            confirmed.setdefault(e["agent"], e["wall_unix_s"])
     assert sorted(confirmed) == list(range(8)) and max(confirmed.values()) <= gate["wall_unix_s"]
     tr = load_truth(out / "truth.csv")
     speed = np.linalg.norm(tr.v, axis=2).max(axis=1)
