@@ -21,8 +21,9 @@ at which every vehicle is active.
 dropped (``overrun`` note, base moved). At a due step k+1: integrate the period k → k+1 with the
 velocities applied at that moment, then publish k+1. A setpoint answering sample k that arrived
 within its period is therefore applied to the whole period k, as in lockstep and in the
-in-process reference (stamps aligned); one that missed the period's end (a missed deadline)
-applies from the next period. Before the gate of a payload the state stands still (nothing is
+in-process reference (stamps aligned). While answers of clients that answer our samples are
+missing, the plant waits for them at most :data:`ANSWER_GRACE` periods past the period's end (the
+schedule stays); one that comes later (a missed deadline) applies from the next period. Before the gate of a payload the state stands still (nothing is
 integrated: the experiment starts from exactly the scenario's state) while time runs, unless a vehicle
 needs it (as in lockstep: its applied velocity is not zero without it being controlled by a
 client that answers our samples — the dialect's takeoff, a third-party client's stream).
@@ -120,6 +121,7 @@ __all__ = [
     "STALL_S",
     "MAX_SLEEP_S",
     "CONTROL_RTT_S",
+    "ANSWER_GRACE",
 ]
 
 HELD, RUNNING, LINGER, DONE = "held", "running", "linger", "done"
@@ -170,6 +172,13 @@ after the vehicle's first HEARTBEAT in the activated mode went out (the fallback
 for third-party clients). A bound on a client's round trip on loopback or a LAN: the agents'
 sample → setpoint latency at the plant is p99 7.4 ms, max 11 ms on a loaded 2-core machine
 (``plant_stats.json`` of a real-time paper-nominal run); 0.1 s is ten control periods at 100 Hz."""
+
+ANSWER_GRACE = 0.5
+"""Real time: after a period's end the plant waits at most this many control periods for the answers to
+its sample still missing from clients that answer our samples, then integrates the period (a later
+answer is a missed deadline and applies from the next period). The schedule does not move: the next
+sample is due when it was. On a 2-core machine loaded by other work the agents' answers take p50 5–8 ms
+of a 10 ms period; without the grace a third to two thirds of them missed their period."""
 
 _INFO = mavlink.MAV_SEVERITY_INFO
 _WARNING = mavlink.MAV_SEVERITY_WARNING
@@ -320,6 +329,7 @@ class Clock:
         self._active_hb: list[float | None] = [None] * n  # wall time of the first activated HEARTBEAT sent
         self._control_stamp: list[int | None] = [None] * n  # stamp of the first sample sent after it
         self._echoing = [False] * n  # real time: the active vehicle's client answers our samples (any since activation)
+        self._awaited: set[int] = set()  # real time, running: answers to the published sample still missing
         self._published = False  # step k published as a control step
         self._ticks = 0  # publishes so far (the stream schedule clock)
         self._next_held_text = now
@@ -389,6 +399,8 @@ class Clock:
             repeat, self._last_stamp[i] = stamp_ms == self._last_stamp[i], stamp_ms
             if self.active[i] and not self.controlled[i]:
                 self._check_control(i, stamp_ms, repeat, now)
+            if stamp_ms == self.stamp_ms:
+                self._awaited.discard(i)
             return APPLY
         active = self.active[i]
         lifecycle = stamp_ms == NOT_A_SAMPLE_MS
@@ -614,7 +626,7 @@ class Clock:
         if self.phase == LINGER:
             return self._linger_until if self.lockstep else min(self._linger_until, self._due())
         if not self.lockstep:
-            return min(self._next_held_text, self._due()) if self.phase == HELD else self._due()
+            return min(self._next_held_text, self._due()) if self.phase == HELD else self._realtime_wake(now)
         if self.phase == HELD:
             wake = min(self._next_held_text, self._next_need_check)
             if self._all_active_since is not None:
@@ -698,10 +710,19 @@ class Clock:
         # a step taken early (lockstep answers) restarts the cadence from now
         self._last_advance = due if 0.0 <= now - due < self._pace else now
 
+    def _realtime_wake(self, now: float) -> float:
+        """Real time: the due time of the next step, or the end of the grace for the answers still missing."""
+        due = self._due()
+        if now < due or not self._awaited or not self._published:
+            return due
+        return due + ANSWER_GRACE * self._pace
+
     def _realtime(self, now: float, acts: list, fleet: Fleet) -> None:
         due = self._due()
         if now < due:
             return
+        if self._published and self._awaited and now < due + ANSWER_GRACE * self._pace:
+            return  # the answers still missing may come within the grace
         if now - due > OVERRUN_S:
             acts.append(Note("overrun", {"t": self.t, "behind_s": now - due}))
             self._base_wall, self._base_k = now, self.k + (1 if self._published else 0)
@@ -717,6 +738,8 @@ class Clock:
         self._publish_step(now, acts)
         # after the experiment's last step, the clock keeps running as a real autopilot's does
         # until every client left (linger); those steps have no truth rows
+        self._awaited = ({i for i in range(self.n) if self.active[i] and self._echoing[i] and not self.cut[i]}
+                         if self.phase == RUNNING else set())
 
     def _controlled_all(self) -> bool:
         """Real time: every vehicle is active and controlled by its client (or its link is cut)."""

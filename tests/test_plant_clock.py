@@ -7,6 +7,7 @@ import pytest
 from loadshare.bridge.mav import NOT_A_SAMPLE_MS
 from loadshare.plant.clock import (
     ANSWER,
+    ANSWER_GRACE,
     APPLY,
     CONTROL_RTT_S,
     DONE,
@@ -424,6 +425,30 @@ def test_realtime_gate_waits_for_an_answer_to_a_sample_sent_after_the_activated_
     activate(clock, 1, active=False)  # leaving resets: control is shown anew after the next activation
     activate(clock, 1)
     assert clock.controlled == [True, False]
+
+
+def test_realtime_waits_a_bounded_grace_for_missing_answers_and_keeps_the_schedule():
+    fleet = FakeFleet(2)
+    clock = Clock(2, TS, 1000, lockstep=False)
+    r = RealtimeRunner(clock, fleet, answer=(0, 1))
+    activate(clock, 0, 1)
+    r.run(0.5)
+    assert clock.phase == RUNNING
+    r.answer = {0}  # vehicle 1's answer to the next sample is late
+    acts = r.update()
+    due = clock.wake_at(r.now)
+    assert _of(acts, Publish) and due == pytest.approx(r.now + TS, abs=1e-3)
+    k = clock.k
+    assert not _of(clock.update(due, fleet), Advance)  # period over, vehicle 1's answer missing: wait
+    assert clock.wake_at(due) == pytest.approx(due + ANSWER_GRACE * TS)
+    clock.on_setpoint(1, clock.stamp_ms, due + 0.002)  # within the grace: applied to its period
+    acts = clock.update(due + 0.002, fleet)
+    assert [a.k for a in _of(acts, Advance)] == [k] and _of(acts, Publish)[0].k == k + 1
+    assert clock.wake_at(due + 0.002) == pytest.approx(due + TS)  # the next sample when it was due
+    late = due + TS + ANSWER_GRACE * TS
+    assert not _of(clock.update(late - 1e-4, fleet), Advance)
+    acts = clock.update(late, fleet)  # no answer within the grace: a missed deadline, time goes on
+    assert [a.k for a in _of(acts, Advance)] == [k + 1]
 
 
 @pytest.mark.parametrize("stamps", [[123_456 + 50 * j for j in range(100)], [0] * 100])
