@@ -21,8 +21,9 @@ from pathlib import Path
 import pytest
 
 from loadshare.bridge.events import read_events
-from loadshare.bridge.mav import mavutil
+from loadshare.bridge.mav import NOT_A_SAMPLE_MS, RELEASE_VALUE_NAME, mavutil
 from loadshare.tools.cli import main
+from loadshare.tools.pytest_plugin import free_port_block
 
 ml = mavutil.mavlink
 PX4_HOLD = (4 << 16) | (3 << 24)
@@ -469,3 +470,36 @@ def test_hosted_agents_fail_alone_and_the_host_names_who_failed(tmp_path):
     ev = read_events(events)
     assert sorted((e["agent"], e["code"]) for e in ev if e["event"] == "exit") == [(0, 0), (1, 2)]
     assert [e["agent"] for e in ev if e["event"] == "connected"] == [0]
+
+
+class ReleasingVehicle(FakeVehicle):
+    """A fake vehicle that announces the loadshare plant's start gate (NAMED_VALUE_INT LS_RELEASE) one second
+    after the agent's first control setpoint, with every sample from then on."""
+
+    release_ms: int | None = None
+
+    def _sample(self, stamp: int) -> None:
+        with self.lock:
+            control = [s["stamp"] for s in self.setpoints if s["stamp"] != NOT_A_SAMPLE_MS]
+        if self.release_ms is None and control:
+            self.release_ms = control[0] + 1000
+        if self.release_ms is not None and stamp >= self.release_ms:
+            self.conn.mav.named_value_int_send(stamp, RELEASE_VALUE_NAME.encode(), self.release_ms)
+        super()._sample(stamp)
+
+
+def test_the_scenario_duration_counts_from_the_plants_start_gate(tmp_path):
+    """An agent in control before the gate (the others were not yet) stops duration after the gate, not before."""
+    base = free_port_block(140, tcp=True) + 93  # zenoh at base − 93, offboard at base, local at base + 40
+    sc = write_scenario(tmp_path, "wire-release", "px4", base, duration=2.0)
+    veh = ReleasingVehicle("px4", base)
+    with flying(veh, sc) as agent:
+        try:
+            agent.wait(60)
+        except subprocess.TimeoutExpired:
+            pytest.fail("the agent did not reach its scenario's end")
+    assert agent.returncode == 0, agent.stderr.read()[-2000:]
+    control = [s["stamp"] for s in veh.setpoints if s["stamp"] != NOT_A_SAMPLE_MS]
+    assert veh.release_ms is not None and veh.release_ms - control[0] >= 1000
+    # the last control setpoint answers the sample just before gate + duration (50 Hz: 20 ms apart)
+    assert veh.release_ms + 2000 - 40 <= control[-1] < veh.release_ms + 2000
