@@ -68,10 +68,12 @@ FIDELITY_REL = 0.10
 """Relative tolerance of :data:`FIDELITY_KEYS` against the reference (what real time may cost)."""
 FIDELITY_MAX_DQ = 0.02
 """Largest max |Δq| against the reference of a faithful real-time run."""
-STEADY_OFFSET_RAD = 1e-4
-"""Attitude error [rad] a run may keep at its end above the reference's (plus 10 % of the reference's):
-the 1.5e-3 rad that once stayed for ten minutes of a real-time run fails it, the 20-s real-time paper
-runs of the faithful plant end within 6.2e-5 rad of the reference on a loaded 2-core machine."""
+STEADY_OFFSET_RAD = 3e-5
+"""Attitude error [rad] a run may keep at its end above the reference's (plus 10 % of the reference's).
+Fails: the 1.5e-3 rad that once stayed for ten minutes of a real-time run, and the 5e-5 rad a
+one-period neighbour lag leaves (agents taking the freshest neighbour states at once). Passes: a
+real-time run with the agents' same-stamp wait (1.1e-7 rad after 30 s), and an in-process loop with
+30 % of the setpoints one period late (missed deadlines: within 3.3e-7 rad of the reference at 20 s)."""
 
 
 def _q_error(q: np.ndarray, q_d: np.ndarray) -> np.ndarray:
