@@ -10,8 +10,9 @@ import pytest
 
 from loadshare.bridge.records import TruthRecorder, load_truth
 from loadshare.bridge.scenario import load_scenario
-from loadshare.tools.metrics import METRIC_KEYS, deviation, settle_time, summarize
+from loadshare.tools.metrics import FIDELITY_KEYS, METRIC_KEYS, deviation, fidelity, settle_time, summarize
 from loadshare.tools.reference import run_reference
+from loadshare.tools.report import write_report
 
 
 @pytest.fixture(scope="module")
@@ -122,3 +123,30 @@ def test_truth_rows_reach_the_file_only_when_flushed_and_a_row_without_newline_i
     text = path.read_text()
     path.write_text(text + text.splitlines()[-1][:-3])
     np.testing.assert_array_equal(load_truth(path).rows(), tr.rows()[:5])
+
+
+def test_fidelity_bounds_a_run_against_the_reference_and_the_report_flags_it(tmp_path, nominal_run):
+    sc, ref = nominal_run
+    ref_m = summarize(ref, sc)
+    same = fidelity(ref_m, ref_m, ref, ref, sc)
+    assert same["within_bounds"] and not same["problems"] and set(FIDELITY_KEYS) <= set(same["checks"])
+    # a steady attitude offset at the end (a small constant rotation about y over the last 5 s)
+    q = ref.q.copy()
+    tail = ref.t >= ref.t[-1] - 5.0
+    q[tail] = np.array([np.cos(5e-5 / 2), 0.0, np.sin(5e-5 / 2), 0.0])
+    offset = dataclasses.replace(ref, q=q)
+    f = fidelity(summarize(offset, sc), ref_m, offset, ref, sc)
+    assert not f["within_bounds"] and not f["checks"]["final_attitude_error_rad"]["ok"]
+    assert f["checks"]["final_attitude_error_rad"]["run"] == pytest.approx(5e-5, rel=1e-3)
+    # a settle time 20 % late, and a trajectory off by more than 0.02 in q
+    late = dict(ref_m, attitude_settle_s=ref_m["attitude_settle_s"] * 1.2)
+    f = fidelity(late, ref_m, ref, ref, sc)
+    assert f["problems"] == [f"attitude_settle_s = {late['attitude_settle_s']:.4g} is not within 10% of the "
+                             f"reference's {ref_m['attitude_settle_s']:.4g}"]
+    tilted = dataclasses.replace(ref, q=ref.q + np.array([0.0, 0.03, 0.0, 0.0]))
+    assert not fidelity(ref_m, ref_m, tilted, ref, sc)["checks"]["max_abs_dq"]["ok"]
+    summary = {"scenario": sc.name, "mode": "realtime", "realtime_fidelity": f}
+    text = write_report(tmp_path, summary, ref_m).read_text()
+    assert "**Warning: this real-time run deviates from the in-process reference" in text and "attitude_settle_s" in text
+    summary["realtime_fidelity"] = same
+    assert "matches the in-process reference within real time's bounds" in write_report(tmp_path, summary, ref_m).read_text()
