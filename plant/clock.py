@@ -173,12 +173,15 @@ for third-party clients). A bound on a client's round trip on loopback or a LAN:
 sample → setpoint latency at the plant is p99 7.4 ms, max 11 ms on a loaded 2-core machine
 (``plant_stats.json`` of a real-time paper-nominal run); 0.1 s is ten control periods at 100 Hz."""
 
-ANSWER_GRACE = 0.5
+ANSWER_GRACE = 1.0
 """Real time: after a period's end the plant waits at most this many control periods for the answers to
 its sample still missing from clients that answer our samples, then integrates the period (a later
 answer is a missed deadline and applies from the next period). The schedule does not move: the next
-sample is due when it was. On a 2-core machine loaded by other work the agents' answers take p50 5–8 ms
-of a 10 ms period; without the grace a third to two thirds of them missed their period."""
+sample is due when it was. A client that missed the grace is not waited for again until it answers a
+sample in time (a killed agent costs one grace, not one per period). On the 2-core machine loaded by other work (load average 10–13) the agents'
+answers took p50 6–8 ms, p90 10–16 ms of a 10 ms period: 20-s paper-nominal runs missed 66 % of the
+deadlines with a grace of 0.5 periods (max |ω_y| 15.5 % above the reference's), 45 % with 1.0
+(1.4 %, max |Δq| 9.8e-4)."""
 
 _INFO = mavlink.MAV_SEVERITY_INFO
 _WARNING = mavlink.MAV_SEVERITY_WARNING
@@ -330,6 +333,7 @@ class Clock:
         self._control_stamp: list[int | None] = [None] * n  # stamp of the first sample sent after it
         self._echoing = [False] * n  # real time: the active vehicle's client answers our samples (any since activation)
         self._awaited: set[int] = set()  # real time, running: answers to the published sample still missing
+        self._late: set[int] = set()  # real time: missed the last grace; not waited for until it answers in time
         self._published = False  # step k published as a control step
         self._ticks = 0  # publishes so far (the stream schedule clock)
         self._next_held_text = now
@@ -401,6 +405,7 @@ class Clock:
                 self._check_control(i, stamp_ms, repeat, now)
             if stamp_ms == self.stamp_ms:
                 self._awaited.discard(i)
+                self._late.discard(i)
             return APPLY
         active = self.active[i]
         lifecycle = stamp_ms == NOT_A_SAMPLE_MS
@@ -731,6 +736,7 @@ class Clock:
             # sample k that arrived within it); a held payload's swarm only while a vehicle needs time
             if self.phase != HELD or not self.payload or self._time_needed(fleet):
                 acts.append(Advance(self.k, self.phase == HELD))
+            self._late = set(self._awaited)  # a silent client costs one grace, not one per period
             self.k += 1
             self._published = False
         if self.phase == HELD and self._controlled_all():
@@ -738,7 +744,8 @@ class Clock:
         self._publish_step(now, acts)
         # after the experiment's last step, the clock keeps running as a real autopilot's does
         # until every client left (linger); those steps have no truth rows
-        self._awaited = ({i for i in range(self.n) if self.active[i] and self._echoing[i] and not self.cut[i]}
+        self._awaited = ({i for i in range(self.n)
+                          if self.active[i] and self._echoing[i] and not self.cut[i] and i not in self._late}
                          if self.phase == RUNNING else set())
 
     def _controlled_all(self) -> bool:

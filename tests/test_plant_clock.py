@@ -449,6 +449,11 @@ def test_realtime_waits_a_bounded_grace_for_missing_answers_and_keeps_the_schedu
     assert not _of(clock.update(late - 1e-4, fleet), Advance)
     acts = clock.update(late, fleet)  # no answer within the grace: a missed deadline, time goes on
     assert [a.k for a in _of(acts, Advance)] == [k + 1]
+    # both stay silent (their agents died): not waited for again, the periods follow the schedule
+    due = clock.wake_at(late)
+    assert due == pytest.approx(late - ANSWER_GRACE * TS + TS)
+    acts = clock.update(due, fleet)
+    assert [a.k for a in _of(acts, Advance)] == [k + 2]
 
 
 @pytest.mark.parametrize("stamps", [[123_456 + 50 * j for j in range(100)], [0] * 100])
