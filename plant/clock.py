@@ -178,7 +178,7 @@ ANSWER_GRACE = 1.0
 its sample still missing from clients that answer our samples, then integrates the period (a later
 answer is a missed deadline and applies from the next period). The schedule does not move: the next
 sample is due when it was. A client that missed the grace is not waited for again until it answers a
-sample in time (a killed agent costs one grace, not one per period). On the 2-core machine loaded by other work (load average 10–13) the agents'
+sample again (a killed agent costs one grace, not one per period). On the 2-core machine loaded by other work (load average 10–13) the agents'
 answers took p50 6–8 ms, p90 10–16 ms of a 10 ms period: 20-s paper-nominal runs missed 66 % of the
 deadlines with a grace of 0.5 periods (max |ω_y| 15.5 % above the reference's), 45 % with 1.0
 (1.4 %, max |Δq| 9.8e-4)."""
@@ -333,7 +333,7 @@ class Clock:
         self._control_stamp: list[int | None] = [None] * n  # stamp of the first sample sent after it
         self._echoing = [False] * n  # real time: the active vehicle's client answers our samples (any since activation)
         self._awaited: set[int] = set()  # real time, running: answers to the published sample still missing
-        self._late: set[int] = set()  # real time: missed the last grace; not waited for until it answers in time
+        self._late: set[int] = set()  # real time: missed the last grace; not waited for until it answers a sample
         self._published = False  # step k published as a control step
         self._ticks = 0  # publishes so far (the stream schedule clock)
         self._next_held_text = now
@@ -405,7 +405,8 @@ class Clock:
                 self._check_control(i, stamp_ms, repeat, now)
             if stamp_ms == self.stamp_ms:
                 self._awaited.discard(i)
-                self._late.discard(i)
+            if stamp_ms in self._recent_set:
+                self._late.discard(i)  # it answers samples (if late): waited for again from the next one
             return APPLY
         active = self.active[i]
         lifecycle = stamp_ms == NOT_A_SAMPLE_MS
