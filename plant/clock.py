@@ -332,7 +332,7 @@ class Clock:
         self._active_hb: list[float | None] = [None] * n  # wall time of the first activated HEARTBEAT sent
         self._control_stamp: list[int | None] = [None] * n  # stamp of the first sample sent after it
         self._echoing = [False] * n  # real time: the active vehicle's client answers our samples (any since activation)
-        self._awaited: set[int] = set()  # real time, held or running: answers to the published sample still missing
+        self._awaited: set[int] = set()  # real time, running: answers to the published sample still missing
         self._late: set[int] = set()  # real time: missed the last grace; not waited for until it answers a sample
         self._published = False  # step k published as a control step
         self._ticks = 0  # publishes so far (the stream schedule clock)
@@ -747,7 +747,7 @@ class Clock:
         # until every client left (linger); those steps have no truth rows
         self._awaited = ({i for i in range(self.n)
                           if self.active[i] and self._echoing[i] and not self.cut[i] and i not in self._late}
-                         if self.phase in (HELD, RUNNING) else set())  # (held: the start-up keeps its deadlines too)
+                         if self.phase == RUNNING else set())
 
     def _controlled_all(self) -> bool:
         """Real time: every vehicle is active and controlled by its client (or its link is cut)."""
