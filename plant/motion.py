@@ -1,0 +1,640 @@
+"""How a vehicle flies a velocity setpoint: one motion model per autopilot. No I/O.
+
+The plant's AMs are multicopters under a real flight stack's velocity loop. A model here maps
+the velocity setpoint the autopilot holds, ``v_cmd`` [m/s, world NED], to the velocity the
+vehicle flies, with the stack's own limits and loop structure, so the payload sees what the
+AM actually flies. Contract (every model)::
+
+    model = make_motion("px4" | "ardupilot", overrides)      # parameters: firmware names
+    v_mean = model.step(v_cmd_ned, dt)                      # [m/s, NED], mean over dt
+    model.state.vel                                         # [m/s, NED] at the end of dt
+    model.reset(v_ned)                                      # the vehicle flies v_ned, loops at rest
+
+``step`` integrates the model over ``dt`` [s] with ``v_cmd`` held (zero-order hold, as the
+plant holds a setpoint over a control period) in fixed internal steps of the stack's own loop
+period (PX4 ``mc_pos_control`` on SIH's 250 Hz local position, ArduCopter's 400 Hz main loop;
+``dt`` is split into equal steps no longer than that), and returns the mean velocity over
+``dt`` (displacement / dt), so integrating it reproduces the model's displacement exactly.
+The result is a deterministic function of the call sequence.
+
+``ideal`` is not a model here: a vehicle with the ideal response flies its setpoint from the
+next step (the paper's setting) and the plant then never calls this module.
+
+**PX4 1.16 (offboard velocity, SIH airframe)** — ``Px4Motion``, parameters ``Px4Params``.
+The offboard velocity setpoint goes straight into ``PositionControl`` (src/modules/
+mc_pos_control/PositionControl/PositionControl.cpp; no trajectory smoothing: MPC_ACC_HOR,
+MPC_ACC_UP/DOWN_MAX and MPC_JERK_* shape PX4's own flight tasks and goto, not offboard
+velocity): the velocity setpoint is limited (horizontal vector to MPC_XY_VEL_MAX, vertical to
+MPC_Z_VEL_MAX_UP / _DN), a PID (MPC_XY_VEL_P/I/D_ACC, MPC_Z_VEL_P/I/D_ACC, D on the estimated
+acceleration low-passed at MPC_VELD_LP) gives an acceleration setpoint, which becomes a thrust
+vector tilted at most MPC_TILTMAX_AIR (hover thrust: the airframe's, which PX4's estimator
+learns with MPC_USE_HTE = 1, so MPC_THR_HOVER plays no part) with vertical priority, MPC_THR_MIN/MAX and
+MPC_THR_XY_MARG, horizontal tracking anti-windup and the vertical integrator clamp, all as in
+``_velocityControl`` / ``_accelerationControl``. The vehicle is SIH's (src/modules/simulation/
+simulator_sih/sih.cpp): thrust of 4 rotors of SIH_T_MAX with first-order motor lag SIH_T_TAU,
+mass SIH_MASS, linear drag −SIH_KDV·v; the attitude follows the thrust direction with the
+attitude loop's time constant 1/MC_ROLL_P. Two consequences the recordings show come out of
+this structure, not out of fitted numbers: the horizontal cap (tilt limit against drag,
+g·tan(45°) = SIH_KDV/SIH_MASS·v → 9.81 m/s although MPC_XY_VEL_MAX is 12) and the slow
+steady-state approach (the low MPC_XY_VEL_I_ACC has to build up the drag compensation).
+
+**ArduCopter 4.7 (GUIDED velocity)** — ``ArduCopterMotion``, parameters ``ArduCopterParams``.
+``ModeGuided::velaccel_control_run`` feeds the setpoint into ``AC_PosControl::
+input_vel_accel_NE/U`` (libraries/AC_AttitudeControl/AC_PosControl.cpp, libraries/AP_Math/
+control.cpp): jerk-limited shaping of a desired velocity and position (``shape_vel_accel(_xy)``
+with the sqrt controller, horizontal acceleration WPNAV_ACCEL, vertical WPNAV_ACCEL_Z with the
+overspeed gain above WPNAV_SPEED_UP / _DN, jerk PSC_JERK_XY / PSC_JERK_Z); then the position
+(PSC_POSXY_P, PSC_POSZ_P) and velocity (PSC_VELXY_P/I/D, PSC_VELZ_P) controllers, the lean
+angle limit ANGLE_MAX with the shaping's limit anti-windup (``limit_accel_xy``, the
+``_limit_vector``), and the vertical acceleration PI (PSC_ACCZ_P/I) on the hover throttle
+MOT_THST_HOVER. The attitude follows through the input shaping ATC_INPUT_TC (rate feed-forward on).
+The vehicle is the SITL multicopter (libraries/SITL/SIM_Frame.cpp): its drag is calibrated
+there so that the frame holds refSpd = 15.08 m/s at refAngle = 45° (mass·g·tan 45°); that
+drag, split into a linear (momentum) and a quadratic (area) part, limits the speed at
+ANGLE_MAX. GUIDED velocity has no speed cap in the firmware (WPNAV_SPEED bounds waypoint
+navigation); the recorded 10.1 m/s is this lean-angle/drag balance.
+
+Numbers fitted to the recordings (``/work/shared/real-autopilots/*/velocity-steps.*``) are
+marked so where they are defined; everything else is a firmware parameter default (the
+parameter dumps ``params.txt`` next to the recordings) or a constant of the sources above.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import deque
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+__all__ = [
+    "RESPONSES",
+    "G",
+    "MotionState",
+    "Px4Params",
+    "ArduCopterParams",
+    "Px4Motion",
+    "ArduCopterMotion",
+    "MOTION_MODELS",
+    "make_motion",
+    "param_names",
+]
+
+#: ``plant.vehicle_response``: how a vehicle flies its velocity setpoint.
+RESPONSES = ("ideal", "autopilot")
+
+G = 9.80665
+"""Standard gravity [m/s²] (PX4 CONSTANTS_ONE_G, ArduPilot GRAVITY_MSS)."""
+
+
+def _p(name_unit: str, source: str):
+    """Field metadata: unit and source of a firmware parameter."""
+    return {"unit": name_unit, "source": source}
+
+
+# ---------------------------------------------------------------------------------------- state
+
+
+@dataclass
+class MotionState:
+    """State of a motion model (all world NED, SI units).
+
+    The common part is ``vel``; the rest is the stack's controller memory (integrators,
+    shaped setpoints, filters) and the airframe's actuator state, named per model.
+    """
+
+    vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """Velocity the vehicle flies [m/s, NED] at the end of the last step."""
+    acc: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """Its acceleration [m/s², NED] (kinematic, drag and gravity included)."""
+    thrust: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """Acceleration the rotors produce now beyond hover [m/s², NED] (after attitude/motor lag)."""
+    integ: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """Velocity-loop integrator [m/s², NED] (PX4 _vel_int; ArduCopter x, y: the PSC_VELXY_I term;
+    ArduCopter z: the PSC_ACCZ_I term of the throttle, in throttle × 1000)."""
+    acc_filt: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """Low-passed measured acceleration [m/s², NED] the D term / acceleration loop uses."""
+    cmd_acc: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """Acceleration the controller asks the attitude/throttle for [m/s², NED] (after limits)."""
+    shaped_vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """ArduCopter: shaped desired velocity [m/s, NED] (AC_PosControl _vel_desired); PX4: limited setpoint."""
+    shaped_acc: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """ArduCopter: shaped desired acceleration [m/s², NED] (_accel_desired)."""
+    pos_err: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """ArduCopter: desired minus actual position [m, NED] (_pos_desired − _pos_estimate)."""
+    limit: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """ArduCopter: the limit vector (unbounded acceleration target when the lean angle limited it)."""
+    att: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """Acceleration the attitude has reached [m/s², NED] (PX4: tilt before the rotor lag; ArduCopter:
+    after ATC_INPUT_TC shaping, z unused)."""
+
+    def copy(self) -> "MotionState":
+        """Deep copy."""
+        return MotionState(**{f.name: getattr(self, f.name).copy() for f in fields(self)})
+
+
+# ----------------------------------------------------------------------------------- parameters
+
+
+@dataclass(frozen=True)
+class Px4Params:
+    """PX4 1.16 parameters the offboard velocity response depends on (defaults: the firmware's,
+    as in px4-1.16-sih/params.txt). Field names are the firmware names."""
+
+    MPC_XY_VEL_MAX: float = field(default=12.0, metadata=_p("m/s", "default; horizontal velocity limit (vector)"))
+    MPC_Z_VEL_MAX_UP: float = field(default=3.0, metadata=_p("m/s", "default; climb-rate limit"))
+    MPC_Z_VEL_MAX_DN: float = field(default=1.5, metadata=_p("m/s", "default; descent-rate limit"))
+    MPC_XY_VEL_P_ACC: float = field(default=1.8, metadata=_p("1/s", "default; horizontal velocity P"))
+    MPC_XY_VEL_I_ACC: float = field(default=0.4, metadata=_p("1/s²", "default; horizontal velocity I"))
+    MPC_XY_VEL_D_ACC: float = field(default=0.2, metadata=_p("-", "default; horizontal velocity D"))
+    MPC_Z_VEL_P_ACC: float = field(default=4.0, metadata=_p("1/s", "default; vertical velocity P"))
+    MPC_Z_VEL_I_ACC: float = field(default=2.0, metadata=_p("1/s²", "default; vertical velocity I"))
+    MPC_Z_VEL_D_ACC: float = field(default=0.0, metadata=_p("-", "default; vertical velocity D"))
+    MPC_VELD_LP: float = field(default=5.0, metadata=_p("Hz", "default; low-pass of the D term's acceleration"))
+    MPC_TILTMAX_AIR: float = field(default=45.0, metadata=_p("deg", "default; tilt limit in the air"))
+    MPC_THR_MIN: float = field(default=0.12, metadata=_p("-", "default; minimum collective thrust"))
+    MPC_THR_MAX: float = field(default=1.0, metadata=_p("-", "default; maximum collective thrust"))
+    MPC_THR_XY_MARG: float = field(default=0.3, metadata=_p("-", "default; horizontal thrust margin"))
+    MC_ROLL_P: float = field(default=6.5, metadata=_p("1/s", "default; attitude P (the tilt follows with 1/MC_ROLL_P)"))
+    SIH_MASS: float = field(default=1.0, metadata=_p("kg", "default; SIH airframe mass"))
+    SIH_KDV: float = field(default=1.0, metadata=_p("N/(m/s)", "default; SIH linear drag"))
+    SIH_T_MAX: float = field(default=5.0, metadata=_p("N", "default; SIH thrust per rotor (4 rotors)"))
+    SIH_T_TAU: float = field(default=0.05, metadata=_p("s", "default; SIH motor time constant"))
+
+    def check(self) -> None:
+        """Raise ValueError for values the model cannot fly (the firmware's own ranges)."""
+        _positive(self, "MPC_XY_VEL_MAX", "MPC_Z_VEL_MAX_UP", "MPC_Z_VEL_MAX_DN", "MPC_XY_VEL_P_ACC",
+                  "MPC_Z_VEL_P_ACC", "MPC_VELD_LP", "MPC_THR_MAX", "MC_ROLL_P", "SIH_MASS", "SIH_T_MAX", "SIH_T_TAU")
+        _nonneg(self, "MPC_XY_VEL_I_ACC", "MPC_XY_VEL_D_ACC", "MPC_Z_VEL_I_ACC", "MPC_Z_VEL_D_ACC", "MPC_THR_MIN",
+                "MPC_THR_XY_MARG", "SIH_KDV")
+        if not 0.0 < self.MPC_TILTMAX_AIR < 90.0:
+            raise ValueError(f"MPC_TILTMAX_AIR = {self.MPC_TILTMAX_AIR:g} is out of range (0 < deg < 90)")
+        if self.MPC_THR_MIN >= self.MPC_THR_MAX:
+            raise ValueError("MPC_THR_MIN must be below MPC_THR_MAX")
+        if self.hover_thrust >= self.MPC_THR_MAX:
+            raise ValueError("the SIH airframe cannot hover (SIH_MASS·g ≥ 4·SIH_T_MAX·MPC_THR_MAX)")
+
+    @property
+    def hover_thrust(self) -> float:
+        """The airframe's hover thrust [0..1]: SIH_MASS·g / (4·SIH_T_MAX) (what PX4's estimator converges to)."""
+        return self.SIH_MASS * G / (4.0 * self.SIH_T_MAX)
+
+
+@dataclass(frozen=True)
+class ArduCopterParams:
+    """ArduCopter 4.7 parameters the GUIDED velocity response depends on (defaults: the
+    firmware's, as in arducopter-4.7/params.txt, firmware units). Field names are the firmware names."""
+
+    WPNAV_ACCEL: float = field(default=250.0, metadata=_p("cm/s²", "default; horizontal shaping acceleration"))
+    WPNAV_ACCEL_Z: float = field(default=100.0, metadata=_p("cm/s²", "default; vertical shaping acceleration"))
+    WPNAV_SPEED_UP: float = field(default=250.0, metadata=_p("cm/s", "default; climb rate above which the "
+                                                                     "vertical shaping gets the overspeed gain"))
+    WPNAV_SPEED_DN: float = field(default=150.0, metadata=_p("cm/s", "default; descent rate, same"))
+    PSC_JERK_XY: float = field(default=5.0, metadata=_p("m/s³", "default; horizontal shaping jerk"))
+    PSC_JERK_Z: float = field(default=5.0, metadata=_p("m/s³", "default; vertical shaping jerk"))
+    PSC_POSXY_P: float = field(default=1.0, metadata=_p("1/s", "default; horizontal position P"))
+    PSC_VELXY_P: float = field(default=2.0, metadata=_p("1/s", "default; horizontal velocity P"))
+    PSC_VELXY_I: float = field(default=1.0, metadata=_p("1/s²", "default; horizontal velocity I"))
+    PSC_VELXY_D: float = field(default=0.25, metadata=_p("-", "default; horizontal velocity D"))
+    PSC_VELXY_IMAX: float = field(default=1000.0, metadata=_p("cm/s²", "default; horizontal integrator limit"))
+    PSC_VELXY_FLTD: float = field(default=5.0, metadata=_p("Hz", "default; D-term filter"))
+    PSC_POSZ_P: float = field(default=1.0, metadata=_p("1/s", "default; vertical position P"))
+    PSC_VELZ_P: float = field(default=5.0, metadata=_p("1/s", "default; vertical velocity P"))
+    PSC_ACCZ_P: float = field(default=0.5, metadata=_p("-", "default; vertical acceleration P (throttle per "
+                                                             "1000 cm/s² of error)"))
+    PSC_ACCZ_I: float = field(default=1.0, metadata=_p("1/s", "default; vertical acceleration I (same units per s)"))
+    PSC_ACCZ_FLTE: float = field(default=20.0, metadata=_p("Hz", "default; acceleration-error filter"))
+    MOT_THST_HOVER: float = field(default=0.39, metadata=_p("-", "learned value in params.txt; hover throttle"))
+    ANGLE_MAX: float = field(default=3000.0, metadata=_p("cdeg", "default; lean angle limit"))
+    ATC_INPUT_TC: float = field(default=0.15, metadata=_p("s", "default; attitude input time constant"))
+
+    def check(self) -> None:
+        """Raise ValueError for values the model cannot fly (the firmware's own ranges)."""
+        _positive(self, "WPNAV_ACCEL", "WPNAV_ACCEL_Z", "PSC_JERK_XY", "PSC_JERK_Z", "PSC_VELXY_P", "PSC_VELZ_P",
+                  "PSC_ACCZ_P", "PSC_VELXY_FLTD", "PSC_ACCZ_FLTE", "MOT_THST_HOVER")
+        _nonneg(self, "WPNAV_SPEED_UP", "WPNAV_SPEED_DN", "PSC_POSXY_P", "PSC_VELXY_I", "PSC_VELXY_D",
+                "PSC_VELXY_IMAX", "PSC_POSZ_P", "PSC_ACCZ_I", "ATC_INPUT_TC")
+        if not 0.0 < self.ANGLE_MAX < 9000.0:
+            raise ValueError(f"ANGLE_MAX = {self.ANGLE_MAX:g} is out of range (0 < cdeg < 9000)")
+        if self.MOT_THST_HOVER >= 1.0:
+            raise ValueError("MOT_THST_HOVER must be below 1")
+
+
+def _positive(p, *names: str) -> None:
+    for n in names:
+        v = getattr(p, n)
+        if not (math.isfinite(v) and v > 0.0):
+            raise ValueError(f"{n} = {v:g} is out of range (> 0)")
+
+
+def _nonneg(p, *names: str) -> None:
+    for n in names:
+        v = getattr(p, n)
+        if not (math.isfinite(v) and v >= 0.0):
+            raise ValueError(f"{n} = {v:g} is out of range (>= 0)")
+
+
+# ------------------------------------------------------------------------------------ helpers
+
+
+def _limit2(x: float, y: float, lim: float) -> tuple[float, float]:
+    """(x, y) scaled down to length ``lim`` if longer (direction kept)."""
+    n = math.hypot(x, y)
+    if n > lim and n > 0.0:
+        s = lim / n
+        return x * s, y * s
+    return x, y
+
+
+def _clamp(x: float, lo: float, hi: float) -> float:
+    return lo if x < lo else hi if x > hi else x
+
+
+def _sqrt_controller(error: float, p: float, second_ord_lim: float, dt: float) -> float:
+    """AP_Math ``sqrt_controller``: P near zero, sqrt(2·a·e) beyond the linear distance; no overshoot in one dt."""
+    if second_ord_lim <= 0.0:
+        rate = error * p
+    elif p == 0.0:
+        rate = math.copysign(math.sqrt(2.0 * second_ord_lim * abs(error)), error) if error else 0.0
+    else:
+        linear = second_ord_lim / (p * p)
+        if error > linear:
+            rate = math.sqrt(2.0 * second_ord_lim * (error - linear / 2.0))
+        elif error < -linear:
+            rate = -math.sqrt(2.0 * second_ord_lim * (-error - linear / 2.0))
+        else:
+            rate = error * p
+    if dt > 0.0:
+        bound = abs(error) / dt
+        rate = _clamp(rate, -bound, bound)
+    return rate
+
+
+# ---------------------------------------------------------------------------------------- models
+
+
+class _Motion:
+    """What every model shares: parameters, state, the fixed internal step and the mean velocity."""
+
+    name = ""
+    loop_hz = 0.0
+    """The stack's own loop rate [Hz]; ``step`` never integrates coarser than this."""
+    params_type: type = Px4Params
+
+    latency_s = 0.0
+    """Delay [s] from a setpoint's arrival to the controller acting on it."""
+
+    def __init__(self, params=None):
+        self.params = params if params is not None else self.params_type()
+        self.params.check()
+        self.state = MotionState()
+        self._t = 0.0  # model time [s] since construction
+        self._pending: deque[tuple[float, tuple[float, float, float]]] = deque()  # (due time, setpoint)
+        self._cmd = (0.0, 0.0, 0.0)
+        self.reset()
+
+    def reset(self, v_ned=(0.0, 0.0, 0.0)) -> None:
+        """The vehicle flies ``v_ned`` [m/s, NED] steadily, its setpoint is ``v_ned``, the controller's memory agrees."""
+        self._pending.clear()
+        self._cmd = tuple(float(x) for x in v_ned)
+        self.state = self._steady(self._cmd)
+
+    def _steady(self, v: tuple[float, float, float]) -> MotionState:
+        raise NotImplementedError
+
+    def with_param(self, name: str, value: float) -> None:
+        """Change one firmware parameter in flight (the state is kept); ValueError if unknown or out of range."""
+        if name not in param_names(self.name):
+            raise ValueError(f"{name} is not a {self.name} motion parameter")
+        new = dataclasses.replace(self.params, **{name: float(value)})
+        new.check()
+        self.params = new
+
+    def step(self, v_cmd_ned, dt: float) -> np.ndarray:
+        """Fly ``dt`` [s] with the velocity setpoint ``v_cmd_ned`` [m/s, NED] held; the mean velocity [m/s, NED].
+
+        The setpoint acts after ``latency_s`` (its way from the MAVLink message into the
+        stack's controller); until then the previous one does.
+        """
+        if not dt > 0.0:
+            raise ValueError(f"dt must be > 0, got {dt}")
+        cmd = tuple(float(c) for c in v_cmd_ned)
+        if not all(math.isfinite(c) for c in cmd):
+            raise ValueError(f"velocity setpoint is not finite: {cmd}")
+        if not self._pending or self._pending[-1][1] != cmd:
+            self._pending.append((self._t + self.latency_s, cmd))
+        n = max(1, math.ceil(dt * self.loop_hz - 1e-9))
+        h = dt / n
+        disp = np.zeros(3)
+        for _ in range(n):
+            while self._pending and self._pending[0][0] <= self._t + 1e-9:
+                self._cmd = self._pending.popleft()[1]
+            v0 = self.state.vel.copy()
+            self._substep(*self._cmd, h)
+            disp += 0.5 * h * (v0 + self.state.vel)
+            self._t += h
+        return disp / dt
+
+    def _substep(self, cx: float, cy: float, cz: float, h: float) -> None:
+        raise NotImplementedError
+
+
+class Px4Motion(_Motion):
+    """PX4 1.16 offboard velocity on the SIH airframe (module docstring)."""
+
+    name = "px4"
+    loop_hz = 250.0
+    """IMU_INTEG_RATE 250 Hz (default): EKF2's local position, on which mc_pos_control runs."""
+    params_type = Px4Params
+    latency_s = 0.05
+    """Fitted (px4-1.16-sih velocity-steps: onsets of step_x_2, stop_20, hold_up, hold_down): delay from
+    the setpoint's arrival to the velocity controller acting on it (MAVLink receive, the offboard
+    setpoint path, the estimator's output delay)."""
+
+    def _steady(self, v: tuple[float, float, float]) -> MotionState:
+        p, s = self.params, MotionState()
+        s.vel = np.array(v)
+        drag = p.SIH_KDV / p.SIH_MASS
+        # steady flight at v: the integrator carries the drag compensation, the rotors produce it
+        s.integ = drag * s.vel
+        s.thrust = s.integ.copy()
+        s.cmd_acc = s.integ.copy()
+        s.shaped_vel = s.vel.copy()
+        return s
+
+    def _substep(self, cx: float, cy: float, cz: float, h: float) -> None:
+        p, s = self.params, self.state
+        hover = p.hover_thrust
+        # _positionControl: velocity setpoint limits (horizontal on the vector, direction kept)
+        sx, sy = _limit2(cx, cy, p.MPC_XY_VEL_MAX)
+        sz = _clamp(cz, -p.MPC_Z_VEL_MAX_UP, p.MPC_Z_VEL_MAX_DN)
+        s.shaped_vel[:] = (sx, sy, sz)
+        vx, vy, vz = s.vel
+        ix, iy, iz = s.integ
+        iz = _clamp(iz, -G, G)
+        ex, ey, ez = sx - vx, sy - vy, sz - vz
+        fx, fy, fz = s.acc_filt
+        # _velocityControl: PID, D on the (filtered) acceleration estimate
+        ax = p.MPC_XY_VEL_P_ACC * ex + ix - p.MPC_XY_VEL_D_ACC * fx
+        ay = p.MPC_XY_VEL_P_ACC * ey + iy - p.MPC_XY_VEL_D_ACC * fy
+        az = p.MPC_Z_VEL_P_ACC * ez + iz - p.MPC_Z_VEL_D_ACC * fz
+        # _accelerationControl (MPC_ACC_DECOUPLE = 1): tilt from the horizontal acceleration, limited
+        bx, by, bz = -ax, -ay, G
+        bn = math.sqrt(bx * bx + by * by + bz * bz)
+        bx, by, bz = bx / bn, by / bn, bz / bn
+        tilt_max = math.radians(p.MPC_TILTMAX_AIR)
+        if math.acos(_clamp(bz, -1.0, 1.0)) > tilt_max:
+            hn = math.hypot(bx, by)
+            bx, by, bz = bx / hn * math.sin(tilt_max), by / hn * math.sin(tilt_max), math.cos(tilt_max)
+        thrust_ned_z = az * (hover / G) - hover
+        collective = min(thrust_ned_z / bz, -p.MPC_THR_MIN)
+        # thr_sp = body_z · collective (collective < 0: the thrust points along −body_z, i.e. up)
+        tx, ty, tz = bx * collective, by * collective, bz * collective
+        # anti-windup in z, vertical priority, horizontal saturation
+        if (tz >= -p.MPC_THR_MIN and ez >= 0.0) or (tz <= -p.MPC_THR_MAX and ez <= 0.0):
+            ez = 0.0
+        txy = math.hypot(tx, ty)
+        thr_max_sq = p.MPC_THR_MAX * p.MPC_THR_MAX
+        alloc = min(txy, p.MPC_THR_XY_MARG)
+        tz = max(tz, -math.sqrt(thr_max_sq - alloc * alloc))
+        xy_sq = thr_max_sq - tz * tz
+        txy_max = math.sqrt(xy_sq) if xy_sq > 0.0 else 0.0
+        if txy > txy_max:
+            tx, ty = tx / txy * txy_max, ty / txy * txy_max
+        # horizontal tracking anti-windup (Rundqwist), then the integral
+        px, py = tx * (G / hover), ty * (G / hover)
+        if ax * ax + ay * ay > px * px + py * py:
+            arw = 2.0 / p.MPC_XY_VEL_P_ACC
+            ex -= arw * (ax - px)
+            ey -= arw * (ay - py)
+        s.integ[:] = (ix + ex * p.MPC_XY_VEL_I_ACC * h, iy + ey * p.MPC_XY_VEL_I_ACC * h, iz + ez * p.MPC_Z_VEL_I_ACC * h)
+        # airframe: thrust beyond hover as acceleration [m/s²]; tilt (attitude loop) and motors lag
+        per_thrust = 4.0 * p.SIH_T_MAX / p.SIH_MASS  # m/s² per unit collective thrust
+        want = (tx * per_thrust, ty * per_thrust, tz * per_thrust + G)  # NED, rotors + gravity
+        s.cmd_acc[:] = want
+        # the tilt follows the attitude setpoint with 1/MC_ROLL_P (rate loop much faster), then
+        # the rotors follow with SIH_T_TAU; the collective only has the rotor lag
+        k_att, k_mot = min(1.0, h * p.MC_ROLL_P), min(1.0, h / p.SIH_T_TAU)
+        s.att[0] += k_att * (want[0] - s.att[0])
+        s.att[1] += k_att * (want[1] - s.att[1])
+        s.att[2] = want[2]
+        s.thrust += k_mot * (s.att - s.thrust)
+        drag = p.SIH_KDV / p.SIH_MASS
+        acc = s.thrust - drag * s.vel
+        s.vel = s.vel + h * acc
+        s.acc = acc
+        k_lp = min(1.0, h * 2.0 * math.pi * p.MPC_VELD_LP)
+        s.acc_filt += k_lp * (acc - s.acc_filt)
+
+
+class ArduCopterMotion(_Motion):
+    """ArduCopter 4.7 GUIDED velocity on the SITL multicopter (module docstring)."""
+
+    name = "ardupilot"
+    loop_hz = 400.0
+    """Copter's main loop (SCHED_LOOP_RATE 400, POSCONTROL_ACC_Z_DT 0.0025 s)."""
+    params_type = ArduCopterParams
+    latency_s = 0.075
+    """Fitted (arducopter-4.7 velocity-steps: onsets of every phase, least squares over 0.05–0.1 s):
+    delay from the setpoint's arrival to AC_PosControl acting on it (GCS receive at the main loop,
+    the EKF's output delay)."""
+
+    OVERSPEED_GAIN_U = 2.0
+    """AC_PosControl.h POSCONTROL_OVERSPEED_GAIN_U."""
+    THROTTLE_CUTOFF_HZ = 2.0
+    """AC_PosControl.h POSCONTROL_THROTTLE_CUTOFF_FREQ_HZ (attitude_control->set_throttle_out filter)."""
+    REF_SPEED_MPS = 15.08
+    """SITL SIM_Frame.h refSpd: the frame model's speed at refAngle [m/s]."""
+    REF_ANGLE_DEG = 45.0
+    """SITL SIM_Frame.h refAngle [deg]: at refSpd the drag equals mass·g·tan(refAngle)."""
+    DRAG_LINEAR_SHARE = 0.56
+    """Fitted (arducopter-4.7 velocity-steps, step_x_20 steady 10.1 m/s at ANGLE_MAX 30°): share of
+    the SITL reference drag (at refSpd) that is linear in speed (momentum drag), the rest quadratic."""
+
+    def _drag(self, speed: float) -> float:
+        """SITL frame drag as deceleration [m/s²] at horizontal speed [m/s] (calibrated at refSpd/refAngle)."""
+        ref = G * math.tan(math.radians(self.REF_ANGLE_DEG))
+        r = speed / self.REF_SPEED_MPS
+        return ref * (self.DRAG_LINEAR_SHARE * r + (1.0 - self.DRAG_LINEAR_SHARE) * r * r)
+
+    def _steady(self, v: tuple[float, float, float]) -> MotionState:
+        s = MotionState()
+        s.vel = np.array(v)
+        s.shaped_vel = s.vel.copy()
+        sp = math.hypot(s.vel[0], s.vel[1])
+        if sp > 0.0:
+            d = self._drag(sp) / sp
+            s.integ[:2] = d * s.vel[:2]
+            s.thrust[:2] = s.integ[:2]
+            s.att[:2] = s.integ[:2]
+            s.cmd_acc[:2] = s.integ[:2]
+        return s
+
+    def _substep(self, cx: float, cy: float, cz: float, h: float) -> None:
+        p, s = self.params, self.state
+        acc_max = p.WPNAV_ACCEL * 0.01
+        # --- horizontal: input_vel_accel_NE (advance the shaped kinematics, then shape toward the input)
+        lx, ly = s.limit[0], s.limit[1]
+        dvx, dvy = s.shaped_acc[0] * h, s.shaped_acc[1] * h
+        ex_p, ey_p = s.pos_err[0], s.pos_err[1]
+        vex, vey = s.shaped_vel[0] - s.vel[0], s.shaped_vel[1] - s.vel[1]
+        dpx = s.shaped_vel[0] * h + 0.5 * s.shaped_acc[0] * h * h
+        dpy = s.shaped_vel[1] * h + 0.5 * s.shaped_acc[1] * h * h
+        if lx or ly:
+            if dpx * lx + dpy * ly > 0.0 and ex_p * lx + ey_p * ly > 0.0:
+                dpx = dpy = 0.0
+            if (dvx * lx + dvy * ly > 0.0 and vex * lx + vey * ly > 0.0
+                    and not s.shaped_vel[0] * lx + s.shaped_vel[1] * ly < 0.0):
+                dvx = dvy = 0.0
+        s.shaped_vel[0] += dvx
+        s.shaped_vel[1] += dvy
+        s.pos_err[0] += dpx
+        s.pos_err[1] += dpy
+        self._shape_xy(cx, cy, acc_max, p.PSC_JERK_XY, h)
+        # --- vertical: input_vel_accel_U (NEU up = −NED z)
+        up_d, up_a = -s.shaped_vel[2], -s.shaped_acc[2]
+        gain = 1.0
+        if p.WPNAV_SPEED_DN > 0.0 and up_d < -p.WPNAV_SPEED_DN * 0.01:
+            gain = self.OVERSPEED_GAIN_U * up_d / (-p.WPNAV_SPEED_DN * 0.01)
+        elif p.WPNAV_SPEED_UP > 0.0 and up_d > p.WPNAV_SPEED_UP * 0.01:
+            gain = self.OVERSPEED_GAIN_U * up_d / (p.WPNAV_SPEED_UP * 0.01)
+        az_max = p.WPNAV_ACCEL_Z * 0.01 * gain
+        jz = p.PSC_JERK_Z * gain
+        s.pos_err[2] -= up_d * h + 0.5 * up_a * h * h  # NED z of the desired position moves by −Δup
+        up_d += up_a * h
+        err = -cz - up_d
+        kpa = jz / az_max if err > 0.0 else jz / min(az_max, 7.5)
+        a_t = _clamp(_sqrt_controller(err, kpa, jz, h), -min(az_max, 7.5), az_max)
+        up_a += _clamp(a_t - up_a, -jz * h, jz * h)
+        s.shaped_vel[2], s.shaped_acc[2] = -up_d, -up_a
+        # --- horizontal position + velocity PID + feed-forward, lean-angle limit
+        vtx = p.PSC_POSXY_P * s.pos_err[0] + s.shaped_vel[0]
+        vty = p.PSC_POSXY_P * s.pos_err[1] + s.shaped_vel[1]
+        ex, ey = vtx - s.vel[0], vty - s.vel[1]
+        fx, fy = s.acc_filt[0], s.acc_filt[1]
+        ax = p.PSC_VELXY_P * ex + s.integ[0] - p.PSC_VELXY_D * fx + s.shaped_acc[0]
+        ay = p.PSC_VELXY_P * ey + s.integ[1] - p.PSC_VELXY_D * fy + s.shaped_acc[1]
+        lean_acc = G * math.tan(math.radians(p.ANGLE_MAX * 0.01))
+        limited = False
+        if ax * ax + ay * ay > lean_acc * lean_acc:
+            s.limit[0], s.limit[1] = ax, ay
+            ax, ay = self._limit_accel_xy(s.shaped_vel[0], s.shaped_vel[1], ax, ay, lean_acc)
+            limited = True
+        else:
+            s.limit[0] = s.limit[1] = 0.0
+        # AC_PID_2D integrator: grows only when not pushing further into the limit
+        dix, diy = p.PSC_VELXY_I * ex * h, p.PSC_VELXY_I * ey * h
+        if not (limited and dix * s.limit[0] + diy * s.limit[1] > 0.0):
+            ix, iy = _limit2(s.integ[0] + dix, s.integ[1] + diy, p.PSC_VELXY_IMAX * 0.01)
+            s.integ[0], s.integ[1] = ix, iy
+        s.cmd_acc[0], s.cmd_acc[1] = ax, ay
+        # attitude: input shaping (ATC_INPUT_TC); with rate feed-forward (ATC_RATE_FF_ENAB = 1) the
+        # vehicle follows the shaped attitude, the angle loop (ATC_ANG_RLL_P) only corrects errors
+        k_in = 1.0 if p.ATC_INPUT_TC <= 0.0 else min(1.0, h / p.ATC_INPUT_TC)
+        for k in (0, 1):
+            s.att[k] += k_in * (s.cmd_acc[k] - s.att[k])
+            s.thrust[k] = s.att[k]
+        # --- vertical: position P, velocity P (+ feed-forward), acceleration PI → throttle
+        up_pos_err = -s.pos_err[2]
+        v_up = -s.vel[2]
+        vt_up = p.PSC_POSZ_P * up_pos_err + up_d
+        at_up = p.PSC_VELZ_P * (vt_up - v_up) + up_a
+        meas_up = -s.acc_filt[2]
+        e_cm = (at_up - meas_up) * 100.0
+        s.integ[2] += p.PSC_ACCZ_I * e_cm * h  # throttle·1000 units, integral part
+        imax = max(800.0, p.MOT_THST_HOVER * 1000.0)
+        s.integ[2] = _clamp(s.integ[2], -imax, imax)
+        thr = (p.PSC_ACCZ_P * e_cm + s.integ[2]) * 0.001 + p.MOT_THST_HOVER
+        thr = _clamp(thr, 0.0, 1.0)
+        s.cmd_acc[2] = -(thr / p.MOT_THST_HOVER - 1.0) * G  # NED acceleration the throttle asks for
+        k_thr = min(1.0, h * 2.0 * math.pi * self.THROTTLE_CUTOFF_HZ)
+        s.thrust[2] += k_thr * (s.cmd_acc[2] - s.thrust[2])
+        # --- airframe: lean → horizontal acceleration against SITL drag; throttle → vertical
+        vx, vy = s.vel[0], s.vel[1]
+        sp = math.hypot(vx, vy)
+        dx = dy = 0.0
+        if sp > 0.0:
+            d = self._drag(sp) / sp
+            dx, dy = d * vx, d * vy
+        acc = np.array([s.thrust[0] - dx, s.thrust[1] - dy, s.thrust[2]])
+        s.vel = s.vel + h * acc
+        s.pos_err = s.pos_err - h * (s.vel - 0.5 * h * acc)  # the vehicle's own displacement (trapezoid)
+        s.acc = acc
+        k_lp = min(1.0, h * 2.0 * math.pi * p.PSC_ACCZ_FLTE)
+        s.acc_filt[2] += k_lp * (acc[2] - s.acc_filt[2])
+        k_d = min(1.0, h * 2.0 * math.pi * p.PSC_VELXY_FLTD)
+        s.acc_filt[0] += k_d * (acc[0] - s.acc_filt[0])
+        s.acc_filt[1] += k_d * (acc[1] - s.acc_filt[1])
+
+    def _shape_xy(self, cx: float, cy: float, acc_max: float, jerk: float, h: float) -> None:
+        """AP_Math ``shape_vel_accel_xy`` (no input acceleration, total not limited)."""
+        s = self.state
+        kpa = jerk / acc_max
+        ex, ey = cx - s.shaped_vel[0], cy - s.shaped_vel[1]
+        en = math.hypot(ex, ey)
+        if en > 0.0:
+            r = _sqrt_controller(en, kpa, jerk, h)
+            atx, aty = ex / en * r, ey / en * r
+        else:
+            atx = aty = 0.0
+        cn = math.hypot(cx, cy)
+        if cn == 0.0:
+            atx, aty = _limit2(atx, aty, acc_max)
+        else:
+            ux, uy = cx / cn, cy / cn
+            a_dir = ux * atx + uy * aty
+            crx, cry = atx - ux * a_dir, aty - uy * a_dir
+            if a_dir * a_dir <= crx * crx + cry * cry:
+                atx, aty = _limit2(atx, aty, acc_max)
+            else:
+                crx, cry = _limit2(crx, cry, acc_max / math.sqrt(2.0))
+                a_dir_max = math.sqrt(max(0.0, acc_max * acc_max - (crx * crx + cry * cry)))
+                a_dir = _clamp(a_dir, -a_dir_max, a_dir_max)
+                atx, aty = crx + ux * a_dir, cry + uy * a_dir
+        dax, day = _limit2(atx - s.shaped_acc[0], aty - s.shaped_acc[1], jerk * h)
+        s.shaped_acc[0] += dax
+        s.shaped_acc[1] += day
+
+    @staticmethod
+    def _limit_accel_xy(vx: float, vy: float, ax: float, ay: float, amax: float) -> tuple[float, float]:
+        """AP_Math ``limit_accel_xy``: keep the cross-track part first."""
+        vn = math.hypot(vx, vy)
+        if vn == 0.0:
+            return _limit2(ax, ay, amax)
+        ux, uy = vx / vn, vy / vn
+        a_dir = ux * ax + uy * ay
+        crx, cry = ax - ux * a_dir, ay - uy * a_dir
+        cn = math.hypot(crx, cry)
+        if cn > amax:
+            crx, cry = crx / cn * amax, cry / cn * amax
+            a_dir = 0.0
+        else:
+            m = math.sqrt(max(0.0, amax * amax - cn * cn))
+            a_dir = _clamp(a_dir, -m, m)
+        return crx + ux * a_dir, cry + uy * a_dir
+
+
+#: The motion model of each dialect, by the dialect's scenario name.
+MOTION_MODELS: dict[str, type[_Motion]] = {m.name: m for m in (Px4Motion, ArduCopterMotion)}
+
+
+def param_names(dialect: str) -> tuple[str, ...]:
+    """The firmware parameter names the motion model of ``dialect`` reads."""
+    return tuple(f.name for f in fields(MOTION_MODELS[dialect].params_type))
+
+
+def make_motion(dialect: str, overrides: dict[str, float] | None = None) -> _Motion:
+    """The motion model of ``dialect`` ('px4', 'ardupilot') with firmware defaults and ``overrides``.
+
+    Raises ValueError for an unknown dialect, an unknown parameter name or a value out of range.
+    """
+    cls = MOTION_MODELS.get(dialect)
+    if cls is None:
+        raise ValueError(f"unknown dialect {dialect!r} (known: {', '.join(MOTION_MODELS)})")
+    params = cls.params_type()
+    for name, value in (overrides or {}).items():
+        if name not in param_names(dialect):
+            raise ValueError(f"{name} is not a {dialect} motion parameter (known: {', '.join(param_names(dialect))})")
+        params = dataclasses.replace(params, **{name: float(value)})
+    return cls(params)

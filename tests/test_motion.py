@@ -1,0 +1,231 @@
+"""Motion models per autopilot (plant/motion.py), alone: no sockets, no plant."""
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from loadshare.plant.motion import (
+    MOTION_MODELS,
+    ArduCopterMotion,
+    ArduCopterParams,
+    G,
+    Px4Motion,
+    Px4Params,
+    make_motion,
+    param_names,
+)
+
+DATA = Path(__file__).parent / "data" / "velocity-steps"
+DUMPS = {"px4": DATA / "px4-1.16-sih" / "params.txt", "ardupilot": DATA / "arducopter-4.7" / "params.txt"}
+
+
+def _dump(dialect: str) -> dict[str, float]:
+    out = {}
+    for line in DUMPS[dialect].read_text().splitlines():
+        if line.startswith("#") or not line.strip():
+            continue
+        name, value, _type = line.split()
+        out[name] = float(value)
+    return out
+
+
+def _fly(model, cmd, seconds: float, dt: float = 0.02) -> np.ndarray:
+    """Fly ``seconds`` with ``cmd`` held; the velocities at every dt."""
+    return np.array([model.step(cmd, dt) for _ in range(int(round(seconds / dt)))])
+
+
+@pytest.mark.parametrize("dialect", sorted(MOTION_MODELS))
+def test_defaults_are_the_firmware_defaults(dialect):
+    dump = _dump(dialect)
+    params = MOTION_MODELS[dialect].params_type()
+    for f in dataclasses.fields(params):
+        assert f.name in dump, f"{f.name} is not a parameter of the real {dialect}"
+        assert getattr(params, f.name) == pytest.approx(dump[f.name], rel=1e-6), f.name
+        assert f.metadata["unit"] and f.metadata["source"], f"{f.name} says no unit or source"
+
+
+@pytest.mark.parametrize("dialect", sorted(MOTION_MODELS))
+def test_hover_stays_exactly_at_rest(dialect):
+    m = make_motion(dialect)
+    v = _fly(m, (0.0, 0.0, 0.0), 5.0)
+    assert np.all(v == 0.0)
+
+
+@pytest.mark.parametrize("dialect", sorted(MOTION_MODELS))
+def test_steady_flight_after_reset_stays_steady(dialect):
+    m = make_motion(dialect)
+    m.reset((3.0, -1.0, 0.0))
+    v = _fly(m, (3.0, -1.0, 0.0), 3.0)
+    np.testing.assert_allclose(v[-1], (3.0, -1.0, 0.0), atol=0.02)
+
+
+def test_px4_horizontal_cap_is_tilt_against_sih_drag_on_the_vector():
+    # diagonal 15 m/s: the horizontal limit acts on the vector (direction kept) and the speed
+    # settles where g·tan(MPC_TILTMAX_AIR) equals SIH_KDV/SIH_MASS·v (9.81 m/s), not MPC_XY_VEL_MAX
+    m = make_motion("px4")
+    c = 15.0 / math.sqrt(2.0)
+    v = _fly(m, (c, c, 0.0), 15.0)[-1]
+    assert math.atan2(v[1], v[0]) == pytest.approx(math.pi / 4, abs=1e-3)
+    terminal = G * math.tan(math.radians(45.0)) * 1.0 / 1.0
+    assert math.hypot(v[0], v[1]) == pytest.approx(terminal, rel=0.02)
+    assert abs(v[2]) < 0.05
+
+
+def test_px4_speed_parameter_caps_below_the_drag_limit():
+    m = make_motion("px4", {"MPC_XY_VEL_MAX": 5.0})
+    v = _fly(m, (20.0, 0.0, 0.0), 40.0)[-1]
+    assert v[0] == pytest.approx(5.0, rel=0.03)
+
+
+def test_px4_tilt_parameter_moves_the_drag_limit():
+    m = make_motion("px4", {"MPC_TILTMAX_AIR": 30.0})
+    v = _fly(m, (20.0, 0.0, 0.0), 15.0)[-1]
+    assert v[0] == pytest.approx(G * math.tan(math.radians(30.0)), rel=0.02)
+
+
+@pytest.mark.parametrize("cmd, cap", [(-5.0, -3.0), (3.0, 1.5), (-1.0, -1.0)])
+def test_px4_vertical_caps(cmd, cap):
+    # MPC_Z_VEL_MAX_UP 3 / _DN 1.5 (NED: up negative); 1 m/s up is below the cap and reached
+    m = make_motion("px4")
+    v = _fly(m, (0.0, 0.0, cmd), 20.0)[-1]
+    assert v[2] == pytest.approx(cap, rel=0.03)
+
+
+def test_px4_slow_approach_is_the_integral_against_drag():
+    # P alone holds MPC_XY_VEL_P_ACC / (P + SIH_KDV/SIH_MASS) of the step; the integral closes the rest slowly
+    m = make_motion("px4")
+    v = _fly(m, (1.0, 0.0, 0.0), 30.0)[:, 0]
+    p, drag = 1.8, 1.0
+    assert v[int(1.0 / 0.02)] == pytest.approx(p / (p + drag), abs=0.08)
+    assert v[int(6.0 / 0.02)] < 0.92
+    assert v[-1] == pytest.approx(1.0, abs=0.03)
+
+
+def test_ardupilot_horizontal_acceleration_is_wpnav_accel_and_the_cap_is_lean_against_drag():
+    m = make_motion("ardupilot")
+    v = _fly(m, (0.0, 20.0, 0.0), 12.0)
+    slope = (v[int(3.0 / 0.02), 1] - v[int(1.5 / 0.02), 1]) / 1.5
+    assert slope == pytest.approx(2.5, rel=0.1)  # WPNAV_ACCEL 250 cm/s²
+    # SITL drag at ANGLE_MAX 30°: the recorded 10.1 m/s
+    assert v[-1, 1] == pytest.approx(10.1, rel=0.03)
+    assert abs(v[-1, 0]) < 1e-9
+    gentler = make_motion("ardupilot", {"WPNAV_ACCEL": 150.0})
+    v2 = _fly(gentler, (0.0, 20.0, 0.0), 3.5)
+    assert (v2[int(3.0 / 0.02), 1] - v2[int(1.5 / 0.02), 1]) / 1.5 == pytest.approx(1.5, rel=0.1)
+
+
+def test_ardupilot_diagonal_keeps_direction():
+    m = make_motion("ardupilot")
+    c = 15.0 / math.sqrt(2.0)
+    v = _fly(m, (c, -c, 0.0), 12.0)[-1]
+    assert math.atan2(v[1], v[0]) == pytest.approx(-math.pi / 4, abs=1e-3)
+    assert math.hypot(v[0], v[1]) == pytest.approx(10.1, rel=0.03)
+
+
+def test_ardupilot_vertical_is_acceleration_limited_with_overspeed_gain():
+    # 1 m/s up: WPNAV_ACCEL_Z 100 cm/s², reached within ~1.5 s and held
+    m = make_motion("ardupilot")
+    v = _fly(m, (0.0, 0.0, -1.0), 6.0)[:, 2]
+    assert v[int(0.6 / 0.02)] > -0.7
+    assert v[-1] == pytest.approx(-1.0, abs=0.03)
+    # 5 m/s up: 1 m/s² until WPNAV_SPEED_UP 2.5 m/s, then the overspeed gain (2·v/2.5) at least
+    # doubles it; GUIDED velocity has no climb cap, the vehicle gets to 5 m/s
+    m = make_motion("ardupilot")
+    v = _fly(m, (0.0, 0.0, -5.0), 8.0)[:, 2]
+    slow = (v[int(2.0 / 0.02)] - v[int(1.0 / 0.02)])
+    fast = (v[int(3.3 / 0.02)] - v[int(2.9 / 0.02)]) / 0.4
+    assert slow == pytest.approx(-1.0, rel=0.15)
+    assert fast < 1.6 * slow
+    assert v[-1] == pytest.approx(-5.0, abs=0.1)
+
+
+@pytest.mark.parametrize("dialect", sorted(MOTION_MODELS))
+def test_setpoint_latency(dialect):
+    m = make_motion(dialect)
+    lat = type(m).latency_s
+    assert lat > 0.0
+    dt = 0.005
+    moved = [np.any(m.step((2.0, 0.0, 0.0), dt) != 0.0) for _ in range(int(0.2 / dt))]
+    first = moved.index(True) * dt
+    assert lat - dt <= first <= lat + dt
+
+
+@pytest.mark.parametrize("dialect", sorted(MOTION_MODELS))
+def test_step_is_deterministic_and_independent_of_the_call_partition(dialect):
+    cmds = [(2.0, 0.0, 0.0)] * 50 + [(0.0, -1.0, -2.0)] * 50
+    a, b = make_motion(dialect), make_motion(dialect)
+    disp_a = sum(a.step(c, 0.02) * 0.02 for c in cmds)
+    disp_b = sum(b.step(c, 0.04) * 0.04 for c in cmds[::2])
+    np.testing.assert_allclose(a.state.vel, b.state.vel, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(disp_a, disp_b, rtol=0, atol=1e-12)
+    c = make_motion(dialect)
+    disp_c = sum(c.step(x, 0.02) * 0.02 for x in cmds)
+    assert np.array_equal(disp_a, disp_c) and np.array_equal(a.state.vel, c.state.vel)
+
+
+@pytest.mark.parametrize("dialect", sorted(MOTION_MODELS))
+def test_mean_velocity_is_the_displacement(dialect):
+    m = make_motion(dialect)
+    ref = make_motion(dialect)
+    mean = m.step((5.0, 0.0, 0.0), 0.5)
+    h = 1.0 / type(m).loop_hz
+    disp = np.zeros(3)
+    for _ in range(int(round(0.5 / h))):
+        v0 = ref.state.vel.copy()
+        ref.step((5.0, 0.0, 0.0), h)
+        disp += 0.5 * h * (v0 + ref.state.vel)
+    np.testing.assert_allclose(mean * 0.5, disp, atol=1e-12)
+    assert 0.0 < mean[0] < m.state.vel[0]
+
+
+def test_in_flight_parameter_change_keeps_the_state():
+    m = make_motion("px4")
+    _fly(m, (20.0, 0.0, 0.0), 5.0)
+    before = m.state.copy()
+    m.with_param("MPC_XY_VEL_MAX", 3.0)
+    assert m.params.MPC_XY_VEL_MAX == 3.0
+    np.testing.assert_array_equal(m.state.vel, before.vel)
+    v = _fly(m, (20.0, 0.0, 0.0), 40.0)[-1]
+    assert v[0] == pytest.approx(3.0, rel=0.03)
+
+
+@pytest.mark.parametrize(
+    "dialect, name, value, match",
+    [
+        ("px4", "NOPE", 1.0, "not a px4 motion parameter"),
+        ("px4", "MPC_TILTMAX_AIR", 95.0, "MPC_TILTMAX_AIR"),
+        ("px4", "MPC_XY_VEL_MAX", 0.0, "MPC_XY_VEL_MAX"),
+        ("px4", "SIH_T_MAX", 1.0, "cannot hover"),
+        ("ardupilot", "WPNAV_ACCEL", -1.0, "WPNAV_ACCEL"),
+        ("ardupilot", "ANGLE_MAX", math.nan, "ANGLE_MAX"),
+        ("ardupilot", "MPC_XY_VEL_MAX", 1.0, "not a ardupilot motion parameter"),
+    ],
+)
+def test_bad_parameters_are_refused_and_lose_nothing(dialect, name, value, match):
+    with pytest.raises(ValueError, match=match):
+        make_motion(dialect, {name: value})
+    m = make_motion(dialect)
+    params = m.params
+    with pytest.raises(ValueError, match=match):
+        m.with_param(name, value)
+    assert m.params == params
+
+
+def test_bad_inputs():
+    with pytest.raises(ValueError, match="unknown dialect"):
+        make_motion("betaflight")
+    m = make_motion("px4")
+    with pytest.raises(ValueError, match="dt must be > 0"):
+        m.step((1.0, 0.0, 0.0), 0.0)
+    with pytest.raises(ValueError, match="not finite"):
+        m.step((math.nan, 0.0, 0.0), 0.02)
+    assert np.all(m.state.vel == 0.0)
+
+
+def test_param_names_are_the_dataclass_fields():
+    assert param_names("px4") == tuple(f.name for f in dataclasses.fields(Px4Params))
+    assert param_names("ardupilot") == tuple(f.name for f in dataclasses.fields(ArduCopterParams))
+    assert MOTION_MODELS == {"px4": Px4Motion, "ardupilot": ArduCopterMotion}
