@@ -47,6 +47,7 @@ __all__ = [
     "HOME_ALT_M",
     "PLANT_STARTS",
     "BOOT_PROFILES",
+    "VEHICLE_RESPONSES",
 ]
 
 ROLES = ("nominal", "leader", "follower")
@@ -64,6 +65,9 @@ HOME_ALT_M = 488.0
 PLANT_STARTS = ("air", "ground")
 #: ``plant.boot``: how long the simulated autopilots take from power-on to armable.
 BOOT_PROFILES = ("short", "measured")
+#: ``plant.vehicle_response``: how a vehicle flies its velocity setpoint ('ideal': from the next
+#: step at any magnitude, the paper; 'autopilot': the motion model of its dialect, plant/motion.py).
+VEHICLE_RESPONSES = ("ideal", "autopilot")
 
 
 class ScenarioError(UserError, ValueError):
@@ -167,6 +171,14 @@ class PlantConfig:
     boot_ready_s: float = 0.0
     """Time from power-on to armable in OFFBOARD/GUIDED [s]; the profile's boot timeline is
     stretched to it. 0 = the profile's own time."""
+    vehicle_response: str = "ideal"
+    """How a vehicle flies its velocity setpoint: 'ideal' (the setpoint is its velocity from the
+    next step, at any magnitude: the paper) or 'autopilot' (the velocity loop, limits and airframe
+    of the real stack it imitates, ``plant/motion.py``, docs/plant.md)."""
+    autopilot_params: tuple[tuple[str, float], ...] = ()
+    """Table ``[plant.autopilot_params]`` NAME = value: the motion model's firmware parameters
+    set at power-on (e.g. ``MPC_XY_VEL_MAX = 8.0``, ``WPNAV_ACCEL = 150.0``; firmware units);
+    names and ranges are the dialect's (checked when the plant starts). Unset: firmware defaults."""
 
 
 @dataclass(frozen=True)
@@ -442,6 +454,7 @@ _RULES: dict[str, tuple[Any, str]] = {
     "plant.start": (lambda v: v in PLANT_STARTS, "'air' or 'ground'"),
     "plant.boot": (lambda v: v in BOOT_PROFILES, "'short' or 'measured'"),
     "plant.boot_ready_s": (lambda v: 0 <= v <= 600, ">= 0 and <= 600 (0 = the profile's own)"),
+    "plant.vehicle_response": (lambda v: v in VEHICLE_RESPONSES, "'ideal' or 'autopilot'"),
     "network.offboard_base_port": (lambda v: 1 <= v <= 65535, "1..65535"),
     "network.local_base_port": (lambda v: 1 <= v <= 65535, "1..65535"),
     "network.port_stride": (lambda v: 1 <= v <= 100, "1..100"),
@@ -474,6 +487,7 @@ _RULES: dict[str, tuple[Any, str]] = {
 }
 
 _INT_LISTS = {"faults.link_vehicles"}
+_NUMBER_TABLES = {"plant.autopilot_params"}  # NAME = number, kept in file order
 _EDGE_LISTS = {"formation.edges", "faults.zenoh_edges"}
 
 
@@ -501,6 +515,15 @@ def _coerce(key: str, value: Any, default: Any) -> Any:
         if not isinstance(value, str):
             raise ScenarioError(f"scenario error: {key} = {value!r} must be a string")
         return value
+    if key in _NUMBER_TABLES:
+        if not isinstance(value, dict):
+            raise ScenarioError(f"scenario error: {key} = {value!r} must be a table of NAME = number")
+        out = []
+        for name, x in value.items():
+            if not (0 < len(name) <= 16 and all(c.isascii() and (c.isupper() or c.isdigit() or c == "_") for c in name)):
+                raise ScenarioError(f"scenario error: {key}.{name} is not a parameter name (allowed: A-Z, 0-9, _, up to 16)")
+            out.append((name, _coerce(f"{key}.{name}", x, 0.0)))
+        return tuple(out)
     if isinstance(default, tuple):
         if not isinstance(value, (list, tuple)):
             raise ScenarioError(f"scenario error: {key} = {value!r} must be an array")
@@ -658,6 +681,11 @@ def _check_cross(sc: Scenario) -> None:
         raise ScenarioError(
             "scenario error: plant.start = 'ground' is out of range (allowed: 'air' while payload.present = true; "
             "'ground' needs payload.present = false)"
+        )
+    if sc.plant.vehicle_response == "autopilot" and sc.plant.velocity_lag_s > 0:
+        raise ScenarioError(
+            f"scenario error: plant.velocity_lag_s = {sc.plant.velocity_lag_s!r} is out of range "
+            "(allowed: 0 with plant.vehicle_response = 'autopilot', whose motion model has the stack's own lag)"
         )
     _check_faults(sc)
     top = sc.network.offboard_base_port + (f.n - 1) * sc.network.port_stride

@@ -68,8 +68,9 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from loadshare.bridge.scenario import Scenario, ScenarioError
+
 __all__ = [
-    "RESPONSES",
     "G",
     "MotionState",
     "Px4Params",
@@ -79,18 +80,16 @@ __all__ = [
     "MOTION_MODELS",
     "make_motion",
     "param_names",
+    "scenario_params",
 ]
-
-#: ``plant.vehicle_response``: how a vehicle flies its velocity setpoint.
-RESPONSES = ("ideal", "autopilot")
 
 G = 9.80665
 """Standard gravity [m/s²] (PX4 CONSTANTS_ONE_G, ArduPilot GRAVITY_MSS)."""
 
 
-def _p(name_unit: str, source: str):
-    """Field metadata: unit and source of a firmware parameter."""
-    return {"unit": name_unit, "source": source}
+def _p(unit: str, source: str, wire: str = "real32"):
+    """Field metadata of a firmware parameter: unit, source and its MAVLink type ('real32', 'int16')."""
+    return {"unit": unit, "source": source, "wire": wire}
 
 
 # ---------------------------------------------------------------------------------------- state
@@ -206,7 +205,7 @@ class ArduCopterParams:
     PSC_ACCZ_I: float = field(default=1.0, metadata=_p("1/s", "default; vertical acceleration I (same units per s)"))
     PSC_ACCZ_FLTE: float = field(default=20.0, metadata=_p("Hz", "default; acceleration-error filter"))
     MOT_THST_HOVER: float = field(default=0.39, metadata=_p("-", "learned value in params.txt; hover throttle"))
-    ANGLE_MAX: float = field(default=3000.0, metadata=_p("cdeg", "default; lean angle limit"))
+    ANGLE_MAX: float = field(default=3000.0, metadata=_p("cdeg", "default; lean angle limit", "int16"))
     ATC_INPUT_TC: float = field(default=0.15, metadata=_p("s", "default; attitude input time constant"))
 
     def check(self) -> None:
@@ -638,3 +637,19 @@ def make_motion(dialect: str, overrides: dict[str, float] | None = None) -> _Mot
             raise ValueError(f"{name} is not a {dialect} motion parameter (known: {', '.join(param_names(dialect))})")
         params = dataclasses.replace(params, **{name: float(value)})
     return cls(params)
+
+
+def scenario_params(sc: Scenario) -> dict[str, float]:
+    """``[plant.autopilot_params]`` of a scenario for its dialect, checked.
+
+    Raises
+    ------
+    ScenarioError
+        One line naming the parameter when it is not one of the dialect's or out of range.
+    """
+    over = dict(sc.plant.autopilot_params)
+    try:
+        make_motion(sc.network.dialect, over)
+    except ValueError as exc:
+        raise ScenarioError(f"scenario error: plant.autopilot_params: {exc}") from None
+    return over

@@ -52,6 +52,7 @@ from loadshare.plant.clock import (
 from loadshare.plant.dialect import BootProfile
 from loadshare.plant.dynamics import Plant
 from loadshare.plant.faults import LinkFaults
+from loadshare.plant.motion import scenario_params
 from loadshare.plant.stats import LoopStats
 from loadshare.plant.vehicle import Vehicle
 
@@ -200,7 +201,7 @@ class _FleetView:
         self._s = server
 
     def moving(self, i: int) -> bool:
-        return bool(np.any(self._s.vehicles[i].u_applied(self._s.plant.state.q)))
+        return self._s.vehicles[i].moving(self._s.plant.state.q)
 
 
 class PlantServer:
@@ -273,6 +274,7 @@ class PlantServer:
         host = sc.network.host
         limit = max(50.0, 2.0 * sc.control.max_speed_mps)
         boot = BootProfile(sc.plant.boot, sc.plant.boot_ready_s or None)
+        motion_params = scenario_params(sc)
         for i in range(sc.n):
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             try:
@@ -291,7 +293,8 @@ class PlantServer:
                 link.sign_with(key)
             self.links.append(link)
             self.vehicles.append(Vehicle(i, sc.network.dialect, link.mav, limit, log=self.notes, boot=boot,
-                                         start=sc.plant.start, payload=sc.payload.present))
+                                         start=sc.plant.start, payload=sc.payload.present,
+                                         response=sc.plant.vehicle_response, motion_params=motion_params))
             self.sel.register(sock, selectors.EVENT_READ, i)
 
     def wall(self) -> float:
@@ -379,7 +382,7 @@ class PlantServer:
         if self.faults is not None and self.faults.delays() and self.clock.gate_k is not None and self.lockstep:
             self._deliver_delayed(a.k - self.clock.gate_k)
         q = self.plant.state.q
-        u = np.array([v.u_applied(q) for v in self.vehicles])
+        u = np.array([v.flown(q, self.ts) for v in self.vehicles])
         self.plant.advance(u, self.sc.substeps)
 
     def _gate_open(self, g: GateOpen) -> None:

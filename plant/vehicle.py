@@ -24,14 +24,19 @@ failsafes (COM_OF_LOSS_T, GUID_TIMEOUT) always run on ``t`` as before.
 
 Where the vehicle is: ``start = 'air'`` (the paper's setting) starts in the air (IN_AIR);
 ``'ground'`` starts landed at height 0. The server reports the height each step
-(:meth:`Vehicle.set_altitude`) and applies :meth:`Vehicle.u_applied`: 0 unless the
-vehicle may move — the client's setpoint when armed in OFFBOARD/GUIDED in the air, the
-dialect's own climb in a takeoff, the descent in a landing, never below the ground.
+(:meth:`Vehicle.set_altitude`) and integrates :meth:`Vehicle.flown` over each control period.
+:meth:`Vehicle.u_applied` is what the autopilot is asked to fly: 0 unless the vehicle may
+move — the client's setpoint when armed in OFFBOARD/GUIDED in the air, the dialect's own climb
+in a takeoff, the descent in a landing, never below the ground. With ``response = 'ideal'``
+(the paper) the vehicle flies exactly that; with ``'autopilot'`` the client's setpoint goes
+through the dialect's motion model (``plant/motion.py``: velocity loop, limits, airframe), whose
+firmware parameters are in the vehicle's parameter list (PARAM_SET changes them in flight).
 See docs/plant.md for the behaviour table.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import Counter, deque
 
@@ -40,10 +45,11 @@ import numpy as np
 from loadshare.bridge.autopilots import mode_name
 from loadshare.bridge.frames import C_FLIP, paper_quat_to_mavlink, rotate, rotate_inverse, yaw_from_quat
 from loadshare.bridge.mav import FORCE_ARM_MAGIC, MAV_COMP_ID_AUTOPILOT, mavlink
-from loadshare.bridge.scenario import PLANT_STARTS
+from loadshare.bridge.scenario import PLANT_STARTS, VEHICLE_RESPONSES
 from loadshare.plant import telemetry
 from loadshare.plant.ardupilot import ArduPilot
-from loadshare.plant.dialect import ACCEPTED, DENIED, UNSUPPORTED, BootProfile, Dialect, Frames, Reply
+from loadshare.plant.dialect import ACCEPTED, DENIED, UNSUPPORTED, BootProfile, Dialect, Frames, Param, Reply
+from loadshare.plant.motion import make_motion, param_names
 from loadshare.plant.px4 import Px4
 
 __all__ = [
@@ -55,8 +61,11 @@ __all__ = [
     "make_dialect",
 ]
 
-#: Every autopilot the plant imitates, by scenario name (a third one: its module + one entry here).
+#: Every autopilot the plant imitates, by scenario name (a third one: its module + one entry here
+#: and its motion model in plant/motion.py).
 DIALECTS: dict[str, type[Dialect]] = {d.name: d for d in (Px4, ArduPilot)}
+
+_MOTION_NAMES = {d: frozenset(param_names(d)) for d in DIALECTS}
 
 _TOUCH_M = 0.02
 """At or below this height [m] the vehicle touches the ground."""
@@ -245,6 +254,10 @@ class Vehicle:
         Where the vehicle is at power-on.
     payload : bool
         The AMs carry a shared payload (LAND / RTL refused).
+    response : {'ideal', 'autopilot'}
+        How the vehicle flies its velocity setpoint (module docstring).
+    motion_params : dict, optional
+        Firmware parameters of the motion model set at power-on (name -> value, firmware units).
     """
 
     def __init__(
@@ -258,9 +271,13 @@ class Vehicle:
         boot: BootProfile | None = None,
         start: str = "air",
         payload: bool = True,
+        response: str = "ideal",
+        motion_params: dict[str, float] | None = None,
     ):
         if start not in PLANT_STARTS:
             raise ValueError(f"unknown start {start!r} (known: {', '.join(PLANT_STARTS)})")
+        if response not in VEHICLE_RESPONSES:
+            raise ValueError(f"unknown response {response!r} (known: {', '.join(VEHICLE_RESPONSES)})")
         self.index = index
         self.sysid = index + 1
         self.ap = make_dialect(dialect, boot=boot, payload=payload)
@@ -278,9 +295,28 @@ class Vehicle:
         """One-shot messages to send (MAV_CMD_REQUEST_MESSAGE), drained by the caller."""
         self._init_protocol_state()
         self._init_flight_state(start)
-        plist = self.ap.params(self.sysid)
+        self.response = response
+        self._motion = make_motion(self.dialect, motion_params)
+        """The dialect's motion model; it flies the setpoints only with response 'autopilot'
+        (with 'ideal' it holds the parameters and checks PARAM_SET values)."""
+        self.motion = self._motion if response == "autopilot" else None
+        """The motion model that flies this vehicle's setpoints, None with the ideal response."""
+        plist = self.ap.params(self.sysid) + self._motion_param_list()
         self.params = {p.name: p for p in plist}
         self._param_order = [p.name for p in plist]
+
+    def _motion_param_list(self) -> list[Param]:
+        """The motion model's firmware parameters as entries of the parameter list (acted on only
+        with the autopilot response; with 'ideal' stored and echoed like the firmware's)."""
+        out = []
+        for f in dataclasses.fields(self._motion.params):
+            value = getattr(self._motion.params, f.name)
+            if f.metadata["wire"] == "int16":
+                out.append(Param(f.name, value, "int", -32768, 32767, honoured=self.motion is not None,
+                                 int_type=mavlink.MAV_PARAM_TYPE_INT16))
+            else:
+                out.append(Param(f.name, value, "real", honoured=self.motion is not None))
+        return out
 
     def _init_protocol_state(self) -> None:
         self.armed = False
@@ -443,6 +479,37 @@ class Vehicle:
                 w[2] = 0.0
                 u = rotate_inverse(q_ib, w)
         return u
+
+    def flown(self, q_ib: np.ndarray, period_s: float) -> np.ndarray:
+        """u_i [m/s, body FLU] the vehicle flies over the next ``period_s`` [s] (mean velocity).
+
+        Ideal response: :meth:`u_applied`. Autopilot response: the client's setpoint
+        (:meth:`u_applied` in world NED) through the motion model, which then advances by
+        ``period_s``; the autopilot's own climbs, descents and holds (takeoff, landing, on the
+        ground) are flown as the dialect shapes them and the model restarts from them; a
+        disarmed vehicle's model is at rest. Never below the ground.
+        """
+        u = self.u_applied(q_ib)
+        m = self.motion
+        if m is None:
+            return u
+        if not self.armed:
+            m.reset()
+            return u
+        if self._vertical_override(q_ib) is not None:
+            m.reset(C_FLIP @ rotate(q_ib, u))
+            return u
+        v_ned = m.step(C_FLIP @ rotate(q_ib, u), period_s)
+        if self.altitude_m is not None and self.altitude_m <= 0.0 and v_ned[2] > 0.0:
+            v_ned[2] = 0.0
+            m.state.vel[2] = min(m.state.vel[2], 0.0)
+        return rotate_inverse(q_ib, C_FLIP @ v_ned)
+
+    def moving(self, q_ib: np.ndarray) -> bool:
+        """The vehicle moves or is asked to (a model still braking counts)."""
+        if np.any(self.u_applied(q_ib)):
+            return True
+        return self.motion is not None and self.armed and bool(np.any(self.motion.state.vel))
 
     def _vertical_override(self, q_ib: np.ndarray) -> float | None:
         """Up velocity [m/s] the autopilot flies by itself now, None when the client's u applies."""
@@ -853,13 +920,27 @@ class Vehicle:
             out.append(self._param_value(k))
             return
         value = self.ap.decode_int(msg.param_value) if prm.kind == "int" else float(msg.param_value)
-        if not math.isfinite(value) or not prm.lo <= value <= prm.hi:
+        if not math.isfinite(value) or not prm.lo <= value <= prm.hi or not self._motion_accepts(name, value):
             self._reject("param_invalid", out, f"Param {name}: {value:g} out of range", self._wall)
             out.append(self._param_value(k))
             return
         prm.value = value
         self._log("param", vehicle=self.index, name=name, value=value)
         out.append(self._param_value(k))
+
+    def _motion_accepts(self, name: str, value: float) -> bool:
+        """A motion parameter's new value is one the model can fly (then it is set); other names: True."""
+        if name not in self._motion_names:
+            return True
+        try:
+            self._motion.with_param(name, value)
+        except ValueError:
+            return False
+        return True
+
+    @property
+    def _motion_names(self) -> frozenset[str]:
+        return _MOTION_NAMES[self.dialect]
 
     _HANDLERS = {
         "SET_POSITION_TARGET_LOCAL_NED": _on_setpoint,

@@ -24,9 +24,14 @@ from loadshare.tools.reference import run_reference
 pytestmark = pytest.mark.integration
 
 
-def test_lockstep_matches_reference(tmp_path):
-    path, off, _ = write_scenario(tmp_path / "s.toml", n=4, duration_s=2.0)
+@pytest.mark.parametrize("dialect, response", [("px4", "ideal"), ("px4", "autopilot"), ("ardupilot", "autopilot")])
+def test_lockstep_matches_reference(tmp_path, dialect, response):
+    # the autopilot response: both sides fly the dialect's motion model (plant/motion.py)
+    path, off, _ = write_scenario(tmp_path / "s.toml", n=4, duration_s=2.0, dialect=dialect,
+                                  extra=f'[plant]\nvehicle_response = "{response}"\n')
     sc = load_scenario(path)
+    assert sc.plant.vehicle_response == response
+    mode = (1, 6, 0) if dialect == "px4" else (1, 4)  # OFFBOARD / GUIDED
     proc = PlantProcess(path, "--lockstep", "--out", str(tmp_path / "rec"), log_path=tmp_path / "plant.log")
     clients = [Client(off + i) for i in range(sc.n)]
     ctrl = [AgentController(sc, i) for i in range(sc.n)]
@@ -36,7 +41,7 @@ def test_lockstep_matches_reference(tmp_path):
         for c in clients:
             c.stream_setpoints(0.6)
             assert c.command(400, 1).result == 0
-            assert c.command(176, 1, 6, 0).result == 0
+            assert c.command(176, *mode).result == 0
         socks = {c.m.port.fileno(): i for i, c in enumerate(clients)}
         samples: dict[int, dict] = {}
         done: set[int] = set()
@@ -83,3 +88,6 @@ def test_lockstep_matches_reference(tmp_path):
     assert np.abs(got.omega - ref.omega).max() < 1e-5
     assert np.abs(got.r - ref.r).max() < 1e-4
     assert np.abs(ref.omega).max() > 1e-3  # the run is not trivially at rest
+    ideal = run_reference(dataclasses.replace(sc, plant=dataclasses.replace(sc.plant, vehicle_response="ideal")))
+    moved = np.abs(ideal.r - ref.r).max()
+    assert (moved == 0.0) if response == "ideal" else (moved > 1e-2)  # the response is what was flown

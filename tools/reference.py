@@ -5,7 +5,9 @@ run must match it to float32 precision): at each control sample t_k = k·Ts
 
 1. every agent observes the truth (q, ω, and r_j − r_i of its graph neighbours);
 2. each computes u_i (:class:`~loadshare.agents.control.AgentController`);
-3. the plant integrates ``substeps`` RK4 steps with u held (zero-order hold).
+3. the plant integrates ``substeps`` RK4 steps with u held (zero-order hold): with
+   ``plant.vehicle_response = 'autopilot'`` each AM flies what its dialect's motion model makes
+   of the setpoint v_NED = C_FLIP R(q) u_i (plant/motion.py), exactly as the plant's vehicles do.
 
 The sample at t_k is recorded before u_k is applied.
 """
@@ -17,9 +19,11 @@ from pathlib import Path
 import numpy as np
 
 from loadshare.agents.control import AgentController, Observation
+from loadshare.bridge.frames import C_FLIP, rotate, rotate_inverse
 from loadshare.bridge.records import Trajectory, TruthRecorder
 from loadshare.bridge.scenario import Scenario
 from loadshare.plant.dynamics import Plant
+from loadshare.plant.motion import make_motion, scenario_params
 
 __all__ = ["run_reference", "observations"]
 
@@ -49,6 +53,10 @@ def run_reference(sc: Scenario, truth_path: str | Path | None = None) -> Traject
     """
     plant = Plant.from_scenario(sc)
     controllers = [AgentController(sc, i) for i in range(sc.n)]
+    motions = None
+    if sc.plant.vehicle_response == "autopilot":
+        over = scenario_params(sc)
+        motions = [make_motion(sc.network.dialect, over) for _ in range(sc.n)]
     steps, sub = sc.steps, sc.substeps
     T = steps + 1
     ts = np.empty(T)
@@ -69,7 +77,13 @@ def run_reference(sc: Scenario, truth_path: str | Path | None = None) -> Traject
                 break
             for i, obs in enumerate(observations(controllers, t, s.q, s.omega, s.r)):
                 u[i] = controllers[i].step(obs)
-            plant.advance(u, sub)
+            if motions is None:
+                plant.advance(u, sub)
+            else:
+                q = s.q.copy()
+                flown = np.array([rotate_inverse(q, C_FLIP @ m.step(C_FLIP @ rotate(q, ui), sc.control_period_s))
+                                  for m, ui in zip(motions, u, strict=True)])
+                plant.advance(flown, sub)
     finally:
         if rec:
             rec.close()
