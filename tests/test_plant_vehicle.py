@@ -173,3 +173,77 @@ def test_telemetry_views_signs():
     c, s = math.cos(math.radians(30)), math.sin(math.radians(30))
     # body left 2 m rolled right-wing-down by 30 deg: NED y = -2 cos30, z = -10 - 2 sin30
     np.testing.assert_allclose(views.pos[0], [1.0, -2.0 * c, -10.0 - 2.0 * s], atol=1e-12)
+
+
+def _veh_response(dialect, response, **kw):
+    v = Vehicle(0, dialect, ml.MAVLink(None, srcSystem=1, srcComponent=1), 50.0, response=response, **kw)
+    v.tick(0.0, -v.ap.timeline.ready_s)
+    v.tick(0.0, 0.0)
+    return v
+
+
+def _fly_offboard(v, vel_ned):
+    """Into OFFBOARD / GUIDED, armed, with one setpoint (world NED) held."""
+    v.handle(_sp(*vel_ned), 0.0, 0.0, IDENT)
+    mode = (1, 6, 0) if v.dialect == "px4" else (1, 4)
+    assert _acks(v.handle(_cmd(176, *mode), 0.0, 0.0, IDENT))[0].result == 0
+    assert _acks(v.handle(_cmd(400, 1), 0.0, 0.0, IDENT))[0].result == 0
+    v.handle(_sp(*vel_ned), 0.0, 0.0, IDENT)
+
+
+@pytest.mark.parametrize("dialect", ["px4", "ardupilot"])
+def test_flown_ideal_is_the_setpoint_and_autopilot_is_the_model(dialect):
+    ideal, real = _veh_response(dialect, "ideal"), _veh_response(dialect, "autopilot")
+    for v in (ideal, real):
+        _fly_offboard(v, (20.0, 0.0, 0.0))
+    assert ideal.motion is None and real.motion is not None
+    # NED north 20 m/s = body FLU +x at identity
+    np.testing.assert_array_equal(ideal.flown(IDENT, 0.01), ideal.u_applied(IDENT))
+    flown = np.array([real.flown(IDENT, 0.05)[0] for _ in range(300)])  # 15 s
+    assert flown[0] < 0.1 and 9.5 < flown[-1] < 10.5  # lagged, capped at the stack's ~10 m/s
+    assert real.moving(IDENT)
+    # setpoints stop (zero): the model brakes over seconds, the vehicle keeps moving meanwhile
+    real.handle(_sp(0, 0, 0), 0.0, 0.0, IDENT)
+    assert not np.any(real.u_applied(IDENT)) and real.flown(IDENT, 0.05)[0] > 9.0 and real.moving(IDENT)
+    # disarmed: at rest, the model too
+    real.handle(_cmd(400, 0), 0.0, 0.0, IDENT)
+    assert not np.any(real.flown(IDENT, 0.05)) and not real.moving(IDENT)
+
+
+@pytest.mark.parametrize("dialect, name, default, new", [("px4", "MPC_XY_VEL_MAX", 12.0, 4.0),
+                                                         ("ardupilot", "WPNAV_ACCEL", 250.0, 120.0)])
+def test_motion_params_listed_and_set_in_flight(dialect, name, default, new):
+    v = _veh_response(dialect, "autopilot")
+    vals = {m.param_id: m for m in (_decode(m) for m in v.handle(_decode(_client().param_request_list_encode(1, 1)), 0, 0, IDENT))}
+    assert vals[name].param_value == pytest.approx(default) and vals[name].param_type == ml.MAV_PARAM_TYPE_REAL32
+    assert len(vals) == len(v.params) and vals[name].param_count == len(v.params)
+    _fly_offboard(v, (20.0, 0.0, 0.0))
+    out = v.handle(_decode(_client().param_set_encode(1, 1, name.encode(), new, 9)), 0, 0, IDENT)
+    assert out[-1].get_type() == "PARAM_VALUE" and _decode(out[-1]).param_value == pytest.approx(new)
+    assert getattr(v.motion.params, name) == pytest.approx(new) and v.params[name].value == pytest.approx(new)
+    # refused values: the same PARAM_VALUE answer with the value kept, nothing changed
+    out = v.handle(_decode(_client().param_set_encode(1, 1, name.encode(), -5.0, 9)), 0, 0, IDENT)
+    assert _decode(out[-1]).param_value == pytest.approx(new) and v.counters["param_invalid"] == 1
+    assert getattr(v.motion.params, name) == pytest.approx(new)
+
+
+def test_motion_param_changes_the_flight_and_int16_angle_max():
+    v = _veh_response("px4", "autopilot", motion_params={"MPC_XY_VEL_MAX": 3.0})
+    assert v.params["MPC_XY_VEL_MAX"].value == 3.0
+    _fly_offboard(v, (20.0, 0.0, 0.0))
+    flown = [v.flown(IDENT, 0.05)[0] for _ in range(600)]
+    assert flown[-1] == pytest.approx(3.0, rel=0.03)
+    a = _veh_response("ardupilot", "autopilot")
+    m = _decode(a.handle(_decode(_client().param_request_read_encode(1, 1, b"ANGLE_MAX", -1)), 0, 0, IDENT)[0])
+    assert m.param_type == ml.MAV_PARAM_TYPE_INT16 and m.param_value == 3000.0
+    a.handle(_decode(_client().param_set_encode(1, 1, b"ANGLE_MAX", 2000.0, ml.MAV_PARAM_TYPE_INT16)), 0, 0, IDENT)
+    assert a.motion.params.ANGLE_MAX == 2000.0
+
+
+def test_ideal_vehicle_lists_the_motion_params_not_honoured():
+    v = _veh_response("px4", "ideal")
+    assert not v.params["MPC_XY_VEL_MAX"].honoured and v.params["COM_OF_LOSS_T"].honoured
+    v.handle(_decode(_client().param_set_encode(1, 1, b"MPC_XY_VEL_MAX", 2.0, 9)), 0, 0, IDENT)
+    assert v.params["MPC_XY_VEL_MAX"].value == 2.0
+    _fly_offboard(v, (20.0, 0.0, 0.0))
+    np.testing.assert_allclose(v.flown(IDENT, 0.01), [20.0, 0.0, 0.0])

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from loadshare.bridge.scenario import ScenarioError, load_scenario, parse_scenario
+from loadshare.plant.motion import scenario_params
 
 
 def _doc(**sections):
@@ -37,6 +38,11 @@ def _doc(**sections):
         (_doc(agent={"end_state": 1}), "agent.end_state = 1 must be a string"),
         (_doc(formation={"graph": "edges", "edges": [[0, 1], [1, 0], [2, 3]], "n": 4}), "formation.edges"),
         (_doc(extra={"x": 1}), "unknown table [extra]"),
+        (_doc(plant={"vehicle_response": "real"}), "plant.vehicle_response = 'real' is out of range (allowed: 'ideal' or 'autopilot')"),
+        (_doc(plant={"autopilot_params": [1.0]}), "plant.autopilot_params = [1.0] must be a table of NAME = number"),
+        (_doc(plant={"autopilot_params": {"mpc_xy_vel_max": 3.0}}), "plant.autopilot_params.mpc_xy_vel_max is not a parameter name"),
+        (_doc(plant={"autopilot_params": {"MPC_XY_VEL_MAX": "fast"}}), "plant.autopilot_params.MPC_XY_VEL_MAX = 'fast' must be a number"),
+        (_doc(plant={"vehicle_response": "autopilot", "velocity_lag_s": 0.1}), "plant.velocity_lag_s = 0.1 is out of range (allowed: 0 with"),
         ({"scenario": {"name": "bad name!"}}, "scenario.name = 'bad name!'"),
         ({"payload": {}}, "missing [scenario] table"),
     ],
@@ -99,3 +105,31 @@ def test_cli_bad_scenario_is_one_line_and_exit_2(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip() == "loadshare: error: scenario error: control.kp = -3.0 is out of range (allowed: > 0)"
     assert not (tmp_path / "o").exists()  # nothing started, nothing written
+
+
+def test_vehicle_response_per_scenario(scenario_dir):
+    # the paper's scenarios keep the ideal response (bit-for-bit with the reference); the one meant
+    # for real autopilots flies like them
+    for name in ("paper-nominal", "paper-failure", "paper-leader-follower"):
+        sc = load_scenario(scenario_dir / f"{name}.toml")
+        assert sc.plant.vehicle_response == "ideal" and sc.plant.autopilot_params == ()
+    assert load_scenario(scenario_dir / "free-formation.toml").plant.vehicle_response == "autopilot"
+    sc = parse_scenario(_doc(plant={"vehicle_response": "autopilot",
+                                    "autopilot_params": {"MPC_XY_VEL_MAX": 8, "MPC_TILTMAX_AIR": 30.0}}))
+    assert sc.plant.autopilot_params == (("MPC_XY_VEL_MAX", 8.0), ("MPC_TILTMAX_AIR", 30.0))
+
+
+@pytest.mark.parametrize(
+    "dialect, params, fragment",
+    [
+        ("px4", {"WPNAV_SPEED": 500.0}, "plant.autopilot_params: WPNAV_SPEED is not a px4 motion parameter"),
+        ("ardupilot", {"ANGLE_MAX": 9500.0}, "plant.autopilot_params: ANGLE_MAX = 9500 is out of range"),
+        ("px4", {"MPC_XY_VEL_MAX": -1.0}, "plant.autopilot_params: MPC_XY_VEL_MAX = -1 is out of range (> 0)"),
+    ],
+)
+def test_autopilot_params_are_the_dialects(dialect, params, fragment):
+    sc = parse_scenario(_doc(network={"dialect": dialect}, plant={"autopilot_params": params}))
+    with pytest.raises(ScenarioError) as exc:
+        scenario_params(sc)
+    msg = str(exc.value)
+    assert msg.startswith("scenario error: ") and fragment in msg and "\n" not in msg
