@@ -234,15 +234,25 @@ class Plant:
         self._steps += 1
         s.t = self._steps * h
 
-    def advance(self, u: np.ndarray, substeps: int) -> PlantState:
-        """Advance ``substeps`` RK4 steps with ``u`` held (one control period)."""
+    def advance(self, u: np.ndarray, substeps: int, v_end: np.ndarray | None = None) -> PlantState:
+        """Advance ``substeps`` RK4 steps with ``u`` held (one control period).
+
+        ``v_end`` [m/s, body FLU, (n, 3)]: the AM velocities at the end of the period when an AM
+        flies a velocity that varies within it (a motion model: ``u`` is then its mean over the
+        period, which gives the exact displacement); the state's ``v`` becomes ``v_end``. Only
+        with τ = 0. Default: ``v = u``.
+        """
         u = np.asarray(u, dtype=float)
         if u.shape != (self.params.n, 3):
             raise ValueError(f"u must have shape ({self.params.n}, 3), got {u.shape}")
         p = self._dynamics
         if p.velocity_lag_s == 0.0:
             self._advance_exact_positions(p, u, substeps)
+            if v_end is not None:
+                self.state.v = np.array(v_end, dtype=float).reshape(self.params.n, 3)
         else:
+            if v_end is not None:
+                raise ValueError("v_end needs velocity_lag_s = 0")
             for _ in range(substeps):
                 self._rk4_step(p, u)
         self._ground_contact()

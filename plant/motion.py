@@ -33,7 +33,7 @@ MPC_THR_XY_MARG, horizontal tracking anti-windup and the vertical integrator cla
 ``_velocityControl`` / ``_accelerationControl``. The vehicle is SIH's (src/modules/simulation/
 simulator_sih/sih.cpp): thrust of 4 rotors of SIH_T_MAX with first-order motor lag SIH_T_TAU,
 mass SIH_MASS, linear drag −SIH_KDV·v; the attitude follows the thrust direction with the
-attitude loop's time constant 1/MC_ROLL_P. Two consequences the recordings show come out of
+attitude loop's time constant 1/MC_ROLL_P and the rate loop's (fitted, ``RATE_TAU_S``). Two consequences the recordings show come out of
 this structure, not out of fitted numbers: the horizontal cap (tilt limit against drag,
 g·tan(45°) = SIH_KDV/SIH_MASS·v → 9.81 m/s although MPC_XY_VEL_MAX is 12) and the slow
 steady-state approach (the low MPC_XY_VEL_I_ACC has to build up the drag compensation).
@@ -63,7 +63,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections import deque
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -127,6 +126,9 @@ class MotionState:
     att: np.ndarray = field(default_factory=lambda: np.zeros(3))
     """Acceleration the attitude has reached [m/s², NED] (PX4: tilt before the rotor lag; ArduCopter:
     after ATC_INPUT_TC shaping, z unused)."""
+
+    rate: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """PX4: the horizontal acceleration the tilt has reached through the rate loop [m/s², NED] (z: collective)."""
 
     def copy(self) -> "MotionState":
         """Deep copy."""
@@ -281,23 +283,15 @@ class _Motion:
     """The stack's own loop rate [Hz]; ``step`` never integrates coarser than this."""
     params_type: type = Px4Params
 
-    latency_s = 0.0
-    """Delay [s] from a setpoint's arrival to the controller acting on it."""
-
     def __init__(self, params=None):
         self.params = params if params is not None else self.params_type()
         self.params.check()
         self.state = MotionState()
-        self._t = 0.0  # model time [s] since construction
-        self._pending: deque[tuple[float, tuple[float, float, float]]] = deque()  # (due time, setpoint)
-        self._cmd = (0.0, 0.0, 0.0)
         self.reset()
 
     def reset(self, v_ned=(0.0, 0.0, 0.0)) -> None:
-        """The vehicle flies ``v_ned`` [m/s, NED] steadily, its setpoint is ``v_ned``, the controller's memory agrees."""
-        self._pending.clear()
-        self._cmd = tuple(float(x) for x in v_ned)
-        self.state = self._steady(self._cmd)
+        """The vehicle flies ``v_ned`` [m/s, NED] steadily (the controller's memory agrees)."""
+        self.state = self._steady(tuple(float(x) for x in v_ned))
 
     def _steady(self, v: tuple[float, float, float]) -> MotionState:
         raise NotImplementedError
@@ -311,28 +305,19 @@ class _Motion:
         self.params = new
 
     def step(self, v_cmd_ned, dt: float) -> np.ndarray:
-        """Fly ``dt`` [s] with the velocity setpoint ``v_cmd_ned`` [m/s, NED] held; the mean velocity [m/s, NED].
-
-        The setpoint acts after ``latency_s`` (its way from the MAVLink message into the
-        stack's controller); until then the previous one does.
-        """
+        """Fly ``dt`` [s] with the velocity setpoint ``v_cmd_ned`` [m/s, NED] held; the mean velocity [m/s, NED]."""
         if not dt > 0.0:
             raise ValueError(f"dt must be > 0, got {dt}")
-        cmd = tuple(float(c) for c in v_cmd_ned)
-        if not all(math.isfinite(c) for c in cmd):
-            raise ValueError(f"velocity setpoint is not finite: {cmd}")
-        if not self._pending or self._pending[-1][1] != cmd:
-            self._pending.append((self._t + self.latency_s, cmd))
+        cx, cy, cz = (float(c) for c in v_cmd_ned)
+        if not (math.isfinite(cx) and math.isfinite(cy) and math.isfinite(cz)):
+            raise ValueError(f"velocity setpoint is not finite: {(cx, cy, cz)}")
         n = max(1, math.ceil(dt * self.loop_hz - 1e-9))
         h = dt / n
         disp = np.zeros(3)
         for _ in range(n):
-            while self._pending and self._pending[0][0] <= self._t + 1e-9:
-                self._cmd = self._pending.popleft()[1]
             v0 = self.state.vel.copy()
-            self._substep(*self._cmd, h)
+            self._substep(cx, cy, cz, h)
             disp += 0.5 * h * (v0 + self.state.vel)
-            self._t += h
         return disp / dt
 
     def _substep(self, cx: float, cy: float, cz: float, h: float) -> None:
@@ -346,10 +331,11 @@ class Px4Motion(_Motion):
     loop_hz = 250.0
     """IMU_INTEG_RATE 250 Hz (default): EKF2's local position, on which mc_pos_control runs."""
     params_type = Px4Params
-    latency_s = 0.05
-    """Fitted (px4-1.16-sih velocity-steps: onsets of step_x_2, stop_20, hold_up, hold_down): delay from
-    the setpoint's arrival to the velocity controller acting on it (MAVLink receive, the offboard
-    setpoint path, the estimator's output delay)."""
+    RATE_TAU_S = 0.08
+    """Fitted (px4-1.16-sih velocity-steps, least squares of the horizontal phases over 0–0.12 s): time
+    constant of the roll/pitch rate loop between the attitude and the rotors; of the order the
+    firmware gives it (MC_ROLLRATE_P 0.15 on SIH_IXX 0.025 kg·m² with arms SIH_L_ROLL 0.2 m:
+    0.04–0.08 s)."""
 
     def _steady(self, v: tuple[float, float, float]) -> MotionState:
         p, s = self.params, MotionState()
@@ -358,6 +344,8 @@ class Px4Motion(_Motion):
         # steady flight at v: the integrator carries the drag compensation, the rotors produce it
         s.integ = drag * s.vel
         s.thrust = s.integ.copy()
+        s.att = s.integ.copy()
+        s.rate = s.integ.copy()
         s.cmd_acc = s.integ.copy()
         s.shaped_vel = s.vel.copy()
         return s
@@ -412,13 +400,17 @@ class Px4Motion(_Motion):
         per_thrust = 4.0 * p.SIH_T_MAX / p.SIH_MASS  # m/s² per unit collective thrust
         want = (tx * per_thrust, ty * per_thrust, tz * per_thrust + G)  # NED, rotors + gravity
         s.cmd_acc[:] = want
-        # the tilt follows the attitude setpoint with 1/MC_ROLL_P (rate loop much faster), then
-        # the rotors follow with SIH_T_TAU; the collective only has the rotor lag
+        # the tilt follows the attitude setpoint with 1/MC_ROLL_P, then the rate loop (RATE_TAU_S),
+        # then the rotors with SIH_T_TAU; the collective only has the rotor lag
         k_att, k_mot = min(1.0, h * p.MC_ROLL_P), min(1.0, h / p.SIH_T_TAU)
+        k_rate = min(1.0, h / self.RATE_TAU_S)
         s.att[0] += k_att * (want[0] - s.att[0])
         s.att[1] += k_att * (want[1] - s.att[1])
         s.att[2] = want[2]
-        s.thrust += k_mot * (s.att - s.thrust)
+        s.rate[0] += k_rate * (s.att[0] - s.rate[0])
+        s.rate[1] += k_rate * (s.att[1] - s.rate[1])
+        s.rate[2] = want[2]
+        s.thrust += k_mot * (s.rate - s.thrust)
         drag = p.SIH_KDV / p.SIH_MASS
         acc = s.thrust - drag * s.vel
         s.vel = s.vel + h * acc
@@ -434,10 +426,6 @@ class ArduCopterMotion(_Motion):
     loop_hz = 400.0
     """Copter's main loop (SCHED_LOOP_RATE 400, POSCONTROL_ACC_Z_DT 0.0025 s)."""
     params_type = ArduCopterParams
-    latency_s = 0.075
-    """Fitted (arducopter-4.7 velocity-steps: onsets of every phase, least squares over 0.05–0.1 s):
-    delay from the setpoint's arrival to AC_PosControl acting on it (GCS receive at the main loop,
-    the EKF's output delay)."""
 
     OVERSPEED_GAIN_U = 2.0
     """AC_PosControl.h POSCONTROL_OVERSPEED_GAIN_U."""

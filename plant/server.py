@@ -382,8 +382,11 @@ class PlantServer:
         if self.faults is not None and self.faults.delays() and self.clock.gate_k is not None and self.lockstep:
             self._deliver_delayed(a.k - self.clock.gate_k)
         q = self.plant.state.q
-        u = np.array([v.flown(q, self.ts) for v in self.vehicles])
-        self.plant.advance(u, self.sc.substeps)
+        if self.sc.plant.vehicle_response == "ideal":
+            self.plant.advance(np.array([v.u_applied(q) for v in self.vehicles]), self.sc.substeps)
+            return
+        flown = [v.flown(q, self.ts) for v in self.vehicles]
+        self.plant.advance(np.array([f[0] for f in flown]), self.sc.substeps, v_end=np.array([f[1] for f in flown]))
 
     def _gate_open(self, g: GateOpen) -> None:
         self.notes("gate_open", t=g.t, wall=g.wall)

@@ -480,30 +480,32 @@ class Vehicle:
                 u = rotate_inverse(q_ib, w)
         return u
 
-    def flown(self, q_ib: np.ndarray, period_s: float) -> np.ndarray:
-        """u_i [m/s, body FLU] the vehicle flies over the next ``period_s`` [s] (mean velocity).
+    def flown(self, q_ib: np.ndarray, period_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """What the vehicle flies over the next ``period_s`` [s]: (mean, end) velocity [m/s, body FLU].
 
-        Ideal response: :meth:`u_applied`. Autopilot response: the client's setpoint
-        (:meth:`u_applied` in world NED) through the motion model, which then advances by
-        ``period_s``; the autopilot's own climbs, descents and holds (takeoff, landing, on the
-        ground) are flown as the dialect shapes them and the model restarts from them; a
-        disarmed vehicle's model is at rest. Never below the ground.
+        The mean over the period gives the displacement; the end velocity is the vehicle's
+        velocity at the next sample (what its telemetry reports then). Ideal response: both
+        :meth:`u_applied`. Autopilot response: the client's setpoint (:meth:`u_applied` in world
+        NED) through the motion model, which then advances by ``period_s``; the autopilot's own
+        climbs, descents and holds (takeoff, landing, on the ground) are flown as the dialect
+        shapes them and the model restarts from them; a disarmed vehicle's model is at rest.
+        Never below the ground.
         """
         u = self.u_applied(q_ib)
         m = self.motion
         if m is None:
-            return u
+            return u, u
         if not self.armed:
             m.reset()
-            return u
+            return u, u
         if self._vertical_override(q_ib) is not None:
             m.reset(C_FLIP @ rotate(q_ib, u))
-            return u
+            return u, u
         v_ned = m.step(C_FLIP @ rotate(q_ib, u), period_s)
         if self.altitude_m is not None and self.altitude_m <= 0.0 and v_ned[2] > 0.0:
             v_ned[2] = 0.0
             m.state.vel[2] = min(m.state.vel[2], 0.0)
-        return rotate_inverse(q_ib, C_FLIP @ v_ned)
+        return rotate_inverse(q_ib, C_FLIP @ v_ned), rotate_inverse(q_ib, C_FLIP @ m.state.vel)
 
     def moving(self, q_ib: np.ndarray) -> bool:
         """The vehicle moves or is asked to (a model still braking counts)."""

@@ -143,17 +143,6 @@ def test_ardupilot_vertical_is_acceleration_limited_with_overspeed_gain():
 
 
 @pytest.mark.parametrize("dialect", sorted(MOTION_MODELS))
-def test_setpoint_latency(dialect):
-    m = make_motion(dialect)
-    lat = type(m).latency_s
-    assert lat > 0.0
-    dt = 0.005
-    moved = [np.any(m.step((2.0, 0.0, 0.0), dt) != 0.0) for _ in range(int(0.2 / dt))]
-    first = moved.index(True) * dt
-    assert lat - dt <= first <= lat + dt
-
-
-@pytest.mark.parametrize("dialect", sorted(MOTION_MODELS))
 def test_step_is_deterministic_and_independent_of_the_call_partition(dialect):
     cmds = [(2.0, 0.0, 0.0)] * 50 + [(0.0, -1.0, -2.0)] * 50
     a, b = make_motion(dialect), make_motion(dialect)

@@ -198,16 +198,19 @@ def test_flown_ideal_is_the_setpoint_and_autopilot_is_the_model(dialect):
         _fly_offboard(v, (20.0, 0.0, 0.0))
     assert ideal.motion is None and real.motion is not None
     # NED north 20 m/s = body FLU +x at identity
-    np.testing.assert_array_equal(ideal.flown(IDENT, 0.01), ideal.u_applied(IDENT))
-    flown = np.array([real.flown(IDENT, 0.05)[0] for _ in range(300)])  # 15 s
-    assert flown[0] < 0.1 and 9.5 < flown[-1] < 10.5  # lagged, capped at the stack's ~10 m/s
+    mean, end = ideal.flown(IDENT, 0.01)
+    np.testing.assert_array_equal(mean, ideal.u_applied(IDENT))
+    np.testing.assert_array_equal(end, ideal.u_applied(IDENT))
+    flown = np.array([real.flown(IDENT, 0.05) for _ in range(300)])[:, :, 0]  # 15 s: (mean, end) north
+    assert flown[0, 1] < 0.1 and 9.5 < flown[-1, 1] < 10.5  # lagged, capped at the stack's ~10 m/s
+    assert np.all(flown[1:, 0] >= flown[:-1, 1] - 1e-9) and np.all(flown[1:, 0] <= flown[1:, 1] + 1e-9)  # mean between the ends
     assert real.moving(IDENT)
     # setpoints stop (zero): the model brakes over seconds, the vehicle keeps moving meanwhile
     real.handle(_sp(0, 0, 0), 0.0, 0.0, IDENT)
-    assert not np.any(real.u_applied(IDENT)) and real.flown(IDENT, 0.05)[0] > 9.0 and real.moving(IDENT)
+    assert not np.any(real.u_applied(IDENT)) and real.flown(IDENT, 0.05)[0][0] > 9.0 and real.moving(IDENT)
     # disarmed: at rest, the model too
     real.handle(_cmd(400, 0), 0.0, 0.0, IDENT)
-    assert not np.any(real.flown(IDENT, 0.05)) and not real.moving(IDENT)
+    assert not np.any(np.array(real.flown(IDENT, 0.05))) and not real.moving(IDENT)
 
 
 @pytest.mark.parametrize("dialect, name, default, new", [("px4", "MPC_XY_VEL_MAX", 12.0, 4.0),
@@ -231,7 +234,7 @@ def test_motion_param_changes_the_flight_and_int16_angle_max():
     v = _veh_response("px4", "autopilot", motion_params={"MPC_XY_VEL_MAX": 3.0})
     assert v.params["MPC_XY_VEL_MAX"].value == 3.0
     _fly_offboard(v, (20.0, 0.0, 0.0))
-    flown = [v.flown(IDENT, 0.05)[0] for _ in range(600)]
+    flown = [v.flown(IDENT, 0.05)[1][0] for _ in range(600)]
     assert flown[-1] == pytest.approx(3.0, rel=0.03)
     a = _veh_response("ardupilot", "autopilot")
     m = _decode(a.handle(_decode(_client().param_request_read_encode(1, 1, b"ANGLE_MAX", -1)), 0, 0, IDENT)[0])
@@ -246,4 +249,4 @@ def test_ideal_vehicle_lists_the_motion_params_not_honoured():
     v.handle(_decode(_client().param_set_encode(1, 1, b"MPC_XY_VEL_MAX", 2.0, 9)), 0, 0, IDENT)
     assert v.params["MPC_XY_VEL_MAX"].value == 2.0
     _fly_offboard(v, (20.0, 0.0, 0.0))
-    np.testing.assert_allclose(v.flown(IDENT, 0.01), [20.0, 0.0, 0.0])
+    np.testing.assert_allclose(np.array(v.flown(IDENT, 0.01)), [[20.0, 0.0, 0.0]] * 2)

@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "plot": ("loadshare.tools.report", "re-render the plots of a finished run"),
     "summary": ("loadshare.tools.report", "print the metrics table of a finished run"),
     "bench": ("loadshare.tools.bench", "measure loop speed and scaling"),
+    "response": ("loadshare.tools.response", "fly one vehicle through a velocity-setpoint programme and plot it"),
 }
 
 

@@ -81,9 +81,10 @@ def run_reference(sc: Scenario, truth_path: str | Path | None = None) -> Traject
                 plant.advance(u, sub)
             else:
                 q = s.q.copy()
-                flown = np.array([rotate_inverse(q, C_FLIP @ m.step(C_FLIP @ rotate(q, ui), sc.control_period_s))
-                                  for m, ui in zip(motions, u, strict=True)])
-                plant.advance(flown, sub)
+                mean = np.array([rotate_inverse(q, C_FLIP @ m.step(C_FLIP @ rotate(q, ui), sc.control_period_s))
+                                 for m, ui in zip(motions, u, strict=True)])
+                end = np.array([rotate_inverse(q, C_FLIP @ m.state.vel) for m in motions])
+                plant.advance(mean, sub, v_end=end)
     finally:
         if rec:
             rec.close()
