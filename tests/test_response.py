@@ -1,0 +1,160 @@
+"""Plant vehicles fly velocity setpoints like the real stacks: the recordings' programme replayed,
+phase by phase, within issue 18's tolerances (t63 / t90 ±30 %, steady / reached ±10 % or ±0.2 m/s).
+
+The lockstep test flies the recording's programme through a real plant process over UDP
+(pymavlink clients answer every sample with the programme's setpoint), so it holds on a loaded
+machine; the in-process flights (``loadshare response``) must agree with it.
+"""
+
+from __future__ import annotations
+
+import select
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from plant_helpers import Client, PlantProcess, write_scenario
+
+from loadshare.tools.response import PROGRAMME, Phase, Trace, compare, fly, phase_metrics, read_recording
+
+DATA = Path(__file__).parent / "data" / "velocity-steps"
+RECORDINGS = {"px4": DATA / "px4-1.16-sih" / "velocity-steps.csv", "ardupilot": DATA / "arducopter-4.7" / "velocity-steps.csv"}
+
+KNOWN_DEVIATIONS = {
+    "px4": {"step_x_2 steady", "step_x_2 reached", "stop_2 t90"},
+    "ardupilot": set(),
+}
+"""Measures the model misses, documented in docs/plant.md: after 2 s of a 2 m/s step the real PX4 SIH
+stops approaching the setpoint at 1.49 m/s while PositionControl's integral (MPC_XY_VEL_I_ACC) keeps
+closing the gap in the model (1.72 m/s after 6 s); the slower stop after it follows from the same.
+The 20 m/s step, its braking (same integral, unwinding) and every vertical phase match."""
+
+
+def _keys(failures: list[str]) -> set[str]:
+    return {" ".join(f.split(":")[0].split()[:2]) for f in failures}
+
+
+def test_phase_metrics_of_a_first_order_step():
+    tau, dt = 0.5, 0.01
+    t = np.arange(0.0, 6.0, dt)
+    phase = ["hover" if x < 1.0 else "step" for x in t]
+    cmd = np.array([[0.0, 0.0, 0.0] if p == "hover" else [0.0, 3.0, -3.0] for p in phase])
+    s = np.where(t >= 1.0, 1.0 - np.exp(-(t - 1.0) / tau), 0.0)
+    vel = np.outer(s, [0.0, 3.0, -3.0])
+    m = phase_metrics(Trace(t, phase, cmd, vel))
+    assert set(m) == {"step"}  # hover has no setpoint change
+    step = m["step"]
+    assert step.target == pytest.approx(3.0 * np.sqrt(2.0))  # along the (diagonal) change
+    assert step.t63 == pytest.approx(tau, abs=dt) and step.t90 == pytest.approx(tau * np.log(10.0), abs=dt)
+    assert step.steady == pytest.approx(3.0 * np.sqrt(2.0), rel=1e-3)
+    slow = phase_metrics(Trace(t, phase, cmd, vel * 0.5))["step"]
+    assert slow.t90 is None
+    assert _keys(compare({"step": slow}, {"step": step}, skip=())) == {"step t63", "step t90", "step steady", "step reached"}
+    assert compare({"step": step}, {"step": step}, skip=()) == []
+
+
+@pytest.mark.parametrize("dialect", sorted(RECORDINGS))
+def test_in_process_flight_matches_the_recording_and_ideal_does_not(dialect):
+    real = read_recording(RECORDINGS[dialect])
+    assert [p.name for p in real.phases()] == [p.name for p in PROGRAMME]
+    recorded = phase_metrics(real)
+    got = compare(phase_metrics(fly(dialect, real.phases())), recorded)
+    assert _keys(got) == KNOWN_DEVIATIONS[dialect], got
+    # today's ideal response misses the stack on almost every measure
+    ideal = compare(phase_metrics(fly(dialect, real.phases(), response="ideal")), recorded)
+    assert {"step_x_2 t63", "step_x_20 steady", "stop_20 t90", "up_5 steady", "down_3 steady"} <= _keys(ideal)
+    assert len(ideal) >= 10
+
+
+def _lockstep_trace(tmp_path: Path, dialect: str, programme: list[Phase]) -> Trace:
+    """Vehicle 0's velocity (LOCAL_POSITION_NED) while a lockstep plant flies ``programme`` at 20 Hz."""
+    duration = sum(p.duration_s for p in programme)
+    path, off, _ = write_scenario(tmp_path / "s.toml", n=3, dialect=dialect, present=False, duration_s=duration,
+                                  rate_hz=20.0, extra='[plant]\nvehicle_response = "autopilot"\ndt_s = 0.005\n')
+    proc = PlantProcess(path, "--lockstep", log_path=tmp_path / "plant.log")
+    clients = [Client(off + i) for i in range(3)]
+    ends = np.cumsum([p.duration_s for p in programme])
+    mode = (1, 6, 0) if dialect == "px4" else (1, 4)
+    t_out, names, cmds, vels = [], [], [], []
+    try:
+        for c in clients:
+            c.heartbeat()
+        for c in clients:
+            c.stream_setpoints(0.6)
+            assert c.command(400, 1).result == 0
+            assert c.command(176, *mode).result == 0
+        socks = {c.m.port.fileno(): i for i, c in enumerate(clients)}
+        samples: dict[int, dict[int, object]] = {}
+        done: set[int] = set()
+        seen: set[int] = set()
+        deadline = time.monotonic() + 240
+        while proc.proc.poll() is None and time.monotonic() < deadline:
+            ready, _, _ = select.select(list(socks), [], [], 0.1)
+            for fd in ready:
+                i = socks[fd]
+                while (m := clients[i].m.recv_match(blocking=False)) is not None:
+                    if m.get_type() == "LOCAL_POSITION_NED":
+                        samples.setdefault(m.time_boot_ms, {})[i] = m
+            for stamp in sorted(samples):
+                s = samples[stamp]
+                if len(s) < 3 or (stamp == 0 and 0 in done):
+                    continue
+                done.add(stamp)
+                t = stamp / 1000.0
+                ph = programme[min(int(np.searchsorted(ends, t + 1e-9, side="right")), len(programme) - 1)]
+                if stamp not in seen:
+                    seen.add(stamp)
+                    t_out.append(t)
+                    names.append(ph.name)
+                    cmds.append(ph.cmd)
+                    vels.append((s[0].vx, s[0].vy, s[0].vz))
+                for c in clients:
+                    c.setpoint(stamp, *ph.cmd, frame=1, mask=1479)
+                del samples[stamp]
+        assert proc.wait(30) == 0
+    finally:
+        for c in clients:
+            c.close()
+        proc.stop()
+    return Trace(np.array(t_out), names, np.array(cmds, dtype=float), np.array(vels, dtype=float), "lockstep")
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("dialect", sorted(RECORDINGS))
+def test_lockstep_plant_flies_like_the_recorded_stack(tmp_path, dialect):
+    real = read_recording(RECORDINGS[dialect])
+    programme = real.phases()
+    got = _lockstep_trace(tmp_path, dialect, programme)
+    steps = int(round(sum(p.duration_s for p in programme) * 20.0))
+    assert len(got.t) in (steps, steps + 1) and np.allclose(np.diff(got.t), 0.05)
+    failures = compare(phase_metrics(got), phase_metrics(real))
+    assert _keys(failures) == KNOWN_DEVIATIONS[dialect], failures
+    # the in-process flight (loadshare response) is the same flight, to the wire's float32
+    ref = fly(dialect, programme)
+    np.testing.assert_allclose(got.vel[: len(ref.t)], ref.vel, atol=1e-4)
+
+
+def test_cli_writes_plot_and_report(tmp_path):
+    out = tmp_path / "resp"
+    res = subprocess.run([sys.executable, "-m", "loadshare.tools.cli", "response", "--dialect", "ardupilot",
+                          "--recording", str(RECORDINGS["ardupilot"]), "--out", str(out)],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "outside the tolerance (t ±30 %, v ±10 % or ±0.2 m/s): 0" in res.stdout
+    assert (out / "response-ardupilot.png").stat().st_size > 10_000
+    assert '"outside_tolerance": []' in (out / "response-ardupilot.json").read_text()
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["--dialect", "px4", "--param", "WPNAV_ACCEL=100"], "--param 'WPNAV_ACCEL=100' must be NAME=VALUE"),
+    (["--dialect", "px4", "--param", "MPC_XY_VEL_MAX=-3"], "MPC_XY_VEL_MAX = -3 is out of range"),
+    (["--dialect", "px4", "--param", "MPC_XY_VEL_MAX=fast"], "the value is not a number"),
+    (["--dialect", "px4", "--recording", "/nonexistent/velocity-steps.csv"], "cannot read"),
+])
+def test_cli_errors_one_line(tmp_path, args, fragment):
+    res = subprocess.run([sys.executable, "-m", "loadshare.tools.cli", "response", *args, "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and res.stderr.count("\n") == 1 and fragment in res.stderr, res.stderr
