@@ -99,40 +99,42 @@ class MotionState:
     """State of a motion model (all world NED, SI units).
 
     The common part is ``vel``; the rest is the stack's controller memory (integrators,
-    shaped setpoints, filters) and the airframe's actuator state, named per model.
+    shaped setpoints, filters) and the airframe's actuator state, named per model. Every field
+    is a list of 3 floats [north, east, down] (plain floats: the loop runs a few hundred times a
+    second per vehicle and numpy costs microseconds per operation on 3-vectors).
     """
 
-    vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    vel: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """Velocity the vehicle flies [m/s, NED] at the end of the last step."""
-    acc: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    acc: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """Its acceleration [m/s², NED] (kinematic, drag and gravity included)."""
-    thrust: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    thrust: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """Acceleration the rotors produce now beyond hover [m/s², NED] (after attitude/motor lag)."""
-    integ: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    integ: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """Velocity-loop integrator [m/s², NED] (PX4 _vel_int; ArduCopter x, y: the PSC_VELXY_I term;
     ArduCopter z: the PSC_ACCZ_I term of the throttle, in throttle × 1000)."""
-    acc_filt: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    acc_filt: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """Low-passed measured acceleration [m/s², NED] the D term / acceleration loop uses."""
-    cmd_acc: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    cmd_acc: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """Acceleration the controller asks the attitude/throttle for [m/s², NED] (after limits)."""
-    shaped_vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    shaped_vel: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """ArduCopter: shaped desired velocity [m/s, NED] (AC_PosControl _vel_desired); PX4: limited setpoint."""
-    shaped_acc: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    shaped_acc: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """ArduCopter: shaped desired acceleration [m/s², NED] (_accel_desired)."""
-    pos_err: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    pos_err: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """ArduCopter: desired minus actual position [m, NED] (_pos_desired − _pos_estimate)."""
-    limit: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    limit: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """ArduCopter: the limit vector (unbounded acceleration target when the lean angle limited it)."""
-    att: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    att: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """Acceleration the attitude has reached [m/s², NED] (PX4: tilt before the rotor lag; ArduCopter:
     after ATC_INPUT_TC shaping, z unused)."""
 
-    rate: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    rate: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """PX4: the horizontal acceleration the tilt has reached through the rate loop [m/s², NED] (z: collective)."""
 
     def copy(self) -> "MotionState":
         """Deep copy."""
-        return MotionState(**{f.name: getattr(self, f.name).copy() for f in fields(self)})
+        return MotionState(**{f.name: list(getattr(self, f.name)) for f in fields(self)})
 
 
 # ----------------------------------------------------------------------------------- parameters
@@ -313,12 +315,16 @@ class _Motion:
             raise ValueError(f"velocity setpoint is not finite: {(cx, cy, cz)}")
         n = max(1, math.ceil(dt * self.loop_hz - 1e-9))
         h = dt / n
-        disp = np.zeros(3)
+        s = self.state
+        dx = dy = dz = 0.0
         for _ in range(n):
-            v0 = self.state.vel.copy()
+            v0 = s.vel
             self._substep(cx, cy, cz, h)
-            disp += 0.5 * h * (v0 + self.state.vel)
-        return disp / dt
+            v1 = s.vel  # a new list every substep
+            dx += 0.5 * h * (v0[0] + v1[0])
+            dy += 0.5 * h * (v0[1] + v1[1])
+            dz += 0.5 * h * (v0[2] + v1[2])
+        return np.array([dx / dt, dy / dt, dz / dt])
 
     def _substep(self, cx: float, cy: float, cz: float, h: float) -> None:
         raise NotImplementedError
@@ -339,15 +345,12 @@ class Px4Motion(_Motion):
 
     def _steady(self, v: tuple[float, float, float]) -> MotionState:
         p, s = self.params, MotionState()
-        s.vel = np.array(v)
+        s.vel = list(v)
         drag = p.SIH_KDV / p.SIH_MASS
         # steady flight at v: the integrator carries the drag compensation, the rotors produce it
-        s.integ = drag * s.vel
-        s.thrust = s.integ.copy()
-        s.att = s.integ.copy()
-        s.rate = s.integ.copy()
-        s.cmd_acc = s.integ.copy()
-        s.shaped_vel = s.vel.copy()
+        s.integ = [drag * x for x in v]
+        s.thrust, s.att, s.rate, s.cmd_acc = list(s.integ), list(s.integ), list(s.integ), list(s.integ)
+        s.shaped_vel = list(v)
         return s
 
     def _substep(self, cx: float, cy: float, cz: float, h: float) -> None:
@@ -371,9 +374,11 @@ class Px4Motion(_Motion):
         bn = math.sqrt(bx * bx + by * by + bz * bz)
         bx, by, bz = bx / bn, by / bn, bz / bn
         tilt_max = math.radians(p.MPC_TILTMAX_AIR)
-        if math.acos(_clamp(bz, -1.0, 1.0)) > tilt_max:
+        cos_max = math.cos(tilt_max)
+        if bz < cos_max:  # tilt acos(bz) above the limit: ControlMath::limitTilt
             hn = math.hypot(bx, by)
-            bx, by, bz = bx / hn * math.sin(tilt_max), by / hn * math.sin(tilt_max), math.cos(tilt_max)
+            sin_max = math.sin(tilt_max)
+            bx, by, bz = bx / hn * sin_max, by / hn * sin_max, cos_max
         thrust_ned_z = az * (hover / G) - hover
         collective = min(thrust_ned_z / bz, -p.MPC_THR_MIN)
         # thr_sp = body_z · collective (collective < 0: the thrust points along −body_z, i.e. up)
@@ -410,13 +415,16 @@ class Px4Motion(_Motion):
         s.rate[0] += k_rate * (s.att[0] - s.rate[0])
         s.rate[1] += k_rate * (s.att[1] - s.rate[1])
         s.rate[2] = want[2]
-        s.thrust += k_mot * (s.rate - s.thrust)
+        th, vel, af = s.thrust, s.vel, s.acc_filt
         drag = p.SIH_KDV / p.SIH_MASS
-        acc = s.thrust - drag * s.vel
-        s.vel = s.vel + h * acc
-        s.acc = acc
         k_lp = min(1.0, h * 2.0 * math.pi * p.MPC_VELD_LP)
-        s.acc_filt += k_lp * (acc - s.acc_filt)
+        acc = [0.0, 0.0, 0.0]
+        for k in range(3):
+            th[k] += k_mot * (s.rate[k] - th[k])
+            acc[k] = th[k] - drag * vel[k]
+            af[k] += k_lp * (acc[k] - af[k])
+        s.vel = [vel[0] + h * acc[0], vel[1] + h * acc[1], vel[2] + h * acc[2]]
+        s.acc = acc
 
 
 class ArduCopterMotion(_Motion):
@@ -447,15 +455,13 @@ class ArduCopterMotion(_Motion):
 
     def _steady(self, v: tuple[float, float, float]) -> MotionState:
         s = MotionState()
-        s.vel = np.array(v)
-        s.shaped_vel = s.vel.copy()
-        sp = math.hypot(s.vel[0], s.vel[1])
+        s.vel = list(v)
+        s.shaped_vel = list(v)
+        sp = math.hypot(v[0], v[1])
         if sp > 0.0:
             d = self._drag(sp) / sp
-            s.integ[:2] = d * s.vel[:2]
-            s.thrust[:2] = s.integ[:2]
-            s.att[:2] = s.integ[:2]
-            s.cmd_acc[:2] = s.integ[:2]
+            s.integ = [d * v[0], d * v[1], 0.0]
+            s.thrust, s.att, s.cmd_acc = list(s.integ), list(s.integ), list(s.integ)
         return s
 
     def _substep(self, cx: float, cy: float, cz: float, h: float) -> None:
@@ -544,9 +550,11 @@ class ArduCopterMotion(_Motion):
         if sp > 0.0:
             d = self._drag(sp) / sp
             dx, dy = d * vx, d * vy
-        acc = np.array([s.thrust[0] - dx, s.thrust[1] - dy, s.thrust[2]])
-        s.vel = s.vel + h * acc
-        s.pos_err = s.pos_err - h * (s.vel - 0.5 * h * acc)  # the vehicle's own displacement (trapezoid)
+        acc = [s.thrust[0] - dx, s.thrust[1] - dy, s.thrust[2]]
+        vel = [s.vel[k] + h * acc[k] for k in range(3)]
+        # the vehicle's own displacement (trapezoid) moves it toward the desired position
+        s.pos_err = [s.pos_err[k] - h * (vel[k] - 0.5 * h * acc[k]) for k in range(3)]
+        s.vel = vel
         s.acc = acc
         k_lp = min(1.0, h * 2.0 * math.pi * p.PSC_ACCZ_FLTE)
         s.acc_filt[2] += k_lp * (acc[2] - s.acc_filt[2])

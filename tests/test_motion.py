@@ -163,9 +163,9 @@ def test_mean_velocity_is_the_displacement(dialect):
     h = 1.0 / type(m).loop_hz
     disp = np.zeros(3)
     for _ in range(int(round(0.5 / h))):
-        v0 = ref.state.vel.copy()
+        v0 = np.array(ref.state.vel)
         ref.step((5.0, 0.0, 0.0), h)
-        disp += 0.5 * h * (v0 + ref.state.vel)
+        disp += 0.5 * h * (v0 + np.array(ref.state.vel))
     np.testing.assert_allclose(mean * 0.5, disp, atol=1e-12)
     assert 0.0 < mean[0] < m.state.vel[0]
 
@@ -211,7 +211,7 @@ def test_bad_inputs():
         m.step((1.0, 0.0, 0.0), 0.0)
     with pytest.raises(ValueError, match="not finite"):
         m.step((math.nan, 0.0, 0.0), 0.02)
-    assert np.all(m.state.vel == 0.0)
+    assert m.state.vel == [0.0, 0.0, 0.0]
 
 
 def test_param_names_are_the_dataclass_fields():
