@@ -86,9 +86,20 @@ G = 9.80665
 """Standard gravity [m/s²] (PX4 CONSTANTS_ONE_G, ArduPilot GRAVITY_MSS)."""
 
 
-def _p(unit: str, source: str, wire: str = "real32"):
-    """Field metadata of a firmware parameter: unit, source and its MAVLink type ('real32', 'int16')."""
-    return {"unit": unit, "source": source, "wire": wire}
+def _p(unit: str, source: str, lo: float, hi: float, wire: str = "real32"):
+    """Field metadata of a firmware parameter: unit, source, the range the firmware allows
+    [lo, hi] (its parameter metadata; where it has none, the model's, said in ``source``) and
+    its MAVLink type ('real32', 'int16')."""
+    return {"unit": unit, "source": source, "range": (lo, hi), "wire": wire}
+
+
+def _check_ranges(params) -> None:
+    """ValueError naming the first field outside its range (or not finite)."""
+    for f in fields(params):
+        v = getattr(params, f.name)
+        lo, hi = f.metadata["range"]
+        if not (math.isfinite(v) and lo <= v <= hi):
+            raise ValueError(f"{f.name} = {v:g} is out of range ({lo:g} to {hi:g})")
 
 
 # ---------------------------------------------------------------------------------------- state
@@ -145,34 +156,29 @@ class Px4Params:
     """PX4 1.16 parameters the offboard velocity response depends on (defaults: the firmware's,
     as in px4-1.16-sih/params.txt). Field names are the firmware names."""
 
-    MPC_XY_VEL_MAX: float = field(default=12.0, metadata=_p("m/s", "default; horizontal velocity limit (vector)"))
-    MPC_Z_VEL_MAX_UP: float = field(default=3.0, metadata=_p("m/s", "default; climb-rate limit"))
-    MPC_Z_VEL_MAX_DN: float = field(default=1.5, metadata=_p("m/s", "default; descent-rate limit"))
-    MPC_XY_VEL_P_ACC: float = field(default=1.8, metadata=_p("1/s", "default; horizontal velocity P"))
-    MPC_XY_VEL_I_ACC: float = field(default=0.4, metadata=_p("1/s²", "default; horizontal velocity I"))
-    MPC_XY_VEL_D_ACC: float = field(default=0.2, metadata=_p("-", "default; horizontal velocity D"))
-    MPC_Z_VEL_P_ACC: float = field(default=4.0, metadata=_p("1/s", "default; vertical velocity P"))
-    MPC_Z_VEL_I_ACC: float = field(default=2.0, metadata=_p("1/s²", "default; vertical velocity I"))
-    MPC_Z_VEL_D_ACC: float = field(default=0.0, metadata=_p("-", "default; vertical velocity D"))
-    MPC_VELD_LP: float = field(default=5.0, metadata=_p("Hz", "default; low-pass of the D term's acceleration"))
-    MPC_TILTMAX_AIR: float = field(default=45.0, metadata=_p("deg", "default; tilt limit in the air"))
-    MPC_THR_MIN: float = field(default=0.12, metadata=_p("-", "default; minimum collective thrust"))
-    MPC_THR_MAX: float = field(default=1.0, metadata=_p("-", "default; maximum collective thrust"))
-    MPC_THR_XY_MARG: float = field(default=0.3, metadata=_p("-", "default; horizontal thrust margin"))
-    MC_ROLL_P: float = field(default=6.5, metadata=_p("1/s", "default; attitude P (the tilt follows with 1/MC_ROLL_P)"))
-    SIH_MASS: float = field(default=1.0, metadata=_p("kg", "default; SIH airframe mass"))
-    SIH_KDV: float = field(default=1.0, metadata=_p("N/(m/s)", "default; SIH linear drag"))
-    SIH_T_MAX: float = field(default=5.0, metadata=_p("N", "default; SIH thrust per rotor (4 rotors)"))
-    SIH_T_TAU: float = field(default=0.05, metadata=_p("s", "default; SIH motor time constant"))
+    MPC_XY_VEL_MAX: float = field(default=12.0, metadata=_p("m/s", "default; horizontal velocity limit (vector)", 0, 20))
+    MPC_Z_VEL_MAX_UP: float = field(default=3.0, metadata=_p("m/s", "default; climb-rate limit", 0.5, 8))
+    MPC_Z_VEL_MAX_DN: float = field(default=1.5, metadata=_p("m/s", "default; descent-rate limit", 0.5, 4))
+    MPC_XY_VEL_P_ACC: float = field(default=1.8, metadata=_p("1/s", "default; horizontal velocity P", 1.2, 5))
+    MPC_XY_VEL_I_ACC: float = field(default=0.4, metadata=_p("1/s²", "default; horizontal velocity I", 0, 60))
+    MPC_XY_VEL_D_ACC: float = field(default=0.2, metadata=_p("-", "default; horizontal velocity D", 0.1, 2))
+    MPC_Z_VEL_P_ACC: float = field(default=4.0, metadata=_p("1/s", "default; vertical velocity P", 2, 15))
+    MPC_Z_VEL_I_ACC: float = field(default=2.0, metadata=_p("1/s²", "default; vertical velocity I", 0.2, 3))
+    MPC_Z_VEL_D_ACC: float = field(default=0.0, metadata=_p("-", "default; vertical velocity D", 0, 2))
+    MPC_VELD_LP: float = field(default=5.0, metadata=_p("Hz", "default; low-pass of the D term's acceleration", 0, 50))
+    MPC_TILTMAX_AIR: float = field(default=45.0, metadata=_p("deg", "default; tilt limit in the air", 20, 89))
+    MPC_THR_MIN: float = field(default=0.12, metadata=_p("-", "default; minimum collective thrust", 0.05, 0.5))
+    MPC_THR_MAX: float = field(default=1.0, metadata=_p("-", "default; maximum collective thrust", 0, 1))
+    MPC_THR_XY_MARG: float = field(default=0.3, metadata=_p("-", "default; horizontal thrust margin", 0, 0.5))
+    MC_ROLL_P: float = field(default=6.5, metadata=_p("1/s", "default; attitude P (the tilt follows with 1/MC_ROLL_P)", 0, 12))
+    SIH_MASS: float = field(default=1.0, metadata=_p("kg", "default; SIH airframe mass (no firmware bound; the model's)", 0.05, 100))
+    SIH_KDV: float = field(default=1.0, metadata=_p("N/(m/s)", "default; SIH linear drag (no firmware bound; the model's)", 0, 50))
+    SIH_T_MAX: float = field(default=5.0, metadata=_p("N", "default; SIH thrust per rotor, 4 rotors (no firmware bound; the model's)", 0.1, 1000))
+    SIH_T_TAU: float = field(default=0.05, metadata=_p("s", "default; SIH motor time constant (no firmware bound; the model's)", 0.005, 1))
 
     def check(self) -> None:
-        """Raise ValueError for values the model cannot fly (the firmware's own ranges)."""
-        _positive(self, "MPC_XY_VEL_MAX", "MPC_Z_VEL_MAX_UP", "MPC_Z_VEL_MAX_DN", "MPC_XY_VEL_P_ACC",
-                  "MPC_Z_VEL_P_ACC", "MPC_VELD_LP", "MPC_THR_MAX", "MC_ROLL_P", "SIH_MASS", "SIH_T_MAX", "SIH_T_TAU")
-        _nonneg(self, "MPC_XY_VEL_I_ACC", "MPC_XY_VEL_D_ACC", "MPC_Z_VEL_I_ACC", "MPC_Z_VEL_D_ACC", "MPC_THR_MIN",
-                "MPC_THR_XY_MARG", "SIH_KDV")
-        if not 0.0 < self.MPC_TILTMAX_AIR < 90.0:
-            raise ValueError(f"MPC_TILTMAX_AIR = {self.MPC_TILTMAX_AIR:g} is out of range (0 < deg < 90)")
+        """ValueError for values outside the firmware's ranges or that cannot fly."""
+        _check_ranges(self)
         if self.MPC_THR_MIN >= self.MPC_THR_MAX:
             raise ValueError("MPC_THR_MIN must be below MPC_THR_MAX")
         if self.hover_thrust >= self.MPC_THR_MAX:
@@ -189,53 +195,32 @@ class ArduCopterParams:
     """ArduCopter 4.7 parameters the GUIDED velocity response depends on (defaults: the
     firmware's, as in arducopter-4.7/params.txt, firmware units). Field names are the firmware names."""
 
-    WPNAV_ACCEL: float = field(default=250.0, metadata=_p("cm/s²", "default; horizontal shaping acceleration"))
-    WPNAV_ACCEL_Z: float = field(default=100.0, metadata=_p("cm/s²", "default; vertical shaping acceleration"))
+    WPNAV_ACCEL: float = field(default=250.0, metadata=_p("cm/s²", "default; horizontal shaping acceleration", 50, 500))
+    WPNAV_ACCEL_Z: float = field(default=100.0, metadata=_p("cm/s²", "default; vertical shaping acceleration", 50, 500))
     WPNAV_SPEED_UP: float = field(default=250.0, metadata=_p("cm/s", "default; climb rate above which the "
-                                                                     "vertical shaping gets the overspeed gain"))
-    WPNAV_SPEED_DN: float = field(default=150.0, metadata=_p("cm/s", "default; descent rate, same"))
-    PSC_JERK_XY: float = field(default=5.0, metadata=_p("m/s³", "default; horizontal shaping jerk"))
-    PSC_JERK_Z: float = field(default=5.0, metadata=_p("m/s³", "default; vertical shaping jerk"))
-    PSC_POSXY_P: float = field(default=1.0, metadata=_p("1/s", "default; horizontal position P"))
-    PSC_VELXY_P: float = field(default=2.0, metadata=_p("1/s", "default; horizontal velocity P"))
-    PSC_VELXY_I: float = field(default=1.0, metadata=_p("1/s²", "default; horizontal velocity I"))
-    PSC_VELXY_D: float = field(default=0.25, metadata=_p("-", "default; horizontal velocity D"))
-    PSC_VELXY_IMAX: float = field(default=1000.0, metadata=_p("cm/s²", "default; horizontal integrator limit"))
-    PSC_VELXY_FLTD: float = field(default=5.0, metadata=_p("Hz", "default; D-term filter"))
-    PSC_POSZ_P: float = field(default=1.0, metadata=_p("1/s", "default; vertical position P"))
-    PSC_VELZ_P: float = field(default=5.0, metadata=_p("1/s", "default; vertical velocity P"))
+                                                                     "vertical shaping gets the overspeed gain", 10, 1000))
+    WPNAV_SPEED_DN: float = field(default=150.0, metadata=_p("cm/s", "default; descent rate, same", 10, 500))
+    PSC_JERK_XY: float = field(default=5.0, metadata=_p("m/s³", "default; horizontal shaping jerk", 1, 20))
+    PSC_JERK_Z: float = field(default=5.0, metadata=_p("m/s³", "default; vertical shaping jerk", 5, 50))
+    PSC_POSXY_P: float = field(default=1.0, metadata=_p("1/s", "default; horizontal position P", 0.5, 2))
+    PSC_VELXY_P: float = field(default=2.0, metadata=_p("1/s", "default; horizontal velocity P", 0.1, 6))
+    PSC_VELXY_I: float = field(default=1.0, metadata=_p("1/s²", "default; horizontal velocity I", 0.02, 1))
+    PSC_VELXY_D: float = field(default=0.25, metadata=_p("-", "default; horizontal velocity D", 0, 1))
+    PSC_VELXY_IMAX: float = field(default=1000.0, metadata=_p("cm/s²", "default; horizontal integrator limit", 0, 4500))
+    PSC_VELXY_FLTD: float = field(default=5.0, metadata=_p("Hz", "default; D-term filter", 0, 100))
+    PSC_POSZ_P: float = field(default=1.0, metadata=_p("1/s", "default; vertical position P", 1, 3))
+    PSC_VELZ_P: float = field(default=5.0, metadata=_p("1/s", "default; vertical velocity P", 1, 8))
     PSC_ACCZ_P: float = field(default=0.5, metadata=_p("-", "default; vertical acceleration P (throttle per "
-                                                             "1000 cm/s² of error)"))
-    PSC_ACCZ_I: float = field(default=1.0, metadata=_p("1/s", "default; vertical acceleration I (same units per s)"))
-    PSC_ACCZ_FLTE: float = field(default=20.0, metadata=_p("Hz", "default; acceleration-error filter"))
-    MOT_THST_HOVER: float = field(default=0.39, metadata=_p("-", "learned value in params.txt; hover throttle"))
-    ANGLE_MAX: float = field(default=3000.0, metadata=_p("cdeg", "default; lean angle limit", "int16"))
-    ATC_INPUT_TC: float = field(default=0.15, metadata=_p("s", "default; attitude input time constant"))
+                                                             "1000 cm/s² of error)", 0.2, 1.5))
+    PSC_ACCZ_I: float = field(default=1.0, metadata=_p("1/s", "default; vertical acceleration I (same units per s)", 0, 3))
+    PSC_ACCZ_FLTE: float = field(default=20.0, metadata=_p("Hz", "default; acceleration-error filter", 1, 100))
+    MOT_THST_HOVER: float = field(default=0.39, metadata=_p("-", "learned value in params.txt; hover throttle", 0.125, 0.6875))
+    ANGLE_MAX: float = field(default=3000.0, metadata=_p("cdeg", "default; lean angle limit", 1000, 8000, "int16"))
+    ATC_INPUT_TC: float = field(default=0.15, metadata=_p("s", "default; attitude input time constant", 0, 1))
 
     def check(self) -> None:
-        """Raise ValueError for values the model cannot fly (the firmware's own ranges)."""
-        _positive(self, "WPNAV_ACCEL", "WPNAV_ACCEL_Z", "PSC_JERK_XY", "PSC_JERK_Z", "PSC_VELXY_P", "PSC_VELZ_P",
-                  "PSC_ACCZ_P", "PSC_VELXY_FLTD", "PSC_ACCZ_FLTE", "MOT_THST_HOVER")
-        _nonneg(self, "WPNAV_SPEED_UP", "WPNAV_SPEED_DN", "PSC_POSXY_P", "PSC_VELXY_I", "PSC_VELXY_D",
-                "PSC_VELXY_IMAX", "PSC_POSZ_P", "PSC_ACCZ_I", "ATC_INPUT_TC")
-        if not 0.0 < self.ANGLE_MAX < 9000.0:
-            raise ValueError(f"ANGLE_MAX = {self.ANGLE_MAX:g} is out of range (0 < cdeg < 9000)")
-        if self.MOT_THST_HOVER >= 1.0:
-            raise ValueError("MOT_THST_HOVER must be below 1")
-
-
-def _positive(p, *names: str) -> None:
-    for n in names:
-        v = getattr(p, n)
-        if not (math.isfinite(v) and v > 0.0):
-            raise ValueError(f"{n} = {v:g} is out of range (> 0)")
-
-
-def _nonneg(p, *names: str) -> None:
-    for n in names:
-        v = getattr(p, n)
-        if not (math.isfinite(v) and v >= 0.0):
-            raise ValueError(f"{n} = {v:g} is out of range (>= 0)")
+        """ValueError for values outside the firmware's ranges."""
+        _check_ranges(self)
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -417,7 +402,7 @@ class Px4Motion(_Motion):
         s.rate[2] = want[2]
         th, vel, af = s.thrust, s.vel, s.acc_filt
         drag = p.SIH_KDV / p.SIH_MASS
-        k_lp = min(1.0, h * 2.0 * math.pi * p.MPC_VELD_LP)
+        k_lp = min(1.0, h * 2.0 * math.pi * p.MPC_VELD_LP) if p.MPC_VELD_LP > 0.0 else 1.0  # 0: no filter
         acc = [0.0, 0.0, 0.0]
         for k in range(3):
             th[k] += k_mot * (s.rate[k] - th[k])
@@ -558,7 +543,7 @@ class ArduCopterMotion(_Motion):
         s.acc = acc
         k_lp = min(1.0, h * 2.0 * math.pi * p.PSC_ACCZ_FLTE)
         s.acc_filt[2] += k_lp * (acc[2] - s.acc_filt[2])
-        k_d = min(1.0, h * 2.0 * math.pi * p.PSC_VELXY_FLTD)
+        k_d = min(1.0, h * 2.0 * math.pi * p.PSC_VELXY_FLTD) if p.PSC_VELXY_FLTD > 0.0 else 1.0  # 0: no filter
         s.acc_filt[0] += k_d * (acc[0] - s.acc_filt[0])
         s.acc_filt[1] += k_d * (acc[1] - s.acc_filt[1])
 

@@ -311,11 +311,12 @@ class Vehicle:
         out = []
         for f in dataclasses.fields(self._motion.params):
             value = getattr(self._motion.params, f.name)
+            lo, hi = f.metadata["range"]
             if f.metadata["wire"] == "int16":
-                out.append(Param(f.name, value, "int", -32768, 32767, honoured=self.motion is not None,
+                out.append(Param(f.name, value, "int", lo, hi, honoured=self.motion is not None,
                                  int_type=mavlink.MAV_PARAM_TYPE_INT16))
             else:
-                out.append(Param(f.name, value, "real", honoured=self.motion is not None))
+                out.append(Param(f.name, value, "real", lo, hi, honoured=self.motion is not None))
         return out
 
     def _init_protocol_state(self) -> None:

@@ -2,6 +2,7 @@
 
 import dataclasses
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -186,7 +187,8 @@ def test_in_flight_parameter_change_keeps_the_state():
     [
         ("px4", "NOPE", 1.0, "not a px4 motion parameter"),
         ("px4", "MPC_TILTMAX_AIR", 95.0, "MPC_TILTMAX_AIR"),
-        ("px4", "MPC_XY_VEL_MAX", 0.0, "MPC_XY_VEL_MAX"),
+        ("px4", "MPC_XY_VEL_MAX", 25.0, "MPC_XY_VEL_MAX = 25 is out of range (0 to 20)"),
+        ("px4", "MPC_THR_MAX", 0.1, "MPC_THR_MIN must be below MPC_THR_MAX"),
         ("px4", "SIH_T_MAX", 1.0, "cannot hover"),
         ("ardupilot", "WPNAV_ACCEL", -1.0, "WPNAV_ACCEL"),
         ("ardupilot", "ANGLE_MAX", math.nan, "ANGLE_MAX"),
@@ -194,11 +196,11 @@ def test_in_flight_parameter_change_keeps_the_state():
     ],
 )
 def test_bad_parameters_are_refused_and_lose_nothing(dialect, name, value, match):
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(ValueError, match=re.escape(match)):
         make_motion(dialect, {name: value})
     m = make_motion(dialect)
     params = m.params
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(ValueError, match=re.escape(match)):
         m.with_param(name, value)
     assert m.params == params
 

@@ -124,7 +124,7 @@ def test_vehicle_response_per_scenario(scenario_dir):
     [
         ("px4", {"WPNAV_SPEED": 500.0}, "plant.autopilot_params: WPNAV_SPEED is not a px4 motion parameter"),
         ("ardupilot", {"ANGLE_MAX": 9500.0}, "plant.autopilot_params: ANGLE_MAX = 9500 is out of range"),
-        ("px4", {"MPC_XY_VEL_MAX": -1.0}, "plant.autopilot_params: MPC_XY_VEL_MAX = -1 is out of range (> 0)"),
+        ("px4", {"MPC_XY_VEL_MAX": -1.0}, "plant.autopilot_params: MPC_XY_VEL_MAX = -1 is out of range (0 to 20)"),
     ],
 )
 def test_autopilot_params_are_the_dialects(dialect, params, fragment):
