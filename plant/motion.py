@@ -125,7 +125,8 @@ class MotionState:
     """Velocity-loop integrator [m/s², NED] (PX4 _vel_int; ArduCopter x, y: the PSC_VELXY_I term;
     ArduCopter z: the PSC_ACCZ_I term of the throttle, in throttle × 1000)."""
     acc_filt: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    """Low-passed measured acceleration [m/s², NED] the D term / acceleration loop uses."""
+    """PX4: the low-passed acceleration the D term uses [m/s², NED]; ArduCopter x, y: the filtered
+    derivative of the velocity error [m/s², NED], z: the low-passed acceleration of the PSC_ACCZ loop."""
     cmd_acc: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """Acceleration the controller asks the attitude/throttle for [m/s², NED] (after limits)."""
     shaped_vel: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
@@ -140,6 +141,8 @@ class MotionState:
     """Acceleration the attitude has reached [m/s², NED] (PX4: tilt before the rotor lag; ArduCopter:
     after ATC_INPUT_TC shaping, z unused)."""
 
+    err: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    """ArduCopter: the filtered horizontal velocity error of PSC_VELXY [m/s, NED] (z unused)."""
     rate: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """PX4: the horizontal acceleration the tilt has reached through the rate loop [m/s², NED] (z: collective)."""
 
@@ -207,6 +210,7 @@ class ArduCopterParams:
     PSC_VELXY_I: float = field(default=1.0, metadata=_p("1/s²", "default; horizontal velocity I", 0.02, 1))
     PSC_VELXY_D: float = field(default=0.25, metadata=_p("-", "default; horizontal velocity D", 0, 1))
     PSC_VELXY_IMAX: float = field(default=1000.0, metadata=_p("cm/s²", "default; horizontal integrator limit", 0, 4500))
+    PSC_VELXY_FLTE: float = field(default=5.0, metadata=_p("Hz", "default; velocity-error filter", 0, 100))
     PSC_VELXY_FLTD: float = field(default=5.0, metadata=_p("Hz", "default; D-term filter", 0, 100))
     PSC_POSZ_P: float = field(default=1.0, metadata=_p("1/s", "default; vertical position P", 1, 3))
     PSC_VELZ_P: float = field(default=5.0, metadata=_p("1/s", "default; vertical velocity P", 1, 8))
@@ -489,10 +493,17 @@ class ArduCopterMotion(_Motion):
         # --- horizontal position + velocity PID + feed-forward, lean-angle limit
         vtx = p.PSC_POSXY_P * s.pos_err[0] + s.shaped_vel[0]
         vty = p.PSC_POSXY_P * s.pos_err[1] + s.shaped_vel[1]
-        ex, ey = vtx - s.vel[0], vty - s.vel[1]
-        fx, fy = s.acc_filt[0], s.acc_filt[1]
-        ax = p.PSC_VELXY_P * ex + s.integ[0] - p.PSC_VELXY_D * fx + s.shaped_acc[0]
-        ay = p.PSC_VELXY_P * ey + s.integ[1] - p.PSC_VELXY_D * fy + s.shaped_acc[1]
+        # AC_PID_2D: the error low-passed at PSC_VELXY_FLTE, D on its derivative low-passed at PSC_VELXY_FLTD
+        k_e = min(1.0, h * 2.0 * math.pi * p.PSC_VELXY_FLTE) if p.PSC_VELXY_FLTE > 0.0 else 1.0  # 0: no filter
+        k_d = min(1.0, h * 2.0 * math.pi * p.PSC_VELXY_FLTD) if p.PSC_VELXY_FLTD > 0.0 else 1.0
+        e_old = (s.err[0], s.err[1])
+        s.err[0] += k_e * (vtx - s.vel[0] - s.err[0])
+        s.err[1] += k_e * (vty - s.vel[1] - s.err[1])
+        ex, ey = s.err[0], s.err[1]
+        s.acc_filt[0] += k_d * ((ex - e_old[0]) / h - s.acc_filt[0])
+        s.acc_filt[1] += k_d * ((ey - e_old[1]) / h - s.acc_filt[1])
+        ax = p.PSC_VELXY_P * ex + s.integ[0] + p.PSC_VELXY_D * s.acc_filt[0] + s.shaped_acc[0]
+        ay = p.PSC_VELXY_P * ey + s.integ[1] + p.PSC_VELXY_D * s.acc_filt[1] + s.shaped_acc[1]
         lean_acc = G * math.tan(math.radians(p.ANGLE_MAX * 0.01))
         limited = False
         if ax * ax + ay * ay > lean_acc * lean_acc:
@@ -543,9 +554,6 @@ class ArduCopterMotion(_Motion):
         s.acc = acc
         k_lp = min(1.0, h * 2.0 * math.pi * p.PSC_ACCZ_FLTE)
         s.acc_filt[2] += k_lp * (acc[2] - s.acc_filt[2])
-        k_d = min(1.0, h * 2.0 * math.pi * p.PSC_VELXY_FLTD) if p.PSC_VELXY_FLTD > 0.0 else 1.0  # 0: no filter
-        s.acc_filt[0] += k_d * (acc[0] - s.acc_filt[0])
-        s.acc_filt[1] += k_d * (acc[1] - s.acc_filt[1])
 
     def _shape_xy(self, cx: float, cy: float, acc_max: float, jerk: float, h: float) -> None:
         """AP_Math ``shape_vel_accel_xy`` (no input acceleration, total not limited)."""
