@@ -737,6 +737,7 @@ class Agent:
             hot_path_max_us=round(1e6 * self._hot_max_s, 1),
             **{f"link_{k}": v for k, v in link.counters.items()},
             **{f"bus_{k}": v for k, v in bus.counters.items() if v},
+            bus_edges=bus.edges,
             **self._fault_counters(),
         )
 

@@ -432,6 +432,8 @@ class NeighbourBus:
         self._history: dict[int, collections.deque] = {j: collections.deque(maxlen=_HISTORY) for j in self.neighbours}
         self._edge_fresh: dict[int, bool | None] = dict.fromkeys(self.neighbours)
         self._alive: set[int] = set()
+        self._sent_to: dict[int, int] = dict.fromkeys(self.neighbours, 0)
+        self._received_from: dict[int, int] = dict.fromkeys(self.neighbours, 0)
         self._session: zenoh.Session | None = None
         self._publisher = None
         self._entities: list = []
@@ -551,6 +553,7 @@ class NeighbourBus:
         self._last_seq[aid] = st.seq
         self._history[aid].append(st)
         counters["received"] += 1
+        self._received_from[aid] += 1
         if self.receipts is not None:
             self.receipts[aid].append([st.time_boot_ms, t])
         self._touch()
@@ -600,6 +603,9 @@ class NeighbourBus:
             raise RuntimeError("NeighbourBus is not open")
         self._publisher.put(payload)
         self._counters["published"] += 1
+        sent = self._sent_to
+        for j in self._alive:  # a neighbour whose token is visible has its subscriber declared
+            sent[j] += 1
 
     def ready(self) -> bool:
         """True when every neighbour's liveliness token is visible (its subscribers exist)."""
@@ -738,6 +744,16 @@ class NeighbourBus:
                                          self.agent_id, j, age, self._staleness_ms)
                 self._edge_fresh[j] = False
         return out
+
+    @property
+    def edges(self) -> dict[str, dict[str, int]]:
+        """Per-neighbour message counts (fixed size): ``sent_while_alive`` — this bus's publishes
+        while neighbour j's liveliness token was visible (j's subscriber on this key exists, so j
+        should receive them); ``received_from`` — j's messages this bus accepted. The sender's
+        ``sent_while_alive[i]`` against the receiver's ``received_from[j]`` is what the edge j → i
+        lost (``loadshare run``'s ``soak`` summary)."""
+        return {"sent_while_alive": {str(j): n for j, n in self._sent_to.items()},
+                "received_from": {str(j): n for j, n in self._received_from.items()}}
 
     @property
     def counters(self) -> dict[str, int]:

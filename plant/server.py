@@ -468,8 +468,11 @@ class PlantServer:
             if m.get_type() != "BAD_DATA":
                 good = True
                 link.log_rx(m.get_msgbuf())
-            if m.get_type() == _SETPOINT and veh.accepts_target(m) and not self._setpoint_goes_on(i, m):
-                continue
+            if m.get_type() == _SETPOINT:
+                # every setpoint that reached the plant, against the agents' link_tx_setpoints (run's soak summary)
+                veh.counters["setpoints_received"] += 1
+                if veh.accepts_target(m) and not self._setpoint_goes_on(i, m):
+                    continue
             self._handle(i, m)
         if good:
             link.add_peer(addr, parser)

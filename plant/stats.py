@@ -10,11 +10,17 @@ vehicle's client has answered a sample — before it, a client still confirming 
 lifecycle setpoints, which answer no sample and are no deadline; a client that never answers
 keeps the window from starting, so its run does not hold). At exit the plant writes the summary
 to ``plant_stats.json`` in its ``--out`` directory.
+
+The state is bounded whatever the run's length: latencies go into a fixed-size histogram
+(:class:`LogHistogram`, 2.3 % wide bins from 1 µs to 100 s, exact count, sum and max), so a run of
+hours keeps the same few kilobytes as a run of seconds; the percentiles it reports are exact to
+within one bin.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import resource
 import time
 from array import array
@@ -24,7 +30,7 @@ import numpy as np
 
 from loadshare.bridge.mav import NOT_A_SAMPLE_MS
 
-__all__ = ["LoopStats", "percentiles"]
+__all__ = ["LoopStats", "LogHistogram", "percentiles"]
 
 
 def percentiles(values, qs=(50.0, 99.0)) -> dict[str, float | None]:
@@ -34,6 +40,86 @@ def percentiles(values, qs=(50.0, 99.0)) -> dict[str, float | None]:
     out["max"] = float(a.max()) if a.size else None
     out["count"] = int(a.size)
     return out
+
+
+class LogHistogram:
+    """Streaming summary of positive values: logarithmic bins of fixed count, exact count, sum, min and max.
+
+    Memory is fixed (``decades * bins_per_decade + 2`` counters) however many values are added;
+    :meth:`percentile` interpolates inside the bin that holds the quantile, so it is within
+    one bin width (``10 ** (1 / bins_per_decade)`` − 1 relative, 2.3 % by default) of the exact
+    value, and never outside the observed ``[min, max]``.
+
+    Parameters
+    ----------
+    low : float
+        Lower edge of the first bin (values below, zero included, fall in an underflow bin).
+    decades : int
+        Bins cover ``low`` … ``low · 10**decades``; larger values fall in an overflow bin.
+    bins_per_decade : int
+        Resolution.
+    """
+
+    def __init__(self, low: float = 1e-6, decades: int = 8, bins_per_decade: int = 100):
+        if not (low > 0 and decades > 0 and bins_per_decade > 0):
+            raise ValueError("low, decades and bins_per_decade must be > 0")
+        self.low = float(low)
+        self.per_decade = int(bins_per_decade)
+        self.nbins = int(decades) * self.per_decade
+        self._log_low = math.log10(self.low)
+        self.counts = array("q", bytes(8 * (self.nbins + 2)))
+        """counts[0]: below ``low``; counts[1 + b]: bin b; counts[-1]: above the last edge."""
+        self.count = 0
+        self.total = 0.0
+        self.min = math.inf
+        self.max = -math.inf
+
+    def add(self, x: float) -> None:
+        """Count one value."""
+        self.count += 1
+        self.total += x
+        if x < self.min:
+            self.min = x
+        if x > self.max:
+            self.max = x
+        if x < self.low:
+            self.counts[0] += 1
+            return
+        b = int((math.log10(x) - self._log_low) * self.per_decade)
+        self.counts[1 + b if b < self.nbins else self.nbins + 1] += 1
+
+    def _edge(self, b: int) -> float:
+        return 10.0 ** (self._log_low + b / self.per_decade)
+
+    def percentile(self, q: float) -> float | None:
+        """The ``q``-th percentile (0 … 100), None when empty."""
+        if self.count == 0:
+            return None
+        rank = q / 100.0 * (self.count - 1)  # as numpy's default (linear) on the sorted values
+        seen = 0
+        for slot, c in enumerate(self.counts):
+            if c and seen + c > rank:
+                if slot == 0:
+                    lo, hi = self.min, min(self.low, self.max)
+                elif slot == self.nbins + 1:
+                    lo, hi = max(self._edge(self.nbins), self.min), self.max
+                else:
+                    lo, hi = max(self._edge(slot - 1), self.min), min(self._edge(slot), self.max)
+                frac = (rank - seen + 0.5) / c
+                return float(min(max(lo + (hi - lo) * frac, self.min), self.max))
+            seen += c
+        return float(self.max)
+
+    def summary(self, qs=(50.0, 99.0), scale: float = 1.0) -> dict[str, float | None]:
+        """``{"p50": …, "max": …, "mean": …, "count": n}`` as :func:`percentiles`, values times ``scale``."""
+        out: dict[str, float | None] = {}
+        for q in qs:
+            v = self.percentile(q)
+            out[f"p{q:g}"] = None if v is None else v * scale
+        out["max"] = self.max * scale if self.count else None
+        out["mean"] = self.total / self.count * scale if self.count else None
+        out["count"] = self.count
+        return out
 
 
 def _cpu_s() -> float:
@@ -55,8 +141,8 @@ class LoopStats:
         self.sent_stamp = [-1] * n
         self.sent_wall = [0.0] * n
         self.pending = [False] * n
-        self.latency_s = array("d")
-        """Telemetry-to-setpoint latencies [s wall] of active vehicles."""
+        self.latency_s = LogHistogram()
+        """Telemetry-to-setpoint latencies [s wall] of active vehicles (fixed-size histogram)."""
         self.missed = [0] * n
         self.in_loop = [False] * n
         """Vehicle answered a sample inside the measured window."""
@@ -92,7 +178,7 @@ class LoopStats:
         if self.pending[i] and stamp_ms == self.sent_stamp[i]:
             self.pending[i] = False
             if self.counting:
-                self.latency_s.append((time.monotonic() if now is None else now) - self.sent_wall[i])
+                self.latency_s.add((time.monotonic() if now is None else now) - self.sent_wall[i])
                 if not self.in_loop[i]:
                     self.in_loop[i] = True
                     if not self.looping and all(a or not act for a, act in zip(self.in_loop, self.active, strict=True)):
@@ -110,7 +196,7 @@ class LoopStats:
 
     def summary(self, ts: float, steps_done: int) -> dict:
         """JSON-ready summary; latencies in ms."""
-        lat = percentiles(np.asarray(self.latency_s) * 1e3, (50.0, 90.0, 99.0))
+        lat = self.latency_s.summary((50.0, 90.0, 99.0), scale=1e3)
         ru = resource.getrusage(resource.RUSAGE_SELF)
         out = {
             "latency_ms": lat,

@@ -4,10 +4,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from loadshare.bridge.scenario import load_scenario
-from loadshare.plant.stats import LoopStats, percentiles
+from loadshare.plant.stats import LogHistogram, LoopStats, percentiles
 from loadshare.tools.bench import (
     FULL,
     QUICK,
@@ -35,6 +36,22 @@ def test_percentiles_of_known_values_and_empty():
     assert p["p99"] == pytest.approx(99.01)
     assert p["max"] == 100 and p["count"] == 100
     assert percentiles([]) == {"p50": None, "p99": None, "max": None, "count": 0}
+
+
+def test_log_histogram_percentiles_within_one_bin_of_numpy_and_fixed_size():
+    rng = np.random.default_rng(3)
+    x = np.concatenate([rng.lognormal(np.log(2e-3), 0.4, 50_000), rng.uniform(5e-3, 3e-2, 500), [0.0, 250.0]])
+    h = LogHistogram()
+    size = len(h.counts)
+    for v in x:
+        h.add(float(v))
+    assert len(h.counts) == size  # fixed memory: the same counters after 50 502 values
+    for q in (50, 90, 99, 99.9):
+        assert h.percentile(q) == pytest.approx(np.percentile(x, q), rel=0.025), q
+    s = h.summary((50.0, 99.0), scale=1e3)
+    assert s["count"] == x.size and s["max"] == pytest.approx(250e3) and s["mean"] == pytest.approx(x.mean() * 1e3)
+    assert h.percentile(0) == 0.0 and h.percentile(100) == 250.0  # under/overflow bins stay within [min, max]
+    assert LogHistogram().summary() == {"p50": None, "p99": None, "max": None, "mean": None, "count": 0}
 
 
 def test_proc_stat_with_spaces_and_parentheses_in_the_name():
@@ -139,7 +156,8 @@ def test_loop_stats_latency_and_missed_deadline():
     s.on_setpoint(1, 30, now=1.031)  # too late: not a latency of stamp 40
     s.on_attitude(0, 20, active=False, now=1.010)
     s.on_attitude(0, 30, active=False, now=1.020)  # inactive: no deadline
-    assert [round(x, 6) for x in s.latency_s] == [0.002, 0.002]
+    assert s.latency_s.count == 2 and s.latency_s.max == pytest.approx(0.002)
+    assert s.latency_s.percentile(50) == pytest.approx(0.002, rel=0.025)
     assert s.missed == [0, 1]
     s.on_setpoint(0, 2**32 - 1, now=1.04)  # a client that was in the loop left it: the window ends
     s.on_attitude(1, 50, active=True, now=1.05)

@@ -59,6 +59,7 @@ from loadshare.tools.plots import render_all
 from loadshare.tools.reference import run_reference
 from loadshare.tools.reference_cli import write_summary
 from loadshare.tools.report import metrics_table, save_scenario, write_report
+from loadshare.tools.soak import MemorySampler, report_lines, soak_summary
 
 __all__ = ["add_arguments", "run", "Swarm", "default_agent_hosts", "plan_agent_hosts", "vehicle_counters"]
 
@@ -327,6 +328,8 @@ class Swarm:
         """One line per agent that exited with an error (from its ``exit`` / ``lifecycle_failed`` events)."""
         self.director = FaultDirector(self)
         """Kill/restart faults (tools/faults.py)."""
+        self.memory = MemorySampler()
+        """Resident memory of every process over time (tools/soak.py, summary.json ``soak``)."""
 
     def _overrides(self) -> list[str]:
         a = self.args
@@ -586,6 +589,7 @@ def _follow(swarm: Swarm, tail: TruthTail, progress: Progress, args: argparse.Na
                         "plant log tail:\n" + (swarm.plant.tail() if swarm.plant else ""))
             progress.show(f"[{now - t_start:5.1f} s] waiting for {sc.n} vehicles to become active ({len(swarm.active)} active) …")
         tail.poll()
+        _sample_memory(swarm, now)
         st = tail.status()
         swarm.director.poll(None if st is None or swarm.gate_wall is None else st[0])
         if st is not None and swarm.gate_wall is not None:
@@ -636,7 +640,27 @@ def _report(sc: Scenario, out: Path, swarm: Swarm, args: argparse.Namespace, wal
         extra["deviation_from_reference"] = deviation(tr, ref)
         ref_metrics = summarize(ref, sc)
         extra["reference_metrics"] = ref_metrics
+    extra["soak"] = _soak(swarm, out, len(tr.t), extra["vehicles"], t0=swarm.gate_wall)
     summary = write_summary(out, sc, tr, extra)
     render_all(tr, sc, out)
     write_report(out, summary, ref_metrics)
+    with open(out / "report.md", "a", encoding="utf-8") as f:
+        f.write("\n".join(report_lines(extra["soak"])) + "\n")
     return summary
+
+
+def _sample_memory(swarm: Swarm, now: float) -> None:
+    """Sample the resident memory of this process and of every running child (tools/soak.py)."""
+    procs = {"run": os.getpid()}
+    procs.update({c.name: c.proc.pid for c in swarm.children if c.proc.poll() is None})
+    swarm.memory.poll(procs, now)
+
+
+def _soak(swarm: Swarm, out: Path, truth_rows: int, vehicles: dict, t0: float | None) -> dict[str, Any]:
+    """summary.json ``soak``: memory over time, truth rows, setpoints and neighbour messages sent vs received."""
+    try:
+        stats = json.loads((out / "plant_stats.json").read_text())
+    except (OSError, ValueError):
+        stats = None
+    t0 = t0 if t0 is not None else min((s[0][0] for s in swarm.memory.series.values() if s), default=0.0)
+    return soak_summary(swarm.memory, t0, truth_rows, stats, vehicles, swarm.agent_events("summary"))
