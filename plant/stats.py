@@ -95,6 +95,8 @@ class LogHistogram:
         """The ``q``-th percentile (0 … 100), None when empty."""
         if self.count == 0:
             return None
+        if q <= 0 or q >= 100:
+            return float(self.min if q <= 0 else self.max)
         rank = q / 100.0 * (self.count - 1)  # as numpy's default (linear) on the sorted values
         seen = 0
         for slot, c in enumerate(self.counts):
