@@ -68,6 +68,7 @@ SERVICE_IDLE_S = 0.02  # lifecycle update period without traffic, before control
 SERVICE_ACTIVE_S = 0.05  # ... and once the control loop owns the setpoints
 CONNECT_PROGRESS_S = 5.0  # a "waiting for HEARTBEAT" line this often
 POLL_S = 0.005  # links without a descriptor (rare serial setups) are read this often
+LINK_LOST_S = 2.5  # no HEARTBEAT this long [s wall] (PX4, ArduPilot and the plant send 1 Hz): vehicle_link_lost
 
 
 def neighbour_mode(lockstep: bool, realtime_wait: float) -> str:
@@ -190,6 +191,8 @@ class Agent:
         self._first_stamp: int | None = None
         self._z_start: float | None = None
         self._degraded = False
+        self._link_lost_since: float | None = None  # wall time of the last HEARTBEAT before a vehicle_link_lost
+        self._neighbour_lost_since: dict[int, float] = {}  # neighbour -> when its liveliness token went away
         self._last_v = np.zeros(3)
         self._last_send = 0.0
         self._hot_s = 0.0
@@ -267,6 +270,8 @@ class Agent:
 
     def on_bus(self, now: float) -> None:
         """The neighbour bus took something in (a neighbour's state or liveliness)."""
+        if self.bus.alive_changes:
+            self._neighbour_liveliness()
         if self.state == "flying" and self._wait is not None:
             sample, pend, deadline = self._wait
             left = self.bus.still_pending(pend, sample.stamp)
@@ -447,10 +452,29 @@ class Agent:
             out.append((sev, text))
         return out
 
+    def _neighbour_liveliness(self) -> None:
+        """``neighbour_lost`` / ``neighbour_back`` when a neighbour's liveliness token goes away / comes back
+        (its process ended, or the Zenoh path to it broke: router restart, cut link)."""
+        for j, visible, at in self.bus.take_alive_changes():
+            if not visible:
+                self._neighbour_lost_since[j] = at
+                self.log.warning("neighbour_lost", neighbour=j, cause="liveliness token gone")
+            elif j in self._neighbour_lost_since:
+                self.log.event("neighbour_back", neighbour=j,
+                               lost_for_s=round(at - self._neighbour_lost_since.pop(j), 3))
+
     def _vehicle_silent(self, now: float) -> bool:
         """Heartbeat checks; True when the agent finished because the vehicle went silent."""
         silent = now - self.link.view.heartbeat_wall
         leaving = self.lc.stopping
+        if self._link_lost_since is None and silent > LINK_LOST_S and not leaving:
+            self._link_lost_since = self.link.view.heartbeat_wall
+            self.log.warning("vehicle_link_lost", silent_s=round(silent, 2), url=self.opts.url,
+                             gives_up_after_s=self.opts.heartbeat_timeout_s)
+        elif self._link_lost_since is not None and silent <= LINK_LOST_S:
+            self.log.event("vehicle_link_back", lost_for_s=round(self.link.view.heartbeat_wall - self._link_lost_since, 3),
+                           url=self.opts.url)
+            self._link_lost_since = None
         if leaving and silent > VEHICLE_GONE_S:
             self.log.warning("vehicle_gone", seconds=round(silent, 1), phase=self.lc.phase)
             self._end(0)  # e.g. the plant ended the scenario and exited: nothing left to command

@@ -13,6 +13,12 @@ another thread on the hot path: Zenoh's own threads only queue raw bytes.
 After every callback into an agent the loop gives the buses that took something in
 (``inbox.touched``) to their agents (:meth:`Agent.on_bus`), so a same-stamp neighbour wait
 ends as soon as its last message has been decoded.
+
+Every :data:`ZENOH_WATCH_S` the loop also looks at each Zenoh session of its agents
+(``session.info.routers_zid()`` / ``peers_zid()``): once a session has been connected, losing
+its last router and peer is told by every agent on it as a ``zenoh_link_lost`` event and the
+return as ``zenoh_link_back`` (``lost_for_s``). Reconnecting is Zenoh's own work (its
+``connect`` retry settings, docs/operations.md); the loop only reports it.
 """
 
 from __future__ import annotations
@@ -23,12 +29,16 @@ import signal
 import socket
 import time
 
+import zenoh
+
 from loadshare.agents.agent import Agent
 from loadshare.bridge.neighbours import Inbox
 
-__all__ = ["Host"]
+__all__ = ["Host", "ZENOH_WATCH_S"]
 
 _SIGNALS = (signal.SIGINT, signal.SIGTERM)
+ZENOH_WATCH_S = 0.5
+"""How often [s wall] the loop looks whether each Zenoh session still has a router or peer."""
 
 
 class Host:
@@ -59,6 +69,8 @@ class Host:
         self._stop_all = False
         self._alive: list[Agent] = []
         self._acted: dict[int, Agent] = {}  # agents called in the current loop turn (their output is flushed)
+        self._next_watch = 0.0
+        self._zenoh_links: dict[int, tuple[bool, float]] = {}  # id(session) -> (connected, since [s monotonic])
 
     # ---- signals: the handler only names the signal; the wake-up fd makes select return
 
@@ -121,7 +133,7 @@ class Host:
                     self._settle(a, time.monotonic())
                     a.flush()
                 continue
-            deadline = min(a.deadline for a in alive)
+            deadline = min(min(a.deadline for a in alive), self._next_watch)
             timeout = max(0.0, deadline - time.monotonic()) if deadline < math.inf else None
             events = sel.select(timeout)
             self.iterations += 1
@@ -141,6 +153,8 @@ class Host:
                         acted[a.id] = a
                 self._notify(now)
             now = time.monotonic()
+            if now >= self._next_watch:
+                self._watch_zenoh(now)
             for a in [a for a in alive if a.deadline <= now]:
                 if not a.done:
                     a.on_timer(now)
@@ -153,6 +167,37 @@ class Host:
                 a.flush()
                 self._track(a)
             acted.clear()
+
+    def _watch_zenoh(self, now: float) -> None:
+        """``zenoh_link_lost`` / ``zenoh_link_back`` of every agent on a session that lost / regained
+        its last router and peer (only after the session was connected once)."""
+        self._next_watch = now + ZENOH_WATCH_S
+        sessions: dict[int, tuple[zenoh.Session, list[Agent]]] = {}
+        for a in self._alive:
+            session = a.bus.session if a.bus is not None else None
+            if session is not None:
+                sessions.setdefault(id(session), (session, []))[1].append(a)
+        for key, (session, agents) in sessions.items():
+            try:
+                routers, peers = len(session.info.routers_zid()), len(session.info.peers_zid())
+            except zenoh.ZError:
+                continue
+            up = routers + peers > 0
+            was = self._zenoh_links.get(key)
+            if was is None:
+                if up:
+                    self._zenoh_links[key] = (True, now)
+                    for a in agents:
+                        a.log.event("zenoh_link_up", routers=routers, peers=peers)
+                continue
+            if up == was[0]:
+                continue
+            self._zenoh_links[key] = (up, now)
+            for a in agents:
+                if up:
+                    a.log.event("zenoh_link_back", routers=routers, peers=peers, lost_for_s=round(now - was[1], 2))
+                else:
+                    a.log.warning("zenoh_link_lost", cause="no Zenoh router or peer connected")
 
     def _settle(self, a: Agent, now: float) -> None:
         self._track(a)

@@ -432,6 +432,9 @@ class NeighbourBus:
         self._history: dict[int, collections.deque] = {j: collections.deque(maxlen=_HISTORY) for j in self.neighbours}
         self._edge_fresh: dict[int, bool | None] = dict.fromkeys(self.neighbours)
         self._alive: set[int] = set()
+        self.alive_changes: list[tuple[int, bool, float]] = []
+        """Liveliness transitions (neighbour, visible, ``time.monotonic()``) not yet taken by the consumer
+        (:meth:`take_alive_changes`); only changes are queued, so it stays as short as the changes."""
         self._sent_to: dict[int, int] = dict.fromkeys(self.neighbours, 0)
         self._received_from: dict[int, int] = dict.fromkeys(self.neighbours, 0)
         self._session: zenoh.Session | None = None
@@ -559,11 +562,21 @@ class NeighbourBus:
         self._touch()
 
     def _on_alive(self, j: int, put: bool, _unused) -> None:
+        if put == (j in self._alive):
+            return
         if put:
             self._alive.add(j)
         else:
             self._alive.discard(j)
+        self.alive_changes.append((j, put, time.monotonic()))
+        del self.alive_changes[:-len(self.neighbours) * 4]  # a consumer that never takes them keeps the latest only
         self._touch()
+
+    def take_alive_changes(self) -> list[tuple[int, bool, float]]:
+        """Liveliness transitions since the last call: (neighbour, visible now, ``time.monotonic()`` of the change)."""
+        self._sync()
+        out, self.alive_changes = self.alive_changes, []
+        return out
 
     def _sync(self) -> None:
         """Apply what the callbacks queued so far (any bus of the inbox)."""

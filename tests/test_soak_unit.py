@@ -15,7 +15,7 @@ def test_memory_series_stays_bounded_and_keeps_its_span():
     s = m.series["me"]
     assert "gone" not in m.series
     assert len(s) < 8 and s[0][0] == 0.0 and s[-1][0] > 150  # few points, the whole span
-    assert m.period_s > 1.0  # the period doubled with every decimation
+    assert m.period_s == 32.0  # the period doubled with every decimation (5 of them in 200 s)
     assert all(b[0] > a[0] for a, b in zip(s, s[1:], strict=False))
 
 

@@ -59,9 +59,15 @@ class MemorySampler:
             raise ValueError("max_samples must be even and >= 4")
         self.period_s = float(period_s)
         self.max_samples = int(max_samples)
-        self.series: dict[str, list[tuple[float, int]]] = {}
-        """name -> [(time.monotonic(), VmRSS kB)], oldest first."""
+        self._data: dict[str, np.ndarray] = {}
+        """name -> (max_samples, 2) array of (time.monotonic(), VmRSS kB), allocated once."""
+        self._len: dict[str, int] = {}
         self._next = 0.0
+
+    @property
+    def series(self) -> dict[str, list[tuple[float, int]]]:
+        """name -> [(time.monotonic(), VmRSS kB)], oldest first."""
+        return {name: [(float(t), int(kb)) for t, kb in a[:self._len[name]]] for name, a in self._data.items()}
 
     def poll(self, procs: dict[str, int], now: float | None = None) -> None:
         """Sample every process ``name -> pid`` that is due (a process that ended is skipped)."""
@@ -76,11 +82,20 @@ class MemorySampler:
                 continue
             if kb <= 0:  # a zombie has no VmRSS
                 continue
-            s = self.series.setdefault(name, [])
-            s.append((now, kb))
-            if len(s) >= self.max_samples:
-                del s[1::2]  # keep the first and every other one: same span, half the points
-                self.period_s *= 2.0
+            a = self._data.get(name)
+            if a is None:
+                a = self._data[name] = np.zeros((self.max_samples, 2))
+                self._len[name] = 0
+            a[self._len[name]] = (now, kb)
+            self._len[name] += 1
+        if any(k == self.max_samples for k in self._len.values()):
+            # every series keeps its first and every other sample (same span, half the points), once per poll
+            for name, a in self._data.items():
+                k = self._len[name]
+                half = a[:k:2].copy()
+                a[:len(half)] = half
+                self._len[name] = len(half)
+            self.period_s *= 2.0
 
 
 def growth_kb_per_h(samples: list[tuple[float, int]]) -> dict[str, Any]:
