@@ -36,8 +36,8 @@ pytestmark = pytest.mark.integration
 
 N = 4
 HOSTS = {"b": (0, 1), "c": (2, 3)}
-DURATION_S = 75.0
-ROUTER_AT_S, CUT_AT_S, KILL_AT_S = 15.0, 32.0, 50.0
+DURATION_S = 60.0
+ROUTER_AT_S, CUT_AT_S, KILL_AT_S = 12.0, 26.0, 40.0
 """Sim times [s] of the three disruptions (the swarm converges within ~6 s of sim time)."""
 CUT_WALL_S = 3.0
 WALL_LIMIT_S = 400.0
@@ -222,7 +222,12 @@ def test_swarm_over_three_hosts_survives_router_restart_cut_link_and_host_restar
         plant = procs.live["plant"]
         plant.wait(WALL_LIMIT_S - (time.monotonic() - t_wall0))
         assert plant.returncode == 0, (tmp_path / "plant.log").read_text()[-3000:]
-        assert b.wait(30) == 0 and procs.live["c1"].wait(30) == 0, "the agent hosts end with the scenario"
+        assert b.wait(30) == 0, "host B's agents end with the scenario by themselves"
+        # the restarted agents count the scenario from their own start: the supervisor stops them
+        # at its end (SIGTERM, as loadshare run stops a restarted agent), and they leave cleanly
+        c1 = procs.live["c1"]
+        os.killpg(c1.pid, signal.SIGTERM)
+        assert c1.wait(30) == 0, (tmp_path / "c1.log").read_text()[-2000:]
     finally:
         tail.close()
         procs.close()
@@ -249,7 +254,8 @@ def test_swarm_over_three_hosts_survives_router_restart_cut_link_and_host_restar
     for i in HOSTS["b"]:
         lost, back = _events(eb, "vehicle_link_lost", i), _events(eb, "vehicle_link_back", i)
         assert lost and back, (i, lost, back)
-        assert CUT_WALL_S - 1.5 <= back[0]["lost_for_s"] <= CUT_WALL_S + 2.0, back
+        # heartbeats are 1 Hz: the gap between the last before the cut and the first after is 3–4 s
+        assert CUT_WALL_S - 0.5 <= back[0]["lost_for_s"] <= CUT_WALL_S + 1.5, back
     # (c) agent 1 (host B) lost its neighbour 2 when host C died and got it back from the restarted host
     kill_lost = [e for e in _events(eb, "neighbour_lost", 1) if e["neighbour"] == 2]
     kill_back = [e for e in _events(eb, "neighbour_back", 1) if e["neighbour"] == 2]
