@@ -1,0 +1,54 @@
+"""A long lockstep run keeps every process's memory flat and loses nothing (``loadshare run``'s ``soak`` figures).
+
+Three simulated minutes of paper-nominal with n = 8 (lockstep runs faster than real time): the
+resident memory of the plant and of the agent host, sampled from /proc by ``loadshare run``,
+may not grow by more than :data:`GROWTH_BOUND_KB` after the warm-up. The plant that kept every
+latency sample (8 bytes per vehicle-step, 800 a simulated second) grew by ≈ 520 kB in two simulated
+minutes of this run once its heap's slack was used up (measured on the 2-core machine, loaded);
+the histogram keeps it at 0 kB. Every step is a truth row, every setpoint reaches the plant, every
+neighbour message its subscriber.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+from plant_helpers import SCENARIOS, isolated_scenario
+
+pytestmark = pytest.mark.integration
+
+N = 8
+DURATION_S = 180.0
+GROWTH_BOUND_KB = 256
+"""Largest growth [kB] of a process's resident memory after the warm-up (pages are 4 kB)."""
+
+
+def test_three_simulated_minutes_keep_memory_flat_and_lose_nothing(tmp_path):
+    sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", tmp_path, n=N)
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "loadshare.tools.cli", "run", str(sc), "--out", str(out), "--quiet",
+                           "--no-reference", "--n", str(N), "--duration", str(DURATION_S)],
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    soak = s["soak"]
+    mem = soak["memory"]
+    hosts = [name for name in mem if name.startswith("agents")]
+    assert "plant" in mem and hosts and "run" in mem
+    for name in ["plant", *hosts]:
+        m = mem[name]
+        assert m["fit_span_s"] >= 10.0, (name, m["fit_span_s"])  # enough samples after the warm-up to tell
+        growth = m["rss_kb_last"] - m["rss_kb_first"]
+        assert growth <= GROWTH_BOUND_KB, (name, growth, m["samples"])
+    assert soak["truth"]["missing"] == 0 and soak["truth"]["rows"] == round(DURATION_S * 100) + 1
+    assert len(soak["setpoints"]) == N
+    for v, c in soak["setpoints"].items():
+        assert c["sent"] > DURATION_S * 100 and c["lost"] == 0, (v, c)
+    assert len(soak["neighbours"]) == N
+    for i, c in soak["neighbours"].items():
+        assert c["received"] >= DURATION_S * 100 and c["unexplained"] == 0, (i, c)
+    report = (out / "report.md").read_text()
+    assert "## Soak: memory and losses" in report and "see the deadline section" in report
