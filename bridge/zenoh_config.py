@@ -18,7 +18,14 @@ Three cases, chosen by :func:`zenoh_config_for_agent` (one agent) or
    ``zenoh.Config.from_file`` and used unchanged (e.g. ``docs/zenoh/agent-client.json5``:
    client mode connecting to a router).
 3. ``--zenoh-connect ENDPOINT`` — client mode, connecting to ENDPOINT (a router such as
-   ``python -m loadshare.bridge.zenoh_router`` or any peer), scouting off, no listener.
+   ``python -m loadshare.bridge.zenoh_router`` or any peer), scouting off, no listener, and
+   Zenoh's own reconnection settings :data:`CLIENT_RECONNECT` (a client whose router went away
+   retries every 0.25 s, then 0.5 s, at most every 1 s, instead of Zenoh's default 1 → 2 → 4 s;
+   the same block is in ``docs/zenoh/agent-client.json5``). Everything else is Zenoh's default:
+   ``zenoh.open`` fails when the router cannot be reached at start (client
+   ``connect/exit_on_failure`` = true), and a link that carries nothing for the lease
+   (``transport/link/tx/lease`` = 10 000 ms, keep-alives 4 per lease) is closed, so a cut shorter
+   than ~10 s keeps the session and a longer one is a reconnect (docs/operations.md).
 
 Configuration values are only ever *inserted* with ``Config.insert_json5``; this
 module never parses Zenoh configuration itself.
@@ -42,9 +49,13 @@ __all__ = [
     "zenoh_config_for_host",
     "add_zenoh_arguments",
     "config_from_args",
+    "CLIENT_RECONNECT",
 ]
 
 _MODES = ("peer", "client", "router")
+
+CLIENT_RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+"""Zenoh ``connect/retry`` of a ``--zenoh-connect`` client [ms, ms, 1]: how soon it is back after its router returns."""
 
 
 def graph_neighbours(sc: Scenario, agent_id: int) -> list[int]:
@@ -166,7 +177,9 @@ def zenoh_config_for_host(
     if zenoh_config_file is not None:
         return session_config(listen=None, connect=None, config_file=zenoh_config_file)
     if zenoh_connect is not None:
-        return session_config(listen=[], connect=[zenoh_connect], mode="client")
+        cfg = session_config(listen=[], connect=[zenoh_connect], mode="client")
+        cfg.insert_json5("connect/retry", json.dumps(CLIENT_RECONNECT))
+        return cfg
     ports = layout(sc)
     hosted = set(ids)
     outside = sorted({j for i in ids for j in graph_neighbours(sc, i) if j not in hosted})

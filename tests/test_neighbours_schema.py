@@ -23,7 +23,13 @@ from loadshare.bridge.neighbours import (
 )
 from loadshare.bridge.ports import layout
 from loadshare.bridge.scenario import load_scenario
-from loadshare.bridge.zenoh_config import add_zenoh_arguments, config_from_args, session_config, zenoh_config_for_agent
+from loadshare.bridge.zenoh_config import (
+    CLIENT_RECONNECT,
+    add_zenoh_arguments,
+    config_from_args,
+    session_config,
+    zenoh_config_for_agent,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -124,6 +130,8 @@ def test_zenoh_config_for_agent_three_cases(tmp_path):
     filecfg = zenoh_config_for_agent(sc, 3, zenoh_config_file=str(f))
     assert json.loads(filecfg.get_json("mode")) == "client"
     assert json.loads(filecfg.get_json("scouting/multicast/enabled")) is False
+    # Zenoh's own reconnection settings: the same in --zenoh-connect and in the documented file
+    assert json.loads(cli.get_json("connect/retry")) == CLIENT_RECONNECT == json.loads(filecfg.get_json("connect/retry"))
 
     with pytest.raises(ValueError, match="not found"):
         zenoh_config_for_agent(sc, 3, zenoh_config_file=str(tmp_path / "missing.json5"))
