@@ -48,43 +48,43 @@ def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
 
 
 class Net:
-    """Three namespaces A, B, C on one bridge (10.231.<k>.1/.2/.3), removed by :meth:`close`."""
+    """Three namespaces A, B, C (10.231.<k>.1/.2/.3): a bridge in A with A's address, B and C on it by
+    a veth pair each; nothing is made in the caller's namespace, and :meth:`close` deletes the three."""
 
     def __init__(self):
         k = os.getpid() % 200 + 20
-        self.tag = f"{os.getpid() % 100000}"
-        self.ns = {h: f"ls23{h}{self.tag}" for h in "abc"}
+        tag = f"{os.getpid() % 100000}"
+        self.ns = {h: f"ls23{h}{tag}" for h in "abc"}
         self.addr = {h: f"10.231.{k}.{i + 1}" for i, h in enumerate("abc")}
-        self.bridge = f"lsbr{self.tag}"
-        self.veth = {h: f"ls{h}{self.tag}" for h in "abc"}  # root-side end (the one a cut takes down)
+        self.port = {h: f"port{h}" for h in "bc"}  # bridge port of host h, in A (the one a cut takes down)
         self._made: list[str] = []
 
     def make(self) -> None:
-        _ip("link", "add", self.bridge, "type", "bridge")
-        self._made.append("bridge")
-        _ip("link", "set", self.bridge, "up")
         for h in "abc":
-            ns, outer, inner = self.ns[h], self.veth[h], f"eth{h}{self.tag}"[:15]
-            _ip("netns", "add", ns)
+            _ip("netns", "add", self.ns[h])
             self._made.append(h)
-            _ip("link", "add", outer, "type", "veth", "peer", "name", inner)
-            _ip("link", "set", inner, "netns", ns)
-            _ip("link", "set", outer, "master", self.bridge)
-            _ip("link", "set", outer, "up")
-            _ip("-n", ns, "addr", "add", f"{self.addr[h]}/24", "dev", inner)
-            _ip("-n", ns, "link", "set", inner, "up")
-            _ip("-n", ns, "link", "set", "lo", "up")
+            _ip("-n", self.ns[h], "link", "set", "lo", "up")
+        a = self.ns["a"]
+        _ip("-n", a, "link", "add", "br0", "type", "bridge")
+        _ip("-n", a, "addr", "add", f"{self.addr['a']}/24", "dev", "br0")
+        _ip("-n", a, "link", "set", "br0", "up")
+        for h in "bc":
+            _ip("link", "add", self.port[h], "netns", a, "type", "veth", "peer", "name", "eth0", "netns", self.ns[h])
+            _ip("-n", a, "link", "set", self.port[h], "master", "br0")
+            _ip("-n", a, "link", "set", self.port[h], "up")
+            _ip("-n", self.ns[h], "addr", "add", f"{self.addr[h]}/24", "dev", "eth0")
+            _ip("-n", self.ns[h], "link", "set", "eth0", "up")
 
     def exec(self, h: str) -> list[str]:
         return ["ip", "netns", "exec", self.ns[h]]
 
+    def link(self, h: str, up: bool) -> None:
+        """Take host h's link down (no frame in or out) or up again."""
+        _ip("-n", self.ns["a"], "link", "set", self.port[h], "up" if up else "down")
+
     def close(self) -> None:
-        for h in "abc":
-            if h in self._made:
-                _ip("link", "del", self.veth[h], check=False)
-                _ip("netns", "del", self.ns[h], check=False)
-        if "bridge" in self._made:
-            _ip("link", "del", self.bridge, check=False)
+        for h in self._made:
+            _ip("netns", "del", self.ns[h], check=False)
 
 
 @pytest.fixture
@@ -209,9 +209,9 @@ def test_swarm_over_three_hosts_survives_router_restart_cut_link_and_host_restar
 
         # (b) host B's link is cut for 3 s (its bridge port down: no frame in or out)
         marks["cut"] = sim_time_reaches(CUT_AT_S)
-        _ip("link", "set", net.veth["b"], "down")
+        net.link("b", up=False)
         time.sleep(CUT_WALL_S)
-        _ip("link", "set", net.veth["b"], "up")
+        net.link("b", up=True)
 
         # (c) host C dies (SIGKILL) and is started again, as a supervisor would
         marks["kill"] = sim_time_reaches(KILL_AT_S)
