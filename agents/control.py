@@ -9,6 +9,10 @@ stated otherwise; quaternions are q_IB = [w, x, y, z] (body → world NWU).
 * :func:`formation_law` — eqs. 12–15 evaluated from one agent's incident edges only.
 * :class:`OmegaDotEstimator` — ω̇ from sampled ω (the controller never reads ω̇ from the plant).
 * :class:`AgentController` — one AM's controller: role, gains, estimator; ``step`` → u_i.
+* Beyond the paper (``control.law = 'limit_aware'``): :func:`matched_gains` and
+  :func:`matched_formation_gain` (gains for a velocity response of time constant τ),
+  :class:`VehicleLimits` (speed caps, workspace) and :func:`prioritized_saturation` (the
+  command that fits the limits, attitude terms first, direction kept), :class:`LimitCounters`.
 
 The laws are written on scalars (3-vectors as Python floats): one control sample costs a few
 µs instead of ≈ 30 µs of small NumPy calls. Every expression keeps the operations and their
@@ -24,6 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from loadshare.bridge.frames import quat_rotmat
 from loadshare.bridge.scenario import Scenario
 
 __all__ = [
@@ -36,6 +41,16 @@ __all__ = [
     "Observation",
     "AgentController",
     "rate_gain_scale",
+    "MATCHED_G2",
+    "MATCHED_G1",
+    "matched_gains",
+    "edge_laplacian_min",
+    "matched_formation_gain",
+    "VehicleLimits",
+    "Saturation",
+    "prioritized_saturation",
+    "LimitCounters",
+    "design_loop_gain",
 ]
 
 
@@ -244,6 +259,9 @@ class Observation:
     """Own body rate ω [rad/s, body]."""
     rel: dict[int, np.ndarray] = field(default_factory=dict)
     """Fresh neighbours: id → r_j − r_i [m, body]."""
+    grasp_offset: np.ndarray | None = None
+    """r_i − r_i(0) [m, body]: how far the grasp point moved from its home point on the payload (what a
+    manipulator's joint state gives); None = unknown. Used by the limit-aware law's workspace only."""
 
 
 def rate_gain_scale(sc: Scenario, agent: int) -> float:
@@ -257,6 +275,237 @@ def rate_gain_scale(sc: Scenario, agent: int) -> float:
     if role == "nominal":
         return 1.0
     return sc.n / len(sc.leaders())
+
+
+# --------------------------------------------------------------------------- beyond the paper
+#
+# The limit-aware law (control.law = 'limit_aware'). Per axis (x or y) and with the AMs' velocity
+# following their command through a first-order response of time constant τ (v̇ = (u − v)/τ), the
+# closed rate + attitude loop of eqs. 7 + 20 linearized at the equilibrium is
+#
+#     τ s⁴ + s³ + a k_d s² + a (k_p + k_d k_q/2) s + a k_p k_q/2 = 0,      a = F²/j ('split')
+#
+# (τ = 0 gives the paper's cubic). With σ = τ s it becomes σ⁴ + σ³ + g₂ σ² + g₁ σ + g₀ with
+# g₂ = a k_d τ, g₁ = a (k_p + k_d k_q/2) τ², g₀ = a k_p k_q τ³/2: one design in σ serves every (a, τ).
+# The sum of the four poles is −1/τ whatever the gains (the σ³ coefficient is fixed), so no gain makes
+# the loop decay faster than 1/(4τ). The design below (docs/paper-reproduction.md, "Beyond the paper")
+# maximizes the slowest decay subject to a damping ratio ≥ 0.5 and stability for every loop-gain scale
+# κ ∈ [0.1, 5] (a saturation that scales ū by κ, or an a mistaken by that factor), with the attitude
+# gain at the double root k_q = g₁/(g₂ τ) of the last two coefficients (that choice is the optimum).
+
+MATCHED_G2 = 0.72
+"""Normalized σ² coefficient g₂ = a k_d τ of the matched rate + attitude loop (design above)."""
+MATCHED_G1 = 0.16
+"""Normalized σ coefficient g₁ = a (k_p + k_d k_q/2) τ² (g₀ = g₁²/(4 g₂))."""
+
+
+def matched_gains(a: float, tau: float) -> tuple[float, float, float]:
+    """(k_p, k_d, k_q) of the rate and attitude laws for loop gain ``a`` [1/s² per (m/s)/(rad/s)] and
+    response time constant ``tau`` [s] > 0: k_d = g₂/(a τ), k_q = g₁/(g₂ τ), k_p = g₁/(2 a τ²).
+
+    The normalized closed loop is then σ⁴ + σ³ + g₂ σ² + g₁ σ + g₁²/(4 g₂): poles
+    σ = −0.350 ± 0.606j, −0.217, −0.0840 (s = σ/τ).
+    """
+    if not (a > 0.0 and tau > 0.0):
+        raise ValueError(f"matched gains need a > 0 and tau > 0, got a = {a!r}, tau = {tau!r}")
+    return MATCHED_G1 / (2.0 * a * tau * tau), MATCHED_G2 / (a * tau), MATCHED_G1 / (MATCHED_G2 * tau)
+
+
+def edge_laplacian_min(edges: list[tuple[int, int]], n: int) -> float:
+    """Smallest eigenvalue of the edge Laplacian L_e = Dᵀ D of a spanning tree (the slowest formation mode)."""
+    d = np.zeros((n, len(edges)))
+    for k, (tail, head) in enumerate(edges):
+        d[tail, k], d[head, k] = -1.0, 1.0
+    return float(np.linalg.eigvalsh(d.T @ d).min())
+
+
+def matched_formation_gain(k_form: float, tau: float, lam_min: float) -> float:
+    """k_form for a velocity response τ [s]: min(k_form, 1/(4 τ λ_min)).
+
+    Each formation error mode obeys τ s² + s + k_form λ = 0 (λ an eigenvalue of L_e): its decay rate
+    is at most 1/(2τ), reached from k_form λ = 1/(4τ) on (critical damping); a larger gain only adds
+    oscillation and speed demand. The gain that damps the slowest mode critically is the fastest
+    useful one.
+    """
+    if tau <= 0.0:
+        return k_form
+    return min(k_form, 1.0 / (4.0 * tau * lam_min))
+
+
+@dataclass(frozen=True)
+class VehicleLimits:
+    """What the limit-aware law knows about one AM's limits (0 = that limit is absent).
+
+    Caps apply to the setpoint in the world frame (what the autopilot caps): the horizontal speed
+    (norm of the horizontal part, direction kept, as PX4 and ArduCopter cap it), the climb and the
+    descent rate. ``margin`` shrinks every cap so a setpoint rounded to float32 on the wire stays
+    below it.
+    """
+
+    horizontal_mps: float = 0.0
+    """Horizontal speed cap [m/s]."""
+    up_mps: float = 0.0
+    """Climb-rate cap [m/s]."""
+    down_mps: float = 0.0
+    """Descent-rate cap [m/s]."""
+    norm_mps: float = 0.0
+    """Cap on the whole speed |u| [m/s] (``control.max_speed_mps``)."""
+    response_time_s: float = 0.0
+    """Time constant τ of the velocity response [s]."""
+    workspace_radius_m: float = 0.0
+    """Reach of the manipulator around the home point [m]."""
+    workspace_gain_per_s: float = 0.0
+    """k_w [1/s]: outward speed allowed at distance d from the home point: k_w (R − d)."""
+    margin: float = 1e-6
+    """Relative margin under every cap (float32 rounding is 6e-8)."""
+
+    @classmethod
+    def from_scenario(cls, sc: Scenario) -> "VehicleLimits":
+        """The limits of a scenario's ``[control]`` keys (the same for every AM).
+
+        The workspace gain is k_w = 1/(4 max(τ, T_s)): the approach to the boundary,
+        τ d̈ + ḋ = k_w (R − d), is critically damped (no overshoot of the reach) for a first-order
+        response; for the ideal response one control period reaches it.
+        """
+        c = sc.control
+        tau = c.response_time_s
+        return cls(c.speed_cap_horizontal_mps, c.speed_cap_up_mps, c.speed_cap_down_mps, c.max_speed_mps,
+                   tau, c.workspace_radius_m, 1.0 / (4.0 * max(tau, sc.control_period_s)))
+
+
+@dataclass(frozen=True)
+class Saturation:
+    """Outcome of :func:`prioritized_saturation` for one sample."""
+
+    attitude_scale: float
+    """α ∈ [0, 1]: factor kept of the attitude (stabilizing) term."""
+    formation_scale: float
+    """β ∈ [0, 1]: factor kept of the formation term (0 whenever α < 1)."""
+    speed: bool
+    """A speed cap decided the scale."""
+    workspace: bool
+    """The workspace decided the scale."""
+
+    @property
+    def limited(self) -> bool:
+        """Something was cut."""
+        return self.speed or self.workspace
+
+
+def _segment_max(a: np.ndarray, d: np.ndarray, lim: VehicleLimits, rot: np.ndarray,
+                 ws_normal: np.ndarray | None, ws_bound: float) -> tuple[float, str]:
+    """Largest t ∈ [0, 1] with a + t d inside every limit (a itself inside); which limit stopped it.
+
+    ``a``, ``d`` are body vectors; ``rot`` is R(q_IB) (body → world NWU, z up).
+    """
+    t, why = 1.0, ""
+    wa, wd = rot @ a, rot @ d
+    shrink = 1.0 - lim.margin
+
+    def quad(pa: np.ndarray, pd: np.ndarray, cap: float) -> float:
+        # largest t with |pa + t pd|² ≤ cap², given |pa| ≤ cap
+        qa = float(pd @ pd)
+        if qa == 0.0:
+            return 1.0
+        qb = float(pa @ pd)
+        qc = float(pa @ pa) - cap * cap
+        return (-qb + math.sqrt(max(qb * qb - qa * qc, 0.0))) / qa
+
+    def lin(ga: float, gd: float, bound: float) -> float:
+        # largest t with ga + t gd ≤ bound, given ga ≤ bound
+        return (bound - ga) / gd if gd > 0.0 else 1.0
+
+    cands = []
+    if lim.horizontal_mps > 0.0:
+        cands.append((quad(wa[:2], wd[:2], lim.horizontal_mps * shrink), "speed"))
+    if lim.up_mps > 0.0:
+        cands.append((lin(wa[2], wd[2], lim.up_mps * shrink), "speed"))
+    if lim.down_mps > 0.0:
+        cands.append((lin(-wa[2], -wd[2], lim.down_mps * shrink), "speed"))
+    if lim.norm_mps > 0.0:
+        cands.append((quad(a, d, lim.norm_mps * shrink), "speed"))
+    if ws_normal is not None:
+        cands.append((lin(float(ws_normal @ a), float(ws_normal @ d), ws_bound), "workspace"))
+    for value, kind in cands:
+        value = max(0.0, value)
+        if value < t:
+            t, why = value, kind
+    return t, why
+
+
+def prioritized_saturation(att: np.ndarray, form: np.ndarray, lim: VehicleLimits, q: np.ndarray,
+                           grasp_offset: np.ndarray | None = None) -> tuple[np.ndarray, Saturation]:
+    """The command α·att + β·form [m/s, body] that fits the limits, attitude first.
+
+    ``att`` is the stabilizing term s_i ū/n, ``form`` the formation term u_i,form (body FLU), ``q``
+    the attitude q_IB (the caps are in the world frame). The feasible set — horizontal, climb and
+    descent caps, the norm cap and the workspace half-space {u : e·u/|e| ≤ max(0, k_w (R − |e|))}
+    for the grasp offset e — is convex and holds u = 0, so:
+
+    * if att fits, α = 1 and β is the largest value in [0, 1] that keeps att + β·form inside;
+    * otherwise β = 0 and α is the largest value that keeps α·att inside.
+
+    Each term keeps its direction (the torque direction the attitude law asks for, the formation
+    correction's direction): the prioritized, direction-preserving saturation of control allocation
+    (Johansen & Fossen, "Control allocation — a survey", Automatica 49, 2013, §2.2.4, and the
+    desaturation that PX4's control allocator gives roll/pitch over yaw). With no limit reached,
+    att + form comes back unchanged.
+    """
+    rot = quat_rotmat(q)
+    ws_normal, ws_bound = None, 0.0
+    if lim.workspace_radius_m > 0.0 and grasp_offset is not None:
+        e = np.asarray(grasp_offset, dtype=float)
+        dist = float(np.linalg.norm(e))
+        if dist > 1e-12:
+            ws_normal = e / dist
+            ws_bound = max(0.0, lim.workspace_gain_per_s * (lim.workspace_radius_m - dist))
+    zero = np.zeros(3)
+    alpha, why_a = _segment_max(zero, att, lim, rot, ws_normal, ws_bound)
+    if alpha < 1.0:
+        return alpha * att, Saturation(alpha, 0.0, why_a == "speed", why_a == "workspace")
+    beta, why_f = _segment_max(att, form, lim, rot, ws_normal, ws_bound)
+    if beta >= 1.0:
+        return att + form, Saturation(1.0, 1.0, False, False)
+    return att + beta * form, Saturation(1.0, beta, why_f == "speed", why_f == "workspace")
+
+
+class LimitCounters:
+    """How often and how long one AM's commands were cut, per limit kind (samples of the control rate)."""
+
+    KINDS = ("speed", "workspace")
+
+    def __init__(self):
+        self.samples = 0
+        self.at = {k: 0 for k in self.KINDS}
+        self.longest = {k: 0 for k in self.KINDS}
+        self.episodes = {k: 0 for k in self.KINDS}
+        self.attitude_cut = 0
+        self._run = {k: 0 for k in self.KINDS}
+
+    def add(self, sat: Saturation | None) -> None:
+        """Count one sample (None: nothing was checked, counts as free)."""
+        self.samples += 1
+        flags = {"speed": bool(sat and sat.speed), "workspace": bool(sat and sat.workspace)}
+        if sat is not None and sat.attitude_scale < 1.0:
+            self.attitude_cut += 1
+        for k, on in flags.items():
+            if on:
+                if self._run[k] == 0:
+                    self.episodes[k] += 1
+                self._run[k] += 1
+                self.at[k] += 1
+                self.longest[k] = max(self.longest[k], self._run[k])
+            else:
+                self._run[k] = 0
+
+    def as_fields(self, period_s: float) -> dict:
+        """Flat event fields: ``limit_<kind>_samples``, ``_episodes``, ``_longest_s`` and the attitude cuts."""
+        out: dict = {"limit_samples": self.samples, "limit_attitude_cut_samples": self.attitude_cut}
+        for k in self.KINDS:
+            out[f"limit_{k}_samples"] = self.at[k]
+            out[f"limit_{k}_episodes"] = self.episodes[k]
+            out[f"limit_{k}_longest_s"] = round(self.longest[k] * period_s, 6)
+        return out
 
 
 class AgentController:
@@ -275,6 +524,12 @@ class AgentController:
     :func:`rate_gain_scale`; with ``control.rate_allocation = 'full'`` the
     division by n is dropped (what the paper's eq. 10 assumes). The result is
     saturated to ``control.max_speed_mps``.
+
+    With ``control.law = 'limit_aware'`` the same laws run with k_p, k_d, k_q from
+    :func:`matched_gains` and k_form from :func:`matched_formation_gain` when
+    ``control.response_time_s`` τ > 0 (the paper's gains when τ = 0), and the sum passes
+    :func:`prioritized_saturation` instead of the plain norm saturation. With τ = 0 and no
+    limit reached the command equals the paper law's bit for bit.
     """
 
     def __init__(self, sc: Scenario, agent: int):
@@ -285,13 +540,21 @@ class AgentController:
         self.role = sc.roles[agent]
         self.edges = incident_edges(sc, agent)
         self.neighbours = sorted({e.neighbour for e in self.edges})
-        self.k_form = c.k_form
-        self.kq = c.kq
+        self.limit_aware = c.law == "limit_aware"
+        self.limits = VehicleLimits.from_scenario(sc) if self.limit_aware else None
+        self.counters = LimitCounters()
+        self.last_saturation: Saturation | None = None
+        kp, kd, kq, k_form = c.kp, c.kd, c.kq, c.k_form
+        if self.limit_aware and c.response_time_s > 0.0:
+            kp, kd, kq = matched_gains(design_loop_gain(sc), c.response_time_s)
+            k_form = matched_formation_gain(c.k_form, c.response_time_s, edge_laplacian_min(sc.edges(), sc.n))
+        self.k_form = k_form
+        self.kq = kq
         self.q_d = np.asarray(c.q_d, dtype=float) / np.linalg.norm(c.q_d)
         scale = rate_gain_scale(sc, agent) if sc.payload.present else 0.0
         per_agent = 1.0 if c.rate_allocation == "full" else 1.0 / sc.n
-        self.kp = c.kp * scale
-        self.kd = c.kd * scale
+        self.kp = kp * scale
+        self.kd = kd * scale
         self.alloc = per_agent
         self.force_n = sc.force_n
         self.max_speed = c.max_speed_mps
@@ -318,6 +581,8 @@ class AgentController:
 
     def step(self, obs: Observation) -> np.ndarray:
         """Command u_i [m/s, body FLU, shape (3,)] for one sample."""
+        if self.limit_aware:
+            return self._step_limited(obs)
         w = _floats(obs.omega, 3)
         omega_dot = self.estimator.update3(obs.t, *w)
         self._last_omega_dot = omega_dot
@@ -335,3 +600,29 @@ class AgentController:
             if speed > self.max_speed:
                 u = u * (self.max_speed / speed)
         return u
+
+    def _step_limited(self, obs: Observation) -> np.ndarray:
+        """The limit-aware command: the same terms as :meth:`step`, then :func:`prioritized_saturation`."""
+        w = _floats(obs.omega, 3)
+        omega_dot = self.estimator.update3(obs.t, *w)
+        self._last_omega_dot = omega_dot
+        form = np.array(_formation_terms(self.k_form, self.edges, obs.rel))
+        att = np.zeros(3)
+        if self.runs_attitude:
+            omega_d, omega_d_dot = _attitude_terms(*_floats(obs.q, 4), *w, *self._q_d, self.kq)
+            self._last_omega_d = omega_d
+            rx, ry, rz = _rate_terms(self.force_n, self.kp, self.kd, omega_d, w, omega_d_dot, omega_dot)
+            a = self.alloc
+            att = np.array((a * rx, a * ry, a * rz))
+        u, sat = prioritized_saturation(att, form, self.limits, obs.q, obs.grasp_offset)
+        self.last_saturation = sat
+        self.counters.add(sat)
+        return u
+
+
+def design_loop_gain(sc: Scenario) -> float:
+    """a the matched gains are designed for: F²/j ('split') or n F²/j ('full'), j the mean of j_x, j_y
+    [1/s² per (m/s)/(rad/s)] (the loop's Σ u_i does not depend on the roles)."""
+    j = 0.5 * (sc.payload.inertia_kgm2[0] + sc.payload.inertia_kgm2[1])
+    a = sc.force_n ** 2 / j
+    return a * sc.n if sc.control.rate_allocation == "full" else a

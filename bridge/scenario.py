@@ -46,6 +46,7 @@ __all__ = [
     "HOME_LON_DEG",
     "HOME_ALT_M",
     "PLANT_STARTS",
+    "CONTROL_LAWS",
     "BOOT_PROFILES",
 ]
 
@@ -59,6 +60,9 @@ HOME_LON_DEG = 8.545594
 """Home longitude [deg, WGS84]."""
 HOME_ALT_M = 488.0
 """Home altitude [m, AMSL]; the ground of the plant (NED z = 0)."""
+
+#: ``control.law``: the paper's laws as published, or the limit-aware extension.
+CONTROL_LAWS = ("paper", "limit_aware")
 
 #: ``plant.start``: where the vehicles are when the plant starts.
 PLANT_STARTS = ("air", "ground")
@@ -146,6 +150,26 @@ class ControlConfig:
     max_speed_mps: float = 100.0
     """Saturation of each AM's commanded speed |u_i| [m/s]. The paper has none; the
     default lies above every speed the paper scenarios reach (≈ 33 m/s at t = 0)."""
+    law: str = "paper"
+    """'paper': eqs. 7, 12–15, 20 exactly (saturated to ``max_speed_mps``); 'limit_aware': the same
+    laws with gains matched to ``response_time_s``, a prioritized direction-preserving saturation to
+    the speed caps and the workspace below (attitude before formation; docs/paper-reproduction.md,
+    "Beyond the paper")."""
+    speed_cap_horizontal_mps: float = 0.0
+    """limit_aware: cap on the horizontal (world) speed of each setpoint [m/s]; 0 = none. The autopilot's
+    own cap: PX4 MPC_XY_VEL_MAX, ArduCopter WPNAV_SPEED (cm/s there)."""
+    speed_cap_up_mps: float = 0.0
+    """limit_aware: cap on the climb rate of each setpoint [m/s]; 0 = none (PX4 MPC_Z_VEL_MAX_UP,
+    ArduCopter WPNAV_SPEED_UP)."""
+    speed_cap_down_mps: float = 0.0
+    """limit_aware: cap on the descent rate of each setpoint [m/s]; 0 = none (PX4 MPC_Z_VEL_MAX_DN,
+    ArduCopter WPNAV_SPEED_DN)."""
+    response_time_s: float = 0.0
+    """limit_aware: time constant τ of the vehicle's velocity response the gains are matched to [s]
+    (first-order fit: time to 63 % of a step); 0 = ideal (the paper's gains)."""
+    workspace_radius_m: float = 0.0
+    """limit_aware: reach of each manipulator [m]: the AM's grasp point stays within this distance of
+    its home point on the payload (its start position r_i(0), body frame); 0 = unlimited."""
 
 
 @dataclass(frozen=True)
@@ -437,6 +461,12 @@ _RULES: dict[str, tuple[Any, str]] = {
     "control.rate_allocation": (lambda v: v in ("split", "full"), "'split' or 'full'"),
     "control.staleness_s": _POS,
     "control.max_speed_mps": (lambda v: 0 < v <= 1000, "> 0 and <= 1000"),
+    "control.law": (lambda v: v in CONTROL_LAWS, "'paper' or 'limit_aware'"),
+    "control.speed_cap_horizontal_mps": (lambda v: 0 <= v <= 1000, ">= 0 and <= 1000 (0 = none)"),
+    "control.speed_cap_up_mps": (lambda v: 0 <= v <= 1000, ">= 0 and <= 1000 (0 = none)"),
+    "control.speed_cap_down_mps": (lambda v: 0 <= v <= 1000, ">= 0 and <= 1000 (0 = none)"),
+    "control.response_time_s": (lambda v: 0 <= v <= 10, ">= 0 and <= 10 (0 = ideal)"),
+    "control.workspace_radius_m": (lambda v: 0 <= v <= 1000, ">= 0 and <= 1000 (0 = unlimited)"),
     "plant.dt_s": (lambda v: 1e-5 <= v <= 0.1, ">= 1e-5 and <= 0.1"),
     "plant.velocity_lag_s": (lambda v: 0 <= v <= 10, ">= 0 and <= 10"),
     "plant.start": (lambda v: v in PLANT_STARTS, "'air' or 'ground'"),
@@ -659,10 +689,26 @@ def _check_cross(sc: Scenario) -> None:
             "scenario error: plant.start = 'ground' is out of range (allowed: 'air' while payload.present = true; "
             "'ground' needs payload.present = false)"
         )
+    _check_limits(sc.control)
     _check_faults(sc)
     top = sc.network.offboard_base_port + (f.n - 1) * sc.network.port_stride
     if top > 65535:
         raise _err("network.offboard_base_port", sc.network.offboard_base_port, f"ports up to 65535 for n = {f.n}")
+
+
+_LIMIT_KEYS = ("speed_cap_horizontal_mps", "speed_cap_up_mps", "speed_cap_down_mps", "response_time_s",
+               "workspace_radius_m")
+
+
+def _check_limits(c: ControlConfig) -> None:
+    """The limit keys only mean something to the limit-aware law: set with the paper's law they are an error."""
+    if c.law == "paper":
+        for key in _LIMIT_KEYS:
+            if getattr(c, key) != 0.0:
+                raise ScenarioError(
+                    f"scenario error: control.{key} = {getattr(c, key)!r} needs control.law = 'limit_aware' "
+                    "(the paper's law knows no limits)"
+                )
 
 
 def _check_faults(sc: Scenario) -> None:

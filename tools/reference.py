@@ -24,10 +24,16 @@ from loadshare.plant.dynamics import Plant
 __all__ = ["run_reference", "observations"]
 
 
-def observations(controllers: list[AgentController], t: float, q: np.ndarray, omega: np.ndarray, r: np.ndarray) -> list[Observation]:
-    """The exact (noise-free, float64) observation of every agent at one sample."""
+def observations(controllers: list[AgentController], t: float, q: np.ndarray, omega: np.ndarray, r: np.ndarray,
+                 r0: np.ndarray | None = None) -> list[Observation]:
+    """The exact (noise-free, float64) observation of every agent at one sample.
+
+    ``r0``: the start positions (home points of the grasps); given, each observation carries its
+    grasp offset r_i − r_i(0) for the limit-aware law's workspace.
+    """
     return [
-        Observation(t=t, q=q, omega=omega, rel={j: r[j] - r[c.agent] for j in c.neighbours})
+        Observation(t=t, q=q, omega=omega, rel={j: r[j] - r[c.agent] for j in c.neighbours},
+                    grasp_offset=None if r0 is None else r[c.agent] - r0[c.agent])
         for c in controllers
     ]
 
@@ -59,6 +65,7 @@ def run_reference(sc: Scenario, truth_path: str | Path | None = None) -> Traject
     rec = TruthRecorder(truth_path, sc.n, flush_every=200) if truth_path else None
     try:
         u = np.zeros((sc.n, 3))
+        r0 = plant.state.r.copy() if sc.control.workspace_radius_m > 0.0 else None
         for k in range(T):
             s = plant.state
             t = k * sc.control_period_s
@@ -67,7 +74,7 @@ def run_reference(sc: Scenario, truth_path: str | Path | None = None) -> Traject
                 rec.write(t, s.q, s.omega, s.r, s.v)
             if k == steps:
                 break
-            for i, obs in enumerate(observations(controllers, t, s.q, s.omega, s.r)):
+            for i, obs in enumerate(observations(controllers, t, s.q, s.omega, s.r, r0)):
                 u[i] = controllers[i].step(obs)
             plant.advance(u, sub)
     finally:
