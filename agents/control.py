@@ -548,6 +548,8 @@ class AgentController:
         if self.limit_aware and c.response_time_s > 0.0:
             kp, kd, kq = matched_gains(design_loop_gain(sc), c.response_time_s)
             k_form = matched_formation_gain(c.k_form, c.response_time_s, edge_laplacian_min(sc.edges(), sc.n))
+        self.law_gains = (kp, kd, kq, k_form)
+        """(k_p, k_d, k_q, k_form) of the law before the role's scaling (Table I, or the matched gains)."""
         self.k_form = k_form
         self.kq = kq
         self.q_d = np.asarray(c.q_d, dtype=float) / np.linalg.norm(c.q_d)

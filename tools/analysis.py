@@ -15,13 +15,17 @@ a = n F²/j for u_i = ū ('full'):
 * rate + attitude loop (eqs. 7 + 20), per axis, with θ-small:
   s³ + a k_d s² + a (k_p + k_d k_q / 2) s + a k_p k_q / 2 = 0,
   stable iff k_d (k_p + k_d k_q / 2) a > k_p k_q / 2 (Routh–Hurwitz).
+* with a first-order velocity response of time constant τ (v̇_i = (u_i − v_i)/τ, beyond the paper):
+  rate loop τ s³ + s² + a k_d s + a k_p, stable iff k_d > τ k_p; rate + attitude loop
+  τ s⁴ + s³ + a k_d s² + a (k_p + k_d k_q/2) s + a k_p k_q/2, stable iff every coefficient is
+  positive, a₃a₂ > a₄a₁ and a₃a₂a₁ > a₄a₁² + a₃²a₀ (Routh–Hurwitz for a quartic).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from loadshare.agents.control import attitude_law, rate_law
+from loadshare.agents.control import AgentController, attitude_law, rate_law
 from loadshare.bridge.scenario import Scenario
 from loadshare.plant.dynamics import PlantParams, state_derivative
 
@@ -34,6 +38,12 @@ __all__ = [
     "numerical_jacobian",
     "linearized_rate_loop",
     "linearized_attitude_loop",
+    "lagged_rate_loop_stable",
+    "lagged_attitude_loop_coefficients",
+    "lagged_attitude_loop_eigenvalues",
+    "lagged_attitude_loop_stable",
+    "max_stable_response_time",
+    "linearized_lagged_attitude_loop",
 ]
 
 
@@ -121,3 +131,75 @@ def linearized_rate_loop(sc: Scenario) -> np.ndarray:
 def linearized_attitude_loop(sc: Scenario) -> np.ndarray:
     """Eigenvalues of the numerically linearized rate + attitude loop (x/y axes, 6 states)."""
     return np.linalg.eigvals(numerical_jacobian(_closed_loop(sc, True), np.zeros(6)))
+
+
+# ------------------------------------------------------------------ with the AMs' velocity response
+
+
+def lagged_rate_loop_stable(a: float, kp: float, kd: float, tau: float) -> bool:
+    """Routh–Hurwitz of τ s³ + s² + a k_d s + a k_p (rate loop, first-order velocity response): k_d > τ k_p."""
+    return a > 0 and kp > 0 and kd > tau * kp
+
+
+def lagged_attitude_loop_coefficients(a: float, kp: float, kd: float, kq: float, tau: float) -> np.ndarray:
+    """[a₄, a₃, a₂, a₁, a₀] of τ s⁴ + s³ + a k_d s² + a (k_p + k_d k_q/2) s + a k_p k_q/2."""
+    return np.array([tau, 1.0, a * kd, a * (kp + kd * kq / 2.0), a * kp * kq / 2.0])
+
+
+def lagged_attitude_loop_eigenvalues(a: float, kp: float, kd: float, kq: float, tau: float) -> np.ndarray:
+    """Roots of the quartic above (the cubic of :func:`attitude_loop_eigenvalues` when τ = 0)."""
+    c = lagged_attitude_loop_coefficients(a, kp, kd, kq, tau)
+    return np.roots(c if tau > 0 else c[1:]).astype(complex)
+
+
+def lagged_attitude_loop_stable(a: float, kp: float, kd: float, kq: float, tau: float) -> bool:
+    """Routh–Hurwitz of the quartic: a_k > 0, a₃a₂ > a₄a₁, a₃a₂a₁ > a₄a₁² + a₃²a₀ (τ = 0: the cubic's)."""
+    if tau <= 0:
+        return attitude_loop_stable(a, kp, kd, kq)
+    a4, a3, a2, a1, a0 = lagged_attitude_loop_coefficients(a, kp, kd, kq, tau)
+    return bool(min(a4, a3, a2, a1, a0) > 0 and a3 * a2 > a4 * a1 and a3 * a2 * a1 > a4 * a1 * a1 + a3 * a3 * a0)
+
+
+def max_stable_response_time(a: float, kp: float, kd: float, kq: float) -> float:
+    """Largest τ [s] for which the quartic stays stable (its Routh conditions solved for τ).
+
+    a₃a₂ > a₄a₁ gives τ < a k_d / (a (k_p + k_d k_q/2)); a₃a₂a₁ > a₄a₁² + a₀ gives
+    τ < (a₂a₁ − a₀)/a₁². The bound is the smaller (0 if the cubic itself is unstable).
+    """
+    if not attitude_loop_stable(a, kp, kd, kq):
+        return 0.0
+    a2, a1, a0 = a * kd, a * (kp + kd * kq / 2.0), a * kp * kq / 2.0
+    return float(min(a2 / a1, (a2 * a1 - a0) / (a1 * a1)))
+
+
+def linearized_lagged_attitude_loop(sc: Scenario) -> np.ndarray:
+    """Eigenvalues of the numerically linearized rate + attitude loop with the plant's first-order
+    velocity response τ = ``plant.velocity_lag_s`` > 0 and the scenario's controller gains (the
+    limit-aware law's matched gains when it has them): states (q_x, q_y, ω_x, ω_y, c_x, c_y, v_x, v_y)."""
+    params = PlantParams.from_scenario(sc)
+    if params.velocity_lag_s <= 0:
+        raise ValueError("linearized_lagged_attitude_loop needs plant.velocity_lag_s > 0")
+    kp, kd, kq, _ = AgentController(sc, 0).law_gains
+    ref = np.zeros((sc.n, 3))
+    rr = sc.reference_positions()
+    ref[:, :2] = rr - rr.mean(axis=0)
+    alloc = 1.0 if sc.control.rate_allocation == "full" else 1.0 / sc.n
+    q_d = np.array([1.0, 0.0, 0.0, 0.0])
+
+    def f(x: np.ndarray) -> np.ndarray:
+        qx, qy, wx, wy, cx, cy, vx, vy = x
+        q = np.array([1.0, qx, qy, 0.0])
+        q = q / np.linalg.norm(q)
+        omega = np.array([wx, wy, 0.0])
+        r = ref + np.array([cx, cy, 0.0])
+        v = np.tile(np.array([vx, vy, 0.0]), (sc.n, 1))
+        omega_dot = state_derivative(params, q, omega, r, v, np.zeros_like(r))[1]
+        omega_d, omega_d_dot = attitude_law(q, omega, q_d, kq)
+        ubar = rate_law(sc.force_n, kp, kd, omega_d, omega, omega_d_dot, omega_dot)
+        u = np.tile(alloc * ubar, (sc.n, 1))
+        q_dot, w_dot, r_dot, v_dot = state_derivative(params, q, omega, r, v, u)
+        c_dot, vbar_dot = r_dot.mean(axis=0), v_dot.mean(axis=0)
+        return np.array([q_dot[1], q_dot[2], w_dot[0], w_dot[1], c_dot[0], c_dot[1], vbar_dot[0], vbar_dot[1]])
+
+    return np.linalg.eigvals(numerical_jacobian(f, np.zeros(8)))
+

@@ -1,0 +1,223 @@
+"""The limit-aware law (control.law = 'limit_aware'): matched gains, prioritized saturation, workspace,
+counters, and the paper's law recovered exactly when nothing binds. Pure: no processes, no sockets."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from loadshare.agents.control import (
+    MATCHED_G1,
+    MATCHED_G2,
+    AgentController,
+    LimitCounters,
+    Saturation,
+    VehicleLimits,
+    design_loop_gain,
+    edge_laplacian_min,
+    matched_formation_gain,
+    matched_gains,
+    prioritized_saturation,
+)
+from loadshare.bridge.frames import quat_rotmat
+from loadshare.bridge.scenario import ScenarioError, load_scenario, parse_scenario
+from loadshare.tools import analysis
+from loadshare.tools.reference import run_reference
+from loadshare.tools.repro import _replace
+from tests.test_control import assert_same_eigenvalues
+
+IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+@pytest.fixture
+def nominal(scenario_dir):
+    return load_scenario(scenario_dir / "paper-nominal.toml")
+
+
+def _limited(sc, **control):
+    return _replace(sc, control={"law": "limit_aware", **control})
+
+
+# ------------------------------------------------------------------ the paper's law recovered
+
+
+def test_limit_aware_without_limits_is_the_paper_law_bit_for_bit(nominal):
+    sc = _replace(nominal, duration_s=3.0)
+    a, b = run_reference(sc), run_reference(_limited(sc))
+    assert np.array_equal(a.q, b.q) and np.array_equal(a.r, b.r) and np.array_equal(a.omega, b.omega)
+
+
+def test_limit_aware_with_caps_that_never_bind_is_the_paper_law_bit_for_bit(nominal):
+    sc = _replace(nominal, duration_s=3.0)
+    lim = _limited(sc, speed_cap_horizontal_mps=500.0, speed_cap_up_mps=500.0, speed_cap_down_mps=500.0,
+                   workspace_radius_m=900.0)
+    a, b = run_reference(sc), run_reference(lim)
+    assert np.array_equal(a.q, b.q) and np.array_equal(a.r, b.r)
+
+
+def test_saturation_leaves_a_command_inside_every_limit_unchanged():
+    lim = VehicleLimits(10.0, 2.5, 1.5, 100.0)
+    att, form = np.array([1.0, -2.0, 0.0]), np.array([0.5, 0.25, 0.0])
+    u, sat = prioritized_saturation(att, form, lim, IDENTITY)
+    assert np.array_equal(u, att + form) and sat == Saturation(1.0, 1.0, False, False)
+
+
+# ------------------------------------------------------------------ priorities and directions
+
+
+def test_formation_is_cut_first_and_keeps_its_direction():
+    lim = VehicleLimits(horizontal_mps=10.0)
+    att, form = np.array([8.0, 0.0, 0.0]), np.array([0.0, 12.0, 0.0])
+    u, sat = prioritized_saturation(att, form, lim, IDENTITY)
+    assert sat.attitude_scale == 1.0 and 0.0 < sat.formation_scale < 1.0 and sat.speed and not sat.workspace
+    assert np.linalg.norm(u[:2]) == pytest.approx(10.0 * (1 - lim.margin), rel=1e-12)
+    np.testing.assert_allclose(u, att + sat.formation_scale * form, rtol=0, atol=1e-15)
+    assert sat.formation_scale == pytest.approx(6.0 / 12.0 * (1 - 1e-6), rel=1e-5)
+
+
+def test_attitude_alone_above_the_cap_drops_the_formation_and_keeps_its_direction():
+    lim = VehicleLimits(horizontal_mps=10.0)
+    att, form = np.array([30.0, -40.0, 0.0]), np.array([1.0, 1.0, 0.0])
+    u, sat = prioritized_saturation(att, form, lim, IDENTITY)
+    assert sat.formation_scale == 0.0 and sat.attitude_scale == pytest.approx(0.2 * (1 - 1e-6))
+    np.testing.assert_allclose(u / np.linalg.norm(u), att / np.linalg.norm(att), rtol=0, atol=1e-15)
+    assert np.linalg.norm(u) <= 10.0
+
+
+def test_climb_and_descent_caps_act_in_the_world_frame_of_a_tilted_payload():
+    tilt = np.array([np.cos(0.25), 0.0, np.sin(0.25), 0.0])  # 0.5 rad pitch: body x has a vertical part
+    lim = VehicleLimits(horizontal_mps=10.0, up_mps=2.5, down_mps=1.5)
+    rot = quat_rotmat(tilt)
+    for sign in (1.0, -1.0):
+        att = np.array([sign * 8.0, 0.0, 0.0])
+        u, sat = prioritized_saturation(att, np.zeros(3), lim, tilt)
+        w = rot @ u
+        assert sat.speed and sat.attitude_scale < 1.0
+        assert -1.5 <= w[2] <= 2.5 and np.linalg.norm(w[:2]) <= 10.0
+        assert max(w[2] / 2.5, -w[2] / 1.5) == pytest.approx(1.0 - lim.margin, rel=1e-9)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_random_commands_never_leave_the_caps(seed):
+    rng = np.random.default_rng(seed)
+    lim = VehicleLimits(10.0, 2.5, 1.5, 100.0)
+    for _ in range(200):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        att = np.r_[rng.normal(scale=20.0, size=2), 0.0]
+        form = np.r_[rng.normal(scale=20.0, size=2), 0.0]
+        u, sat = prioritized_saturation(att, form, lim, q)
+        w = quat_rotmat(q) @ u
+        assert np.linalg.norm(w[:2]) <= 10.0 and -1.5 <= w[2] <= 2.5
+        assert 0.0 <= sat.attitude_scale <= 1.0 and 0.0 <= sat.formation_scale <= 1.0
+        assert sat.formation_scale == 0.0 or sat.attitude_scale == 1.0
+
+
+def test_workspace_stops_outward_motion_at_the_reach_and_lets_inward_motion_pass():
+    lim = VehicleLimits(workspace_radius_m=2.0, workspace_gain_per_s=0.25)
+    out = np.array([1.0, 0.0, 0.0])
+    u, sat = prioritized_saturation(np.zeros(3), out, lim, IDENTITY, grasp_offset=np.array([2.0, 0.0, 0.0]))
+    assert sat.workspace and np.array_equal(u, np.zeros(3))
+    u, sat = prioritized_saturation(np.zeros(3), -out, lim, IDENTITY, grasp_offset=np.array([2.0, 0.0, 0.0]))
+    assert not sat.limited and np.array_equal(u, -out)
+    # 1 m inside the reach: outward speed k_w (R − d) = 0.25 m/s
+    u, sat = prioritized_saturation(np.zeros(3), out, lim, IDENTITY, grasp_offset=np.array([1.0, 0.0, 0.0]))
+    assert sat.workspace and u[0] == pytest.approx(0.25)
+
+
+def test_workspace_in_a_closed_loop_run_keeps_every_grasp_within_reach(nominal):
+    sc = _limited(_replace(nominal, duration_s=4.0), workspace_radius_m=4.0)
+    tr = run_reference(sc)
+    reach = np.linalg.norm(tr.r - tr.r[0][None], axis=2).max()
+    free = np.linalg.norm((run_reference(_replace(nominal, duration_s=4.0)).r - tr.r[0][None]), axis=2).max()
+    assert free > 4.0, "the limit must bind for this test to mean something"
+    assert reach <= 4.0 + 1e-9
+
+
+# ------------------------------------------------------------------ gains matched to the response
+
+
+def test_matched_gains_place_the_documented_normalized_poles():
+    a, tau = 1.92, 1.3
+    kp, kd, kq = matched_gains(a, tau)
+    sigma = tau * analysis.lagged_attitude_loop_eigenvalues(a, kp, kd, kq, tau)
+    g0 = MATCHED_G1**2 / (4 * MATCHED_G2)
+    assert_same_eigenvalues(sigma, np.roots([1.0, 1.0, MATCHED_G2, MATCHED_G1, g0]))
+    assert max(sigma.real) == pytest.approx(-0.0840, abs=5e-4)
+    damping = [-s.real / abs(s) for s in sigma if abs(s.imag) > 1e-9]
+    assert min(damping) >= 0.5 - 1e-3
+    # robust to a loop gain 0.1 … 5 times the design (saturation scales ū down)
+    for kappa in (0.1, 0.3, 1.0, 2.0, 5.0):
+        assert analysis.lagged_attitude_loop_stable(kappa * a, kp, kd, kq, tau)
+
+
+def test_paper_gains_lose_stability_above_the_routh_bound_and_matched_gains_keep_it(nominal):
+    a = design_loop_gain(nominal)
+    c = nominal.control
+    tau_max = analysis.max_stable_response_time(a, c.kp, c.kd, c.kq)
+    assert 0.3 < tau_max < 0.5
+    assert analysis.lagged_attitude_loop_stable(a, c.kp, c.kd, c.kq, 0.9 * tau_max)
+    assert not analysis.lagged_attitude_loop_stable(a, c.kp, c.kd, c.kq, 1.1 * tau_max)
+    assert not analysis.lagged_rate_loop_stable(a, c.kp, c.kd, 1.0)  # k_d = 5 < τ k_p = 10
+    assert analysis.lagged_attitude_loop_stable(a, *matched_gains(a, 1.0), 1.0)
+
+
+@pytest.mark.parametrize("law", ["paper", "limit_aware"])
+def test_numerical_linearization_with_the_velocity_lag_matches_the_quartic(nominal, law):
+    ctrl = {"law": law} | ({"response_time_s": 1.0} if law == "limit_aware" else {})
+    sc = _replace(nominal, plant={"velocity_lag_s": 1.0}, control=ctrl)
+    kp, kd, kq, _ = AgentController(sc, 0).law_gains
+    quartic = analysis.lagged_attitude_loop_eigenvalues(design_loop_gain(sc), kp, kd, kq, 1.0)
+    lin = analysis.linearized_lagged_attitude_loop(sc)
+    assert_same_eigenvalues(lin, np.concatenate([quartic, quartic]), rtol=1e-5)
+    assert (max(lin.real) < 0) == (law == "limit_aware")
+
+
+def test_matched_formation_gain_damps_the_slowest_mode_critically(nominal):
+    lam = edge_laplacian_min(nominal.edges(), nominal.n)
+    assert lam == pytest.approx(2 - 2 * np.cos(np.pi / nominal.n))
+    k = matched_formation_gain(5.0, 1.0, lam)
+    assert k == pytest.approx(1.0 / (4 * lam))
+    assert np.roots([1.0, 1.0, k * lam]) == pytest.approx([-0.5, -0.5], abs=1e-6)
+    assert matched_formation_gain(5.0, 0.0, lam) == 5.0 and matched_formation_gain(0.1, 1.0, lam) == 0.1
+
+
+def test_controller_uses_matched_gains_and_keeps_the_role_scaling(scenario_dir):
+    lf = load_scenario(scenario_dir / "paper-leader-follower.toml")
+    sc = _limited(lf, response_time_s=1.0)
+    leader, follower = AgentController(sc, 0), AgentController(sc, 1)
+    kp, kd, kq = matched_gains(design_loop_gain(sc), 1.0)
+    assert leader.kp == pytest.approx(kp * sc.n) and leader.kd == pytest.approx(kd * sc.n) and leader.kq == kq
+    assert follower.kp == 0.0 and not follower.runs_attitude
+
+
+# ------------------------------------------------------------------ counters and scenario keys
+
+
+def test_limit_counters_count_samples_episodes_and_the_longest_run():
+    c = LimitCounters()
+    speed = Saturation(1.0, 0.5, True, False)
+    ws = Saturation(0.5, 0.0, False, True)
+    for s in (None, speed, speed, None, speed, ws, ws, ws, None):
+        c.add(s)
+    f = c.as_fields(0.01)
+    assert f["limit_samples"] == 9 and f["limit_speed_samples"] == 3 and f["limit_speed_episodes"] == 2
+    assert f["limit_speed_longest_s"] == 0.02 and f["limit_workspace_longest_s"] == 0.03
+    assert f["limit_workspace_episodes"] == 1 and f["limit_attitude_cut_samples"] == 3
+
+
+def _doc(**control):
+    return {"scenario": {"name": "x"}, "control": control}
+
+
+def test_limit_keys_need_the_limit_aware_law():
+    with pytest.raises(ScenarioError, match=r"control.speed_cap_horizontal_mps = 10.0 needs control.law = 'limit_aware'"):
+        parse_scenario(_doc(speed_cap_horizontal_mps=10.0))
+    with pytest.raises(ScenarioError, match=r"control.law = 'fast' is out of range"):
+        parse_scenario(_doc(law="fast"))
+    with pytest.raises(ScenarioError, match=r"control.workspace_radius_m = -1.0 is out of range"):
+        parse_scenario(_doc(law="limit_aware", workspace_radius_m=-1.0))
+    sc = parse_scenario(_doc(law="limit_aware", speed_cap_horizontal_mps=10, response_time_s=1.0))
+    lim = VehicleLimits.from_scenario(sc)
+    assert lim.horizontal_mps == 10.0 and lim.workspace_gain_per_s == 0.25
+    assert dataclasses.replace(lim, margin=0.0).up_mps == 0.0
