@@ -154,6 +154,10 @@ class Agent:
         self._zenoh_config = zenoh_config
         self.ctrl = AgentController(sc, agent_id)
         self.neighbours = self.ctrl.neighbours
+        # the grasp's home point for the limit-aware workspace: the start position r_i(0) [m, body] and the
+        # payload point it is measured from [m, paper world] (a manipulator's joint state in a real AM)
+        self._grasp_home = sc.initial_positions()[self.id] if sc.control.workspace_radius_m > 0.0 else None
+        self._payload_world = ned_to_paper_world(np.asarray(sc.payload.position_ned_m, dtype=float))
         self.state = "new"
         """'new', 'connecting', 'rates', 'ready_wait', 'flying' or 'done'."""
         self.deadline = math.inf
@@ -191,6 +195,7 @@ class Agent:
         self._z_start: float | None = None
         self._degraded = False
         self._last_v = np.zeros(3)
+        self._setpoint_max = [0.0, 0.0, 0.0]
         self._last_send = 0.0
         self._hot_s = 0.0
         self._hot_max_s = 0.0
@@ -670,7 +675,10 @@ class Agent:
         t0 = time.perf_counter()
         stamp = sample.stamp
         rel = self._neighbour_edges(sample, timed_out) if self.neighbours else {}
-        u = self.ctrl.step(Observation(t=stamp / 1000.0, q=sample.q, omega=sample.omega, rel=rel))
+        grasp = None
+        if self._grasp_home is not None and sample.pos is not None:
+            grasp = (ned_to_paper_world(sample.pos) - self._payload_world) @ sample.R - self._grasp_home
+        u = self.ctrl.step(Observation(t=stamp / 1000.0, q=sample.q, omega=sample.omega, rel=rel, grasp_offset=grasp))
         v_ned = C_FLIP @ (sample.R @ u)
         stop_at = self.opts.stop_setpoints_at_s
         if stop_at is not None and stamp / 1000.0 >= stop_at - 1e-9:
@@ -680,6 +688,8 @@ class Agent:
             self.counters["setpoints_withheld"] += 1
             return
         self.link.send_velocity(stamp, v_ned)
+        sp = self._setpoint_max  # largest horizontal speed, climb and descent rate sent [m/s, NED]
+        sp[0], sp[1], sp[2] = max(sp[0], math.hypot(v_ned[0], v_ned[1])), max(sp[1], -v_ned[2]), max(sp[2], v_ned[2])
         self._answered = stamp
         self._last_v = v_ned
         self._last_send = time.monotonic()
@@ -738,6 +748,9 @@ class Agent:
             **{f"link_{k}": v for k, v in link.counters.items()},
             **{f"bus_{k}": v for k, v in bus.counters.items() if v},
             **self._fault_counters(),
+            setpoint_max_horizontal_mps=self._setpoint_max[0], setpoint_max_up_mps=self._setpoint_max[1],
+            setpoint_max_down_mps=self._setpoint_max[2],
+            **(self.ctrl.counters.as_fields(self.sc.control_period_s) if self.ctrl.limit_aware else {}),
         )
 
     def _fault_counters(self) -> dict:

@@ -17,6 +17,7 @@ from typing import Any
 from loadshare.bridge.errors import UserError
 from loadshare.bridge.records import load_truth
 from loadshare.bridge.scenario import Scenario, load_scenario
+from loadshare.tools.limits import limits_table
 from loadshare.tools.metrics import METRIC_KEYS
 from loadshare.tools.plots import render_all
 
@@ -109,6 +110,8 @@ def write_report(run_dir: Path, summary: dict[str, Any], reference: dict[str, An
                                      "interrupted") if k in summary}
     if extra:
         lines += ["## Run", ""] + [f"- {k}: {format_value(v)}" for k, v in extra.items()] + [""]
+    if summary.get("limits"):
+        lines += limits_table(summary["limits"])
     lines += ["## Figures", "", "![state evolution](states.png)", "", "![AM trajectories](trajectories.png)", ""]
     path = run_dir / "report.md"
     path.write_text("\n".join(lines))

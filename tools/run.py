@@ -10,7 +10,8 @@ then writes into ``--out DIR``:
 
 * ``summary.json`` — the reference run's metric keys plus ``mode``, ``wall_s``,
   ``realtime_factor``, ``startup_s``, ``vehicles`` (per-vehicle setpoint counts and losses),
-  ``agents`` (each agent's summary counters), ``agent_hosts`` / ``agents_per_host`` /
+  ``agents`` (each agent's summary counters), ``limits`` (per AM: time at the speed caps and the
+  workspace limit, flown and commanded; tools/limits.py), ``agent_hosts`` / ``agents_per_host`` /
   ``agent_host_ids`` / ``cpu_pinning`` (the layout that ran), ``deviation_from_reference`` and
   ``reference_metrics`` (the in-process reference of the same scenario, computed in the
   same invocation), ``interrupted``;
@@ -54,6 +55,7 @@ from loadshare.bridge.records import Trajectory, load_truth
 from loadshare.bridge.scenario import Scenario, add_override_arguments, scenario_from_args
 from loadshare.bridge.signing import SigningKeyError, key_for
 from loadshare.tools.faults import FaultDirector
+from loadshare.tools.limits import limit_usage
 from loadshare.tools.metrics import attitude_errors, deviation, edge_errors, summarize
 from loadshare.tools.plots import render_all
 from loadshare.tools.reference import run_reference
@@ -628,6 +630,7 @@ def _report(sc: Scenario, out: Path, swarm: Swarm, args: argparse.Namespace, wal
         **swarm.layout(),
         "exit_codes": {c.name: c.proc.returncode for c in swarm.children},
     }
+    extra["limits"] = limit_usage(tr, sc, extra["agents"])
     if swarm.director.active:
         extra["faults"] = swarm.director.summary(tr, sc, swarm.plant_events("mode"))
     ref_metrics = None

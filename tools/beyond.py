@@ -1,0 +1,161 @@
+"""Tables and figures of docs/paper-reproduction.md, "Beyond the paper":
+``python -m loadshare.tools.beyond [--quick] [--figures DIR]``.
+
+The paper scenarios flown with each vehicle response (ideal = the paper's; the plant's PX4 and
+ArduCopter motion models, plant/motion.py) under the unchanged (paper) law and under the
+limit-aware law (agents/control.py) with the stack's caps, all in-process reference runs (the
+model the lockstep runs reproduce), plus the closed-loop analysis with a first-order response.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from loadshare.agents.control import design_loop_gain, matched_gains
+from loadshare.bridge.scenario import Scenario, load_scenario
+from loadshare.plant.motion import make_motion
+from loadshare.tools import analysis
+from loadshare.tools.metrics import attitude_errors, edge_errors, summarize
+from loadshare.tools.reference import run_reference
+from loadshare.tools.report import format_value as _fmt
+from loadshare.tools.repro import KEYS, _replace
+
+ROOT = Path(__file__).resolve().parent.parent
+RESPONSES = ("ideal", "px4", "ardupilot")
+#: the caps the limit-aware law is given (the stacks' defaults: ArduCopter WPNAV_SPEED 10 m/s,
+#: WPNAV_SPEED_UP 2.5, WPNAV_SPEED_DN 1.5; PX4 flies at most 9.8 m/s horizontally in SIH, MPC_Z_VEL_MAX_DN 1.5)
+CAPS = {"speed_cap_horizontal_mps": 10.0, "speed_cap_up_mps": 2.5, "speed_cap_down_mps": 1.5}
+TAU_S = 1.0
+"""Response time constant the limit-aware gains are matched to [s] (time to 63 % of a 2 m/s step:
+PX4 SIH 1.05 s, ArduCopter 0.88 s, /work/shared/real-autopilots recordings)."""
+
+
+def variant(sc: Scenario, response: str, law: str, **payload) -> Scenario:
+    """``sc`` flown with ``response`` ('ideal', 'px4', 'ardupilot') under ``law`` ('paper', 'limit_aware')."""
+    kw: dict = {}
+    if response != "ideal":
+        kw["plant"] = {"vehicle_response": "autopilot"}
+        kw["network"] = {"dialect": response}
+    if law == "limit_aware":
+        kw["control"] = {"law": "limit_aware", "response_time_s": TAU_S, **CAPS}
+    if payload:
+        kw["payload"] = payload
+    return _replace(sc, **kw)
+
+
+def best_case_swing(dialect: str, sc: Scenario, cap_mps: float = 10.0, dt: float = 0.01) -> tuple[float, float]:
+    """(time [s], payload rotation [rad]) until the AM centroid reaches the true COM when every AM flies
+    ``cap_mps`` straight at it from t = 0 through the dialect's motion model (a controller that knew the
+    COM): a lower bound on the attitude excursion any controller has with that response."""
+    model = make_motion(dialect, dict(sc.plant.autopilot_params))
+    c = sc.initial_positions()[:, :2].mean(axis=0)
+    dist0 = float(np.linalg.norm(c))
+    dirn = -c / dist0
+    b = sc.n * sc.force_n / sc.payload.inertia_kgm2[0]
+    gone = w = th = t = 0.0
+    while gone < dist0 and t < 30.0:
+        v = model.step(np.array([cap_mps * dirn[0], cap_mps * dirn[1], 0.0]), dt)
+        gone += float(np.hypot(v[0], v[1])) * dt
+        w += b * max(dist0 - gone, 0.0) * dt
+        th += w * dt
+        t += dt
+    return t, th
+
+
+def _row(label: str, sc: Scenario, runs: dict) -> str:
+    tr = run_reference(sc)
+    runs[label] = (sc, tr)
+    m = summarize(tr, sc)
+    return "| " + label + " | " + " | ".join(_fmt(m[k]) for k in KEYS) + " |"
+
+
+def _header(first: str) -> str:
+    return "| " + first + " | " + " | ".join(KEYS) + " |\n|" + "---|" * (len(KEYS) + 1)
+
+
+def figure(runs: dict, labels: list[str], path: Path, title: str) -> None:
+    """Fig. 4-style panels: ω_y, attitude error θ, largest formation error, per run."""
+    import matplotlib  # noqa: PLC0415 - plotting only when figures are asked for
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
+    for label in labels:
+        sc, tr = runs[label]
+        ax[0].plot(tr.t, tr.omega[:, 1], label=label)
+        ax[1].semilogy(tr.t, np.maximum(attitude_errors(tr, sc), 1e-6), label=label)
+        ax[2].semilogy(tr.t, np.maximum(np.linalg.norm(edge_errors(tr, sc), axis=2).max(axis=1), 1e-6), label=label)
+    ax[0].set(xlabel="t [s]", ylabel="ω_y [rad/s]", title="body rate ω_y")
+    ax[0].set_ylim(-1.0, 1.0)
+    ax[1].axhline(0.01, color="k", lw=0.8, ls=":")
+    ax[1].set(xlabel="t [s]", ylabel="θ [rad]", title="attitude error (0.01 rad dotted)")
+    ax[2].set(xlabel="t [s]", ylabel="max_k |z_ref,k − z_k| [m]", title="largest formation error")
+    ax[0].legend(fontsize=7)
+    fig.suptitle(title + " (in-process reference runs; simulated time, so the loaded machine does not matter)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print the tables (and write the figures)."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="only the analysis, no runs")
+    ap.add_argument("--figures", default=None, metavar="DIR", help="write beyond-*.png there")
+    args = ap.parse_args(argv)
+    sc_dir = ROOT / "scenarios"
+    nom = load_scenario(sc_dir / "paper-nominal.toml")
+    lf = load_scenario(sc_dir / "paper-leader-follower.toml")
+    fail = load_scenario(sc_dir / "paper-failure.toml")
+    out = ["## Closed loop with a first-order velocity response τ", ""]
+    out.append("| scenario, law | a | k_p, k_d, k_q | largest stable τ [s] | poles at τ = 1 s | stable at τ = 1 s |")
+    out.append("|---|---|---|---|---|---|")
+    for sc in (nom, fail):
+        a = design_loop_gain(sc)
+        c = sc.control
+        for law, (kp, kd, kq) in (("paper", (c.kp, c.kd, c.kq)), ("limit_aware", matched_gains(a, TAU_S))):
+            poles = np.sort_complex(analysis.lagged_attitude_loop_eigenvalues(a, kp, kd, kq, TAU_S))
+            stable = analysis.lagged_attitude_loop_stable(a, kp, kd, kq, TAU_S)
+            out.append(f"| {sc.name}, {law} | {a:.3g} | {kp:.3g}, {kd:.3g}, {kq:.3g} "
+                       f"| {analysis.max_stable_response_time(a, kp, kd, kq):.3g} "
+                       f"| {', '.join(f'{p:.3g}' for p in poles)} | {'yes' if stable else 'no'} |")
+    out += ["", "Best case (every AM flies 10 m/s straight at the true COM from t = 0):"]
+    for d in ("px4", "ardupilot"):
+        for j in (50.0, 2000.0):
+            t, th = best_case_swing(d, _replace(nom, payload={"inertia_kgm2": (j, j, 2 * j)}))
+            out.append(f"- {d}, j = {j:g} kg m²: centroid at the COM after {t:.2f} s, payload turned {th:.3g} rad by then")
+    if args.quick:
+        print("\n".join(out))
+        return 0
+    runs: dict = {}
+    out += ["", "## Paper scenarios, each response, unchanged law vs limit-aware law (τ = 1 s, caps 10 / 2.5 / 1.5 m/s)",
+            "", _header("scenario / response / law")]
+    for sc in (nom, lf, fail):
+        for resp in RESPONSES:
+            for law in ("paper", "limit_aware"):
+                out.append(_row(f"{sc.name} / {resp} / {law}", variant(sc, resp, law), runs))
+    heavy = {"inertia_kgm2": (2000.0, 2000.0, 4000.0)}
+    out += ["", "## Heavier payload (j = 2000 kg m², 80 s)", "", _header("scenario / response / law")]
+    for sc in (nom, lf):
+        sc80 = _replace(sc, duration_s=80.0)
+        for resp in RESPONSES:
+            for law in ("paper", "limit_aware"):
+                out.append(_row(f"{sc.name} heavy / {resp} / {law}", variant(sc80, resp, law, **heavy), runs))
+    print("\n".join(out))
+    if args.figures:
+        fig_dir = Path(args.figures)
+        fig_dir.mkdir(parents=True, exist_ok=True)
+        for sc in (nom, lf):
+            labels = [f"{sc.name} / {r} / {law}" for law in ("paper", "limit_aware") for r in RESPONSES]
+            figure(runs, labels, fig_dir / f"beyond-{sc.name}.png", f"{sc.name}: j = 50 kg m²")
+            labels = [f"{sc.name} heavy / {r} / {law}" for law in ("paper", "limit_aware") for r in RESPONSES]
+            figure(runs, labels, fig_dir / f"beyond-{sc.name}-heavy.png", f"{sc.name}: j = 2000 kg m²")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
