@@ -392,13 +392,12 @@ class Saturation:
         return self.speed or self.workspace
 
 
-def _segment_max(a: np.ndarray, d: np.ndarray, lim: VehicleLimits, rot: np.ndarray,
-                 ws_normal: np.ndarray | None, ws_bound: float) -> tuple[float, str]:
-    """Largest t ∈ [0, 1] with a + t d inside every limit (a itself inside); which limit stopped it.
+def _segment_max(a: np.ndarray, d: np.ndarray, lim: VehicleLimits, rot: np.ndarray) -> float:
+    """Largest t ∈ [0, 1] with a + t d inside every speed cap (a itself inside).
 
     ``a``, ``d`` are body vectors; ``rot`` is R(q_IB) (body → world NWU, z up).
     """
-    t, why = 1.0, ""
+    t = 1.0
     wa, wd = rot @ a, rot @ d
     shrink = 1.0 - lim.margin
 
@@ -417,33 +416,33 @@ def _segment_max(a: np.ndarray, d: np.ndarray, lim: VehicleLimits, rot: np.ndarr
 
     cands = []
     if lim.horizontal_mps > 0.0:
-        cands.append((quad(wa[:2], wd[:2], lim.horizontal_mps * shrink), "speed"))
+        cands.append(quad(wa[:2], wd[:2], lim.horizontal_mps * shrink))
     if lim.up_mps > 0.0:
-        cands.append((lin(wa[2], wd[2], lim.up_mps * shrink), "speed"))
+        cands.append(lin(wa[2], wd[2], lim.up_mps * shrink))
     if lim.down_mps > 0.0:
-        cands.append((lin(-wa[2], -wd[2], lim.down_mps * shrink), "speed"))
+        cands.append(lin(-wa[2], -wd[2], lim.down_mps * shrink))
     if lim.norm_mps > 0.0:
-        cands.append((quad(a, d, lim.norm_mps * shrink), "speed"))
-    if ws_normal is not None:
-        cands.append((lin(float(ws_normal @ a), float(ws_normal @ d), ws_bound), "workspace"))
-    for value, kind in cands:
-        value = max(0.0, value)
-        if value < t:
-            t, why = value, kind
-    return t, why
+        cands.append(quad(a, d, lim.norm_mps * shrink))
+    for value in cands:
+        t = min(t, max(0.0, value))
+    return t
 
 
 def prioritized_saturation(att: np.ndarray, form: np.ndarray, lim: VehicleLimits, q: np.ndarray,
                            grasp_offset: np.ndarray | None = None) -> tuple[np.ndarray, Saturation]:
-    """The command α·att + β·form [m/s, body] that fits the limits, attitude first.
+    """The command that fits the limits: α·att + β·form [m/s, body], attitude first, then the workspace.
 
     ``att`` is the stabilizing term s_i ū/n, ``form`` the formation term u_i,form (body FLU), ``q``
     the attitude q_IB (the caps are in the world frame). The feasible set — horizontal, climb and
     descent caps, the norm cap and the workspace half-space {u : e·u/|e| ≤ max(0, k_w (R − |e|))}
-    for the grasp offset e — is convex and holds u = 0, so:
+    for the grasp offset e — is convex and holds u = 0:
 
-    * if att fits, α = 1 and β is the largest value in [0, 1] that keeps att + β·form inside;
-    * otherwise β = 0 and α is the largest value that keeps α·att inside.
+    * if att fits the caps, α = 1 and β is the largest value in [0, 1] that keeps att + β·form inside;
+    * otherwise β = 0 and α is the largest value that keeps α·att inside;
+    * then the workspace, a hard (physical) limit: the outward part of the command beyond
+      k_w (R − |e|) is removed, the rest kept (the grasp slides along its reach instead of stopping,
+      so the AM keeps contributing to the torque tangentially), and the caps are applied once more
+      (scaling keeps the workspace half-space, which holds 0).
 
     Each term keeps its direction (the torque direction the attitude law asks for, the formation
     correction's direction): the prioritized, direction-preserving saturation of control allocation
@@ -460,13 +459,27 @@ def prioritized_saturation(att: np.ndarray, form: np.ndarray, lim: VehicleLimits
             ws_normal = e / dist
             ws_bound = max(0.0, lim.workspace_gain_per_s * (lim.workspace_radius_m - dist))
     zero = np.zeros(3)
-    alpha, why_a = _segment_max(zero, att, lim, rot, ws_normal, ws_bound)
+    alpha = _segment_max(zero, att, lim, rot)
     if alpha < 1.0:
-        return alpha * att, Saturation(alpha, 0.0, why_a == "speed", why_a == "workspace")
-    beta, why_f = _segment_max(att, form, lim, rot, ws_normal, ws_bound)
-    if beta >= 1.0:
-        return att + form, Saturation(1.0, 1.0, False, False)
-    return att + beta * form, Saturation(1.0, beta, why_f == "speed", why_f == "workspace")
+        u, sat = alpha * att, Saturation(alpha, 0.0, True, False)
+    else:
+        beta = _segment_max(att, form, lim, rot)
+        if beta >= 1.0:
+            u, sat = att + form, Saturation(1.0, 1.0, False, False)
+        else:
+            u, sat = att + beta * form, Saturation(1.0, beta, True, False)
+    if ws_normal is None:
+        return u, sat
+    excess = float(ws_normal @ u) - ws_bound
+    if not excess > 0.0:
+        return u, sat
+    # the reach is a hard limit: remove the outward part beyond k_w (R − d) (the grasp slides along its
+    # reach), keep the rest; the projection can move a world component, so the caps are applied again
+    u = u - excess * ws_normal
+    k = _segment_max(zero, u, lim, rot)
+    if k < 1.0:
+        u = k * u
+    return u, Saturation(sat.attitude_scale, sat.formation_scale, sat.speed or k < 1.0, True)
 
 
 class LimitCounters:
