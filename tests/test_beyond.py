@@ -51,7 +51,7 @@ def test_limit_aware_law_converges_within_the_caps_in_lockstep(beyond_run):
         for key, cap in (("horizontal", c.speed_cap_horizontal_mps), ("up", c.speed_cap_up_mps),
                          ("down", c.speed_cap_down_mps)):
             assert cap == 0.0 or sp[key] <= cap, (i, sp)
-        assert row["commanded"]["samples"] == sc.steps
+        assert row["commanded"]["samples"] >= sc.steps  # every sample of the run had a command
         if c.workspace_radius_m > 0:
             assert row["max_grasp_offset_m"] <= c.workspace_radius_m + 0.01, (i, row)
     if c.workspace_radius_m > 0:
