@@ -45,6 +45,8 @@ __all__ = [
     "MATCHED_G1",
     "matched_gains",
     "edge_laplacian_min",
+    "edge_laplacian_eigenvalues",
+    "FORMATION_MIN_DAMPING",
     "matched_formation_gain",
     "VehicleLimits",
     "Saturation",
@@ -311,25 +313,39 @@ def matched_gains(a: float, tau: float) -> tuple[float, float, float]:
     return MATCHED_G1 / (2.0 * a * tau * tau), MATCHED_G2 / (a * tau), MATCHED_G1 / (MATCHED_G2 * tau)
 
 
-def edge_laplacian_min(edges: list[tuple[int, int]], n: int) -> float:
-    """Smallest eigenvalue of the edge Laplacian L_e = Dᵀ D of a spanning tree (the slowest formation mode)."""
+FORMATION_MIN_DAMPING = 0.3
+"""Damping ratio the fastest formation mode keeps under the matched formation gain (see below)."""
+
+
+def edge_laplacian_eigenvalues(edges: list[tuple[int, int]], n: int) -> np.ndarray:
+    """Eigenvalues of the edge Laplacian L_e = Dᵀ D of a spanning tree, ascending (the formation modes)."""
     d = np.zeros((n, len(edges)))
     for k, (tail, head) in enumerate(edges):
         d[tail, k], d[head, k] = -1.0, 1.0
-    return float(np.linalg.eigvalsh(d.T @ d).min())
+    return np.linalg.eigvalsh(d.T @ d)
 
 
-def matched_formation_gain(k_form: float, tau: float, lam_min: float) -> float:
-    """k_form for a velocity response τ [s]: min(k_form, 1/(4 τ λ_min)).
+def edge_laplacian_min(edges: list[tuple[int, int]], n: int) -> float:
+    """Smallest eigenvalue of the edge Laplacian (the slowest formation mode)."""
+    return float(edge_laplacian_eigenvalues(edges, n)[0])
+
+
+def matched_formation_gain(k_form: float, tau: float, lam_min: float, lam_max: float | None = None) -> float:
+    """k_form for a velocity response τ [s]: min(k_form, 1/(4 τ λ_min), 1/(4 ζ² τ λ_max)), ζ = 0.3.
 
     Each formation error mode obeys τ s² + s + k_form λ = 0 (λ an eigenvalue of L_e): its decay rate
     is at most 1/(2τ), reached from k_form λ = 1/(4τ) on (critical damping); a larger gain only adds
-    oscillation and speed demand. The gain that damps the slowest mode critically is the fastest
-    useful one.
+    oscillation and speed demand. The fastest mode (λ_max) must keep some damping, ζ = 1/(2√(τ k λ)) ≥
+    :data:`FORMATION_MIN_DAMPING`: a real velocity loop lags more than a first-order one at that mode's
+    frequency (motor, attitude and estimator lags), and with PX4's response the paper's path graph
+    (λ_max = 3.85) oscillated with growing amplitude at k_form = 1/(4τλ_min) = 1.64 and converged at 0.8.
     """
     if tau <= 0.0:
         return k_form
-    return min(k_form, 1.0 / (4.0 * tau * lam_min))
+    k = min(k_form, 1.0 / (4.0 * tau * lam_min))
+    if lam_max is not None:
+        k = min(k, 1.0 / (4.0 * FORMATION_MIN_DAMPING**2 * tau * lam_max))
+    return k
 
 
 @dataclass(frozen=True)
@@ -560,7 +576,8 @@ class AgentController:
         kp, kd, kq, k_form = c.kp, c.kd, c.kq, c.k_form
         if self.limit_aware and c.response_time_s > 0.0:
             kp, kd, kq = matched_gains(design_loop_gain(sc), c.response_time_s)
-            k_form = matched_formation_gain(c.k_form, c.response_time_s, edge_laplacian_min(sc.edges(), sc.n))
+            lam = edge_laplacian_eigenvalues(sc.edges(), sc.n)
+            k_form = matched_formation_gain(c.k_form, c.response_time_s, float(lam[0]), float(lam[-1]))
         self.law_gains = (kp, kd, kq, k_form)
         """(k_p, k_d, k_q, k_form) of the law before the role's scaling (Table I, or the matched gains)."""
         self.k_form = k_form

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from loadshare.agents.control import (
+    FORMATION_MIN_DAMPING,
     MATCHED_G1,
     MATCHED_G2,
     AgentController,
@@ -14,6 +15,7 @@ from loadshare.agents.control import (
     Saturation,
     VehicleLimits,
     design_loop_gain,
+    edge_laplacian_eigenvalues,
     edge_laplacian_min,
     matched_formation_gain,
     matched_gains,
@@ -175,13 +177,18 @@ def test_numerical_linearization_with_the_velocity_lag_matches_the_quartic(nomin
     assert (max(lin.real) < 0) == (law == "limit_aware")
 
 
-def test_matched_formation_gain_damps_the_slowest_mode_critically(nominal):
+def test_matched_formation_gain_damps_the_slowest_mode_and_keeps_the_fastest_damped(nominal):
     lam = edge_laplacian_min(nominal.edges(), nominal.n)
     assert lam == pytest.approx(2 - 2 * np.cos(np.pi / nominal.n))
     k = matched_formation_gain(5.0, 1.0, lam)
     assert k == pytest.approx(1.0 / (4 * lam))
     assert np.roots([1.0, 1.0, k * lam]) == pytest.approx([-0.5, -0.5], abs=1e-6)
     assert matched_formation_gain(5.0, 0.0, lam) == 5.0 and matched_formation_gain(0.1, 1.0, lam) == 0.1
+    lam_max = float(edge_laplacian_eigenvalues(nominal.edges(), nominal.n)[-1])
+    k = matched_formation_gain(5.0, 1.0, lam, lam_max)
+    poles = np.roots([1.0, 1.0, k * lam_max])
+    assert min(-poles.real / abs(poles)) == pytest.approx(FORMATION_MIN_DAMPING)
+    assert AgentController(_limited(nominal, response_time_s=1.0), 0).k_form == pytest.approx(k)
 
 
 def test_controller_uses_matched_gains_and_keeps_the_role_scaling(scenario_dir):
