@@ -33,7 +33,7 @@ MPC_THR_XY_MARG, horizontal tracking anti-windup and the vertical integrator cla
 ``_velocityControl`` / ``_accelerationControl``. The vehicle is SIH's (src/modules/simulation/
 simulator_sih/sih.cpp): thrust of 4 rotors of SIH_T_MAX with first-order motor lag SIH_T_TAU,
 mass SIH_MASS, linear drag −SIH_KDV·v; the attitude follows the thrust direction with the
-attitude loop's time constant 1/MC_ROLL_P. Two consequences the recordings show come out of
+attitude loop's time constant 1/MC_ROLL_P and the rate loop's (fitted, ``RATE_TAU_S``). Two consequences the recordings show come out of
 this structure, not out of fitted numbers: the horizontal cap (tilt limit against drag,
 g·tan(45°) = SIH_KDV/SIH_MASS·v → 9.81 m/s although MPC_XY_VEL_MAX is 12) and the slow
 steady-state approach (the low MPC_XY_VEL_I_ACC has to build up the drag compensation).
@@ -63,7 +63,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections import deque
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -87,9 +86,20 @@ G = 9.80665
 """Standard gravity [m/s²] (PX4 CONSTANTS_ONE_G, ArduPilot GRAVITY_MSS)."""
 
 
-def _p(unit: str, source: str, wire: str = "real32"):
-    """Field metadata of a firmware parameter: unit, source and its MAVLink type ('real32', 'int16')."""
-    return {"unit": unit, "source": source, "wire": wire}
+def _p(unit: str, source: str, lo: float, hi: float, wire: str = "real32"):
+    """Field metadata of a firmware parameter: unit, source, the range the firmware allows
+    [lo, hi] (its parameter metadata; where it has none, the model's, said in ``source``) and
+    its MAVLink type ('real32', 'int16')."""
+    return {"unit": unit, "source": source, "range": (lo, hi), "wire": wire}
+
+
+def _check_ranges(params) -> None:
+    """ValueError naming the first field outside its range (or not finite)."""
+    for f in fields(params):
+        v = getattr(params, f.name)
+        lo, hi = f.metadata["range"]
+        if not (math.isfinite(v) and lo <= v <= hi):
+            raise ValueError(f"{f.name} = {v:g} is out of range ({lo:g} to {hi:g})")
 
 
 # ---------------------------------------------------------------------------------------- state
@@ -100,37 +110,45 @@ class MotionState:
     """State of a motion model (all world NED, SI units).
 
     The common part is ``vel``; the rest is the stack's controller memory (integrators,
-    shaped setpoints, filters) and the airframe's actuator state, named per model.
+    shaped setpoints, filters) and the airframe's actuator state, named per model. Every field
+    is a list of 3 floats [north, east, down] (plain floats: the loop runs a few hundred times a
+    second per vehicle and numpy costs microseconds per operation on 3-vectors).
     """
 
-    vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    vel: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """Velocity the vehicle flies [m/s, NED] at the end of the last step."""
-    acc: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    acc: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """Its acceleration [m/s², NED] (kinematic, drag and gravity included)."""
-    thrust: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    thrust: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """Acceleration the rotors produce now beyond hover [m/s², NED] (after attitude/motor lag)."""
-    integ: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    integ: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """Velocity-loop integrator [m/s², NED] (PX4 _vel_int; ArduCopter x, y: the PSC_VELXY_I term;
     ArduCopter z: the PSC_ACCZ_I term of the throttle, in throttle × 1000)."""
-    acc_filt: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    """Low-passed measured acceleration [m/s², NED] the D term / acceleration loop uses."""
-    cmd_acc: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    acc_filt: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    """PX4: the low-passed acceleration the D term uses [m/s², NED]; ArduCopter x, y: the filtered
+    derivative of the velocity error [m/s², NED], z: the low-passed acceleration of the PSC_ACCZ loop."""
+    cmd_acc: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """Acceleration the controller asks the attitude/throttle for [m/s², NED] (after limits)."""
-    shaped_vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    shaped_vel: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """ArduCopter: shaped desired velocity [m/s, NED] (AC_PosControl _vel_desired); PX4: limited setpoint."""
-    shaped_acc: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    shaped_acc: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """ArduCopter: shaped desired acceleration [m/s², NED] (_accel_desired)."""
-    pos_err: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    pos_err: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """ArduCopter: desired minus actual position [m, NED] (_pos_desired − _pos_estimate)."""
-    limit: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    limit: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """ArduCopter: the limit vector (unbounded acceleration target when the lean angle limited it)."""
-    att: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    att: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     """Acceleration the attitude has reached [m/s², NED] (PX4: tilt before the rotor lag; ArduCopter:
     after ATC_INPUT_TC shaping, z unused)."""
 
+    err: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    """ArduCopter: the filtered horizontal velocity error of PSC_VELXY [m/s, NED] (z unused)."""
+    rate: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    """PX4: the horizontal acceleration the tilt has reached through the rate loop [m/s², NED] (z: collective)."""
+
     def copy(self) -> "MotionState":
         """Deep copy."""
-        return MotionState(**{f.name: getattr(self, f.name).copy() for f in fields(self)})
+        return MotionState(**{f.name: list(getattr(self, f.name)) for f in fields(self)})
 
 
 # ----------------------------------------------------------------------------------- parameters
@@ -141,34 +159,29 @@ class Px4Params:
     """PX4 1.16 parameters the offboard velocity response depends on (defaults: the firmware's,
     as in px4-1.16-sih/params.txt). Field names are the firmware names."""
 
-    MPC_XY_VEL_MAX: float = field(default=12.0, metadata=_p("m/s", "default; horizontal velocity limit (vector)"))
-    MPC_Z_VEL_MAX_UP: float = field(default=3.0, metadata=_p("m/s", "default; climb-rate limit"))
-    MPC_Z_VEL_MAX_DN: float = field(default=1.5, metadata=_p("m/s", "default; descent-rate limit"))
-    MPC_XY_VEL_P_ACC: float = field(default=1.8, metadata=_p("1/s", "default; horizontal velocity P"))
-    MPC_XY_VEL_I_ACC: float = field(default=0.4, metadata=_p("1/s²", "default; horizontal velocity I"))
-    MPC_XY_VEL_D_ACC: float = field(default=0.2, metadata=_p("-", "default; horizontal velocity D"))
-    MPC_Z_VEL_P_ACC: float = field(default=4.0, metadata=_p("1/s", "default; vertical velocity P"))
-    MPC_Z_VEL_I_ACC: float = field(default=2.0, metadata=_p("1/s²", "default; vertical velocity I"))
-    MPC_Z_VEL_D_ACC: float = field(default=0.0, metadata=_p("-", "default; vertical velocity D"))
-    MPC_VELD_LP: float = field(default=5.0, metadata=_p("Hz", "default; low-pass of the D term's acceleration"))
-    MPC_TILTMAX_AIR: float = field(default=45.0, metadata=_p("deg", "default; tilt limit in the air"))
-    MPC_THR_MIN: float = field(default=0.12, metadata=_p("-", "default; minimum collective thrust"))
-    MPC_THR_MAX: float = field(default=1.0, metadata=_p("-", "default; maximum collective thrust"))
-    MPC_THR_XY_MARG: float = field(default=0.3, metadata=_p("-", "default; horizontal thrust margin"))
-    MC_ROLL_P: float = field(default=6.5, metadata=_p("1/s", "default; attitude P (the tilt follows with 1/MC_ROLL_P)"))
-    SIH_MASS: float = field(default=1.0, metadata=_p("kg", "default; SIH airframe mass"))
-    SIH_KDV: float = field(default=1.0, metadata=_p("N/(m/s)", "default; SIH linear drag"))
-    SIH_T_MAX: float = field(default=5.0, metadata=_p("N", "default; SIH thrust per rotor (4 rotors)"))
-    SIH_T_TAU: float = field(default=0.05, metadata=_p("s", "default; SIH motor time constant"))
+    MPC_XY_VEL_MAX: float = field(default=12.0, metadata=_p("m/s", "default; horizontal velocity limit (vector)", 0, 20))
+    MPC_Z_VEL_MAX_UP: float = field(default=3.0, metadata=_p("m/s", "default; climb-rate limit", 0.5, 8))
+    MPC_Z_VEL_MAX_DN: float = field(default=1.5, metadata=_p("m/s", "default; descent-rate limit", 0.5, 4))
+    MPC_XY_VEL_P_ACC: float = field(default=1.8, metadata=_p("1/s", "default; horizontal velocity P", 1.2, 5))
+    MPC_XY_VEL_I_ACC: float = field(default=0.4, metadata=_p("1/s²", "default; horizontal velocity I", 0, 60))
+    MPC_XY_VEL_D_ACC: float = field(default=0.2, metadata=_p("-", "default; horizontal velocity D", 0.1, 2))
+    MPC_Z_VEL_P_ACC: float = field(default=4.0, metadata=_p("1/s", "default; vertical velocity P", 2, 15))
+    MPC_Z_VEL_I_ACC: float = field(default=2.0, metadata=_p("1/s²", "default; vertical velocity I", 0.2, 3))
+    MPC_Z_VEL_D_ACC: float = field(default=0.0, metadata=_p("-", "default; vertical velocity D", 0, 2))
+    MPC_VELD_LP: float = field(default=5.0, metadata=_p("Hz", "default; low-pass of the D term's acceleration", 0, 50))
+    MPC_TILTMAX_AIR: float = field(default=45.0, metadata=_p("deg", "default; tilt limit in the air", 20, 89))
+    MPC_THR_MIN: float = field(default=0.12, metadata=_p("-", "default; minimum collective thrust", 0.05, 0.5))
+    MPC_THR_MAX: float = field(default=1.0, metadata=_p("-", "default; maximum collective thrust", 0, 1))
+    MPC_THR_XY_MARG: float = field(default=0.3, metadata=_p("-", "default; horizontal thrust margin", 0, 0.5))
+    MC_ROLL_P: float = field(default=6.5, metadata=_p("1/s", "default; attitude P (the tilt follows with 1/MC_ROLL_P)", 0, 12))
+    SIH_MASS: float = field(default=1.0, metadata=_p("kg", "default; SIH airframe mass (no firmware bound; the model's)", 0.05, 100))
+    SIH_KDV: float = field(default=1.0, metadata=_p("N/(m/s)", "default; SIH linear drag (no firmware bound; the model's)", 0, 50))
+    SIH_T_MAX: float = field(default=5.0, metadata=_p("N", "default; SIH thrust per rotor, 4 rotors (no firmware bound; the model's)", 0.1, 1000))
+    SIH_T_TAU: float = field(default=0.05, metadata=_p("s", "default; SIH motor time constant (no firmware bound; the model's)", 0.005, 1))
 
     def check(self) -> None:
-        """Raise ValueError for values the model cannot fly (the firmware's own ranges)."""
-        _positive(self, "MPC_XY_VEL_MAX", "MPC_Z_VEL_MAX_UP", "MPC_Z_VEL_MAX_DN", "MPC_XY_VEL_P_ACC",
-                  "MPC_Z_VEL_P_ACC", "MPC_VELD_LP", "MPC_THR_MAX", "MC_ROLL_P", "SIH_MASS", "SIH_T_MAX", "SIH_T_TAU")
-        _nonneg(self, "MPC_XY_VEL_I_ACC", "MPC_XY_VEL_D_ACC", "MPC_Z_VEL_I_ACC", "MPC_Z_VEL_D_ACC", "MPC_THR_MIN",
-                "MPC_THR_XY_MARG", "SIH_KDV")
-        if not 0.0 < self.MPC_TILTMAX_AIR < 90.0:
-            raise ValueError(f"MPC_TILTMAX_AIR = {self.MPC_TILTMAX_AIR:g} is out of range (0 < deg < 90)")
+        """ValueError for values outside the firmware's ranges or that cannot fly."""
+        _check_ranges(self)
         if self.MPC_THR_MIN >= self.MPC_THR_MAX:
             raise ValueError("MPC_THR_MIN must be below MPC_THR_MAX")
         if self.hover_thrust >= self.MPC_THR_MAX:
@@ -185,53 +198,33 @@ class ArduCopterParams:
     """ArduCopter 4.7 parameters the GUIDED velocity response depends on (defaults: the
     firmware's, as in arducopter-4.7/params.txt, firmware units). Field names are the firmware names."""
 
-    WPNAV_ACCEL: float = field(default=250.0, metadata=_p("cm/s²", "default; horizontal shaping acceleration"))
-    WPNAV_ACCEL_Z: float = field(default=100.0, metadata=_p("cm/s²", "default; vertical shaping acceleration"))
+    WPNAV_ACCEL: float = field(default=250.0, metadata=_p("cm/s²", "default; horizontal shaping acceleration", 50, 500))
+    WPNAV_ACCEL_Z: float = field(default=100.0, metadata=_p("cm/s²", "default; vertical shaping acceleration", 50, 500))
     WPNAV_SPEED_UP: float = field(default=250.0, metadata=_p("cm/s", "default; climb rate above which the "
-                                                                     "vertical shaping gets the overspeed gain"))
-    WPNAV_SPEED_DN: float = field(default=150.0, metadata=_p("cm/s", "default; descent rate, same"))
-    PSC_JERK_XY: float = field(default=5.0, metadata=_p("m/s³", "default; horizontal shaping jerk"))
-    PSC_JERK_Z: float = field(default=5.0, metadata=_p("m/s³", "default; vertical shaping jerk"))
-    PSC_POSXY_P: float = field(default=1.0, metadata=_p("1/s", "default; horizontal position P"))
-    PSC_VELXY_P: float = field(default=2.0, metadata=_p("1/s", "default; horizontal velocity P"))
-    PSC_VELXY_I: float = field(default=1.0, metadata=_p("1/s²", "default; horizontal velocity I"))
-    PSC_VELXY_D: float = field(default=0.25, metadata=_p("-", "default; horizontal velocity D"))
-    PSC_VELXY_IMAX: float = field(default=1000.0, metadata=_p("cm/s²", "default; horizontal integrator limit"))
-    PSC_VELXY_FLTD: float = field(default=5.0, metadata=_p("Hz", "default; D-term filter"))
-    PSC_POSZ_P: float = field(default=1.0, metadata=_p("1/s", "default; vertical position P"))
-    PSC_VELZ_P: float = field(default=5.0, metadata=_p("1/s", "default; vertical velocity P"))
+                                                                     "vertical shaping gets the overspeed gain", 10, 1000))
+    WPNAV_SPEED_DN: float = field(default=150.0, metadata=_p("cm/s", "default; descent rate, same", 10, 500))
+    PSC_JERK_XY: float = field(default=5.0, metadata=_p("m/s³", "default; horizontal shaping jerk", 1, 20))
+    PSC_JERK_Z: float = field(default=5.0, metadata=_p("m/s³", "default; vertical shaping jerk", 5, 50))
+    PSC_POSXY_P: float = field(default=1.0, metadata=_p("1/s", "default; horizontal position P", 0.5, 2))
+    PSC_VELXY_P: float = field(default=2.0, metadata=_p("1/s", "default; horizontal velocity P", 0.1, 6))
+    PSC_VELXY_I: float = field(default=1.0, metadata=_p("1/s²", "default; horizontal velocity I", 0.02, 1))
+    PSC_VELXY_D: float = field(default=0.25, metadata=_p("-", "default; horizontal velocity D", 0, 1))
+    PSC_VELXY_IMAX: float = field(default=1000.0, metadata=_p("cm/s²", "default; horizontal integrator limit", 0, 4500))
+    PSC_VELXY_FLTE: float = field(default=5.0, metadata=_p("Hz", "default; velocity-error filter", 0, 100))
+    PSC_VELXY_FLTD: float = field(default=5.0, metadata=_p("Hz", "default; D-term filter", 0, 100))
+    PSC_POSZ_P: float = field(default=1.0, metadata=_p("1/s", "default; vertical position P", 1, 3))
+    PSC_VELZ_P: float = field(default=5.0, metadata=_p("1/s", "default; vertical velocity P", 1, 8))
     PSC_ACCZ_P: float = field(default=0.5, metadata=_p("-", "default; vertical acceleration P (throttle per "
-                                                             "1000 cm/s² of error)"))
-    PSC_ACCZ_I: float = field(default=1.0, metadata=_p("1/s", "default; vertical acceleration I (same units per s)"))
-    PSC_ACCZ_FLTE: float = field(default=20.0, metadata=_p("Hz", "default; acceleration-error filter"))
-    MOT_THST_HOVER: float = field(default=0.39, metadata=_p("-", "learned value in params.txt; hover throttle"))
-    ANGLE_MAX: float = field(default=3000.0, metadata=_p("cdeg", "default; lean angle limit", "int16"))
-    ATC_INPUT_TC: float = field(default=0.15, metadata=_p("s", "default; attitude input time constant"))
+                                                             "1000 cm/s² of error)", 0.2, 1.5))
+    PSC_ACCZ_I: float = field(default=1.0, metadata=_p("1/s", "default; vertical acceleration I (same units per s)", 0, 3))
+    PSC_ACCZ_FLTE: float = field(default=20.0, metadata=_p("Hz", "default; acceleration-error filter", 1, 100))
+    MOT_THST_HOVER: float = field(default=0.39, metadata=_p("-", "learned value in params.txt; hover throttle", 0.125, 0.6875))
+    ANGLE_MAX: float = field(default=3000.0, metadata=_p("cdeg", "default; lean angle limit", 1000, 8000, "int16"))
+    ATC_INPUT_TC: float = field(default=0.15, metadata=_p("s", "default; attitude input time constant", 0, 1))
 
     def check(self) -> None:
-        """Raise ValueError for values the model cannot fly (the firmware's own ranges)."""
-        _positive(self, "WPNAV_ACCEL", "WPNAV_ACCEL_Z", "PSC_JERK_XY", "PSC_JERK_Z", "PSC_VELXY_P", "PSC_VELZ_P",
-                  "PSC_ACCZ_P", "PSC_VELXY_FLTD", "PSC_ACCZ_FLTE", "MOT_THST_HOVER")
-        _nonneg(self, "WPNAV_SPEED_UP", "WPNAV_SPEED_DN", "PSC_POSXY_P", "PSC_VELXY_I", "PSC_VELXY_D",
-                "PSC_VELXY_IMAX", "PSC_POSZ_P", "PSC_ACCZ_I", "ATC_INPUT_TC")
-        if not 0.0 < self.ANGLE_MAX < 9000.0:
-            raise ValueError(f"ANGLE_MAX = {self.ANGLE_MAX:g} is out of range (0 < cdeg < 9000)")
-        if self.MOT_THST_HOVER >= 1.0:
-            raise ValueError("MOT_THST_HOVER must be below 1")
-
-
-def _positive(p, *names: str) -> None:
-    for n in names:
-        v = getattr(p, n)
-        if not (math.isfinite(v) and v > 0.0):
-            raise ValueError(f"{n} = {v:g} is out of range (> 0)")
-
-
-def _nonneg(p, *names: str) -> None:
-    for n in names:
-        v = getattr(p, n)
-        if not (math.isfinite(v) and v >= 0.0):
-            raise ValueError(f"{n} = {v:g} is out of range (>= 0)")
+        """ValueError for values outside the firmware's ranges."""
+        _check_ranges(self)
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -281,23 +274,15 @@ class _Motion:
     """The stack's own loop rate [Hz]; ``step`` never integrates coarser than this."""
     params_type: type = Px4Params
 
-    latency_s = 0.0
-    """Delay [s] from a setpoint's arrival to the controller acting on it."""
-
     def __init__(self, params=None):
         self.params = params if params is not None else self.params_type()
         self.params.check()
         self.state = MotionState()
-        self._t = 0.0  # model time [s] since construction
-        self._pending: deque[tuple[float, tuple[float, float, float]]] = deque()  # (due time, setpoint)
-        self._cmd = (0.0, 0.0, 0.0)
         self.reset()
 
     def reset(self, v_ned=(0.0, 0.0, 0.0)) -> None:
-        """The vehicle flies ``v_ned`` [m/s, NED] steadily, its setpoint is ``v_ned``, the controller's memory agrees."""
-        self._pending.clear()
-        self._cmd = tuple(float(x) for x in v_ned)
-        self.state = self._steady(self._cmd)
+        """The vehicle flies ``v_ned`` [m/s, NED] steadily (the controller's memory agrees)."""
+        self.state = self._steady(tuple(float(x) for x in v_ned))
 
     def _steady(self, v: tuple[float, float, float]) -> MotionState:
         raise NotImplementedError
@@ -311,29 +296,24 @@ class _Motion:
         self.params = new
 
     def step(self, v_cmd_ned, dt: float) -> np.ndarray:
-        """Fly ``dt`` [s] with the velocity setpoint ``v_cmd_ned`` [m/s, NED] held; the mean velocity [m/s, NED].
-
-        The setpoint acts after ``latency_s`` (its way from the MAVLink message into the
-        stack's controller); until then the previous one does.
-        """
+        """Fly ``dt`` [s] with the velocity setpoint ``v_cmd_ned`` [m/s, NED] held; the mean velocity [m/s, NED]."""
         if not dt > 0.0:
             raise ValueError(f"dt must be > 0, got {dt}")
-        cmd = tuple(float(c) for c in v_cmd_ned)
-        if not all(math.isfinite(c) for c in cmd):
-            raise ValueError(f"velocity setpoint is not finite: {cmd}")
-        if not self._pending or self._pending[-1][1] != cmd:
-            self._pending.append((self._t + self.latency_s, cmd))
+        cx, cy, cz = (float(c) for c in v_cmd_ned)
+        if not (math.isfinite(cx) and math.isfinite(cy) and math.isfinite(cz)):
+            raise ValueError(f"velocity setpoint is not finite: {(cx, cy, cz)}")
         n = max(1, math.ceil(dt * self.loop_hz - 1e-9))
         h = dt / n
-        disp = np.zeros(3)
+        s = self.state
+        dx = dy = dz = 0.0
         for _ in range(n):
-            while self._pending and self._pending[0][0] <= self._t + 1e-9:
-                self._cmd = self._pending.popleft()[1]
-            v0 = self.state.vel.copy()
-            self._substep(*self._cmd, h)
-            disp += 0.5 * h * (v0 + self.state.vel)
-            self._t += h
-        return disp / dt
+            v0 = s.vel
+            self._substep(cx, cy, cz, h)
+            v1 = s.vel  # a new list every substep
+            dx += 0.5 * h * (v0[0] + v1[0])
+            dy += 0.5 * h * (v0[1] + v1[1])
+            dz += 0.5 * h * (v0[2] + v1[2])
+        return np.array([dx / dt, dy / dt, dz / dt])
 
     def _substep(self, cx: float, cy: float, cz: float, h: float) -> None:
         raise NotImplementedError
@@ -346,20 +326,20 @@ class Px4Motion(_Motion):
     loop_hz = 250.0
     """IMU_INTEG_RATE 250 Hz (default): EKF2's local position, on which mc_pos_control runs."""
     params_type = Px4Params
-    latency_s = 0.05
-    """Fitted (px4-1.16-sih velocity-steps: onsets of step_x_2, stop_20, hold_up, hold_down): delay from
-    the setpoint's arrival to the velocity controller acting on it (MAVLink receive, the offboard
-    setpoint path, the estimator's output delay)."""
+    RATE_TAU_S = 0.08
+    """Fitted (px4-1.16-sih velocity-steps, least squares of the horizontal phases over 0–0.12 s): time
+    constant of the roll/pitch rate loop between the attitude and the rotors; of the order the
+    firmware gives it (MC_ROLLRATE_P 0.15 on SIH_IXX 0.025 kg·m² with arms SIH_L_ROLL 0.2 m:
+    0.04–0.08 s)."""
 
     def _steady(self, v: tuple[float, float, float]) -> MotionState:
         p, s = self.params, MotionState()
-        s.vel = np.array(v)
+        s.vel = list(v)
         drag = p.SIH_KDV / p.SIH_MASS
         # steady flight at v: the integrator carries the drag compensation, the rotors produce it
-        s.integ = drag * s.vel
-        s.thrust = s.integ.copy()
-        s.cmd_acc = s.integ.copy()
-        s.shaped_vel = s.vel.copy()
+        s.integ = [drag * x for x in v]
+        s.thrust, s.att, s.rate, s.cmd_acc = list(s.integ), list(s.integ), list(s.integ), list(s.integ)
+        s.shaped_vel = list(v)
         return s
 
     def _substep(self, cx: float, cy: float, cz: float, h: float) -> None:
@@ -383,9 +363,11 @@ class Px4Motion(_Motion):
         bn = math.sqrt(bx * bx + by * by + bz * bz)
         bx, by, bz = bx / bn, by / bn, bz / bn
         tilt_max = math.radians(p.MPC_TILTMAX_AIR)
-        if math.acos(_clamp(bz, -1.0, 1.0)) > tilt_max:
+        cos_max = math.cos(tilt_max)
+        if bz < cos_max:  # tilt acos(bz) above the limit: ControlMath::limitTilt
             hn = math.hypot(bx, by)
-            bx, by, bz = bx / hn * math.sin(tilt_max), by / hn * math.sin(tilt_max), math.cos(tilt_max)
+            sin_max = math.sin(tilt_max)
+            bx, by, bz = bx / hn * sin_max, by / hn * sin_max, cos_max
         thrust_ned_z = az * (hover / G) - hover
         collective = min(thrust_ned_z / bz, -p.MPC_THR_MIN)
         # thr_sp = body_z · collective (collective < 0: the thrust points along −body_z, i.e. up)
@@ -412,19 +394,26 @@ class Px4Motion(_Motion):
         per_thrust = 4.0 * p.SIH_T_MAX / p.SIH_MASS  # m/s² per unit collective thrust
         want = (tx * per_thrust, ty * per_thrust, tz * per_thrust + G)  # NED, rotors + gravity
         s.cmd_acc[:] = want
-        # the tilt follows the attitude setpoint with 1/MC_ROLL_P (rate loop much faster), then
-        # the rotors follow with SIH_T_TAU; the collective only has the rotor lag
+        # the tilt follows the attitude setpoint with 1/MC_ROLL_P, then the rate loop (RATE_TAU_S),
+        # then the rotors with SIH_T_TAU; the collective only has the rotor lag
         k_att, k_mot = min(1.0, h * p.MC_ROLL_P), min(1.0, h / p.SIH_T_TAU)
+        k_rate = min(1.0, h / self.RATE_TAU_S)
         s.att[0] += k_att * (want[0] - s.att[0])
         s.att[1] += k_att * (want[1] - s.att[1])
         s.att[2] = want[2]
-        s.thrust += k_mot * (s.att - s.thrust)
+        s.rate[0] += k_rate * (s.att[0] - s.rate[0])
+        s.rate[1] += k_rate * (s.att[1] - s.rate[1])
+        s.rate[2] = want[2]
+        th, vel, af = s.thrust, s.vel, s.acc_filt
         drag = p.SIH_KDV / p.SIH_MASS
-        acc = s.thrust - drag * s.vel
-        s.vel = s.vel + h * acc
+        k_lp = min(1.0, h * 2.0 * math.pi * p.MPC_VELD_LP) if p.MPC_VELD_LP > 0.0 else 1.0  # 0: no filter
+        acc = [0.0, 0.0, 0.0]
+        for k in range(3):
+            th[k] += k_mot * (s.rate[k] - th[k])
+            acc[k] = th[k] - drag * vel[k]
+            af[k] += k_lp * (acc[k] - af[k])
+        s.vel = [vel[0] + h * acc[0], vel[1] + h * acc[1], vel[2] + h * acc[2]]
         s.acc = acc
-        k_lp = min(1.0, h * 2.0 * math.pi * p.MPC_VELD_LP)
-        s.acc_filt += k_lp * (acc - s.acc_filt)
 
 
 class ArduCopterMotion(_Motion):
@@ -434,10 +423,6 @@ class ArduCopterMotion(_Motion):
     loop_hz = 400.0
     """Copter's main loop (SCHED_LOOP_RATE 400, POSCONTROL_ACC_Z_DT 0.0025 s)."""
     params_type = ArduCopterParams
-    latency_s = 0.075
-    """Fitted (arducopter-4.7 velocity-steps: onsets of every phase, least squares over 0.05–0.1 s):
-    delay from the setpoint's arrival to AC_PosControl acting on it (GCS receive at the main loop,
-    the EKF's output delay)."""
 
     OVERSPEED_GAIN_U = 2.0
     """AC_PosControl.h POSCONTROL_OVERSPEED_GAIN_U."""
@@ -459,15 +444,13 @@ class ArduCopterMotion(_Motion):
 
     def _steady(self, v: tuple[float, float, float]) -> MotionState:
         s = MotionState()
-        s.vel = np.array(v)
-        s.shaped_vel = s.vel.copy()
-        sp = math.hypot(s.vel[0], s.vel[1])
+        s.vel = list(v)
+        s.shaped_vel = list(v)
+        sp = math.hypot(v[0], v[1])
         if sp > 0.0:
             d = self._drag(sp) / sp
-            s.integ[:2] = d * s.vel[:2]
-            s.thrust[:2] = s.integ[:2]
-            s.att[:2] = s.integ[:2]
-            s.cmd_acc[:2] = s.integ[:2]
+            s.integ = [d * v[0], d * v[1], 0.0]
+            s.thrust, s.att, s.cmd_acc = list(s.integ), list(s.integ), list(s.integ)
         return s
 
     def _substep(self, cx: float, cy: float, cz: float, h: float) -> None:
@@ -510,10 +493,17 @@ class ArduCopterMotion(_Motion):
         # --- horizontal position + velocity PID + feed-forward, lean-angle limit
         vtx = p.PSC_POSXY_P * s.pos_err[0] + s.shaped_vel[0]
         vty = p.PSC_POSXY_P * s.pos_err[1] + s.shaped_vel[1]
-        ex, ey = vtx - s.vel[0], vty - s.vel[1]
-        fx, fy = s.acc_filt[0], s.acc_filt[1]
-        ax = p.PSC_VELXY_P * ex + s.integ[0] - p.PSC_VELXY_D * fx + s.shaped_acc[0]
-        ay = p.PSC_VELXY_P * ey + s.integ[1] - p.PSC_VELXY_D * fy + s.shaped_acc[1]
+        # AC_PID_2D: the error low-passed at PSC_VELXY_FLTE, D on its derivative low-passed at PSC_VELXY_FLTD
+        k_e = min(1.0, h * 2.0 * math.pi * p.PSC_VELXY_FLTE) if p.PSC_VELXY_FLTE > 0.0 else 1.0  # 0: no filter
+        k_d = min(1.0, h * 2.0 * math.pi * p.PSC_VELXY_FLTD) if p.PSC_VELXY_FLTD > 0.0 else 1.0
+        e_old = (s.err[0], s.err[1])
+        s.err[0] += k_e * (vtx - s.vel[0] - s.err[0])
+        s.err[1] += k_e * (vty - s.vel[1] - s.err[1])
+        ex, ey = s.err[0], s.err[1]
+        s.acc_filt[0] += k_d * ((ex - e_old[0]) / h - s.acc_filt[0])
+        s.acc_filt[1] += k_d * ((ey - e_old[1]) / h - s.acc_filt[1])
+        ax = p.PSC_VELXY_P * ex + s.integ[0] + p.PSC_VELXY_D * s.acc_filt[0] + s.shaped_acc[0]
+        ay = p.PSC_VELXY_P * ey + s.integ[1] + p.PSC_VELXY_D * s.acc_filt[1] + s.shaped_acc[1]
         lean_acc = G * math.tan(math.radians(p.ANGLE_MAX * 0.01))
         limited = False
         if ax * ax + ay * ay > lean_acc * lean_acc:
@@ -556,15 +546,14 @@ class ArduCopterMotion(_Motion):
         if sp > 0.0:
             d = self._drag(sp) / sp
             dx, dy = d * vx, d * vy
-        acc = np.array([s.thrust[0] - dx, s.thrust[1] - dy, s.thrust[2]])
-        s.vel = s.vel + h * acc
-        s.pos_err = s.pos_err - h * (s.vel - 0.5 * h * acc)  # the vehicle's own displacement (trapezoid)
+        acc = [s.thrust[0] - dx, s.thrust[1] - dy, s.thrust[2]]
+        vel = [s.vel[k] + h * acc[k] for k in range(3)]
+        # the vehicle's own displacement (trapezoid) moves it toward the desired position
+        s.pos_err = [s.pos_err[k] - h * (vel[k] - 0.5 * h * acc[k]) for k in range(3)]
+        s.vel = vel
         s.acc = acc
         k_lp = min(1.0, h * 2.0 * math.pi * p.PSC_ACCZ_FLTE)
         s.acc_filt[2] += k_lp * (acc[2] - s.acc_filt[2])
-        k_d = min(1.0, h * 2.0 * math.pi * p.PSC_VELXY_FLTD)
-        s.acc_filt[0] += k_d * (acc[0] - s.acc_filt[0])
-        s.acc_filt[1] += k_d * (acc[1] - s.acc_filt[1])
 
     def _shape_xy(self, cx: float, cy: float, acc_max: float, jerk: float, h: float) -> None:
         """AP_Math ``shape_vel_accel_xy`` (no input acceleration, total not limited)."""

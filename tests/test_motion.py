@@ -2,6 +2,7 @@
 
 import dataclasses
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -143,17 +144,6 @@ def test_ardupilot_vertical_is_acceleration_limited_with_overspeed_gain():
 
 
 @pytest.mark.parametrize("dialect", sorted(MOTION_MODELS))
-def test_setpoint_latency(dialect):
-    m = make_motion(dialect)
-    lat = type(m).latency_s
-    assert lat > 0.0
-    dt = 0.005
-    moved = [np.any(m.step((2.0, 0.0, 0.0), dt) != 0.0) for _ in range(int(0.2 / dt))]
-    first = moved.index(True) * dt
-    assert lat - dt <= first <= lat + dt
-
-
-@pytest.mark.parametrize("dialect", sorted(MOTION_MODELS))
 def test_step_is_deterministic_and_independent_of_the_call_partition(dialect):
     cmds = [(2.0, 0.0, 0.0)] * 50 + [(0.0, -1.0, -2.0)] * 50
     a, b = make_motion(dialect), make_motion(dialect)
@@ -174,9 +164,9 @@ def test_mean_velocity_is_the_displacement(dialect):
     h = 1.0 / type(m).loop_hz
     disp = np.zeros(3)
     for _ in range(int(round(0.5 / h))):
-        v0 = ref.state.vel.copy()
+        v0 = np.array(ref.state.vel)
         ref.step((5.0, 0.0, 0.0), h)
-        disp += 0.5 * h * (v0 + ref.state.vel)
+        disp += 0.5 * h * (v0 + np.array(ref.state.vel))
     np.testing.assert_allclose(mean * 0.5, disp, atol=1e-12)
     assert 0.0 < mean[0] < m.state.vel[0]
 
@@ -197,7 +187,8 @@ def test_in_flight_parameter_change_keeps_the_state():
     [
         ("px4", "NOPE", 1.0, "not a px4 motion parameter"),
         ("px4", "MPC_TILTMAX_AIR", 95.0, "MPC_TILTMAX_AIR"),
-        ("px4", "MPC_XY_VEL_MAX", 0.0, "MPC_XY_VEL_MAX"),
+        ("px4", "MPC_XY_VEL_MAX", 25.0, "MPC_XY_VEL_MAX = 25 is out of range (0 to 20)"),
+        ("px4", "MPC_THR_MAX", 0.1, "MPC_THR_MIN must be below MPC_THR_MAX"),
         ("px4", "SIH_T_MAX", 1.0, "cannot hover"),
         ("ardupilot", "WPNAV_ACCEL", -1.0, "WPNAV_ACCEL"),
         ("ardupilot", "ANGLE_MAX", math.nan, "ANGLE_MAX"),
@@ -205,11 +196,11 @@ def test_in_flight_parameter_change_keeps_the_state():
     ],
 )
 def test_bad_parameters_are_refused_and_lose_nothing(dialect, name, value, match):
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(ValueError, match=re.escape(match)):
         make_motion(dialect, {name: value})
     m = make_motion(dialect)
     params = m.params
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(ValueError, match=re.escape(match)):
         m.with_param(name, value)
     assert m.params == params
 
@@ -222,7 +213,7 @@ def test_bad_inputs():
         m.step((1.0, 0.0, 0.0), 0.0)
     with pytest.raises(ValueError, match="not finite"):
         m.step((math.nan, 0.0, 0.0), 0.02)
-    assert np.all(m.state.vel == 0.0)
+    assert m.state.vel == [0.0, 0.0, 0.0]
 
 
 def test_param_names_are_the_dataclass_fields():
