@@ -1,4 +1,4 @@
-"""Beyond the paper, end to end: the limit-aware law on vehicles that fly like PX4 (the plant's motion model),
+"""Beyond the paper, end to end: the limit-aware law on vehicles that fly like PX4 or ArduCopter (the plant's motion models),
 through ``loadshare run`` in lockstep (real plant and agent processes, UDP MAVLink, Zenoh on loopback).
 
 Each scenario must converge (attitude error <= 0.01 rad, formation settled, centroid at the COM) within its
@@ -22,7 +22,8 @@ from loadshare.tools.reference import run_reference
 
 CLI = [sys.executable, "-m", "loadshare.tools.cli"]
 integration = pytest.mark.integration
-SCENARIO_NAMES = ["beyond-nominal-px4", "beyond-leader-follower-px4", "beyond-workspace-leader-follower"]
+SCENARIO_NAMES = ["beyond-nominal-px4", "beyond-leader-follower-px4", "beyond-workspace-leader-follower",
+                  "beyond-nominal-ardupilot"]
 
 
 @pytest.fixture(scope="module", params=SCENARIO_NAMES)
@@ -60,7 +61,7 @@ def test_limit_aware_law_converges_within_the_caps_in_lockstep(beyond_run):
     assert "## Limits" in (out / "report.md").read_text()
 
 
-@pytest.mark.parametrize("name", SCENARIO_NAMES[:2])
+@pytest.mark.parametrize("name", [n for n in SCENARIO_NAMES if "workspace" not in n])
 def test_the_unchanged_law_fails_on_the_same_vehicles(name):
     sc = load_scenario(SCENARIOS / f"{name}.toml")
     paper = dataclasses.replace(sc, duration_s=40.0, control=dataclasses.replace(
