@@ -38,8 +38,46 @@ from loadshare.plant.dialect import (
     Reply,
     Timeline,
 )
+from loadshare.plant.telemetry import Link
 
-__all__ = ["ArduPilot", "MEASURED"]
+__all__ = ["ArduPilot", "MEASURED", "DATA_STREAMS", "STREAM_RATES_HZ"]
+
+_M = mavlink
+
+DATA_STREAMS: dict[int, tuple[int, ...]] = {
+    # the messages of each stream group that the plant produces (ArduCopter GCS_Mavlink.cpp, STREAM_*_msgs:
+    # EXTENDED_STATUS has SYS_STATUS and GPS_RAW (GPS_RAW_INT), POSITION has LOCATION (GLOBAL_POSITION_INT) and
+    # LOCAL_POSITION, EXTRA1 ATTITUDE, EXTRA3 SYSTEM_TIME; ATTITUDE_QUATERNION, EXTENDED_SYS_STATE and
+    # HOME_POSITION are in no group: SET_MESSAGE_INTERVAL only)
+    _M.MAV_DATA_STREAM_EXTENDED_STATUS: (_M.MAVLINK_MSG_ID_SYS_STATUS, _M.MAVLINK_MSG_ID_GPS_RAW_INT),
+    _M.MAV_DATA_STREAM_POSITION: (_M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, _M.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
+    _M.MAV_DATA_STREAM_EXTRA1: (_M.MAVLINK_MSG_ID_ATTITUDE,),
+    _M.MAV_DATA_STREAM_EXTRA3: (_M.MAVLINK_MSG_ID_SYSTEM_TIME,),
+}
+""":attr:`Dialect.data_streams` of ArduPilot: REQUEST_DATA_STREAM sets a group's rate on the link it came in on."""
+
+_PLANT_RATES_HZ: dict[int, float] = {
+    _M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+    _M.MAVLINK_MSG_ID_SYS_STATUS: 5.0,
+    _M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+    _M.MAVLINK_MSG_ID_GPS_RAW_INT: 5.0,
+    _M.MAVLINK_MSG_ID_ATTITUDE: 100.0,
+    _M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 100.0,
+    _M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 50.0,
+    _M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
+    _M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+    _M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
+}
+
+STREAM_RATES_HZ: dict[str, dict[int, float]] = {
+    # Not ArduCopter's defaults yet: its MAVn_* stream rates are all 0 (params.txt of the 4.7 SITL, MAV1_* to
+    # MAV3_*), i.e. HEARTBEAT only until a client asks (the recorded client set four intervals). The plant keeps
+    # its own earlier rates on the offboard link because its test clients listen without asking (docs/plant.md);
+    # the GCS link has ArduPilot's own: HEARTBEAT only, a ground station asks (MAVProxy: REQUEST_DATA_STREAM).
+    Link.OFFBOARD: _PLANT_RATES_HZ,
+    Link.GCS: {_M.MAVLINK_MSG_ID_HEARTBEAT: 1.0},
+}
+""":attr:`Dialect.stream_rates_hz` of ArduPilot."""
 
 _BOOT_S = 0.98
 _READY_S = 39.36  # "EKF3 IMU0 is using GPS"
@@ -115,6 +153,8 @@ class ArduPilot(Dialect):
     setpoints_outside_offboard = False
     fresh_setpoint_on_entry = True
     vtol_state = mavlink.MAV_VTOL_STATE_MC  # measured
+    stream_rates_hz = STREAM_RATES_HZ
+    data_streams = DATA_STREAMS
     # ArduPilot reports the geofence healthy (not breached) even when no fence is enabled;
     # MAVProxy announces "fence breach" otherwise
     sys_status_extra_health = mavlink.MAV_SYS_STATUS_GEOFENCE

@@ -264,6 +264,12 @@ class Dialect:
     """The recorded boot timeline."""
     short: tuple[float, float] = (0.0, 1.0)
     """(boot_s, ready_s) of the short profile [s]."""
+    stream_rates_hz: dict[str, dict[int, float]] = {}
+    """Default stream rates [Hz, sim time] per link (:class:`loadshare.plant.telemetry.Link`) and message id;
+    a message missing from a link's table is not streamed there until a client asks for it."""
+    data_streams: dict[int, tuple[int, ...]] | None = None
+    """REQUEST_DATA_STREAM groups (MAV_DATA_STREAM) → the message ids of each that the plant produces;
+    None: the autopilot ignores the message."""
 
     def __init__(self, *, boot: BootProfile | None = None, payload: bool = True):
         self.boot = boot or BootProfile()

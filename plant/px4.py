@@ -37,8 +37,48 @@ from loadshare.plant.dialect import (
     int_bytewise,
     int_from_bytewise,
 )
+from loadshare.plant.telemetry import Link
 
-__all__ = ["Px4"]
+__all__ = ["Px4", "STREAM_RATES_HZ", "GPS_RATE_HZ"]
+
+_M = mavlink
+GPS_RATE_HZ = 8.0
+"""The simulated GPS's rate [Hz] (``sensor_gps_sim``: ``ScheduleOnInterval(125_ms)``): GPS_RAW_INT's
+rate where PX4 streams it "unlimited" (once per new fix)."""
+
+STREAM_RATES_HZ: dict[str, dict[int, float]] = {
+    # PX4 SITL starts the offboard link with ``mavlink start … -m onboard`` (ROMFS init.d-posix/px4-rc.mavlink):
+    # MAVLINK_MODE_ONBOARD of Mavlink::configure_streams_to_default (src/modules/mavlink/mavlink_main.cpp),
+    # the messages this plant produces; HEARTBEAT 1 Hz on every instance (same file)
+    Link.OFFBOARD: {
+        _M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+        _M.MAVLINK_MSG_ID_SYS_STATUS: 5.0,
+        _M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+        _M.MAVLINK_MSG_ID_GPS_RAW_INT: GPS_RATE_HZ,  # unlimited_rate
+        _M.MAVLINK_MSG_ID_ATTITUDE: 100.0,
+        _M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 50.0,
+        _M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 30.0,
+        _M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 50.0,
+        _M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+        _M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
+    },
+    # the GCS link (``mavlink start -x -u 18570+i``, no -m): MAVLINK_MODE_NORMAL of the same function;
+    # SYSTEM_TIME is not among its streams. (px4-rc.mavlink then raises ATTITUDE, ATTITUDE_QUATERNION,
+    # LOCAL_POSITION_NED and GLOBAL_POSITION_INT to 50 Hz on this link with ``mavlink stream``; the plant
+    # keeps the instance defaults: a ground station asks for more with SET_MESSAGE_INTERVAL.)
+    Link.GCS: {
+        _M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+        _M.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+        _M.MAVLINK_MSG_ID_GPS_RAW_INT: 5.0,
+        _M.MAVLINK_MSG_ID_ATTITUDE: 15.0,
+        _M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 10.0,
+        _M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 1.0,
+        _M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 5.0,
+        _M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+        _M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
+    },
+}
+""":attr:`Dialect.stream_rates_hz` of PX4 (PX4 ignores REQUEST_DATA_STREAM: no handler in mavlink_receiver)."""
 
 _AUTO = mavutil.PX4_CUSTOM_MAIN_MODE_AUTO
 _KNOWN_MAIN = frozenset(main for _, main, _ in mavutil.px4_map.values())
@@ -79,6 +119,7 @@ class Px4(Dialect):
     armed_text = "Armed by external command"
     disarmed_text = "Disarmed by external command"
     land_detect_s = 1.0  # LNDMC_TRIG_TIME default
+    stream_rates_hz = STREAM_RATES_HZ
     measured = Timeline(
         boot_s=0.0,
         ready_s=4.0,  # measured: refused 3.4 s after the first HEARTBEAT, accepted at 4.4 s

@@ -70,6 +70,7 @@ _HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 _ATTITUDE_QUATERNION = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
 _SAMPLE = telemetry.SAMPLE_MESSAGES
 _SETPOINT = "SET_POSITION_TARGET_LOCAL_NED"
+_OFFBOARD, _GCS = telemetry.Link.OFFBOARD, telemetry.Link.GCS
 
 
 class Notes:
@@ -104,33 +105,82 @@ def _human(fields: dict) -> str:
     return " ".join(parts)
 
 
-class _Link:
-    """The UDP side of one vehicle: socket, destinations, parsers, encoder, tlog.
+class _Channel:
+    """One MAVLink link of a vehicle (PX4 SITL: one MAVLink instance): its own encoder (sequence numbers),
+    destinations and send queue, on the vehicle's socket.
 
     Frames encoded with ``mav`` are collected and sent by :meth:`send_pending` as few datagrams
     as they fit in (one per destination per step): one wake-up of each receiver per step.
     """
 
-    def __init__(self, i: int, sock: socket.socket, fixed: list[tuple[str, int]], tlog_path: Path | None, notes: Notes,
-                 dirty: list):
+    def __init__(self, link: _Link, kind: telemetry.Link, fixed: list[tuple[str, int]], tlog):
+        self.link = link
+        self.kind = kind
+        self.fixed = list(dict.fromkeys(fixed))
+        self.dests = list(self.fixed)
+        self.tlog = tlog  # the offboard link's frames are recorded; the GCS link's are not
+        self.mav = mavlink.MAVLink(self, srcSystem=link.i + 1, srcComponent=MAV_COMP_ID_AUTOPILOT)
+        self._out = bytearray()
+
+    def write(self, buf: bytes) -> None:
+        """File interface used by ``MAVLink.send``: queue one frame (tlog: one record per frame)."""
+        if self.link.blocked:
+            return
+        if self.tlog:
+            self.tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + buf)
+        if not self._out:
+            self.link.dirty.append(self)
+        elif len(self._out) + len(buf) > _MAX_DATAGRAM:
+            self.send_pending()
+            self.link.dirty.append(self)
+        self._out += buf
+
+    def send_pending(self) -> None:
+        """Send the queued frames as one datagram to every destination."""
+        if not self._out:
+            return
+        data = bytes(self._out)
+        self._out.clear()
+        for addr in self.dests:
+            try:
+                self.link.sock.sendto(data, addr)
+            except OSError:
+                self.link.send_errors += 1
+
+
+class _Link:
+    """The UDP side of one vehicle: socket, its MAVLink links (:class:`_Channel`), parsers, tlog.
+
+    A datagram from the GCS address belongs to the GCS link, any other to the offboard link (whose
+    destinations are the offboard port and every other address heard from).
+    """
+
+    def __init__(self, i: int, sock: socket.socket, offboard: tuple[str, int], gcs: tuple[str, int] | None,
+                 tlog_path: Path | None, notes: Notes, dirty: list):
         self.i = i
-        self._dirty = dirty  # shared by all links: those with frames queued
+        self.dirty = dirty  # shared by all links: the channels with frames queued
         self.sock = sock
         self.notes = notes
-        self.fixed = list(dict.fromkeys(fixed))
         self.peers: dict[tuple[str, int], object] = {}  # address -> parser
-        self.dests = list(self.fixed)
         self.tlog = open(tlog_path, "wb") if tlog_path else None
         self.send_errors = 0
-        self.mav = mavlink.MAVLink(self, srcSystem=i + 1, srcComponent=MAV_COMP_ID_AUTOPILOT)
         self.signing = None  # shared pymavlink signing state when a key is set (bridge/signing.py)
         self.blocked = False  # link cut (plant/faults.py): nothing sent or accepted
-        self._out = bytearray()
+        self.offboard = _Channel(self, telemetry.Link.OFFBOARD, [offboard], self.tlog)
+        self.gcs_addr = gcs
+        self.gcs = _Channel(self, telemetry.Link.GCS, [gcs], None) if gcs is not None else None
+        self.channels = [c for c in (self.offboard, self.gcs) if c is not None]
+        self.mav = self.offboard.mav
+
+    def channel(self, addr: tuple[str, int]) -> _Channel:
+        """The link a datagram from ``addr`` came in on."""
+        return self.gcs if self.gcs is not None and addr == self.gcs_addr else self.offboard
 
     def sign_with(self, key: bytes) -> None:
         """Sign everything sent and accept only correctly signed frames (one state for all parsers)."""
         self.signing = signing.new_state(key)
-        signing.attach(self.mav, self.signing)
+        for c in self.channels:
+            signing.attach(c.mav, self.signing)
         self.rejections = signing.Rejections(self.signing)
         for p in self.peers.values():
             signing.attach(p, self.signing)
@@ -142,30 +192,14 @@ class _Link:
             signing.attach(p, self.signing)
         return p
 
-    def write(self, buf: bytes) -> None:
-        """File interface used by ``MAVLink.send``: queue one frame (tlog: one record per frame)."""
-        if self.blocked:
-            return
-        if self.tlog:
-            self.tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + buf)
-        if not self._out:
-            self._dirty.append(self)
-        elif len(self._out) + len(buf) > _MAX_DATAGRAM:
-            self.send_pending()
-            self._dirty.append(self)
-        self._out += buf
+    def send(self, msg) -> None:
+        """``msg`` on every link (heartbeats, texts): each packs it with its own sequence number."""
+        for c in self.channels:
+            c.mav.send(msg)
 
     def send_pending(self) -> None:
-        """Send the queued frames as one datagram to every destination."""
-        if not self._out:
-            return
-        data = bytes(self._out)
-        self._out.clear()
-        for addr in self.dests:
-            try:
-                self.sock.sendto(data, addr)
-            except OSError:
-                self.send_errors += 1
+        for c in self.channels:
+            c.send_pending()
 
     def log_rx(self, buf: bytes) -> None:
         if self.tlog:
@@ -183,7 +217,8 @@ class _Link:
         if len(self.peers) >= _MAX_PEERS:
             self.peers.pop(next(iter(self.peers)))
         self.peers[addr] = parser
-        self.dests = list(dict.fromkeys(self.fixed + list(self.peers)))
+        ch = self.offboard
+        ch.dests = list(dict.fromkeys(ch.fixed + [a for a in self.peers if a != self.gcs_addr]))
         self.notes("peer", vehicle=self.i, addr=f"{addr[0]}:{addr[1]}")
 
     def close(self) -> None:
@@ -238,7 +273,7 @@ class PlantServer:
         self.stats_path = out_dir / "plant_stats.json" if out_dir is not None else None
         self.faults = LinkFaults(sc) if sc.faults.any else None
         self.sel = selectors.DefaultSelector()
-        self._dirty: list[_Link] = []  # links with frames queued (sent at the end of each loop turn)
+        self._dirty: list[_Channel] = []  # links with frames queued (sent at the end of each loop turn)
         self.links: list[_Link] = []
         self.vehicles: list[Vehicle] = []
         self.truth = None
@@ -284,8 +319,9 @@ class PlantServer:
             # a burst of datagrams (a flood, or every client answering at once) must not be
             # dropped by the kernel while the loop steps: ask for 4 MB (capped at rmem_max)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
-            fixed = [(host, lay.offboard_port(i))] + ([(host, lay.gcs_port)] if lay.gcs_port else [])
-            link = _Link(i, sock, fixed, out_dir / f"vehicle{i}.tlog" if out_dir else None, self.notes, self._dirty)
+            gcs = (host, lay.gcs_port) if lay.gcs_port else None
+            link = _Link(i, sock, (host, lay.offboard_port(i)), gcs, out_dir / f"vehicle{i}.tlog" if out_dir else None,
+                         self.notes, self._dirty)
             key = signing.key_for(sc, i)
             if key is not None:
                 link.sign_with(key)
@@ -342,16 +378,21 @@ class PlantServer:
                 self._send(i, m)
             self._note_active(i)
             v.set_schedule_clock(p.sched_s)
-            due = v.schedule.due(p.sched_s)
+            link = self.links[i]
+            offboard = v.schedules[_OFFBOARD]
+            due = offboard.due(p.sched_s)
             # a standing stamp's sample goes again to a client that answered it only now and then (plant/clock.py)
             sample = p.step or not self.lockstep or self.clock.resend_sample(i, wall)
             for mid in _SAMPLE:
-                if sample and (mid in due or (force and v.schedule.interval.get(mid) is not None)):
+                if sample and (mid in due or (force and offboard.interval.get(mid) is not None)):
                     self._emit(i, mid, views)
             for mid in due:
                 if mid not in _SAMPLE:
                     self._emit(i, mid, views)
-            self.links[i].send_pending()  # at once: this vehicle's client computes while the next ones are encoded
+            link.offboard.send_pending()  # at once: this vehicle's client computes while the next ones are encoded
+            if link.gcs is not None:
+                for mid in v.schedules[_GCS].due(p.sched_s):
+                    self._emit(i, mid, views, link.gcs)
         # the records after the sends: they are not on the clients' path
         if p.step and p.experiment_t is not None and self.truth:
             s = self.plant.state
@@ -371,7 +412,7 @@ class PlantServer:
         v = self.vehicles[r.vehicle]
         v.counters["sample_resent"] += 1
         for mid in _SAMPLE:
-            if v.schedule.interval.get(mid) is not None:
+            if v.schedules[_OFFBOARD].interval.get(mid) is not None:
                 self._emit(r.vehicle, mid, self._views)
 
     def _advance(self, a: Advance) -> None:
@@ -411,19 +452,26 @@ class PlantServer:
         return telemetry.am_views(s.q, s.omega, s.r, s.v, self.payload_ned, stamp_ms)
 
     def _send(self, i: int, msg) -> None:
+        """``msg`` of vehicle ``i`` on all its links."""
         if msg is not None:
-            self.links[i].mav.send(msg)
+            self.links[i].send(msg)
 
-    def _emit(self, i: int, msg_id: int, views: telemetry.AmViews) -> None:
-        m = telemetry.build(self.links[i].mav, msg_id, self.vehicles[i], views, i, int(time.time() * 1e6))
-        if m is not None:
-            self._send(i, m)
-            if msg_id == _HEARTBEAT:
-                self.last_hb_wall[i] = self.wall()
-            elif msg_id == _ATTITUDE_QUATERNION:
-                self.stats.on_attitude(i, views.time_boot_ms, self.vehicles[i].active)
-                if views.time_boot_ms == self.clock.stamp_ms:
-                    self.clock.on_sample(i, self.wall())
+    def _emit(self, i: int, msg_id: int, views: telemetry.AmViews, channel: _Channel | None = None) -> None:
+        """Message ``msg_id`` of vehicle ``i`` on one link (default: offboard; heartbeats go on every link)."""
+        link = self.links[i]
+        ch = channel or link.offboard
+        m = telemetry.build(ch.mav, msg_id, self.vehicles[i], views, i, int(time.time() * 1e6))
+        if m is None:
+            return
+        if msg_id == _HEARTBEAT:
+            link.send(m)
+            self.last_hb_wall[i] = self.wall()
+            return
+        ch.mav.send(m)
+        if msg_id == _ATTITUDE_QUATERNION and ch is link.offboard:
+            self.stats.on_attitude(i, views.time_boot_ms, self.vehicles[i].active)
+            if views.time_boot_ms == self.clock.stamp_ms:
+                self.clock.on_sample(i, self.wall())
 
     def _wall_heartbeats(self, now: float) -> None:
         """A heartbeat from every vehicle whose last one is a wall second old (time may stand still)."""
@@ -433,9 +481,10 @@ class PlantServer:
         self._hb_check = min(self.last_hb_wall) + _HEARTBEAT_WALL_S
 
     def _drain_requests(self, i: int) -> None:
-        v = self.vehicles[i]
+        v, link = self.vehicles[i], self.links[i]
         while v.requested:
-            self._emit(i, v.requested.pop(0), self._views)
+            kind, mid = v.requested.pop(0)
+            self._emit(i, mid, self._views, link.gcs if kind == _GCS and link.gcs is not None else link.offboard)
 
     # ------------------------------------------------------------------ receiving
 
@@ -463,6 +512,7 @@ class PlantServer:
         """One received datagram: parse it, then hand every message to the clock and the vehicle."""
         link, veh = self.links[i], self.vehicles[i]
         msgs, parser = self._parse(i, data, addr)
+        channel = link.channel(addr)
         good = False
         for m in msgs:
             if m.get_type() != "BAD_DATA":
@@ -470,7 +520,7 @@ class PlantServer:
                 link.log_rx(m.get_msgbuf())
             if m.get_type() == _SETPOINT and veh.accepts_target(m) and not self._setpoint_goes_on(i, m):
                 continue
-            self._handle(i, m)
+            self._handle(i, m, channel)
         if good:
             link.add_peer(addr, parser)
         elif msgs:
@@ -508,16 +558,17 @@ class PlantServer:
             return not self._fault_setpoint(i, m)
         return True
 
-    def _handle(self, i: int, m) -> None:
+    def _handle(self, i: int, m, channel: _Channel) -> None:
+        """One message from a client on ``channel``: the replies go back on that link."""
         veh = self.vehicles[i]
         try:
-            replies = veh.handle(m, self.clock.t, self.wall(), self.plant.state.q)
+            replies = veh.handle(m, self.clock.t, self.wall(), self.plant.state.q, channel.kind)
         except Exception as exc:  # noqa: BLE001 - one bad message must not stop the plant
             veh.counters["handler_error"] += 1
             self.notes("handler_error", vehicle=i, msg=m.get_type(), error=repr(exc))
             replies = []
         for r in replies:
-            self._send(i, r)
+            channel.mav.send(r)
         self._note_active(i)
         if veh.requested:
             self._drain_requests(i)
@@ -560,7 +611,7 @@ class PlantServer:
         """Hand the setpoints delayed to experiment step ``step`` to their vehicles (converted now)."""
         for i, m in self.faults.due(step):
             for r in self.vehicles[i].handle(m, self.clock.t, self.wall(), self.plant.state.q):
-                self._send(i, r)
+                self.links[i].offboard.mav.send(r)
             self._note_active(i)
 
     def _apply_cuts(self, t: float) -> None:

@@ -13,6 +13,7 @@ body rates as ``paper_body_to_frd(ω)``; AM i's position as
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass
 from functools import cached_property
@@ -33,7 +34,8 @@ __all__ = [
     "AmViews",
     "am_views",
     "build",
-    "DEFAULT_RATES_HZ",
+    "Link",
+    "STREAMABLE",
     "SAMPLE_MESSAGES",
     "ONE_SHOT",
     "SENSORS",
@@ -56,25 +58,36 @@ SENSORS = (
     | _ML.MAV_SYS_STATUS_PREARM_CHECK
 )
 
-#: Default stream rates [Hz] per message id (sim time).
 #: A control step's sample, in the order it is sent (position first: a client samples on the attitude).
 SAMPLE_MESSAGES = (_ML.MAVLINK_MSG_ID_LOCAL_POSITION_NED, _ML.MAVLINK_MSG_ID_ATTITUDE_QUATERNION)
 
-DEFAULT_RATES_HZ: dict[int, float] = {
-    _ML.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
-    _ML.MAVLINK_MSG_ID_SYS_STATUS: 5.0,
-    _ML.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
-    _ML.MAVLINK_MSG_ID_GPS_RAW_INT: 5.0,
-    _ML.MAVLINK_MSG_ID_ATTITUDE: 100.0,
-    _ML.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 100.0,
-    _ML.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 50.0,
-    _ML.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
-    _ML.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
-    _ML.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
-}
+
+class Link(enum.StrEnum):
+    """The MAVLink links of one vehicle, each with its own stream set and rates (PX4 SITL runs one
+    MAVLink instance per link; the dialect gives each link's default rates)."""
+
+    OFFBOARD = "offboard"
+    """To the vehicle's offboard client (the agent: offboard_port(i)) and every other address heard from."""
+    GCS = "gcs"
+    """To the ground station port (network.gcs_port, 14550; none when 0)."""
+
 
 #: Messages that can be requested once (MAV_CMD_REQUEST_MESSAGE) but are not streamed by default.
 ONE_SHOT = {_ML.MAVLINK_MSG_ID_AUTOPILOT_VERSION}
+
+#: Messages a client can stream (SET_MESSAGE_INTERVAL) or request once: those with an encoder below.
+STREAMABLE = frozenset({
+    _ML.MAVLINK_MSG_ID_HEARTBEAT,
+    _ML.MAVLINK_MSG_ID_SYS_STATUS,
+    _ML.MAVLINK_MSG_ID_SYSTEM_TIME,
+    _ML.MAVLINK_MSG_ID_GPS_RAW_INT,
+    _ML.MAVLINK_MSG_ID_ATTITUDE,
+    _ML.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+    _ML.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    _ML.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    _ML.MAVLINK_MSG_ID_HOME_POSITION,
+    _ML.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+})
 
 #: AUTOPILOT_VERSION capabilities: MISSION_FLOAT, PARAM_FLOAT, MISSION_INT, COMMAND_INT,
 #: SET_POSITION_TARGET_LOCAL_NED, MAVLINK2.
@@ -263,7 +276,7 @@ def _autopilot_version(mav, veh, views, i, wall_us):
     )
 
 
-_ENCODERS = {
+_ENCODERS = {  # keys: STREAMABLE | ONE_SHOT (tests/test_plant_telemetry.py)
     _ML.MAVLINK_MSG_ID_HEARTBEAT: _heartbeat,
     _ML.MAVLINK_MSG_ID_SYS_STATUS: _sys_status,
     _ML.MAVLINK_MSG_ID_SYSTEM_TIME: _system_time,

@@ -273,9 +273,12 @@ class Vehicle:
         self.speed_limit = float(speed_limit_mps)
         self._log = log or (lambda event, **kw: None)
         self.counters: Counter[str] = Counter()
-        self.schedule = MessageSchedule(telemetry.DEFAULT_RATES_HZ)
-        self.requested: list[int] = []
-        """One-shot messages to send (MAV_CMD_REQUEST_MESSAGE), drained by the caller."""
+        self.schedules: dict[telemetry.Link, MessageSchedule] = {
+            link: MessageSchedule(self.ap.stream_rates_hz.get(link, {})) for link in telemetry.Link}
+        """Each link's streams (SET_MESSAGE_INTERVAL / REQUEST_DATA_STREAM act on the link they came in on)."""
+        self.requested: list[tuple[telemetry.Link, int]] = []
+        """One-shot messages to send (MAV_CMD_REQUEST_MESSAGE): (link, message id), drained by the caller."""
+        self._rx_link = telemetry.Link.OFFBOARD  # the link of the message being handled
         self._init_protocol_state()
         self._init_flight_state(start)
         plist = self.ap.params(self.sysid)
@@ -661,8 +664,9 @@ class Vehicle:
             return False
         return True
 
-    def handle(self, msg, t: float, wall: float, q_ib: np.ndarray) -> list:
-        """Process one decoded message; return the messages to send.
+    def handle(self, msg, t: float, wall: float, q_ib: np.ndarray,
+               link: telemetry.Link = telemetry.Link.OFFBOARD) -> list:
+        """Process one decoded message; return the messages to send (on ``link``, the one it came in on).
 
         Parameters
         ----------
@@ -674,9 +678,12 @@ class Vehicle:
             Monotonic wall clock [s].
         q_ib : array_like, shape (4,)
             Payload attitude q_IB (body FLU → world NWU) now (setpoint conversion).
+        link : Link
+            The link the message came in on (its stream requests act on that link's schedule).
         """
         mtype = msg.get_type()
         out: list = []
+        self._rx_link = link
         self._advance(t, wall)
         if mtype == "BAD_DATA":
             self.counters["bad_data"] += 1
@@ -807,29 +814,48 @@ class Vehicle:
         return Reply(self._stream_command(cmd, p, post))
 
     def _stream_command(self, cmd: int, p: list[float], post: list) -> int:
-        """Message intervals and requests (the same for every dialect)."""
+        """Message intervals and requests (the same for every dialect), on the link the command came in on."""
         mid = _num(p[0], -1.0)
+        schedule = self.schedules[self._rx_link]
         if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-            if mid not in telemetry.DEFAULT_RATES_HZ:
+            if mid not in telemetry.STREAMABLE:
                 return DENIED
-            ok = self.schedule.set_interval(int(mid), _num(p[1], math.nan), self._sched_now)
+            ok = schedule.set_interval(int(mid), _num(p[1], math.nan), self._sched_now)
             return ACCEPTED if ok else DENIED
         if cmd == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:  # MESSAGE_INTERVAL after the ack
-            if mid not in telemetry.DEFAULT_RATES_HZ:
+            if mid not in telemetry.STREAMABLE:
                 return DENIED
-            period = self.schedule.interval[int(mid)]
+            period = schedule.interval.get(int(mid))
             us = -1 if period is None else int(round(period * 1e6))
             post.append(self.mav.message_interval_encode(int(mid), us))
             return ACCEPTED
         if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
-            if mid not in telemetry.DEFAULT_RATES_HZ and mid not in telemetry.ONE_SHOT:
+            if mid not in telemetry.STREAMABLE and mid not in telemetry.ONE_SHOT:
                 return DENIED
-            self.requested.append(int(mid))
+            self.requested.append((self._rx_link, int(mid)))
             return ACCEPTED
         if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            self.requested.append(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+            self.requested.append((self._rx_link, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
             return ACCEPTED
         return UNSUPPORTED
+
+    def _on_request_data_stream(self, msg, q_ib, out: list) -> None:
+        """REQUEST_DATA_STREAM (ArduPilot): a stream group's rate on this link; start_stop 0 stops it,
+        MAV_DATA_STREAM_ALL sets every group. An autopilot without groups (PX4) ignores it."""
+        groups = self.ap.data_streams
+        if groups is None:
+            self.counters["ignored_msg"] += 1
+            return
+        if msg.start_stop not in (0, 1):
+            self.counters["data_stream_rejected"] += 1
+            return
+        sid = int(msg.req_stream_id)
+        chosen = groups.values() if sid == mavlink.MAV_DATA_STREAM_ALL else [groups.get(sid, ())]
+        rate = float(msg.req_message_rate) if msg.start_stop == 1 else 0.0
+        schedule = self.schedules[self._rx_link]
+        for ids in chosen:
+            for mid in ids:
+                schedule.set_interval(mid, 1e6 / rate if rate > 0 else -1, self._sched_now)
 
     # ---- parameters
 
@@ -870,6 +896,7 @@ class Vehicle:
         "PARAM_REQUEST_READ": _on_param_request_read,
         "PARAM_SET": _on_param_set,
         "MISSION_REQUEST_LIST": _on_mission_request_list,
+        "REQUEST_DATA_STREAM": _on_request_data_stream,
         "TIMESYNC": _on_timesync,
         "PING": _on_ping,
     }

@@ -23,12 +23,19 @@ import pytest
 from loadshare.bridge.events import read_events
 from loadshare.bridge.mav import mavutil
 from loadshare.tools.cli import main
+from loadshare.tools.pytest_plugin import free_port_block
 
 ml = mavutil.mavlink
 PX4_HOLD = (4 << 16) | (3 << 24)
 PX4_OFFBOARD = 6 << 16
 
 pytestmark = pytest.mark.integration
+
+
+def _base() -> int:
+    """Offboard base port of a test's private block (zenoh at base − 93 … local at base + 40 + n):
+    drawn from the plugin's cross-process registry, so tests running in parallel never share one."""
+    return free_port_block(140, tcp=True) + 93
 
 
 def write_scenario(tmp: Path, name: str, dialect: str, base: int, *, n: int = 3, duration: float = 600.0,
@@ -255,7 +262,7 @@ def stop_agent(proc: subprocess.Popen, sig: int = signal.SIGTERM) -> tuple[int, 
 
 
 def test_px4_streams_setpoints_before_offboard_then_holds(tmp_path):
-    base = 25540
+    base = _base()
     sc = write_scenario(tmp_path, "wire-px4", "px4", base)
     veh = FakeVehicle("px4", base)
     with flying(veh, sc) as agent:
@@ -295,7 +302,7 @@ def test_px4_streams_setpoints_before_offboard_then_holds(tmp_path):
 def test_a_repeated_sample_is_answered_again_with_the_same_setpoint(tmp_path):
     """The lockstep plant re-sends a sample whose answer it did not get (UDP lost it): the agent
     answers a repeated stamp with the setpoint it gave, and computes nothing new for it."""
-    base = 25580
+    base = _base()
     sc = write_scenario(tmp_path, "wire-repeat", "px4", base)
     veh = FakeVehicle("px4", base, repeat_samples=True)
     with flying(veh, sc) as agent:
@@ -316,7 +323,7 @@ def test_a_repeated_sample_is_answered_again_with_the_same_setpoint(tmp_path):
 
 
 def test_lockstep_agent_without_neighbours_waits_once_then_keeps_the_rate(tmp_path):
-    base = 25565
+    base = _base()
     sc = write_scenario(tmp_path, "wire-lockstep", "px4", base, lockstep_wait_s=0.5)
     veh = FakeVehicle("px4", base)
     with flying(veh, sc, clock="--lockstep") as agent:
@@ -333,7 +340,7 @@ def test_lockstep_agent_without_neighbours_waits_once_then_keeps_the_rate(tmp_pa
 
 
 def test_ardupilot_landed_guided_arm_retry_takeoff_then_velocity(tmp_path):
-    base = 25545
+    base = _base()
     sc = write_scenario(tmp_path, "wire-apm", "ardupilot", base)
     veh = FakeVehicle("ardupilot", base, landed=True, arm_failures=2)
     with flying(veh, sc) as agent:
@@ -359,7 +366,7 @@ def test_ardupilot_landed_guided_arm_retry_takeoff_then_velocity(tmp_path):
 
 
 def test_connect_timeout_is_one_clear_line(tmp_path):
-    base = 25550
+    base = _base()
     sc = write_scenario(tmp_path, "wire-silent", "px4", base)
     proc = subprocess.run([sys.executable, "-m", "loadshare.tools.cli", "agent", "--id", "0", "--scenario", str(sc),
                            "--mavlink", f"udpin:127.0.0.1:{base}", "--connect-timeout", "1"],
@@ -372,7 +379,7 @@ def test_connect_timeout_is_one_clear_line(tmp_path):
 def test_waits_for_the_first_heartbeat_with_progress_then_connects(tmp_path):
     """No --connect-timeout: the agent waits as long as it takes (a real autopilot may boot for
     a minute), says so every 5 s, then connects and flies when the vehicle finally appears."""
-    base = 25570
+    base = _base()
     sc = write_scenario(tmp_path, "wire-late", "px4", base)
     events = tmp_path / "agent.events.jsonl"
     agent = start_agent(sc, "--mavlink", f"udpin:127.0.0.1:{base}", "--heartbeat-timeout", "1",
@@ -423,7 +430,7 @@ def test_bad_arguments_are_one_clear_line(tmp_path, capsys, args, needle):
 
 
 def test_unknown_autopilot_is_refused(tmp_path):
-    base = 25560
+    base = _base()
     sc = write_scenario(tmp_path, "wire-unknown", "px4", base)
     veh = FakeVehicle("px4", base)
     veh.dialect = "other"
@@ -443,7 +450,7 @@ def test_unknown_autopilot_is_refused(tmp_path):
 def test_hosted_agents_fail_alone_and_the_host_names_who_failed(tmp_path):
     """Two agents in one process: agent 1's vehicle never answers (--connect-timeout), agent 0 flies
     on regardless until SIGTERM, leaves to HOLD, and the process exits 2 naming agent 1 only."""
-    base = 25575
+    base = _base()
     sc = write_scenario(tmp_path, "wire-host", "px4", base)
     events = tmp_path / "agents.events.jsonl"
     veh = FakeVehicle("px4", base)

@@ -16,6 +16,7 @@ from loadshare.bridge.mavlink_link import (
     MavlinkLink,
     geodetic_to_ned,
 )
+from loadshare.tools.pytest_plugin import free_port_block
 
 ml = mavutil.mavlink
 
@@ -55,7 +56,7 @@ def test_geodetic_to_ned_small_offsets():
 
 
 def test_link_over_udp_with_a_pymavlink_vehicle():
-    port = 25590
+    port = free_port_block(1)
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", 3)
     veh = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=3, source_component=1)
     other = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=4, source_component=1)

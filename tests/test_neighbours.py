@@ -23,6 +23,7 @@ import zenoh
 
 from loadshare.bridge.neighbours import Inbox, NeighbourBus, encode_state, state_key
 from loadshare.bridge.zenoh_config import session_config
+from loadshare.tools.pytest_plugin import free_port_block
 
 pytestmark = pytest.mark.integration
 
@@ -60,7 +61,7 @@ def _zero_drops(c: dict) -> bool:
 
 
 def test_path_graph_three_processes_deliver_every_stamp_in_order():
-    steps, base = 200, 27410
+    steps, base = 200, free_port_block(3, tcp=True)
     procs = [
         _spawn("lockstep", "--id", "0", "--neighbours", "1", "--steps", str(steps), "--base-port", str(base)),
         _spawn("lockstep", "--id", "1", "--neighbours", "0,2", "--steps", str(steps), "--base-port", str(base)),
@@ -79,7 +80,7 @@ def test_path_graph_three_processes_deliver_every_stamp_in_order():
 
 
 def test_router_two_client_processes_meet():
-    port = 27450
+    port = free_port_block(1, tcp=True)
     router = subprocess.Popen([sys.executable, "-m", "loadshare.bridge.zenoh_router", "--listen", _ep(port)],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -158,7 +159,7 @@ def test_never_heard_neighbour_warns_once_after_the_bound(caplog):
 
 
 def test_malformed_payloads_are_dropped_and_counted():
-    port = 27431
+    port = free_port_block(1, tcp=True)
     bus = NeighbourBus("raw", 1, [0, 2], range(4), staleness_s=0.5,
                        config=session_config(listen=[_ep(port)], connect=[]))
     raw_cfg = session_config(listen=[], connect=[_ep(port)])
@@ -253,7 +254,7 @@ def test_inbox_posts_of_the_consumer_thread_queue_without_a_wakeup():
 
 def test_buses_sharing_one_session_each_receive_their_own_neighbours_only():
     """Three agents of one process (path 0-1-2) on one session: one inbox, no network in between."""
-    port = 27435
+    port = free_port_block(1, tcp=True)
     session = zenoh.open(session_config(listen=[_ep(port)], connect=[]))
     inbox = Inbox()
     buses = [NeighbourBus("host", i, nb, range(3), session=session, inbox=inbox, staleness_s=0.5)

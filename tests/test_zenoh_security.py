@@ -16,10 +16,10 @@ import zenoh
 from loadshare.bridge.neighbours import NeighbourBus, encode_state, state_key
 from loadshare.bridge.zenoh_config import session_config
 from loadshare.bridge.zenoh_security import client_config
+from loadshare.tools.pytest_plugin import free_port_block
 
 pytestmark = pytest.mark.integration
 SWARM = "sec"
-PORT = 27471
 
 
 def _openssl(*args: str, cwd: Path) -> None:
@@ -41,11 +41,14 @@ def _certs(d: Path) -> None:
 
 @pytest.fixture(scope="module")
 def secure_router(tmp_path_factory):
+    """The router's certificates folder; its TLS port (drawn from the plugin's registry) in the file ``port``."""
     d = tmp_path_factory.mktemp("zsec")
+    port = free_port_block(1, tcp=True)
+    (d / "port").write_text(str(port))
     _certs(d)
     cfg = d / "router.json5"
     text = subprocess.run([sys.executable, "-m", "loadshare.bridge.zenoh_security", "router", "--swarm", SWARM, "--n", "3",
-                           "--listen", f"tls/localhost:{PORT}", "--ca", str(d / "ca.pem"), "--cert", str(d / "router.pem"),
+                           "--listen", f"tls/localhost:{port}", "--ca", str(d / "ca.pem"), "--cert", str(d / "router.pem"),
                            "--key", str(d / "router.key")], capture_output=True, text=True, check=True).stdout
     cfg.write_text(text)
     router = subprocess.Popen([sys.executable, "-m", "loadshare.bridge.zenoh_router", "--config", str(cfg)],
@@ -57,8 +60,12 @@ def secure_router(tmp_path_factory):
     router.wait(10)
 
 
+def _port(d: Path) -> int:
+    return int((d / "port").read_text())
+
+
 def _client(d: Path, cn: str, ca: str = "ca") -> zenoh.Config:
-    return client_config(f"tls/localhost:{PORT}", str(d / f"{ca}.pem"), str(d / f"{cn}.pem"), str(d / f"{cn}.key"),
+    return client_config(f"tls/localhost:{_port(d)}", str(d / f"{ca}.pem"), str(d / f"{cn}.pem"), str(d / f"{cn}.key"),
                          timeout_ms=1500)
 
 
@@ -96,7 +103,7 @@ def test_strangers_cannot_even_connect(secure_router, who):
     if who == "other_ca":
         cfg = _client(d, "agent-9", ca="otherca")  # a certificate of another CA
     else:
-        cfg = session_config(listen=[], connect=[f"tcp/127.0.0.1:{PORT}"], mode="client")  # plain TCP to the TLS port
+        cfg = session_config(listen=[], connect=[f"tcp/127.0.0.1:{_port(d)}"], mode="client")  # plain TCP to the TLS port
         cfg.insert_json5("connect/timeout_ms", "1500")
     with pytest.raises(zenoh.ZError):
         zenoh.open(cfg)
