@@ -24,6 +24,7 @@ from loadshare.tools.bench import (
     role_of,
     scenario_text_with_rate,
     timer_lateness_ms,
+    verdicts,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -204,3 +205,45 @@ def test_lockstep_row_cpu_per_step_of_all_processes_and_of_the_plant():
     assert row["cpu_ms_per_step"] == pytest.approx(1e3 * 1.25 * 2.5 / 1000)
     assert row["plant_cpu_ms_per_step"] == pytest.approx(1e3 * 0.5 * 2.5 / 1000)
     assert row["ratio_to_floor"] == pytest.approx(0.05) and row["other_cpu_pct"] == pytest.approx(25.0)
+
+
+def _verdict_bench(missed: int, stalls_ms: list[float], ratio_rtf: float = 2.0) -> dict:
+    """A bench of the key rows: floor 10×, lockstep n = 8 at ``ratio_rtf``, n = 8 at 100 Hz with ``missed``."""
+    lock = [{"n": 8, "layout": "hosted", "realtime_factor": ratio_rtf, "floor_realtime_factor": 10.0,
+             "ratio_to_floor": ratio_rtf / 10.0, "cpu_ms_per_step_per_am": 0.40},
+            {"n": 128, "layout": "hosted", "realtime_factor": 0.2, "floor_realtime_factor": 1.0,
+             "ratio_to_floor": 0.2, "cpu_ms_per_step_per_am": 0.44}]
+    rt = [{"n": 8, "rate_hz": 100.0, "layout": "hosted", "window_s": 5.0, "deadline_window_s": 4.0, "exit_code": 0,
+           "latency_p50_ms": 2.0, "latency_p99_ms": 4.0, "missed_deadlines": missed, "overruns": 0}]
+    return {"lockstep": lock, "realtime": rt,
+            "micro": {"n": 8, "control_period_s": 0.01, "costs_us": {},
+                      "budget_ms": {"plant_ms": 1.0, "agents_ms": 1.0, "total_ms": 2.0, "mavlink_ms": 0.5},
+                      "measured": {"cpu_ms_per_step": 4.0}},
+            "floor": {"timer_s": 5.0, "timer_lateness_ms": lateness_summary([0.1] * 490 + stalls_ms)}}
+
+
+def _by_rule(v: list[dict], start: str) -> dict:
+    return next(x for x in v if x["rule"].startswith(start))
+
+
+def test_verdicts_apply_the_issue_rules_to_the_measured_rows():
+    # no stall longer than the slack (10 − 2 = 8 ms): 3 misses are ours
+    v = verdicts(_verdict_bench(3, [1.5, 7.9]))
+    assert _by_rule(v, "lockstep n = 8: sim/wall")["holds"] is True  # 0.2 ≥ 0.15
+    assert _by_rule(v, "lockstep n = 8: CPU around")["measured"] == pytest.approx(1.0)
+    assert _by_rule(v, "lockstep n = 8: CPU around")["holds"] is True
+    rt8 = _by_rule(v, "real time n = 8 at 100 Hz: every")
+    assert rt8["measured"] == 3 and rt8["floor"] == 0 and rt8["holds"] is False
+    assert _by_rule(v, "real time n = 8 at 100 Hz: p99")["holds"] is True  # 4 < 5 ms
+    assert _by_rule(v, "real time n = 64")["holds"] is None  # not measured
+    assert _by_rule(v, "lockstep: CPU per step per AM")["measured"] == pytest.approx(1.1)
+    assert _by_rule(v, "lockstep: CPU per step per AM")["holds"] is True
+    # one stall of 9 ms in the probe's 5 s, scaled to the 4 s window → ceil(0.8) = 1 step × 8 vehicles explained
+    v = verdicts(_verdict_bench(8, [9.0]))
+    assert _by_rule(v, "real time n = 8 at 100 Hz: every")["floor"] == 8
+    assert _by_rule(v, "real time n = 8 at 100 Hz: every")["holds"] is True
+    v = verdicts(_verdict_bench(9, [9.0], ratio_rtf=1.0))
+    assert _by_rule(v, "real time n = 8 at 100 Hz: every")["holds"] is False
+    assert _by_rule(v, "lockstep n = 8: sim/wall")["holds"] is False  # 0.1 < 0.15
+    table = markdown_table({**_verdict_bench(9, [9.0]), "machine": {}})
+    assert "**does not hold**" in table and "**holds**" in table and "**not measured**" in table

@@ -63,7 +63,7 @@ from loadshare.tools.scenario_text import with_keys
 __all__ = [
     "add_arguments", "run", "parse_proc_stat", "parse_proc_status", "neighbour_latencies_ms",
     "largest_holding", "markdown_table", "scenario_text_with_rate", "plan_rows", "layout_label", "micro_part",
-    "lateness_summary", "timer_lateness_ms",
+    "lateness_summary", "timer_lateness_ms", "verdicts", "TARGETS",
 ]
 
 HOSTED, PER_AGENT = "hosted", "per-agent"
@@ -197,6 +197,85 @@ def _fmt(v: Any, nd: int = 2) -> str:
     return str(v)
 
 
+TARGETS = {"lockstep_ratio": 0.15, "around_per_operation": 1.5, "p99_share_of_period": 0.5, "flat_per_am": 1.25}
+"""Issue 22's targets: lockstep n = 8 at ≥ 0.15 of the in-process floor; the CPU around a step's operations
+≤ 1.5× the operations; real-time p99 below half the period (n = 8 at 100 Hz); the CPU per step per AM at the
+largest lockstep n ≤ 1.25× that at n = 8 ("flat"; the issue names no figure, this is the bench's)."""
+
+
+def _row(rows: list[dict], n: int, rate: float | None = None, layout: str = HOSTED) -> dict | None:
+    return next((r for r in rows if r["n"] == n and r.get("layout", HOSTED) == layout
+                 and (rate is None or r.get("rate_hz") == rate)), None)
+
+
+def explained_misses(row: dict, stalls: dict | None, timer_s: float | None) -> int | None:
+    """Missed deadlines of a real-time row that the machine's stalls explain (None without a stall probe).
+
+    A stall longer than the step's slack (the period less the row's p50 latency) can make every vehicle
+    of that step miss: the probe's wake-ups later than the slack, scaled from its own duration to the
+    row's deadline window, times n, bound what the machine explains; any miss beyond is ours.
+    """
+    if not stalls or not timer_s or row.get("latency_p50_ms") is None:
+        return None
+    slack = 1e3 / row["rate_hz"] - row["latency_p50_ms"]
+    over = sum(1 for x in stalls.get("stalls_ms", []) if x > slack)
+    window = row.get("deadline_window_s") or row.get("window_s") or 0.0
+    return int(np.ceil(over * window / timer_s)) * row["n"]
+
+
+def verdicts(bench: dict) -> list[dict[str, Any]]:
+    """Issue 22's rules, one row each: what was measured, its floor or target, ``holds`` (True / False,
+    None when the bench did not measure it) and how the verdict was reached."""
+    out: list[dict[str, Any]] = []
+    lock, rt, mic = bench.get("lockstep", []), bench.get("realtime", []), bench.get("micro") or {}
+    fl = bench.get("floor", {})
+    stalls, timer_s = fl.get("timer_lateness_ms"), fl.get("timer_s")
+
+    r8 = _row(lock, 8)
+    ratio = r8.get("ratio_to_floor") if r8 else None
+    out.append({"rule": "lockstep n = 8: sim/wall ÷ in-process floor ≥ 0.15",
+                "measured": ratio, "floor": r8.get("floor_realtime_factor") if r8 else None,
+                "holds": None if ratio is None else ratio >= TARGETS["lockstep_ratio"],
+                "how": "" if ratio is None else f"{r8['realtime_factor']:.2f} ÷ {r8['floor_realtime_factor']:.2f}"})
+    m, b = mic.get("measured"), mic.get("budget_ms")
+    around = (m["cpu_ms_per_step"] - b["total_ms"]) / b["total_ms"] if (m and b and b.get("total_ms")) else None
+    out.append({"rule": "lockstep n = 8: CPU around the operations ≤ 1.5× the operations",
+                "measured": around, "floor": b.get("total_ms") if b else None,
+                "holds": None if around is None else around <= TARGETS["around_per_operation"],
+                "how": "" if around is None else f"({m['cpu_ms_per_step']:.2f} − {b['total_ms']:.2f}) ÷ {b['total_ms']:.2f} ms"})
+    for rate, n in KEY_ROWS["realtime"]:
+        r = _row(rt, n, rate)
+        if r is None:
+            out.append({"rule": f"real time n = {n} at {rate:g} Hz: every missed deadline explained by the stall probe",
+                        "measured": None, "floor": None, "holds": None, "how": "not measured"})
+            continue
+        expl = explained_misses(r, stalls, timer_s)
+        missed = r.get("missed_deadlines")
+        ours = None if (missed is None or expl is None) else max(0, missed - expl)
+        window = r.get("window_s")
+        looped = r.get("deadline_window_s") is not None and window is not None and r["deadline_window_s"] >= 0.8 * window
+        ok = None if ours is None else (ours == 0 and looped and r.get("exit_code") == 0 and not r.get("overruns"))
+        out.append({"rule": f"real time n = {n} at {rate:g} Hz: every missed deadline explained by the stall probe",
+                    "measured": missed, "floor": expl, "holds": ok,
+                    "how": (f"{missed} missed in {_fmt(r.get('deadline_window_s'), 1)} s, ≤ {expl} explained by the probe's "
+                            f"stalls > slack; ours {ours}; window {_fmt(window, 0)} s (the target: 60 s)"
+                            + ("" if looped else "; the loop ran < 80 % of the window"))})
+        if n == 8:
+            p99, half = r.get("latency_p99_ms"), TARGETS["p99_share_of_period"] * 1e3 / rate
+            out.append({"rule": f"real time n = 8 at {rate:g} Hz: p99 latency < half the period ({half:g} ms)",
+                        "measured": p99, "floor": half, "holds": None if p99 is None else p99 < half, "how": ""})
+    per = {r["n"]: r.get("cpu_ms_per_step_per_am") for r in lock if r.get("layout", HOSTED) == HOSTED
+           and r.get("cpu_ms_per_step_per_am") is not None and r["n"] >= 8}
+    big = max(per) if per else None
+    flat = per[big] / per[8] if (big and big > 8 and 8 in per) else None
+    out.append({"rule": "lockstep: CPU per step per AM flat from n = 8 to 128 (largest n ≤ 1.25× n = 8)",
+                "measured": flat, "floor": per.get(8),
+                "holds": None if flat is None else flat <= TARGETS["flat_per_am"],
+                "how": "" if flat is None else f"n = {big}: {per[big]:.3f} ÷ n = 8: {per[8]:.3f} ms"
+                       + ("" if big == 128 else " (the target: n = 128)")})
+    return out
+
+
 def markdown_table(bench: dict) -> str:
     """The benchmark as markdown (machine, floor, lockstep and real-time tables)."""
     m = bench.get("machine", {})
@@ -248,6 +327,13 @@ def markdown_table(bench: dict) -> str:
         lines.append("")
     if bench.get("micro"):
         lines += micro.markdown_table(bench["micro"])
+    v = bench.get("verdicts") or verdicts(bench)
+    if v:
+        lines += ["| rule (issue 22) | measured | floor / target | verdict | how |", "|---|---|---|---|---|"]
+        for x in v:
+            verdict = "not measured" if x["holds"] is None else ("holds" if x["holds"] else "does not hold")
+            lines.append(f"| {x['rule']} | {_fmt(x['measured'], 3)} | {_fmt(x['floor'], 3)} | **{verdict}** | {x['how']} |")
+        lines.append("")
     return "\n".join(lines)
 
 
@@ -462,11 +548,18 @@ LATE_MS = (2.0, 5.0, 10.0)
 """Lateness thresholds [ms] counted by :func:`lateness_summary`."""
 
 
+STALL_KEEP_MS = 1.0
+"""Wake-ups later than this [ms] are kept one by one (``stalls_ms``): the rules count those later than a row's slack."""
+
+
 def lateness_summary(late_ms) -> dict[str, Any]:
-    """min / p50 / p99 / p99.9 / max of wake-up lateness [ms] and the counts later than each of :data:`LATE_MS`."""
+    """min / p50 / p99 / p99.9 / max of wake-up lateness [ms], the counts later than each of :data:`LATE_MS`,
+    ``count`` and ``stalls_ms``, every lateness above :data:`STALL_KEEP_MS` (sorted)."""
     out: dict[str, Any] = percentiles(late_ms, (50.0, 99.0, 99.9))
     out["min"] = min(late_ms) if len(late_ms) else None
     out["over_ms"] = {f"{t:g}": sum(1 for x in late_ms if x > t) for t in LATE_MS}
+    out["count"] = len(late_ms)
+    out["stalls_ms"] = sorted(round(float(x), 3) for x in late_ms if x > STALL_KEEP_MS)
     return out
 
 
@@ -710,6 +803,7 @@ def run(args: argparse.Namespace) -> int:
                                                      for r in rates}
     bench["machine"]["loadavg_end"] = _loadavg()
     bench["bench_wall_s"] = time.monotonic() - t_start
+    bench["verdicts"] = verdicts(bench)
     _save(out, bench)
     table = markdown_table(bench)
     print(table)
