@@ -24,8 +24,10 @@ run: $(STAMP)
 reference: $(STAMP)
 	$(BIN)/loadshare reference $(SCENARIO) --out $(OUT)-reference
 
+# in parallel, one worker per core (pytest-xdist; every test's ports come from the plugin's cross-process
+# registry), idle workers take tests from busy ones (worksteal: the long swarm runs do not pile up on one)
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --dist worksteal
 
 # opt-in: agents against real SITL autopilots named by LOADSHARE_ARDUCOPTER / LOADSHARE_PX4
 # (docs/real-autopilots.md); skipped with a reason when neither is set
