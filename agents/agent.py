@@ -60,6 +60,9 @@ from loadshare.bridge.signing import sign_connection
 
 __all__ = ["AgentOptions", "Agent", "neighbour_mode"]
 
+UNREAD_STREAMS = (mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
+                  mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+"""Streams an autopilot sends by default that the agent does not read: stopped at connection."""
 STREAM_PERIOD_S = 0.05  # lifecycle setpoint stream: 20 Hz (PX4 needs >= 2 Hz, we promise >= 10)
 CLIMB_SPEED_MPS = 1.0
 KEEPALIVE_S = 0.25  # real time only: re-send the last setpoint when telemetry pauses this long
@@ -372,8 +375,11 @@ class Agent:
                        # ATTITUDE (Euler) duplicates ATTITUDE_QUATERNION: stopping it saves a third
                        # of the vehicle's per-step sends (None = stop, interval -1)
                        (mavlink.MAVLINK_MSG_ID_ATTITUDE, None)]
-        if self._global:
-            self._rates.append((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, rate))
+        # the position source streams at the control rate, the other one is stopped; so are the streams
+        # the agent never reads (its link's view: bridge/mavlink_link.py), which the autopilot's offboard
+        # link sends by default (PX4 onboard: GLOBAL_POSITION_INT 50 Hz, GPS_RAW_INT, SYS_STATUS, …)
+        self._rates.append((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, rate if self._global else None))
+        self._rates += [(m, None) for m in UNREAD_STREAMS]
         self.state = "rates"
         self._rates_step(now)
 
