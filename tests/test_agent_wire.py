@@ -398,7 +398,7 @@ def test_waits_for_the_first_heartbeat_with_progress_then_connects(tmp_path):
         veh.stop()
     assert rc == 0, err
     progress = [ln for ln in err.splitlines() if ln.startswith("event=waiting_heartbeat")]
-    assert len(progress) == 1 and "waiting for HEARTBEAT from sysid 1 on udpin:127.0.0.1:25570: 5 s" in progress[0], err
+    assert len(progress) == 1 and f"waiting for HEARTBEAT from sysid 1 on udpin:127.0.0.1:{base}: 5 s" in progress[0], err
     ev = read_events(events)
     assert {e["source"] for e in ev} == {"agent0"} and all(e["agent"] == 0 for e in ev)
     names = [e["event"] for e in ev]

@@ -53,6 +53,14 @@ class PlainClient:
                 if m is not None:
                     self.lpn.append(m)
 
+    def fly_until(self, stamp_ms: int, vel=(0.0, 0.0, 0.0), frame: int = mavlink.MAV_FRAME_LOCAL_NED,
+                  wall_s: float = 60.0) -> None:
+        """Stream ``vel`` until a LOCAL_POSITION_NED stamped after ``stamp_ms`` [ms of simulated time] came in:
+        waits on simulated time, not wall time (a loaded machine slows the plant, not the test's verdict)."""
+        deadline = time.monotonic() + wall_s
+        while not (self.lpn and self.lpn[-1].time_boot_ms > stamp_ms) and time.monotonic() < deadline:
+            self.fly(0.1, vel, frame)
+
     def engage(self) -> None:
         """PX4: setpoint stream, arm (retried while the booting autopilot refuses), OFFBOARD;
         ArduPilot: arm, GUIDED (each ACKed ACCEPTED at last)."""
@@ -98,8 +106,10 @@ def test_one_vehicle_moves_while_seven_idle(tmp_path, dialect, clock, present, f
         p = PlainClient(c, dialect)
         p.engage()
         idle_before = idle.recv(["LOCAL_POSITION_NED"])
-        start = max((m.time_boot_ms for m in p.lpn), default=0)
-        p.fly(2.0, (1.0, 0.0, 0.0), frame=frame)  # north (NED) or forward (body) at 1 m/s
+        c.drain()  # the backlog is old: the flight starts from the vehicle's current stamp
+        now = c.recv(["LOCAL_POSITION_NED"])
+        start = max([now.time_boot_ms] + [m.time_boot_ms for m in p.lpn])
+        p.fly_until(start + 1800, (1.0, 0.0, 0.0), frame=frame)  # north (NED) or forward (body) at 1 m/s
         v, span = p.velocity(start + 300)  # after the command took effect
         idle_after = idle.recv(["LOCAL_POSITION_NED"], cond=lambda m: m.time_boot_ms > start + 1000)
         c.recv(["STATUSTEXT"], timeout=0.5)

@@ -146,7 +146,7 @@ def write_scenario(
     rate_hz: float = 100.0,
     extra: str = "",
 ) -> tuple[Path, int, int]:
-    """Write a small scenario on a private block of free ports (no GCS stream).
+    """Write a small scenario on a private block of free ports (UDP vehicles, TCP Zenoh, no GCS stream).
 
     Parameters
     ----------
@@ -172,7 +172,7 @@ def write_scenario(
     (path, offboard_base, local_base)
         Vehicle i sends to ``offboard_base + i`` and listens on ``local_base + i``.
     """
-    base = free_port_block(2 * n + 2)
+    base = free_port_block(3 * n + 3, tcp=True)  # an agent run on it binds Zenoh's TCP ports too
     off, loc = base, base + n + 1
     path.write_text(f"""
 [scenario]
@@ -193,6 +193,7 @@ rate_hz = {rate_hz}
 [network]
 offboard_base_port = {off}
 local_base_port = {loc}
+zenoh_base_port = {base + 2 * n + 2}
 gcs_port = 0
 dialect = "{dialect}"
 {extra}
