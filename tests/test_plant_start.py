@@ -144,13 +144,13 @@ def v_over_wall(p: PlainClient) -> float:
 
 
 def _serve(clients: list[Client], echo: set[int], plain: dict[int, tuple], until, timeout: float = 60.0) -> dict:
-    """Serve several clients at once until ``until()``: the ``echo`` ones answer each ATTITUDE_QUATERNION
+    """Serve several clients at once until ``until(lpn)``: the ``echo`` ones answer each ATTITUDE_QUATERNION
     with its stamp (lockstep clients), the ``plain`` ones stream their velocity at 20 Hz with their own
     stamps. Returns every LOCAL_POSITION_NED received, per client."""
     socks = {c.m.port.fileno(): i for i, c in enumerate(clients)}
     lpn: dict[int, list] = {i: [] for i in range(len(clients))}
     deadline, next_plain = time.monotonic() + timeout, 0.0
-    while time.monotonic() < deadline and not until():
+    while time.monotonic() < deadline and not until(lpn):
         if time.monotonic() >= next_plain:
             for i, vel in plain.items():
                 clients[i].setpoint(1 + int(time.monotonic() * 1000) % 100_000, *vel)
@@ -163,13 +163,13 @@ def _serve(clients: list[Client], echo: set[int], plain: dict[int, tuple], until
                     clients[i].setpoint(m.time_boot_ms, 0.0, 0.0, 0.0)
                 elif m.get_type() == "LOCAL_POSITION_NED":
                     lpn[i].append(m)
-    assert until(), "condition not reached"
+    assert until(lpn), "condition not reached"
     return lpn
 
 
 def _for(seconds: float):
     end = time.monotonic() + seconds
-    return lambda: time.monotonic() >= end
+    return lambda _lpn: time.monotonic() >= end
 
 
 def test_lockstep_paced_client_does_not_freeze_the_swarm(tmp_path):
@@ -185,7 +185,8 @@ def test_lockstep_paced_client_does_not_freeze_the_swarm(tmp_path):
         PlainClient(clients[0], "px4").engage()
         PlainClient(clients[1], "px4").engage()
         east = {1: (0.0, 0.5, 0.0)}
-        lpn = _serve(clients, {0}, {**east, 2: (0.0, 0.0, 0.0)}, _for(2.5))
+        # until vehicle 1's simulated time passed 1.6 s (a loaded machine slows the plant, not the verdict)
+        lpn = _serve(clients, {0}, {**east, 2: (0.0, 0.0, 0.0)}, lambda got: any(m.time_boot_ms > 1600 for m in got[1][-1:]))
         ms = [m for m in lpn[1] if m.time_boot_ms > 500]
         a, b = ms[0], ms[-1]
         v_east = (b.y - a.y) / ((b.time_boot_ms - a.time_boot_ms) / 1000.0)
@@ -197,7 +198,8 @@ def test_lockstep_paced_client_does_not_freeze_the_swarm(tmp_path):
         clients[2].mav.command_long_send(3, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0)
         _serve(clients, {0}, {**east, 2: (0.0, 0.0, 0.0)}, _for(0.3))
         clients[2].mav.command_long_send(3, 1, SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
-        _serve(clients, {0, 2}, east, lambda: any(e["event"] == "end" for e in read_events(events)), timeout=30)
+        _serve(clients, {0, 2}, east, lambda _lpn: any(e["event"] == "end" for e in read_events(events)),
+               timeout=30)
     finally:
         for c in clients:
             c.close()
