@@ -53,6 +53,14 @@ class PlainClient:
                 if m is not None:
                     self.lpn.append(m)
 
+    def fly_until(self, stamp_ms: int, vel=(0.0, 0.0, 0.0), frame: int = mavlink.MAV_FRAME_LOCAL_NED,
+                  wall_s: float = 60.0) -> None:
+        """Stream ``vel`` until a LOCAL_POSITION_NED stamped after ``stamp_ms`` [ms of simulated time] came in:
+        waits on simulated time, not wall time (a loaded machine slows the plant, not the test's verdict)."""
+        deadline = time.monotonic() + wall_s
+        while not (self.lpn and self.lpn[-1].time_boot_ms > stamp_ms) and time.monotonic() < deadline:
+            self.fly(0.1, vel, frame)
+
     def engage(self) -> None:
         """PX4: setpoint stream, arm (retried while the booting autopilot refuses), OFFBOARD;
         ArduPilot: arm, GUIDED (each ACKed ACCEPTED at last)."""
@@ -98,8 +106,10 @@ def test_one_vehicle_moves_while_seven_idle(tmp_path, dialect, clock, present, f
         p = PlainClient(c, dialect)
         p.engage()
         idle_before = idle.recv(["LOCAL_POSITION_NED"])
-        start = max((m.time_boot_ms for m in p.lpn), default=0)
-        p.fly(2.0, (1.0, 0.0, 0.0), frame=frame)  # north (NED) or forward (body) at 1 m/s
+        c.drain()  # the backlog is old: the flight starts from the vehicle's current stamp
+        now = c.recv(["LOCAL_POSITION_NED"])
+        start = max([now.time_boot_ms] + [m.time_boot_ms for m in p.lpn])
+        p.fly_until(start + 1800, (1.0, 0.0, 0.0), frame=frame)  # north (NED) or forward (body) at 1 m/s
         v, span = p.velocity(start + 300)  # after the command took effect
         idle_after = idle.recv(["LOCAL_POSITION_NED"], cond=lambda m: m.time_boot_ms > start + 1000)
         c.recv(["STATUSTEXT"], timeout=0.5)
@@ -134,13 +144,13 @@ def v_over_wall(p: PlainClient) -> float:
 
 
 def _serve(clients: list[Client], echo: set[int], plain: dict[int, tuple], until, timeout: float = 60.0) -> dict:
-    """Serve several clients at once until ``until()``: the ``echo`` ones answer each ATTITUDE_QUATERNION
+    """Serve several clients at once until ``until(lpn)``: the ``echo`` ones answer each ATTITUDE_QUATERNION
     with its stamp (lockstep clients), the ``plain`` ones stream their velocity at 20 Hz with their own
     stamps. Returns every LOCAL_POSITION_NED received, per client."""
     socks = {c.m.port.fileno(): i for i, c in enumerate(clients)}
     lpn: dict[int, list] = {i: [] for i in range(len(clients))}
     deadline, next_plain = time.monotonic() + timeout, 0.0
-    while time.monotonic() < deadline and not until():
+    while time.monotonic() < deadline and not until(lpn):
         if time.monotonic() >= next_plain:
             for i, vel in plain.items():
                 clients[i].setpoint(1 + int(time.monotonic() * 1000) % 100_000, *vel)
@@ -153,13 +163,13 @@ def _serve(clients: list[Client], echo: set[int], plain: dict[int, tuple], until
                     clients[i].setpoint(m.time_boot_ms, 0.0, 0.0, 0.0)
                 elif m.get_type() == "LOCAL_POSITION_NED":
                     lpn[i].append(m)
-    assert until(), "condition not reached"
+    assert until(lpn), "condition not reached"
     return lpn
 
 
 def _for(seconds: float):
     end = time.monotonic() + seconds
-    return lambda: time.monotonic() >= end
+    return lambda _lpn: time.monotonic() >= end
 
 
 def test_lockstep_paced_client_does_not_freeze_the_swarm(tmp_path):
@@ -175,7 +185,8 @@ def test_lockstep_paced_client_does_not_freeze_the_swarm(tmp_path):
         PlainClient(clients[0], "px4").engage()
         PlainClient(clients[1], "px4").engage()
         east = {1: (0.0, 0.5, 0.0)}
-        lpn = _serve(clients, {0}, {**east, 2: (0.0, 0.0, 0.0)}, _for(2.5))
+        # until vehicle 1's simulated time passed 1.6 s (a loaded machine slows the plant, not the verdict)
+        lpn = _serve(clients, {0}, {**east, 2: (0.0, 0.0, 0.0)}, lambda got: any(m.time_boot_ms > 1600 for m in got[1][-1:]))
         ms = [m for m in lpn[1] if m.time_boot_ms > 500]
         a, b = ms[0], ms[-1]
         v_east = (b.y - a.y) / ((b.time_boot_ms - a.time_boot_ms) / 1000.0)
@@ -187,7 +198,8 @@ def test_lockstep_paced_client_does_not_freeze_the_swarm(tmp_path):
         clients[2].mav.command_long_send(3, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0)
         _serve(clients, {0}, {**east, 2: (0.0, 0.0, 0.0)}, _for(0.3))
         clients[2].mav.command_long_send(3, 1, SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
-        _serve(clients, {0, 2}, east, lambda: any(e["event"] == "end" for e in read_events(events)), timeout=30)
+        _serve(clients, {0, 2}, east, lambda _lpn: any(e["event"] == "end" for e in read_events(events)),
+               timeout=30)
     finally:
         for c in clients:
             c.close()
