@@ -60,6 +60,9 @@ from loadshare.bridge.signing import sign_connection
 
 __all__ = ["AgentOptions", "Agent", "neighbour_mode"]
 
+UNREAD_STREAMS = (mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
+                  mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+"""Streams an autopilot sends by default that the agent does not read: stopped at connection."""
 STREAM_PERIOD_S = 0.05  # lifecycle setpoint stream: 20 Hz (PX4 needs >= 2 Hz, we promise >= 10)
 CLIMB_SPEED_MPS = 1.0
 KEEPALIVE_S = 0.25  # real time only: re-send the last setpoint when telemetry pauses this long
@@ -68,6 +71,7 @@ SERVICE_IDLE_S = 0.02  # lifecycle update period without traffic, before control
 SERVICE_ACTIVE_S = 0.05  # ... and once the control loop owns the setpoints
 CONNECT_PROGRESS_S = 5.0  # a "waiting for HEARTBEAT" line this often
 POLL_S = 0.005  # links without a descriptor (rare serial setups) are read this often
+LINK_LOST_S = 2.5  # no HEARTBEAT this long [s wall] (PX4, ArduPilot and the plant send 1 Hz): vehicle_link_lost
 
 
 def neighbour_mode(lockstep: bool, realtime_wait: float) -> str:
@@ -154,6 +158,10 @@ class Agent:
         self._zenoh_config = zenoh_config
         self.ctrl = AgentController(sc, agent_id)
         self.neighbours = self.ctrl.neighbours
+        # the grasp's home point for the limit-aware workspace: the start position r_i(0) [m, body] and the
+        # payload point it is measured from [m, paper world] (a manipulator's joint state in a real AM)
+        self._grasp_home = sc.initial_positions()[self.id] if sc.control.workspace_radius_m > 0.0 else None
+        self._payload_world = ned_to_paper_world(np.asarray(sc.payload.position_ned_m, dtype=float))
         self.state = "new"
         """'new', 'connecting', 'rates', 'ready_wait', 'flying' or 'done'."""
         self.deadline = math.inf
@@ -190,7 +198,10 @@ class Agent:
         self._first_stamp: int | None = None
         self._z_start: float | None = None
         self._degraded = False
+        self._link_lost_since: float | None = None  # wall time of the last HEARTBEAT before a vehicle_link_lost
+        self._neighbour_lost_since: dict[int, float] = {}  # neighbour -> when its liveliness token went away
         self._last_v = np.zeros(3)
+        self._setpoint_max = [0.0, 0.0, 0.0]
         self._last_send = 0.0
         self._hot_s = 0.0
         self._hot_max_s = 0.0
@@ -267,6 +278,8 @@ class Agent:
 
     def on_bus(self, now: float) -> None:
         """The neighbour bus took something in (a neighbour's state or liveliness)."""
+        if self.bus.alive_changes:
+            self._neighbour_liveliness()
         if self.state == "flying" and self._wait is not None:
             sample, pend, deadline = self._wait
             left = self.bus.still_pending(pend, sample.stamp)
@@ -372,8 +385,11 @@ class Agent:
                        # ATTITUDE (Euler) duplicates ATTITUDE_QUATERNION: stopping it saves a third
                        # of the vehicle's per-step sends (None = stop, interval -1)
                        (mavlink.MAVLINK_MSG_ID_ATTITUDE, None)]
-        if self._global:
-            self._rates.append((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, rate))
+        # the position source streams at the control rate, the other one is stopped; so are the streams
+        # the agent never reads (its link's view: bridge/mavlink_link.py), which the autopilot's offboard
+        # link sends by default (PX4 onboard: GLOBAL_POSITION_INT 50 Hz, GPS_RAW_INT, SYS_STATUS, …)
+        self._rates.append((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, rate if self._global else None))
+        self._rates += [(m, None) for m in UNREAD_STREAMS]
         self.state = "rates"
         self._rates_step(now)
 
@@ -447,10 +463,29 @@ class Agent:
             out.append((sev, text))
         return out
 
+    def _neighbour_liveliness(self) -> None:
+        """``neighbour_lost`` / ``neighbour_back`` when a neighbour's liveliness token goes away / comes back
+        (its process ended, or the Zenoh path to it broke: router restart, cut link)."""
+        for j, visible, at in self.bus.take_alive_changes():
+            if not visible:
+                self._neighbour_lost_since[j] = at
+                self.log.warning("neighbour_lost", neighbour=j, cause="liveliness token gone")
+            elif j in self._neighbour_lost_since:
+                self.log.event("neighbour_back", neighbour=j,
+                               lost_for_s=round(at - self._neighbour_lost_since.pop(j), 3))
+
     def _vehicle_silent(self, now: float) -> bool:
         """Heartbeat checks; True when the agent finished because the vehicle went silent."""
         silent = now - self.link.view.heartbeat_wall
         leaving = self.lc.stopping
+        if self._link_lost_since is None and silent > LINK_LOST_S and not leaving:
+            self._link_lost_since = self.link.view.heartbeat_wall
+            self.log.warning("vehicle_link_lost", silent_s=round(silent, 2), url=self.opts.url,
+                             gives_up_after_s=self.opts.heartbeat_timeout_s)
+        elif self._link_lost_since is not None and silent <= LINK_LOST_S:
+            self.log.event("vehicle_link_back", lost_for_s=round(self.link.view.heartbeat_wall - self._link_lost_since, 3),
+                           url=self.opts.url)
+            self._link_lost_since = None
         if leaving and silent > VEHICLE_GONE_S:
             self.log.warning("vehicle_gone", seconds=round(silent, 1), phase=self.lc.phase)
             self._end(0)  # e.g. the plant ended the scenario and exited: nothing left to command
@@ -673,7 +708,10 @@ class Agent:
         t0 = time.perf_counter()
         stamp = sample.stamp
         rel = self._neighbour_edges(sample, timed_out) if self.neighbours else {}
-        u = self.ctrl.step(Observation(t=stamp / 1000.0, q=sample.q, omega=sample.omega, rel=rel))
+        grasp = None
+        if self._grasp_home is not None and sample.pos is not None:
+            grasp = (ned_to_paper_world(sample.pos) - self._payload_world) @ sample.R - self._grasp_home
+        u = self.ctrl.step(Observation(t=stamp / 1000.0, q=sample.q, omega=sample.omega, rel=rel, grasp_offset=grasp))
         v_ned = C_FLIP @ (sample.R @ u)
         stop_at = self.opts.stop_setpoints_at_s
         if stop_at is not None and stamp / 1000.0 >= stop_at - 1e-9:
@@ -683,6 +721,8 @@ class Agent:
             self.counters["setpoints_withheld"] += 1
             return
         self.link.send_velocity(stamp, v_ned)
+        sp = self._setpoint_max  # largest horizontal speed, climb and descent rate sent [m/s, NED]
+        sp[0], sp[1], sp[2] = max(sp[0], math.hypot(v_ned[0], v_ned[1])), max(sp[1], -v_ned[2]), max(sp[2], v_ned[2])
         self._answered = stamp
         self._last_v = v_ned
         self._last_send = time.monotonic()
@@ -740,7 +780,11 @@ class Agent:
             hot_path_max_us=round(1e6 * self._hot_max_s, 1),
             **{f"link_{k}": v for k, v in link.counters.items()},
             **{f"bus_{k}": v for k, v in bus.counters.items() if v},
+            bus_edges=bus.edges,
             **self._fault_counters(),
+            setpoint_max_horizontal_mps=self._setpoint_max[0], setpoint_max_up_mps=self._setpoint_max[1],
+            setpoint_max_down_mps=self._setpoint_max[2],
+            **(self.ctrl.counters.as_fields(self.sc.control_period_s) if self.ctrl.limit_aware else {}),
         )
 
     def _fault_counters(self) -> dict:

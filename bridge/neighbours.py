@@ -432,6 +432,11 @@ class NeighbourBus:
         self._history: dict[int, collections.deque] = {j: collections.deque(maxlen=_HISTORY) for j in self.neighbours}
         self._edge_fresh: dict[int, bool | None] = dict.fromkeys(self.neighbours)
         self._alive: set[int] = set()
+        self.alive_changes: list[tuple[int, bool, float]] = []
+        """Liveliness transitions (neighbour, visible, ``time.monotonic()``) not yet taken by the consumer
+        (:meth:`take_alive_changes`); only changes are queued, so it stays as short as the changes."""
+        self._sent_to: dict[int, int] = dict.fromkeys(self.neighbours, 0)
+        self._received_from: dict[int, int] = dict.fromkeys(self.neighbours, 0)
         self._session: zenoh.Session | None = None
         self._publisher = None
         self._entities: list = []
@@ -551,16 +556,27 @@ class NeighbourBus:
         self._last_seq[aid] = st.seq
         self._history[aid].append(st)
         counters["received"] += 1
+        self._received_from[aid] += 1
         if self.receipts is not None:
             self.receipts[aid].append([st.time_boot_ms, t])
         self._touch()
 
     def _on_alive(self, j: int, put: bool, _unused) -> None:
+        if put == (j in self._alive):
+            return
         if put:
             self._alive.add(j)
         else:
             self._alive.discard(j)
+        self.alive_changes.append((j, put, time.monotonic()))
+        del self.alive_changes[:-len(self.neighbours) * 4]  # a consumer that never takes them keeps the latest only
         self._touch()
+
+    def take_alive_changes(self) -> list[tuple[int, bool, float]]:
+        """Liveliness transitions since the last call: (neighbour, visible now, ``time.monotonic()`` of the change)."""
+        self._sync()
+        out, self.alive_changes = self.alive_changes, []
+        return out
 
     def _sync(self) -> None:
         """Apply what the callbacks queued so far (any bus of the inbox)."""
@@ -600,6 +616,9 @@ class NeighbourBus:
             raise RuntimeError("NeighbourBus is not open")
         self._publisher.put(payload)
         self._counters["published"] += 1
+        sent = self._sent_to
+        for j in self._alive:  # a neighbour whose token is visible has its subscriber declared
+            sent[j] += 1
 
     def ready(self) -> bool:
         """True when every neighbour's liveliness token is visible (its subscribers exist)."""
@@ -738,6 +757,16 @@ class NeighbourBus:
                                          self.agent_id, j, age, self._staleness_ms)
                 self._edge_fresh[j] = False
         return out
+
+    @property
+    def edges(self) -> dict[str, dict[str, int]]:
+        """Per-neighbour message counts (fixed size): ``sent_while_alive`` — this bus's publishes
+        while neighbour j's liveliness token was visible (j's subscriber on this key exists, so j
+        should receive them); ``received_from`` — j's messages this bus accepted. The sender's
+        ``sent_while_alive[i]`` against the receiver's ``received_from[j]`` is what the edge j → i
+        lost (``loadshare run``'s ``soak`` summary)."""
+        return {"sent_while_alive": {str(j): n for j, n in self._sent_to.items()},
+                "received_from": {str(j): n for j, n in self._received_from.items()}}
 
     @property
     def counters(self) -> dict[str, int]:

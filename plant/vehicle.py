@@ -24,14 +24,19 @@ failsafes (COM_OF_LOSS_T, GUID_TIMEOUT) always run on ``t`` as before.
 
 Where the vehicle is: ``start = 'air'`` (the paper's setting) starts in the air (IN_AIR);
 ``'ground'`` starts landed at height 0. The server reports the height each step
-(:meth:`Vehicle.set_altitude`) and applies :meth:`Vehicle.u_applied`: 0 unless the
-vehicle may move — the client's setpoint when armed in OFFBOARD/GUIDED in the air, the
-dialect's own climb in a takeoff, the descent in a landing, never below the ground.
+(:meth:`Vehicle.set_altitude`) and integrates :meth:`Vehicle.flown` over each control period.
+:meth:`Vehicle.u_applied` is what the autopilot is asked to fly: 0 unless the vehicle may
+move — the client's setpoint when armed in OFFBOARD/GUIDED in the air, the dialect's own climb
+in a takeoff, the descent in a landing, never below the ground. With ``response = 'ideal'``
+(the paper) the vehicle flies exactly that; with ``'autopilot'`` the client's setpoint goes
+through the dialect's motion model (``plant/motion.py``: velocity loop, limits, airframe), whose
+firmware parameters are in the vehicle's parameter list (PARAM_SET changes them in flight).
 See docs/plant.md for the behaviour table.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import Counter, deque
 
@@ -40,10 +45,11 @@ import numpy as np
 from loadshare.bridge.autopilots import mode_name
 from loadshare.bridge.frames import C_FLIP, paper_quat_to_mavlink, rotate, rotate_inverse, yaw_from_quat
 from loadshare.bridge.mav import FORCE_ARM_MAGIC, MAV_COMP_ID_AUTOPILOT, mavlink
-from loadshare.bridge.scenario import PLANT_STARTS
+from loadshare.bridge.scenario import PLANT_STARTS, VEHICLE_RESPONSES
 from loadshare.plant import telemetry
 from loadshare.plant.ardupilot import ArduPilot
-from loadshare.plant.dialect import ACCEPTED, DENIED, UNSUPPORTED, BootProfile, Dialect, Frames, Reply
+from loadshare.plant.dialect import ACCEPTED, DENIED, UNSUPPORTED, BootProfile, Dialect, Frames, Param, Reply
+from loadshare.plant.motion import make_motion, param_names
 from loadshare.plant.px4 import Px4
 
 __all__ = [
@@ -55,8 +61,11 @@ __all__ = [
     "make_dialect",
 ]
 
-#: Every autopilot the plant imitates, by scenario name (a third one: its module + one entry here).
+#: Every autopilot the plant imitates, by scenario name (a third one: its module + one entry here
+#: and its motion model in plant/motion.py).
 DIALECTS: dict[str, type[Dialect]] = {d.name: d for d in (Px4, ArduPilot)}
+
+_MOTION_NAMES = {d: frozenset(param_names(d)) for d in DIALECTS}
 
 _TOUCH_M = 0.02
 """At or below this height [m] the vehicle touches the ground."""
@@ -245,6 +254,10 @@ class Vehicle:
         Where the vehicle is at power-on.
     payload : bool
         The AMs carry a shared payload (LAND / RTL refused).
+    response : {'ideal', 'autopilot'}
+        How the vehicle flies its velocity setpoint (module docstring).
+    motion_params : dict, optional
+        Firmware parameters of the motion model set at power-on (name -> value, firmware units).
     """
 
     def __init__(
@@ -258,9 +271,13 @@ class Vehicle:
         boot: BootProfile | None = None,
         start: str = "air",
         payload: bool = True,
+        response: str = "ideal",
+        motion_params: dict[str, float] | None = None,
     ):
         if start not in PLANT_STARTS:
             raise ValueError(f"unknown start {start!r} (known: {', '.join(PLANT_STARTS)})")
+        if response not in VEHICLE_RESPONSES:
+            raise ValueError(f"unknown response {response!r} (known: {', '.join(VEHICLE_RESPONSES)})")
         self.index = index
         self.sysid = index + 1
         self.ap = make_dialect(dialect, boot=boot, payload=payload)
@@ -273,14 +290,37 @@ class Vehicle:
         self.speed_limit = float(speed_limit_mps)
         self._log = log or (lambda event, **kw: None)
         self.counters: Counter[str] = Counter()
-        self.schedule = MessageSchedule(telemetry.DEFAULT_RATES_HZ)
-        self.requested: list[int] = []
-        """One-shot messages to send (MAV_CMD_REQUEST_MESSAGE), drained by the caller."""
+        self.schedules: dict[telemetry.Link, MessageSchedule] = {
+            link: MessageSchedule(self.ap.stream_rates_hz.get(link, {})) for link in telemetry.Link}
+        """Each link's streams (SET_MESSAGE_INTERVAL / REQUEST_DATA_STREAM act on the link they came in on)."""
+        self.requested: list[tuple[telemetry.Link, int]] = []
+        """One-shot messages to send (MAV_CMD_REQUEST_MESSAGE): (link, message id), drained by the caller."""
+        self._rx_link = telemetry.Link.OFFBOARD  # the link of the message being handled
         self._init_protocol_state()
         self._init_flight_state(start)
-        plist = self.ap.params(self.sysid)
+        self.response = response
+        self._motion = make_motion(self.dialect, motion_params)
+        """The dialect's motion model; it flies the setpoints only with response 'autopilot'
+        (with 'ideal' it holds the parameters and checks PARAM_SET values)."""
+        self.motion = self._motion if response == "autopilot" else None
+        """The motion model that flies this vehicle's setpoints, None with the ideal response."""
+        plist = self.ap.params(self.sysid) + self._motion_param_list()
         self.params = {p.name: p for p in plist}
         self._param_order = [p.name for p in plist]
+
+    def _motion_param_list(self) -> list[Param]:
+        """The motion model's firmware parameters as entries of the parameter list (acted on only
+        with the autopilot response; with 'ideal' stored and echoed like the firmware's)."""
+        out = []
+        for f in dataclasses.fields(self._motion.params):
+            value = getattr(self._motion.params, f.name)
+            lo, hi = f.metadata["range"]
+            if f.metadata["wire"] == "int16":
+                out.append(Param(f.name, value, "int", lo, hi, honoured=self.motion is not None,
+                                 int_type=mavlink.MAV_PARAM_TYPE_INT16))
+            else:
+                out.append(Param(f.name, value, "real", lo, hi, honoured=self.motion is not None))
+        return out
 
     def _init_protocol_state(self) -> None:
         self.armed = False
@@ -443,6 +483,39 @@ class Vehicle:
                 w[2] = 0.0
                 u = rotate_inverse(q_ib, w)
         return u
+
+    def flown(self, q_ib: np.ndarray, period_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """What the vehicle flies over the next ``period_s`` [s]: (mean, end) velocity [m/s, body FLU].
+
+        The mean over the period gives the displacement; the end velocity is the vehicle's
+        velocity at the next sample (what its telemetry reports then). Ideal response: both
+        :meth:`u_applied`. Autopilot response: the client's setpoint (:meth:`u_applied` in world
+        NED) through the motion model, which then advances by ``period_s``; the autopilot's own
+        climbs, descents and holds (takeoff, landing, on the ground) are flown as the dialect
+        shapes them and the model restarts from them; a disarmed vehicle's model is at rest.
+        Never below the ground.
+        """
+        u = self.u_applied(q_ib)
+        m = self.motion
+        if m is None:
+            return u, u
+        if not self.armed:
+            m.reset()
+            return u, u
+        if self._vertical_override(q_ib) is not None:
+            m.reset(C_FLIP @ rotate(q_ib, u))
+            return u, u
+        v_ned = m.step(C_FLIP @ rotate(q_ib, u), period_s)
+        if self.altitude_m is not None and self.altitude_m <= 0.0 and v_ned[2] > 0.0:
+            v_ned[2] = 0.0
+            m.state.vel[2] = min(m.state.vel[2], 0.0)
+        return rotate_inverse(q_ib, C_FLIP @ v_ned), rotate_inverse(q_ib, C_FLIP @ m.state.vel)
+
+    def moving(self, q_ib: np.ndarray) -> bool:
+        """The vehicle moves or is asked to (a model still braking counts)."""
+        if np.any(self.u_applied(q_ib)):
+            return True
+        return self.motion is not None and self.armed and bool(np.any(self.motion.state.vel))
 
     def _vertical_override(self, q_ib: np.ndarray) -> float | None:
         """Up velocity [m/s] the autopilot flies by itself now, None when the client's u applies."""
@@ -661,8 +734,9 @@ class Vehicle:
             return False
         return True
 
-    def handle(self, msg, t: float, wall: float, q_ib: np.ndarray) -> list:
-        """Process one decoded message; return the messages to send.
+    def handle(self, msg, t: float, wall: float, q_ib: np.ndarray,
+               link: telemetry.Link = telemetry.Link.OFFBOARD) -> list:
+        """Process one decoded message; return the messages to send (on ``link``, the one it came in on).
 
         Parameters
         ----------
@@ -674,9 +748,12 @@ class Vehicle:
             Monotonic wall clock [s].
         q_ib : array_like, shape (4,)
             Payload attitude q_IB (body FLU → world NWU) now (setpoint conversion).
+        link : Link
+            The link the message came in on (its stream requests act on that link's schedule).
         """
         mtype = msg.get_type()
         out: list = []
+        self._rx_link = link
         self._advance(t, wall)
         if mtype == "BAD_DATA":
             self.counters["bad_data"] += 1
@@ -807,29 +884,48 @@ class Vehicle:
         return Reply(self._stream_command(cmd, p, post))
 
     def _stream_command(self, cmd: int, p: list[float], post: list) -> int:
-        """Message intervals and requests (the same for every dialect)."""
+        """Message intervals and requests (the same for every dialect), on the link the command came in on."""
         mid = _num(p[0], -1.0)
+        schedule = self.schedules[self._rx_link]
         if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-            if mid not in telemetry.DEFAULT_RATES_HZ:
+            if mid not in telemetry.STREAMABLE:
                 return DENIED
-            ok = self.schedule.set_interval(int(mid), _num(p[1], math.nan), self._sched_now)
+            ok = schedule.set_interval(int(mid), _num(p[1], math.nan), self._sched_now)
             return ACCEPTED if ok else DENIED
         if cmd == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:  # MESSAGE_INTERVAL after the ack
-            if mid not in telemetry.DEFAULT_RATES_HZ:
+            if mid not in telemetry.STREAMABLE:
                 return DENIED
-            period = self.schedule.interval[int(mid)]
+            period = schedule.interval.get(int(mid))
             us = -1 if period is None else int(round(period * 1e6))
             post.append(self.mav.message_interval_encode(int(mid), us))
             return ACCEPTED
         if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
-            if mid not in telemetry.DEFAULT_RATES_HZ and mid not in telemetry.ONE_SHOT:
+            if mid not in telemetry.STREAMABLE and mid not in telemetry.ONE_SHOT:
                 return DENIED
-            self.requested.append(int(mid))
+            self.requested.append((self._rx_link, int(mid)))
             return ACCEPTED
         if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            self.requested.append(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+            self.requested.append((self._rx_link, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
             return ACCEPTED
         return UNSUPPORTED
+
+    def _on_request_data_stream(self, msg, q_ib, out: list) -> None:
+        """REQUEST_DATA_STREAM (ArduPilot): a stream group's rate on this link; start_stop 0 stops it,
+        MAV_DATA_STREAM_ALL sets every group. An autopilot without groups (PX4) ignores it."""
+        groups = self.ap.data_streams
+        if groups is None:
+            self.counters["ignored_msg"] += 1
+            return
+        if msg.start_stop not in (0, 1):
+            self.counters["data_stream_rejected"] += 1
+            return
+        sid = int(msg.req_stream_id)
+        chosen = groups.values() if sid == mavlink.MAV_DATA_STREAM_ALL else [groups.get(sid, ())]
+        rate = float(msg.req_message_rate) if msg.start_stop == 1 else 0.0
+        schedule = self.schedules[self._rx_link]
+        for ids in chosen:
+            for mid in ids:
+                schedule.set_interval(mid, 1e6 / rate if rate > 0 else -1, self._sched_now)
 
     # ---- parameters
 
@@ -853,13 +949,27 @@ class Vehicle:
             out.append(self._param_value(k))
             return
         value = self.ap.decode_int(msg.param_value) if prm.kind == "int" else float(msg.param_value)
-        if not math.isfinite(value) or not prm.lo <= value <= prm.hi:
+        if not math.isfinite(value) or not prm.lo <= value <= prm.hi or not self._motion_accepts(name, value):
             self._reject("param_invalid", out, f"Param {name}: {value:g} out of range", self._wall)
             out.append(self._param_value(k))
             return
         prm.value = value
         self._log("param", vehicle=self.index, name=name, value=value)
         out.append(self._param_value(k))
+
+    def _motion_accepts(self, name: str, value: float) -> bool:
+        """A motion parameter's new value is one the model can fly (then it is set); other names: True."""
+        if name not in self._motion_names:
+            return True
+        try:
+            self._motion.with_param(name, value)
+        except ValueError:
+            return False
+        return True
+
+    @property
+    def _motion_names(self) -> frozenset[str]:
+        return _MOTION_NAMES[self.dialect]
 
     _HANDLERS = {
         "SET_POSITION_TARGET_LOCAL_NED": _on_setpoint,
@@ -870,6 +980,7 @@ class Vehicle:
         "PARAM_REQUEST_READ": _on_param_request_read,
         "PARAM_SET": _on_param_set,
         "MISSION_REQUEST_LIST": _on_mission_request_list,
+        "REQUEST_DATA_STREAM": _on_request_data_stream,
         "TIMESYNC": _on_timesync,
         "PING": _on_ping,
     }

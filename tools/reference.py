@@ -5,7 +5,9 @@ run must match it to float32 precision): at each control sample t_k = k·Ts
 
 1. every agent observes the truth (q, ω, and r_j − r_i of its graph neighbours);
 2. each computes u_i (:class:`~loadshare.agents.control.AgentController`);
-3. the plant integrates ``substeps`` RK4 steps with u held (zero-order hold).
+3. the plant integrates ``substeps`` RK4 steps with u held (zero-order hold): with
+   ``plant.vehicle_response = 'autopilot'`` each AM flies what its dialect's motion model makes
+   of the setpoint v_NED = C_FLIP R(q) u_i (plant/motion.py), exactly as the plant's vehicles do.
 
 The sample at t_k is recorded before u_k is applied.
 """
@@ -17,17 +19,25 @@ from pathlib import Path
 import numpy as np
 
 from loadshare.agents.control import AgentController, Observation
+from loadshare.bridge.frames import C_FLIP, rotate, rotate_inverse
 from loadshare.bridge.records import Trajectory, TruthRecorder
 from loadshare.bridge.scenario import Scenario
 from loadshare.plant.dynamics import Plant
+from loadshare.plant.motion import make_motion, scenario_params
 
 __all__ = ["run_reference", "observations"]
 
 
-def observations(controllers: list[AgentController], t: float, q: np.ndarray, omega: np.ndarray, r: np.ndarray) -> list[Observation]:
-    """The exact (noise-free, float64) observation of every agent at one sample."""
+def observations(controllers: list[AgentController], t: float, q: np.ndarray, omega: np.ndarray, r: np.ndarray,
+                 r0: np.ndarray | None = None) -> list[Observation]:
+    """The exact (noise-free, float64) observation of every agent at one sample.
+
+    ``r0``: the start positions (home points of the grasps); given, each observation carries its
+    grasp offset r_i − r_i(0) for the limit-aware law's workspace.
+    """
     return [
-        Observation(t=t, q=q, omega=omega, rel={j: r[j] - r[c.agent] for j in c.neighbours})
+        Observation(t=t, q=q, omega=omega, rel={j: r[j] - r[c.agent] for j in c.neighbours},
+                    grasp_offset=None if r0 is None else r[c.agent] - r0[c.agent])
         for c in controllers
     ]
 
@@ -49,6 +59,10 @@ def run_reference(sc: Scenario, truth_path: str | Path | None = None) -> Traject
     """
     plant = Plant.from_scenario(sc)
     controllers = [AgentController(sc, i) for i in range(sc.n)]
+    motions = None
+    if sc.plant.vehicle_response == "autopilot":
+        over = scenario_params(sc)
+        motions = [make_motion(sc.network.dialect, over) for _ in range(sc.n)]
     steps, sub = sc.steps, sc.substeps
     T = steps + 1
     ts = np.empty(T)
@@ -59,6 +73,7 @@ def run_reference(sc: Scenario, truth_path: str | Path | None = None) -> Traject
     rec = TruthRecorder(truth_path, sc.n, flush_every=200) if truth_path else None
     try:
         u = np.zeros((sc.n, 3))
+        r0 = plant.state.r.copy() if sc.control.workspace_radius_m > 0.0 else None
         for k in range(T):
             s = plant.state
             t = k * sc.control_period_s
@@ -67,9 +82,16 @@ def run_reference(sc: Scenario, truth_path: str | Path | None = None) -> Traject
                 rec.write(t, s.q, s.omega, s.r, s.v)
             if k == steps:
                 break
-            for i, obs in enumerate(observations(controllers, t, s.q, s.omega, s.r)):
+            for i, obs in enumerate(observations(controllers, t, s.q, s.omega, s.r, r0)):
                 u[i] = controllers[i].step(obs)
-            plant.advance(u, sub)
+            if motions is None:
+                plant.advance(u, sub)
+            else:
+                q = s.q.copy()
+                mean = np.array([rotate_inverse(q, C_FLIP @ m.step(C_FLIP @ rotate(q, ui), sc.control_period_s))
+                                 for m, ui in zip(motions, u, strict=True)])
+                end = np.array([rotate_inverse(q, C_FLIP @ m.state.vel) for m in motions])
+                plant.advance(mean, sub, v_end=end)
     finally:
         if rec:
             rec.close()

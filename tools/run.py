@@ -10,7 +10,8 @@ then writes into ``--out DIR``:
 
 * ``summary.json`` — the reference run's metric keys plus ``mode``, ``wall_s``,
   ``realtime_factor``, ``startup_s``, ``vehicles`` (per-vehicle setpoint counts and losses),
-  ``agents`` (each agent's summary counters), ``agent_hosts`` / ``agents_per_host`` /
+  ``agents`` (each agent's summary counters), ``limits`` (per AM: time at the speed caps and the
+  workspace limit, flown and commanded; tools/limits.py), ``agent_hosts`` / ``agents_per_host`` /
   ``agent_host_ids`` / ``cpu_pinning`` (the layout that ran), ``deviation_from_reference`` and
   ``reference_metrics`` (the in-process reference of the same scenario, computed in the
   same invocation), ``interrupted``; ``deadlines`` (missed deadlines per vehicle, start-up —
@@ -59,11 +60,13 @@ from loadshare.bridge.records import Trajectory, load_truth
 from loadshare.bridge.scenario import Scenario, add_override_arguments, scenario_from_args
 from loadshare.bridge.signing import SigningKeyError, key_for
 from loadshare.tools.faults import FaultDirector
+from loadshare.tools.limits import limit_usage
 from loadshare.tools.metrics import attitude_errors, deviation, edge_errors, fidelity, summarize
 from loadshare.tools.plots import render_all
 from loadshare.tools.reference import run_reference
 from loadshare.tools.reference_cli import write_summary
 from loadshare.tools.report import metrics_table, save_scenario, write_report
+from loadshare.tools.soak import MemorySampler, report_lines, soak_summary
 from loadshare.tools.stalls import TIMER_PERIOD_S, window_summary
 
 __all__ = ["add_arguments", "run", "Swarm", "default_agent_hosts", "plan_agent_hosts", "vehicle_counters",
@@ -349,6 +352,8 @@ class Swarm:
         self.probe: subprocess.Popen | None = None
         """Real time: the machine-stall probe beside the swarm (tools/stalls.py), recording to :attr:`probe_path`."""
         self.probe_path = out / "stall_probe.npy"
+        self.memory = MemorySampler()
+        """Resident memory of every process over time (tools/soak.py, summary.json ``soak``)."""
 
     def _overrides(self) -> list[str]:
         a = self.args
@@ -621,6 +626,7 @@ def _follow(swarm: Swarm, tail: TruthTail, progress: Progress, args: argparse.Na
                         "plant log tail:\n" + (swarm.plant.tail() if swarm.plant else ""))
             progress.show(f"[{now - t_start:5.1f} s] waiting for {sc.n} vehicles to become active ({len(swarm.active)} active) …")
         tail.poll()
+        _sample_memory(swarm, now)
         st = tail.status()
         swarm.director.poll(None if st is None or swarm.gate_wall is None else st[0])
         if st is not None and swarm.gate_wall is not None:
@@ -701,6 +707,7 @@ def _report(sc: Scenario, out: Path, swarm: Swarm, args: argparse.Namespace, wal
         **swarm.layout(),
         "exit_codes": {c.name: c.proc.returncode for c in swarm.children},
     }
+    extra["limits"] = limit_usage(tr, sc, extra["agents"])
     if swarm.director.active:
         extra["faults"] = swarm.director.summary(tr, sc, swarm.plant_events("mode"))
     extra.update(deadline_figures(out / "plant_stats.json", swarm.probe_path if swarm.probe is not None else None))
@@ -712,7 +719,27 @@ def _report(sc: Scenario, out: Path, swarm: Swarm, args: argparse.Namespace, wal
         extra["reference_metrics"] = ref_metrics
         if not args.lockstep:
             extra["realtime_fidelity"] = fidelity(summarize(tr, sc), ref_metrics, tr, ref, sc)
+    extra["soak"] = _soak(swarm, out, len(tr.t), extra["vehicles"], t0=swarm.gate_wall)
     summary = write_summary(out, sc, tr, extra)
     render_all(tr, sc, out)
     write_report(out, summary, ref_metrics)
+    with open(out / "report.md", "a", encoding="utf-8") as f:
+        f.write("\n".join(report_lines(extra["soak"])) + "\n")
     return summary
+
+
+def _sample_memory(swarm: Swarm, now: float) -> None:
+    """Sample the resident memory of this process and of every running child (tools/soak.py)."""
+    procs = {"run": os.getpid()}
+    procs.update({c.name: c.proc.pid for c in swarm.children if c.proc.poll() is None})
+    swarm.memory.poll(procs, now)
+
+
+def _soak(swarm: Swarm, out: Path, truth_rows: int, vehicles: dict, t0: float | None) -> dict[str, Any]:
+    """summary.json ``soak``: memory over time, truth rows, setpoints and neighbour messages sent vs received."""
+    try:
+        stats = json.loads((out / "plant_stats.json").read_text())
+    except (OSError, ValueError):
+        stats = None
+    t0 = t0 if t0 is not None else min((s[0][0] for s in swarm.memory.series.values() if s), default=0.0)
+    return soak_summary(swarm.memory, t0, truth_rows, stats, vehicles, swarm.agent_events("summary"))

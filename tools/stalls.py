@@ -25,20 +25,25 @@ import numpy as np
 
 from loadshare.plant.stats import percentiles
 
-__all__ = ["TIMER_PERIOD_S", "LATE_MS", "lateness_summary", "lateness_text", "timer_lateness_ms", "probe",
+__all__ = ["TIMER_PERIOD_S", "LATE_MS", "STALL_KEEP_MS", "lateness_summary", "lateness_text", "timer_lateness_ms", "probe",
            "window_summary", "main"]
 
 TIMER_PERIOD_S = 0.01
 """Period of the probe [s]: the 100 Hz control period of the paper scenarios."""
 LATE_MS = (2.0, 5.0, 10.0)
 """Lateness thresholds [ms] counted by :func:`lateness_summary`."""
+STALL_KEEP_MS = 1.0
+"""Wake-ups later than this [ms] are kept one by one (``stalls_ms``): the rules count those later than a row's slack."""
 
 
 def lateness_summary(late_ms) -> dict[str, Any]:
-    """min / p50 / p99 / p99.9 / max of wake-up lateness [ms] and the counts later than each of :data:`LATE_MS`."""
+    """min / p50 / p99 / p99.9 / max of wake-up lateness [ms], the counts later than each of :data:`LATE_MS`,
+    ``count`` and ``stalls_ms``, every lateness above :data:`STALL_KEEP_MS` (sorted)."""
     out: dict[str, Any] = percentiles(late_ms, (50.0, 99.0, 99.9))
     out["min"] = min(late_ms) if len(late_ms) else None
     out["over_ms"] = {f"{t:g}": sum(1 for x in late_ms if x > t) for t in LATE_MS}
+    out["count"] = len(late_ms)
+    out["stalls_ms"] = sorted(round(float(x), 3) for x in late_ms if x > STALL_KEEP_MS)
     return out
 
 
