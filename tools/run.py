@@ -17,7 +17,7 @@ then writes into ``--out DIR``:
   same invocation), ``interrupted``; ``deadlines`` (missed deadlines per vehicle, start-up —
   some but not every agent controls — and steady state, from the plant's ``plant_stats.json``)
   and, in real time, ``stall_probe`` (the machine's own stalls in the same windows: a lone
-  process beside the swarm, :mod:`loadshare.tools.stalls`, recorded to ``stall_probe.npy``)
+  process beside the swarm, :mod:`loadshare.tools.stalls`, recorded to ``stall_probe.f64``)
   and ``realtime_fidelity`` (:func:`loadshare.tools.metrics.fidelity`: the metrics within
   real time's bounds of the reference's, flagged in report.md when not);
 * ``truth.csv`` (the plant's ground truth), ``vehicle{i}.tlog`` (one per vehicle
@@ -351,7 +351,7 @@ class Swarm:
         """Kill/restart faults (tools/faults.py)."""
         self.probe: subprocess.Popen | None = None
         """Real time: the machine-stall probe beside the swarm (tools/stalls.py), recording to :attr:`probe_path`."""
-        self.probe_path = out / "stall_probe.npy"
+        self.probe_path = out / "stall_probe.f64"
         self.memory = MemorySampler()
         """Resident memory of every process over time (tools/soak.py, summary.json ``soak``)."""
 
@@ -729,9 +729,11 @@ def _report(sc: Scenario, out: Path, swarm: Swarm, args: argparse.Namespace, wal
 
 
 def _sample_memory(swarm: Swarm, now: float) -> None:
-    """Sample the resident memory of this process and of every running child (tools/soak.py)."""
+    """Sample the resident memory of this process, of every running child and of the stall probe (tools/soak.py)."""
     procs = {"run": os.getpid()}
     procs.update({c.name: c.proc.pid for c in swarm.children if c.proc.poll() is None})
+    if swarm.probe is not None and swarm.probe.poll() is None:
+        procs["stall_probe"] = swarm.probe.pid
     swarm.memory.poll(procs, now)
 
 

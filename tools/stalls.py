@@ -6,8 +6,9 @@ figures are read next to this probe. Two uses, one home:
 * ``loadshare bench`` times the probe alone (:func:`timer_lateness_ms`: nothing else of the
   bench runs meanwhile, the floor under any real-time row);
 * ``loadshare run --realtime`` runs it as a process of its own beside the swarm
-  (``python -m loadshare.tools.stalls FILE``, stopped with SIGTERM), which records every
-  wake-up (monotonic time [s], lateness [ms]) to ``FILE`` (``.npy``); the run then summarizes the
+  (``python -m loadshare.tools.stalls FILE``, stopped with SIGTERM), which streams every
+  wake-up (monotonic time [s], lateness [ms]) to ``FILE`` (float64 pairs, flushed every second, so
+  its memory stays flat over a run of any length); the run then summarizes the
   wake-ups of the same windows as its deadlines (:func:`window_summary`).
 """
 
@@ -25,7 +26,7 @@ import numpy as np
 
 from loadshare.plant.stats import percentiles
 
-__all__ = ["TIMER_PERIOD_S", "LATE_MS", "STALL_KEEP_MS", "lateness_summary", "lateness_text", "timer_lateness_ms", "probe",
+__all__ = ["TIMER_PERIOD_S", "LATE_MS", "STALL_KEEP_MS", "lateness_summary", "lateness_text", "timer_lateness_ms", "FLUSH_ROWS", "probe", "read_wakeups",
            "window_summary", "main"]
 
 TIMER_PERIOD_S = 0.01
@@ -82,8 +83,18 @@ def timer_lateness_ms(duration_s: float, period_s: float = TIMER_PERIOD_S) -> di
     return lateness_summary(late)
 
 
+FLUSH_ROWS = 100
+"""The probe writes its wake-ups to its file every this many rows (1 s at 10 ms): its memory stays
+bounded over a run of any length, and a killed probe loses at most this many rows."""
+
+
 def probe(path: Path, period_s: float = TIMER_PERIOD_S) -> None:
-    """Record every wake-up to ``path`` (``.npy``, rows (monotonic time [s], lateness [ms])) until SIGTERM/SIGINT."""
+    """Record every wake-up to ``path`` until SIGTERM/SIGINT.
+
+    The file is a flat sequence of float64 pairs (monotonic time [s], lateness [ms]) in the
+    machine's byte order, appended every :data:`FLUSH_ROWS` rows and at the end (read it with
+    :func:`read_wakeups`).
+    """
     stop = []
     rec = array("d")
 
@@ -93,13 +104,28 @@ def probe(path: Path, period_s: float = TIMER_PERIOD_S) -> None:
     for s in (signal.SIGTERM, signal.SIGINT):
         signal.signal(s, _stop)
 
-    def _wake(now: float, ms: float) -> None:
-        rec.append(now)
-        rec.append(ms)
-
-    _wakeups(lambda mark: bool(stop), period_s, _wake)
     with open(path, "wb") as f:
-        np.save(f, np.frombuffer(rec, dtype=float).reshape(-1, 2))
+
+        def _wake(now: float, ms: float) -> None:
+            rec.append(now)
+            rec.append(ms)
+            if len(rec) >= 2 * FLUSH_ROWS:
+                rec.tofile(f)
+                f.flush()
+                del rec[:]
+
+        _wakeups(lambda mark: bool(stop), period_s, _wake)
+        rec.tofile(f)
+
+
+def read_wakeups(path: Path) -> np.ndarray | None:
+    """The rows (monotonic time [s], lateness [ms]) a :func:`probe` wrote to ``path``, shape (k, 2);
+    a torn last row is dropped. ``None`` when the file is missing or unreadable."""
+    try:
+        flat = np.fromfile(path, dtype=np.float64)
+    except (OSError, ValueError):
+        return None
+    return flat[: len(flat) // 2 * 2].reshape(-1, 2)
 
 
 def window_summary(path: Path, start: float | None, end: float | None) -> dict[str, Any] | None:
@@ -107,11 +133,8 @@ def window_summary(path: Path, start: float | None, end: float | None) -> dict[s
 
     ``None`` bounds are open; ``None`` is returned when the file is missing or unreadable.
     """
-    try:
-        rows = np.load(path)
-    except (OSError, ValueError):
-        return None
-    if rows.ndim != 2 or rows.shape[1] != 2:
+    rows = read_wakeups(path)
+    if rows is None:
         return None
     t = rows[:, 0]
     keep = np.ones(len(t), dtype=bool)
@@ -127,7 +150,7 @@ def window_summary(path: Path, start: float | None, end: float | None) -> dict[s
 def main(argv: list[str] | None = None) -> int:
     """``python -m loadshare.tools.stalls FILE [--period S]``: the probe beside a run (stop it with SIGTERM)."""
     p = argparse.ArgumentParser(prog="loadshare.tools.stalls", description=__doc__.splitlines()[0])
-    p.add_argument("file", type=Path, help="where the wake-ups go (.npy)")
+    p.add_argument("file", type=Path, help="where the wake-ups go (float64 pairs)")
     p.add_argument("--period", type=float, default=TIMER_PERIOD_S, help="probe period [s] (default 0.01)")
     args = p.parse_args(argv)
     if not args.period > 0:
