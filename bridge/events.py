@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Collection
 from pathlib import Path
 from typing import IO, Any
 
@@ -90,12 +91,18 @@ class EventReader:
     ----------
     path : path
         The file (it may not exist yet).
+    keep : collection of event names, optional
+        Only events with these names are kept in :attr:`events` (:meth:`poll` still returns every
+        new one): a long-lived follower keeps bounded memory however many events a run writes
+        (e.g. ``neighbours_missing`` / ``neighbours_back`` pairs of a real-time soak). ``None``
+        (default) keeps every event.
     """
 
-    def __init__(self, path: Path | str):
+    def __init__(self, path: Path | str, keep: Collection[str] | None = None):
         self.path = Path(path)
+        self.keep = None if keep is None else frozenset(keep)
         self.events: list[dict[str, Any]] = []
-        """Every event read so far, in file order."""
+        """Every event read so far (of the :attr:`keep` names, if given), in file order."""
         self.bad_lines = 0
         """Lines that were not a JSON object (counted, skipped)."""
         self._f: IO[str] | None = None
@@ -126,15 +133,19 @@ class EventReader:
                 new.append(rec)
             else:
                 self.bad_lines += 1
-        self.events.extend(new)
+        self.events.extend(new if self.keep is None else (e for e in new if e["event"] in self.keep))
         return new
 
     def named(self, event: str) -> list[dict[str, Any]]:
-        """Every event read so far with this name."""
+        """Every event read so far with this name (one of :attr:`keep`, if given)."""
+        if self.keep is not None and event not in self.keep:
+            raise ValueError(f"EventReader of {self.path} keeps only {sorted(self.keep)}, not {event!r}")
         return [e for e in self.events if e["event"] == event]
 
     def seen(self, event: str) -> bool:
-        """True once an event with this name was read."""
+        """True once an event with this name was read (one of :attr:`keep`, if given)."""
+        if self.keep is not None and event not in self.keep:
+            raise ValueError(f"EventReader of {self.path} keeps only {sorted(self.keep)}, not {event!r}")
         return any(e["event"] == event for e in self.events)
 
     def close(self) -> None:

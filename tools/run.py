@@ -102,6 +102,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "periods in real time)")
 
 
+KEPT_EVENTS = frozenset({"lifecycle_failed", "summary", "counters", "mode"})
+"""The events the run keeps after reading them (what its summary and failure messages read back through
+:meth:`Swarm.plant_events` / :meth:`Swarm.agent_events`); the rest it acts on as they come and lets go,
+so its memory stays flat over a run of any length (a real-time soak writes thousands of
+``neighbours_missing`` / ``neighbours_back`` pairs an hour)."""
 REALTIME_WAIT_PERIODS = 0.5
 """Real time: bound of the agents' same-stamp neighbour wait [control periods] (``loadshare agent
 --realtime-wait``). Every vehicle of our plant shares one clock, so the neighbours' messages of a
@@ -397,7 +402,7 @@ class Swarm:
             argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
             start_new_session=True, preexec_fn=_die_with_parent,
         )
-        return Child(name, proc, log_path, log, EventReader(events), agents)
+        return Child(name, proc, log_path, log, EventReader(events, keep=KEPT_EVENTS), agents)
 
     def start(self) -> None:
         """Start the plant, then every agent host process (real time: the stall probe first)."""
