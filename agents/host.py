@@ -15,7 +15,7 @@ After every callback into an agent the loop gives the buses that took something 
 ends as soon as its last message has been decoded.
 
 Every :data:`ZENOH_WATCH_S` the loop also looks at each Zenoh session of its agents
-(``session.info.routers_zid()`` / ``peers_zid()``): once a session has been connected, losing
+(``bridge.neighbours.session_links``: its routers and peers): once a session has been connected, losing
 its last router and peer is told by every agent on it as a ``zenoh_link_lost`` event and the
 return as ``zenoh_link_back`` (``lost_for_s``). Reconnecting is Zenoh's own work (its
 ``connect`` retry settings, docs/operations.md); the loop only reports it.
@@ -29,10 +29,8 @@ import signal
 import socket
 import time
 
-import zenoh
-
 from loadshare.agents.agent import Agent
-from loadshare.bridge.neighbours import Inbox
+from loadshare.bridge.neighbours import Inbox, session_links
 
 __all__ = ["Host", "ZENOH_WATCH_S"]
 
@@ -172,16 +170,15 @@ class Host:
         """``zenoh_link_lost`` / ``zenoh_link_back`` of every agent on a session that lost / regained
         its last router and peer (only after the session was connected once)."""
         self._next_watch = now + ZENOH_WATCH_S
-        sessions: dict[int, tuple[zenoh.Session, list[Agent]]] = {}
+        sessions: dict[int, tuple[object, list[Agent]]] = {}  # id(Zenoh session) -> (session, its agents)
         for a in self._alive:
-            session = a.bus.session if a.bus is not None else None
-            if session is not None:
-                sessions.setdefault(id(session), (session, []))[1].append(a)
+            if a.bus is not None and a.bus.session is not None:
+                sessions.setdefault(id(a.bus.session), (a.bus.session, []))[1].append(a)
         for key, (session, agents) in sessions.items():
-            try:
-                routers, peers = len(session.info.routers_zid()), len(session.info.peers_zid())
-            except zenoh.ZError:
+            links = session_links(session)
+            if links is None:
                 continue
+            routers, peers = links
             up = routers + peers > 0
             was = self._zenoh_links.get(key)
             if was is None:

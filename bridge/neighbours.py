@@ -56,6 +56,7 @@ import numpy as np
 import zenoh
 
 __all__ = [
+    "session_links",
     "MAGIC",
     "SCHEMA_VERSION",
     "MESSAGE_SIZE",
@@ -336,6 +337,15 @@ class Inbox:
         os.close(self._rfd)
         if self._wfd != self._rfd:
             os.close(self._wfd)
+
+
+def session_links(session: zenoh.Session) -> tuple[int, int] | None:
+    """(routers, peers) a Zenoh session is connected to now; None when Zenoh cannot tell (closed)."""
+    try:
+        info = session.info
+        return len(info.routers_zid()), len(info.peers_zid())
+    except zenoh.ZError:
+        return None
 
 
 class NeighbourBus:
