@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from plant_helpers import run_lockstep_swarm
+from plant_helpers import free_port_block, run_lockstep_swarm
 
 from loadshare.agents.control import AgentController, Observation
 from loadshare.bridge.records import load_truth
@@ -65,10 +65,13 @@ attitude_source = "{attitude_source}"
 
 
 @pytest.mark.parametrize(
-    "dialect, position_source, attitude_source, base",
-    [("px4", "local", "telemetry", 25600), ("ardupilot", "global", "scenario", 25610)],
+    "dialect, position_source, attitude_source",
+    [("px4", "local", "telemetry"), ("ardupilot", "global", "scenario")],
 )
-def test_agents_fly_the_formation_on_the_plant(tmp_path, dialect, position_source, attitude_source, base):
+def test_agents_fly_the_formation_on_the_plant(tmp_path, dialect, position_source, attitude_source):
+    # the scenario's ports span base - 93 (Zenoh) … base + 40 + n (agents' local ports): a private block
+    # from the plugin's cross-process registry, so parallel workers never share one
+    base = free_port_block(150, tcp=True) + 93
     path = write_scenario(tmp_path, f"agent-plant-{dialect}", dialect, base, position_source, attitude_source)
     sc = load_scenario(path)
     _, errs = run_lockstep_swarm(path, tmp_path / "out", [[i] for i in range(sc.n)], plant_timeout_s=60.0)
