@@ -12,6 +12,7 @@ from loadshare.plant.stats import LogHistogram, LoopStats, percentiles
 from loadshare.tools.bench import (
     FULL,
     QUICK,
+    VERDICTS,
     _lockstep_row,
     largest_holding,
     lateness_summary,
@@ -105,6 +106,22 @@ def test_quick_bench_is_small_and_has_the_n8_lockstep_row():
     assert QUICK["lockstep_s"] <= 10 and QUICK["window_s"] <= 5
     both = plan_rows(QUICK, "both")
     assert both["lockstep"] == [(8, "hosted"), (8, "per-agent")]
+
+
+def test_verdict_rows_are_exactly_the_rows_the_issue_22_rules_read():
+    rows = plan_rows(VERDICTS, "hosted")
+    assert rows == {"lockstep": [(8, "hosted"), (32, "hosted"), (128, "hosted")],
+                    "realtime": [(100.0, 8, "hosted"), (50.0, 64, "hosted")]}
+    assert VERDICTS["window_s"] == 60.0
+
+
+def test_verdicts_and_quick_or_n_are_refused_with_one_line(tmp_path):
+    for extra in (["--quick"], ["--n", "8"]):
+        r = subprocess.run([sys.executable, "-m", "loadshare.tools.cli", "bench", "--verdicts", *extra,
+                            "--out", str(tmp_path / "b")], capture_output=True, text=True, timeout=60)
+        assert r.returncode != 0
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+        assert len(lines) == 1 and "--verdicts" in lines[0], r.stderr
 
 
 def test_layout_label():

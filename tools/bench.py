@@ -80,11 +80,21 @@ QUICK = {"lockstep_n": [8], "lockstep_s": 10.0, "realtime_n": [8], "rates_hz": [
 KEY_ROWS = {"lockstep": [8], "realtime": [(100.0, 8), (50.0, 64)]}
 """Rows measured in both layouts by default: lockstep n = 8, real time n = 8 at 100 Hz and n = 64 at 50 Hz."""
 
+VERDICTS = {"lockstep_n": [8, 32, 128], "lockstep_s": 10.0, "realtime_rows": KEY_ROWS["realtime"],
+            "realtime_n": sorted({n for _, n in KEY_ROWS["realtime"]}),
+            "rates_hz": sorted({r for r, _ in KEY_ROWS["realtime"]}), "window_s": 60.0, "udp_pings": 5000,
+            "timer_s": 60.0}
+"""``--verdicts``: exactly the rows the issue-22 rules read, hosted layout (about 6 minutes): lockstep
+n = 8, 32, 128 for 10 s, real time n = 8 at 100 Hz and n = 64 at 50 Hz over 60 s windows."""
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Arguments of ``loadshare bench``."""
     p.add_argument("--quick", action="store_true",
-                   help="reduced set, about a minute: lockstep n = 8 (3 s) and real time n = 8 at 100 Hz (5 s window), hosted layout")
+                   help="reduced set, about 30 s: lockstep n = 8 (10 s) and real time n = 8 at 100 Hz (5 s window), hosted layout")
+    p.add_argument("--verdicts", action="store_true",
+                   help="only the rows the issue-22 rules read, hosted layout, about 6 minutes: lockstep n = 8, 32, 128 "
+                        "(10 s), real time n = 8 at 100 Hz and n = 64 at 50 Hz (60 s windows)")
     p.add_argument("--out", type=Path, default=None, help="output directory (default runs/bench-<timestamp>)")
     p.add_argument("--scenario", default="scenarios/paper-nominal.toml", help="scenario (default paper-nominal)")
     p.add_argument("--n", type=int, action="append", default=None, metavar="N",
@@ -118,8 +128,8 @@ def plan_rows(cfg: dict, layout: str) -> dict[str, list]:
                 "both": [HOSTED, PER_AGENT]}[layout]
 
     lock = [(n, lay) for n in cfg["lockstep_n"] for lay in layouts(n in KEY_ROWS["lockstep"])]
-    real = [(rate, n, lay) for rate in cfg["rates_hz"] for n in cfg["realtime_n"]
-            for lay in layouts((rate, n) in KEY_ROWS["realtime"])]
+    pairs = cfg.get("realtime_rows") or [(rate, n) for rate in cfg["rates_hz"] for n in cfg["realtime_n"]]
+    real = [(rate, n, lay) for rate, n in pairs for lay in layouts((rate, n) in KEY_ROWS["realtime"])]
     return {"lockstep": lock, "realtime": real}
 
 
@@ -684,7 +694,11 @@ def _save(out: Path, bench: dict) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``loadshare bench``."""
-    cfg = dict(QUICK if args.quick else FULL)
+    if args.quick and args.verdicts:
+        raise UserError("--quick and --verdicts are two row sets: choose one")
+    cfg = dict(QUICK if args.quick else VERDICTS if args.verdicts else FULL)
+    if args.n and args.verdicts:
+        raise UserError("--verdicts measures fixed rows: --n does not apply")
     if args.n:
         if any(n < 1 for n in args.n):
             raise UserError("--n must be >= 1")
@@ -698,7 +712,7 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise UserError(f"cannot read scenario {args.scenario}: {exc.strerror}") from None
     load_scenario(args.scenario)  # validates (ScenarioError: one line)
-    layout = args.layout or (HOSTED if args.quick else "key")
+    layout = args.layout or (HOSTED if args.quick or args.verdicts else "key")
     rows = plan_rows(cfg, layout)
     run_args = ["--pin-cpus"] if args.pin_cpus else []
     out = args.out or Path(f"runs/bench-{time.strftime('%Y%m%d-%H%M%S')}")
