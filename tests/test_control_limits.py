@@ -357,9 +357,9 @@ def test_followers_running_the_formation_law_pass_part_of_the_leaders_motion_on(
         d[tail, k], d[head, k] = -1.0, 1.0
     lap = d @ d.T
 
-    def bound(k_form, tau_f=0.0, horizon_s=20.0):
+    def bound(k_form, tau_f=0.0, horizon_s=20.0, dt=0.1):
         return analysis.min_peak_swing_leader_follower(b, x0, n, acc, jerk, 10.0, lap, k_form, tau_f,
-                                                       horizon_s=horizon_s, dt=0.1)
+                                                       horizon_s=horizon_s, dt=dt)
 
     alone = analysis.min_peak_swing_leader_follower(b, x0, n, acc, jerk, 10.0, lap, 0.0, horizon_s=20.0, dt=0.1)
     everyone = analysis.min_peak_swing(b, x0, acc, jerk, 10.0, horizon_s=20.0, dt=0.1)
@@ -368,7 +368,7 @@ def test_followers_running_the_formation_law_pass_part_of_the_leaders_motion_on(
     assert table_i > np.pi  # Table I's followers, even flying their command at once: the payload turns over
     assert table_i < bound(5.0, tau_f=1.0 / 3.0)  # a lagging follower passes less on
     assert bound(0.5) is None  # slowest formation mode k λ_min = 0.08 /s: not at rest within 20 s
-    assert bound(0.5, horizon_s=80.0) is not None
+    assert bound(0.5, horizon_s=80.0, dt=0.2) is not None  # (the coarser step: a 400-step program, not 800)
 
 
 def test_lag_compensation_keeps_the_workspace():
