@@ -15,8 +15,12 @@ import sys
 import numpy as np
 import pytest
 from plant_helpers import SCENARIOS, isolated_scenario
+from scipy.spatial.transform import Rotation
 
+from loadshare.agents.control import Observation
+from loadshare.bridge.frames import quat_rotmat
 from loadshare.bridge.scenario import load_scenario
+from loadshare.tools import beyond
 from loadshare.tools.metrics import summarize
 from loadshare.tools.reference import run_reference
 
@@ -86,3 +90,57 @@ def test_the_unchanged_law_leaves_the_workspace():
     paper = dataclasses.replace(sc, control=dataclasses.replace(sc.control, law="paper", workspace_radius_m=0.0))
     tr = run_reference(paper)
     assert np.linalg.norm(tr.r - tr.r[0][None], axis=2).max() > sc.control.workspace_radius_m + 1.0
+
+
+def _lf_j50(**control):
+    """paper-leader-follower with the paper's payload behind PX4 (tools/beyond.py ``lf_j50``), 5 s: every run
+    of the docs' table has spun past 10 rad/s by 4.3 s."""
+    sc = beyond.lf_j50(load_scenario(SCENARIOS / "paper-leader-follower.toml"), **control)
+    return dataclasses.replace(sc, duration_s=5.0)
+
+
+def test_best_effort_am_flies_the_admissible_setpoint_that_moves_it_fastest_toward_the_com():
+    sc = _lf_j50()
+    am = beyond.BestEffortAM(sc, 0)
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        q = Rotation.random(random_state=rng).as_quat(scalar_first=True)
+        u = am.step(Observation(t=0.0, q=q, omega=np.zeros(3)))
+        rot = quat_rotmat(q)
+        v = rot @ u
+        assert np.hypot(v[0], v[1]) == pytest.approx(10.0) and min(abs(v[2] - 2.5), abs(v[2] + 1.5)) < 1e-12
+        # no admissible world velocity (|v_h| <= 10, -1.5 <= v_z <= 2.5) moves the AM faster along the direction to the COM
+        ang, rad = rng.uniform(0, 2 * np.pi, 2000), 10.0 * np.sqrt(rng.uniform(0, 1, 2000))
+        trial = np.column_stack([rad * np.cos(ang), rad * np.sin(ang), rng.uniform(-1.5, 2.5, 2000)])
+        assert (trial @ rot @ am.direction).max() <= u @ am.direction + 1e-9
+
+
+def test_run_reference_rejects_a_controller_list_of_the_wrong_length():
+    sc = _lf_j50()
+    with pytest.raises(ValueError, match="controllers: 7 given, the scenario has 8 AMs"):
+        run_reference(sc, controllers=beyond.best_effort_controllers(sc, False)[:7])
+
+
+@pytest.mark.parametrize("control", [{}, {"velocity_feedback_gain": 3.0, "formation_gate_mps": 0.5},
+                                     {"velocity_feedback_gain": 6.0}])
+def test_leader_follower_with_the_paper_payload_spins_away_behind_px4(control):
+    """docs "Leader-follower: what only the leader can do": with j = 50 behind PX4 the limit-aware law (K = 0, 3, 6)
+    lets the spin pass 10 rad/s within 4.3 s, the AM centroid never nearer than 1.4 m to the true COM (1.58 m at 0 s)
+    on the way: the spin never starts to slow."""
+    sc = _lf_j50(**control)
+    rec = beyond.spin_record(run_reference(sc), sc)
+    assert rec["omega_1s"] > 2.4 and rec["spin_away_s"] is not None and rec["spin_away_s"] < 4.3, rec
+    assert rec["com_reached_s"] is None and rec["offset_min_m"] > 1.4, rec
+
+
+def test_a_best_effort_leader_cannot_stop_the_spin_where_every_am_at_best_effort_reaches_the_com():
+    """The same with a leader that knows the COM and flies its best admissible setpoint toward it from t = 0
+    (tools/beyond.py ``BestEffortAM``): the centroid does not move 0.05 m closer before the spin passes 10 rad/s;
+    every AM doing so (the nominal variant's authority) brings the centroid to the COM after 1.03 s, at 1.8 rad/s."""
+    sc = _lf_j50(velocity_feedback_gain=3.0)
+    lead = beyond.spin_record(run_reference(sc, controllers=beyond.best_effort_controllers(sc, True)), sc)
+    assert lead["spin_away_s"] is not None and lead["spin_away_s"] < 4.0, lead
+    assert lead["com_reached_s"] is None and lead["offset_min_m"] > lead["offset_0_m"] - 0.05, lead
+    every = beyond.spin_record(run_reference(sc, controllers=beyond.best_effort_controllers(sc, False)), sc)
+    assert every["com_reached_s"] is not None and every["com_reached_s"] < 1.1, every
+    assert every["omega_at_com_radps"] < 1.9 and every["omega_1s"] < lead["omega_1s"] - 0.5, (every, lead)

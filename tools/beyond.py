@@ -10,11 +10,15 @@ model the lockstep runs reproduce), plus the closed-loop analysis with a first-o
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 
 from loadshare.agents.control import (
+    AgentController,
+    ControllerParams,
+    Observation,
     design_loop_gain,
     effective_response_time,
     matched_formation_gain,
@@ -22,6 +26,7 @@ from loadshare.agents.control import (
 )
 from loadshare.bridge import autopilots
 from loadshare.bridge.formation import Formation
+from loadshare.bridge.frames import quat_rotmat
 from loadshare.bridge.scenario import Scenario, load_scenario
 from loadshare.plant.motion import make_motion
 from loadshare.tools import analysis
@@ -126,6 +131,124 @@ def leader_follower_bounds(dialect: str, sc: Scenario, j: float) -> tuple:
             lf(b, x0, sc.n, acc, jerk, 10.0, **kw),
             lf(b, x0, sc.n, acc, jerk, 10.0, lap, 5.0, 0.0, **kw),
             lf(b, x0, sc.n, acc, jerk, 10.0, lap, _stiff_follower_gain(sc), TAU_S / 3.0, **kw))
+
+
+class BestEffortAM:
+    """An AM that knows where the true COM is and flies, at every sample, the setpoint inside the caps that moves
+    it fastest toward it: the world velocity v maximizing (Rᵀ v)·d, d the unit body-frame direction from the AMs'
+    centroid to the true COM at t = 0 (the torque of eq. 3 is F [Σ y_i, −Σ x_i, 0]: moving along d is what
+    removes it), under the horizontal cap (|v_h| = cap along d's horizontal part) and the climb / descent cap
+    (v_z at the one d's vertical part points to). An analysis device, not a law: it sees the truth, ignores its
+    neighbours and never stops. Run as the leader (the others keep the scenario's law), it is the most a leader
+    can do toward the COM at each instant; run on every AM, the most the nominal variant's AMs can.
+    """
+
+    def __init__(self, sc: Scenario, agent: int):
+        self.agent = agent
+        self.neighbours: list[int] = []
+        c = Formation.from_scenario(sc).initial_positions()[:, :2].mean(axis=0)
+        self.direction = np.array([-c[0], -c[1], 0.0]) / float(np.linalg.norm(c))
+        ctl = sc.control
+        self.caps = (ctl.speed_cap_horizontal_mps, ctl.speed_cap_up_mps, ctl.speed_cap_down_mps)
+        if not all(cap > 0.0 for cap in self.caps):
+            raise ValueError(f"BestEffortAM needs the three speed caps, got {self.caps}")
+
+    def step(self, obs: Observation) -> np.ndarray:
+        """The body-frame setpoint [m/s] for one sample."""
+        rot = quat_rotmat(obs.q)
+        g = rot @ self.direction
+        horizontal, up, down = self.caps
+        v = np.zeros(3)
+        hn = float(np.hypot(g[0], g[1]))
+        if hn > 1e-12:
+            v[:2] = horizontal * g[:2] / hn
+        v[2] = up if g[2] > 0.0 else -down
+        return rot.T @ v
+
+
+SPIN_RATE_LIMIT_RADPS = 10.0
+"""|ω| [rad/s] past which a run counts as spun away (no AM can then keep a body-frame velocity: see the docs)."""
+
+
+def spin_record(tr, sc: Scenario) -> dict:
+    """What decides a leader-follower recovery, from a run: |ω| at 1 s and 2 s [rad/s]; the first time |ω| passes
+    :data:`SPIN_RATE_LIMIT_RADPS` [s] (None: never); the AM centroid's offset from the true COM along its initial
+    direction, at 0 s and its least value before that time [m]; the first time that offset reaches 0 (the torque
+    of eq. 3 changes sign: the spin can only start to slow from then on) [s] (None: never before the spin-away)
+    and |ω| then [rad/s]."""
+    w = np.linalg.norm(tr.omega, axis=1)
+    c = tr.r[:, :, :2].mean(axis=1)
+    along = c @ (c[0] / float(np.linalg.norm(c[0])))
+    over = np.flatnonzero(w > SPIN_RATE_LIMIT_RADPS)
+    end = int(over[0]) if over.size else len(w)
+    crossed = np.flatnonzero(along[:end] <= 0.0)
+
+    def at(t: float) -> float:
+        return float(w[min(int(round(t / sc.control_period_s)), len(w) - 1)])
+
+    return {"omega_1s": at(1.0), "omega_2s": at(2.0), "spin_away_s": float(tr.t[end]) if over.size else None,
+            "offset_0_m": float(along[0]), "offset_min_m": float(along[:end].min()),
+            "com_reached_s": float(tr.t[crossed[0]]) if crossed.size else None,
+            "omega_at_com_radps": float(w[crossed[0]]) if crossed.size else None}
+
+
+LF_J50_S = 8.0
+"""Duration of the leader-follower j = 50 spin runs [s] (every one of them has spun away by then)."""
+
+
+def lf_j50(lf: Scenario, response: str = "px4", **control) -> Scenario:
+    """paper-leader-follower with the paper's payload, ``response``'s vehicles, the limit-aware law (τ = 1 s, caps),
+    :data:`LF_J50_S` s, with ``control`` keys changed."""
+    sc = _replace(variant(lf, response, "limit_aware", inertia_kgm2=(50.0, 50.0, 100.0)), duration_s=LF_J50_S)
+    return _replace(sc, control=control) if control else sc
+
+
+def best_effort_controllers(sc: Scenario, leader_only: bool, follower_k_form: float | None = None) -> list:
+    """Controllers for :func:`run_reference`: :class:`BestEffortAM` on the leader (``leader_only``) or on every AM;
+    the others the scenario's law, their formation gain replaced by ``follower_k_form`` when given."""
+    form = Formation.from_scenario(sc)
+    out = []
+    for i in range(sc.n):
+        if not leader_only or i in sc.leaders():
+            out.append(BestEffortAM(sc, i))
+            continue
+        p = ControllerParams.from_scenario(sc, i, form)
+        if follower_k_form is not None:
+            p = dataclasses.replace(p, law_gains=(*p.law_gains[:3], follower_k_form))
+        out.append(AgentController(p))
+    return out
+
+
+SPIN_KEYS = ("omega_1s", "omega_2s", "spin_away_s", "offset_0_m", "offset_min_m", "com_reached_s", "omega_at_com_radps")
+
+
+def _spin_row(label: str, sc: Scenario, controllers: list | None = None) -> str:
+    rec = spin_record(run_reference(sc, controllers=controllers), sc)
+    return "| " + label + " | " + " | ".join(_fmt(rec[k]) for k in SPIN_KEYS) + " |"
+
+
+def leader_follower_j50_rows(lf: Scenario) -> list[str]:
+    """The table of docs "Leader-follower: what only the leader can do", j = 50: the law's variants and the
+    best-effort leader (PX4; ArduCopter's best effort last), and every AM at its best effort for comparison."""
+    out = ["| run (paper-leader-follower, j = 50, " + f"{LF_J50_S:g} s) | " + " | ".join(SPIN_KEYS) + " |",
+           "|" + "---|" * (len(SPIN_KEYS) + 1)]
+    for k_v in (0.0, 3.0, 6.0):
+        for gate in (0.0, 0.5):
+            out.append(_spin_row(f"px4 / limit_aware K = {k_v:g}, U_g = {gate:g}",
+                                 lf_j50(lf, velocity_feedback_gain=k_v, formation_gate_mps=gate)))
+    sc = lf_j50(lf, velocity_feedback_gain=3.0)
+    follower = next(i for i in range(sc.n) if i not in sc.leaders())
+    law_k = ControllerParams.from_scenario(sc, follower).law_gains[3]
+    for k_form in (None, 5.0, 20.0):
+        label = f"{law_k:.3g} (the law's)" if k_form is None else f"{k_form:g}"
+        out.append(_spin_row(f"px4 / best-effort leader, followers: limit_aware K = 3, k_form = {label}", sc,
+                             best_effort_controllers(sc, True, k_form)))
+    ardu = lf_j50(lf, "ardupilot")
+    ardu_k = ControllerParams.from_scenario(ardu, follower).law_gains[3]
+    out.append(_spin_row(f"ardupilot / best-effort leader, followers: limit_aware K = 0, k_form = {ardu_k:.3g}", ardu,
+                         best_effort_controllers(ardu, True)))
+    out.append(_spin_row("px4 / every AM at its best effort (for comparison)", sc, best_effort_controllers(sc, False)))
+    return out
 
 
 def _row(label: str, sc: Scenario, runs: dict) -> str:
@@ -243,6 +366,8 @@ def main(argv: list[str] | None = None) -> int:
         for k in (2.0, 3.0):
             lagged = _replace(variant(sc80, "px4", "limit_aware", **heavy), control={"velocity_feedback_gain": k})
             out.append(_row(f"{sc.name} heavy / px4 / limit_aware K = {k:g}", lagged, runs))
+    out += ["", "## Leader-follower with the paper's payload (j = 50): the spin (|ω| [rad/s], offsets [m], times [s])",
+            ""] + leader_follower_j50_rows(lf)
     print("\n".join(out))
     if args.figures:
         fig_dir = Path(args.figures)

@@ -65,7 +65,7 @@ def plant_speed_caps(sc: Scenario) -> tuple[float, float, float]:
                       for n in spec.names if hasattr(held, n)})
 
 
-def run_reference(sc: Scenario, truth_path: str | Path | None = None) -> Trajectory:
+def run_reference(sc: Scenario, truth_path: str | Path | None = None, controllers: list | None = None) -> Trajectory:
     """Run the closed loop of a scenario in-process.
 
     Parameters
@@ -74,6 +74,10 @@ def run_reference(sc: Scenario, truth_path: str | Path | None = None) -> Traject
         The scenario.
     truth_path : path, optional
         If given, the truth CSV is written there as the run goes.
+    controllers : list, optional
+        One controller per AM to run instead of the scenario's (analysis of other laws, e.g.
+        tools/beyond.py ``BestEffortAM``): each has ``agent``, ``neighbours`` and ``step(Observation)``
+        → u_i [m/s, body]. Default: :class:`AgentController` of the scenario's parameters.
 
     Returns
     -------
@@ -86,7 +90,10 @@ def run_reference(sc: Scenario, truth_path: str | Path | None = None) -> Traject
     if sc.control.law == "limit_aware" and sc.control.speed_caps_from == "autopilot":
         caps = plant_speed_caps(sc)
         params = [p.with_speed_caps(*caps) for p in params]
-    controllers = [AgentController(p) for p in params]
+    if controllers is None:
+        controllers = [AgentController(p) for p in params]
+    elif len(controllers) != sc.n:
+        raise ValueError(f"controllers: {len(controllers)} given, the scenario has {sc.n} AMs")
     motions = None
     if sc.plant.vehicle_response == "autopilot":
         over = scenario_params(sc)
