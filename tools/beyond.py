@@ -94,6 +94,16 @@ def response_envelope(dialect: str, sc: Scenario, cap_mps: float = 10.0, dt: flo
     return float(acc.max()), float(((acc[w:] - acc[:-w]) / window_s).max())
 
 
+def step_reach(dialect: str, sc: Scenario, t_s: float = 1.0, cap_mps: float = 10.0, dt: float = 0.01) -> float:
+    """Distance [m] the dialect's motion model covers in ``t_s`` from rest answering the largest setpoint step the
+    caps allow (0 → ``cap_mps``): how far one AM can have moved after ``t_s``."""
+    model = make_motion(dialect, dict(sc.plant.autopilot_params))
+    x = 0.0
+    for _ in range(int(round(t_s / dt))):
+        x += float(model.step(np.array([cap_mps, 0.0, 0.0]), dt)[0]) * dt  # step() gives the mean over dt
+    return x
+
+
 LF_HORIZON_S = 40.0
 """Horizon of the leader-follower bounds [s]: the longest j = 50 scenario's duration (beyond-nominal-px4-j50)."""
 LF_DT_S = 0.1
@@ -329,6 +339,8 @@ def main(argv: list[str] | None = None) -> int:
     for d in ("px4", "ardupilot"):
         for j in (50.0, 2000.0):
             out.append(f"| {d} | {j:g} | " + " | ".join(_fmt(v) for v in leader_follower_bounds(d, lf, j)) + " |")
+    out += ["", "One AM from rest, answering the largest step (0 → 10 m/s), has moved after 1 s: "
+            + ", ".join(f"{d} {step_reach(d, nom):.3g} m" for d in ("px4", "ardupilot"))]
     lag = load_scenario(sc_dir / "beyond-nominal-px4-j50.toml")
     c = lag.control
     tau = effective_response_time(c.response_time_s, c.velocity_feedback_gain)
