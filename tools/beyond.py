@@ -21,6 +21,8 @@ from loadshare.agents.control import (
     Observation,
     design_loop_gain,
     effective_response_time,
+    formation_law,
+    incident_edges,
     matched_formation_gain,
     matched_gains,
 )
@@ -102,6 +104,24 @@ def step_reach(dialect: str, sc: Scenario, t_s: float = 1.0, cap_mps: float = 10
     for _ in range(int(round(t_s / dt))):
         x += float(model.step(np.array([cap_mps, 0.0, 0.0]), dt)[0]) * dt  # step() gives the mean over dt
     return x
+
+
+def followers_formation_push(sc: Scenario) -> tuple[float, float]:
+    """(|Σ_f u_f| / k_form [m], angle [deg] between Σ_f u_f and the direction from the true COM to the AMs' centroid)
+    at t = 0: the followers' formation commands (eqs. 14–15) summed. They equal minus the leader's (1ᵀ D = 0), so
+    while the leader flies its attitude term instead of its formation term, this is how the followers together move
+    the centroid, per unit of formation gain."""
+    form = Formation.from_scenario(sc)
+    r0 = form.initial_positions()
+    total = np.zeros(3)
+    for i in range(sc.n):
+        if i in sc.leaders():
+            continue
+        edges = incident_edges(form, i)
+        total += formation_law(1.0, edges, {e.neighbour: r0[e.neighbour] - r0[i] for e in edges})
+    away = r0[:, :2].mean(axis=0)
+    cos = float(total[:2] @ away) / (float(np.linalg.norm(total[:2])) * float(np.linalg.norm(away)))
+    return float(np.linalg.norm(total[:2])), float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
 LF_HORIZON_S = 40.0
@@ -341,6 +361,9 @@ def main(argv: list[str] | None = None) -> int:
             out.append(f"| {d} | {j:g} | " + " | ".join(_fmt(v) for v in leader_follower_bounds(d, lf, j)) + " |")
     out += ["", "One AM from rest, answering the largest step (0 → 10 m/s), has moved after 1 s: "
             + ", ".join(f"{d} {step_reach(d, nom):.3g} m" for d in ("px4", "ardupilot"))]
+    push, angle = followers_formation_push(lf)
+    out.append(f"Leader-follower at t = 0: the followers' formation commands sum to k_form · {push:.3g} m, "
+               f"{angle:.2g}° from the direction away from the true COM")
     lag = load_scenario(sc_dir / "beyond-nominal-px4-j50.toml")
     c = lag.control
     tau = effective_response_time(c.response_time_s, c.velocity_feedback_gain)
