@@ -17,7 +17,8 @@ import pytest
 from plant_helpers import SCENARIOS, isolated_scenario
 from scipy.spatial.transform import Rotation
 
-from loadshare.agents.control import Observation
+from loadshare.agents.control import Observation, formation_law, incident_edges
+from loadshare.bridge.formation import Formation
 from loadshare.bridge.frames import quat_rotmat
 from loadshare.bridge.scenario import load_scenario
 from loadshare.tools import beyond
@@ -144,3 +145,17 @@ def test_a_best_effort_leader_cannot_stop_the_spin_where_every_am_at_best_effort
     every = beyond.spin_record(run_reference(sc, controllers=beyond.best_effort_controllers(sc, False)), sc)
     assert every["com_reached_s"] is not None and every["com_reached_s"] < 1.1, every
     assert every["omega_at_com_radps"] < 1.9 and every["omega_1s"] < lead["omega_1s"] - 0.5, (every, lead)
+
+
+def test_the_followers_formation_commands_at_the_start_push_the_centroid_away_from_the_com():
+    """At t = 0 the followers' formation commands sum to minus the leader's (1ᵀ D = 0) and point away from the COM
+    (docs: why stiffer followers spin the paper's payload away sooner)."""
+    sc = _lf_j50()
+    form = Formation.from_scenario(sc)
+    r0 = form.initial_positions()
+    leader = sc.leaders()[0]
+    edges = incident_edges(form, leader)
+    lead = formation_law(1.0, edges, {e.neighbour: r0[e.neighbour] - r0[leader] for e in edges})
+    push, angle = beyond.followers_formation_push(sc)
+    assert push == pytest.approx(float(np.linalg.norm(lead[:2])), rel=1e-12)
+    assert push > 3.0 and angle < 10.0, (push, angle)
