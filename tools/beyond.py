@@ -274,6 +274,7 @@ def leader_follower_j50_rows(lf: Scenario) -> list[str]:
         out.append(_spin_row(f"px4 / best-effort leader, followers: limit_aware K = 3, k_form = {label}", sc,
                              best_effort_controllers(sc, True, k_form)))
     ardu = lf_j50(lf, "ardupilot")
+    out.append(_spin_row("ardupilot / limit_aware K = 0, U_g = 0", ardu))
     ardu_k = ControllerParams.from_scenario(ardu, follower).law_gains[3]
     out.append(_spin_row(f"ardupilot / best-effort leader, followers: limit_aware K = 0, k_form = {ardu_k:.3g}", ardu,
                          best_effort_controllers(ardu, True)))
