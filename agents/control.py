@@ -563,6 +563,48 @@ def lag_compensated(u_d: np.ndarray, v: np.ndarray, lim: VehicleLimits, q: np.nd
     return u_d + t * d, t < 1.0
 
 
+def attitude_error_angle(q: np.ndarray, q_d: np.ndarray) -> float:
+    """θ = 2 acos|⟨q_d, q⟩| [rad] ∈ [0, π]: the angle of the rotation q_e = q_d⁻¹ ⊗ q (unit quaternions; the
+    metric of the attitude settle, which counts q and −q, upright and the 2π-equivalent upright, as one)."""
+    return 2.0 * math.acos(min(1.0, abs(float(np.dot(q_d, q)))))
+
+
+def scheduled_response_time(theta: float, tau: float, tau_small: float, theta_s: float) -> float:
+    """τ(θ) = τ₀ + (τ − τ₀) min(1, θ/θ_s) [s]: the response time the rate and attitude gains are matched to
+    at attitude error θ [rad] (``control.response_time_small_s`` τ₀, ``control.response_schedule_rad`` θ_s).
+
+    A jerk- and acceleration-limited velocity loop (ArduCopter GUIDED: WPNAV_ACCEL, PSC_JERK_XY) answers a
+    small step faster than a large one (plant motion model: 63 % after 0.64 s for 0.5 m/s, 0.87 s for 2 m/s,
+    1.57 s for 5 m/s): its response time grows with the amplitude, and the command's amplitude grows with the
+    attitude error. So the gains are those matched to the slow τ while the error is large (a leader's command,
+    n times a nominal AM's, sits in the acceleration limit) and to the small-signal τ₀ near upright, where the
+    loop's slowest pole (−0.084/τ) sets how long the last part of the convergence takes. Linearized at the
+    equilibrium (θ = 0) the loop is the matched quartic at τ₀; every frozen θ gives a matched, stable design.
+    """
+    return tau_small + (tau - tau_small) * min(1.0, theta / theta_s)
+
+
+@dataclass(frozen=True)
+class GainSchedule:
+    """The rate and attitude gains as functions of the attitude error (:func:`scheduled_response_time`)."""
+
+    loop_gain: float
+    """a the gains are matched for (:func:`design_loop_gain`)."""
+    tau_s: float
+    """τ: the response time at θ ≥ θ_s [s] (``control.response_time_s``)."""
+    tau_small_s: float
+    """τ₀: the response time at θ = 0 [s] (``control.response_time_small_s``)."""
+    theta_s_rad: float
+    """θ_s [rad] (``control.response_schedule_rad``)."""
+    velocity_feedback_gain: float = 0.0
+    """K of the lag compensation (0 = off): the gains are matched to τ(θ)/K."""
+
+    def gains(self, theta: float) -> tuple[float, float, float]:
+        """(k_p, k_d, k_q) at attitude error ``theta`` [rad] (before the role's scaling)."""
+        tau = scheduled_response_time(theta, self.tau_s, self.tau_small_s, self.theta_s_rad)
+        return matched_gains(self.loop_gain, effective_response_time(tau, self.velocity_feedback_gain))
+
+
 class LimitCounters:
     """How often and how long one AM's commands were cut, per limit kind (samples of the control rate)."""
 
@@ -630,6 +672,8 @@ class ControllerParams:
     """Low-pass cutoff of the ω̇ estimate [Hz]; 0 = off."""
     limits: VehicleLimits | None
     """The limit-aware law's limits; None: the paper's law."""
+    schedule: GainSchedule | None = None
+    """The limit-aware law's gain schedule on the attitude error; None: fixed gains (``law_gains``)."""
 
     @classmethod
     def from_scenario(cls, sc: Scenario, agent: int, formation: Formation | None = None) -> "ControllerParams":
@@ -648,6 +692,10 @@ class ControllerParams:
                                        effective_response_time(c.response_time_s, c.velocity_feedback_gain))
             lam = edge_laplacian_eigenvalues(list(formation.edges), sc.n)
             k_form = matched_formation_gain(c.k_form, c.response_time_s, float(lam[0]), float(lam[-1]))
+        schedule = None
+        if limit_aware and c.response_time_small_s > 0.0:
+            schedule = GainSchedule(design_loop_gain(sc), c.response_time_s, c.response_time_small_s,
+                                    c.response_schedule_rad, c.velocity_feedback_gain)
         q_d = np.asarray(c.q_d, dtype=float) / np.linalg.norm(c.q_d)
         return cls(
             agent=agent,
@@ -660,6 +708,7 @@ class ControllerParams:
             max_speed_mps=c.max_speed_mps,
             omega_dot_cutoff_hz=c.omega_dot_cutoff_hz,
             limits=VehicleLimits.from_scenario(sc) if limit_aware else None,
+            schedule=schedule,
         )
 
     def with_speed_caps(self, horizontal_mps: float, up_mps: float, down_mps: float) -> "ControllerParams":
@@ -718,6 +767,7 @@ class AgentController:
         self._max_speed_sq = self.max_speed * self.max_speed * (1.0 - 1e-9)
         self._last_omega_d = (0.0, 0.0, 0.0)
         self._last_omega_dot = (0.0, 0.0, 0.0)
+        self.schedule = params.schedule
 
     @property
     def runs_attitude(self) -> bool:
@@ -764,6 +814,9 @@ class AgentController:
         form = np.array(_formation_terms(self.k_form, self.edges, obs.rel))
         att = np.zeros(3)
         if self.runs_attitude:
+            if self.schedule is not None:
+                kp, kd, self.kq = self.schedule.gains(attitude_error_angle(obs.q, self.q_d))
+                self.kp, self.kd = kp * self.params.rate_scale, kd * self.params.rate_scale
             omega_d, omega_d_dot = _attitude_terms(*_floats(obs.q, 4), *w, *self._q_d, self.kq)
             self._last_omega_d = omega_d
             rx, ry, rz = _rate_terms(self.force_n, self.kp, self.kd, omega_d, w, omega_d_dot, omega_dot)

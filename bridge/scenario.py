@@ -366,6 +366,13 @@ class ControlConfig:
     """limit_aware: K ≥ 1 of the lag compensation u = v + K (u_d − v), v the AM's own flown velocity
     (LOCAL_POSITION_NED, relative to the payload): a first-order response τ then acts as τ/K, and the
     gains are matched to τ/K; 0 = off (the command is u_d)."""
+    response_time_small_s: float = entry(0.0, at_least(0, upto=10, note="0 = off"), limit_aware_only=True)
+    """limit_aware: τ₀ [s]: the rate and attitude gains are matched to τ(θ) = τ₀ + (τ − τ₀) min(1, θ/θ_s) at
+    attitude error θ (τ = ``response_time_s``, θ_s = ``response_schedule_rad``): the small-signal response
+    time near upright, the large-signal one far from it (a jerk- and acceleration-limited velocity loop
+    answers small steps faster); 0 = off (the gains are matched to τ)."""
+    response_schedule_rad: float = entry(0.0, at_least(0, upto=3.2, note="0 = off"), limit_aware_only=True)
+    """limit_aware: θ_s [rad] of the gain schedule above (the attitude error from which on τ applies)."""
     workspace_radius_m: float = entry(0.0, at_least(0, upto=1000, note="0 = unlimited"), limit_aware_only=True)
     """limit_aware: reach of each manipulator [m]: the AM's grasp point stays within this distance of
     its home point on the payload (its start position r_i(0), body frame); 0 = unlimited."""
@@ -782,6 +789,14 @@ def _check_limits(c: ControlConfig) -> None:
     """The limit keys (``entry(..., limit_aware_only=True)``) mean something to the limit-aware law only:
     set with the paper's law they are an error. Caps read from the autopilot have one home: the vehicle."""
     if c.law != "paper":
+        if (c.response_time_small_s > 0.0) != (c.response_schedule_rad > 0.0):
+            key, other = (("response_time_small_s", "response_schedule_rad") if c.response_time_small_s > 0.0
+                          else ("response_schedule_rad", "response_time_small_s"))
+            raise ScenarioError(f"scenario error: control.{key} = {getattr(c, key)!r} needs control.{other} > 0 "
+                                "(the gain schedule has both)")
+        if c.response_time_small_s > 0.0 and c.response_time_s <= 0.0:
+            raise ScenarioError(f"scenario error: control.response_time_small_s = {c.response_time_small_s!r} needs "
+                                "control.response_time_s > 0 (the schedule goes from one matched design to the other)")
         if c.speed_caps_from == "autopilot":
             for key in ("speed_cap_horizontal_mps", "speed_cap_up_mps", "speed_cap_down_mps"):
                 if getattr(c, key) != 0.0:

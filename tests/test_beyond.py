@@ -23,7 +23,7 @@ from loadshare.tools.reference import run_reference
 CLI = [sys.executable, "-m", "loadshare.tools.cli"]
 integration = pytest.mark.integration
 SCENARIO_NAMES = ["beyond-nominal-px4", "beyond-leader-follower-px4", "beyond-workspace-leader-follower",
-                  "beyond-nominal-ardupilot", "beyond-nominal-px4-j50"]
+                  "beyond-nominal-ardupilot", "beyond-nominal-px4-j50", "beyond-leader-follower-ardupilot"]
 
 
 @pytest.fixture(scope="module", params=SCENARIO_NAMES)
@@ -79,6 +79,20 @@ def test_the_paper_payload_needs_the_lag_compensation_and_the_formation_gate(cha
     without = dataclasses.replace(sc, control=dataclasses.replace(sc.control, **change))
     m = summarize(run_reference(without), without)
     assert m["converged"] is False and m["attitude_settle_s"] is None, m
+
+
+def test_the_ardupilot_leader_needs_the_gain_schedule():
+    """beyond-leader-follower-ardupilot with its gains fixed at either end of the schedule does not converge within
+    its duration (in-process, same model): matched to the small-signal response the leader's large commands run into
+    GUIDED's acceleration limit and the payload tumbles; matched to the large-signal one the last part is too slow."""
+    sc = load_scenario(SCENARIOS / "beyond-leader-follower-ardupilot.toml")
+    c = sc.control
+    assert c.response_time_small_s > 0.0 and sc.roles.count("leader") == 1
+    for tau in (c.response_time_small_s, c.response_time_s):
+        fixed = dataclasses.replace(sc, control=dataclasses.replace(c, response_time_s=tau, response_time_small_s=0.0,
+                                                                    response_schedule_rad=0.0))
+        m = summarize(run_reference(fixed), fixed)
+        assert m["converged"] is False and m["attitude_settle_s"] is None, (tau, m)
 
 
 def test_the_unchanged_law_leaves_the_workspace():

@@ -16,6 +16,7 @@ from loadshare.agents.control import (
     Observation,
     Saturation,
     VehicleLimits,
+    attitude_error_angle,
     design_loop_gain,
     edge_laplacian_eigenvalues,
     edge_laplacian_min,
@@ -25,6 +26,7 @@ from loadshare.agents.control import (
     matched_formation_gain,
     matched_gains,
     prioritized_saturation,
+    scheduled_response_time,
 )
 from loadshare.bridge.formation import Formation
 from loadshare.bridge.frames import quat_rotmat
@@ -398,3 +400,66 @@ def test_beyond_quick_prints_the_leader_follower_bounds(capsys):
             assert min(alone, table_i, lagged) > np.pi, (d, j)
         else:
             assert alone < 1.0, (d, j)
+
+
+# ------------------------------------------------------------------ gain schedule on the attitude error
+
+
+def test_scheduled_response_time_goes_from_the_small_signal_to_the_large_signal_time():
+    assert scheduled_response_time(0.0, 1.3, 0.8, 0.2) == 0.8
+    assert scheduled_response_time(0.1, 1.3, 0.8, 0.2) == pytest.approx(1.05)
+    assert scheduled_response_time(0.2, 1.3, 0.8, 0.2) == pytest.approx(1.3)
+    assert scheduled_response_time(2.5, 1.3, 0.8, 0.2) == pytest.approx(1.3)
+    tilt = np.array([np.cos(0.15), np.sin(0.15), 0.0, 0.0])  # 0.3 rad about x
+    assert attitude_error_angle(tilt, IDENTITY) == pytest.approx(0.3)
+    assert attitude_error_angle(-tilt, IDENTITY) == pytest.approx(0.3)  # q and −q are one attitude
+    assert attitude_error_angle(IDENTITY, IDENTITY) == 0.0
+
+
+def test_controller_with_a_gain_schedule_matches_its_gains_to_the_attitude_error(scenario_dir):
+    lf = load_scenario(scenario_dir / "paper-leader-follower.toml")
+    sc = _limited(lf, response_time_s=1.3, response_time_small_s=0.8, response_schedule_rad=0.2)
+    a = design_loop_gain(sc)
+    leader, follower = (AgentController(ControllerParams.from_scenario(sc, i)) for i in (0, 1))
+    fixed = AgentController(ControllerParams.from_scenario(_limited(lf, response_time_s=1.3), 0))
+    assert leader.law_gains == fixed.law_gains and leader.k_form == fixed.k_form  # the formation keeps τ
+    omega = np.array([0.0, 0.05, 0.0])
+    for theta, tau in ((0.0, 0.8), (0.1, 1.05), (0.6, 1.3)):
+        q = np.array([np.cos(theta / 2), 0.0, np.sin(theta / 2), 0.0])
+        leader.step(Observation(t=0.0, q=q, omega=omega, rel={}))
+        kp, kd, kq = matched_gains(a, tau)
+        assert (leader.kp, leader.kd, leader.kq) == pytest.approx((kp * sc.n, kd * sc.n, kq)), theta
+    # far from upright it commands exactly what the fixed design at τ commands
+    q = np.array([np.cos(0.3), 0.0, np.sin(0.3), 0.0])
+    obs = Observation(t=0.0, q=q, omega=omega, rel={})
+    fresh = AgentController(ControllerParams.from_scenario(sc, 0))
+    assert fresh.step(obs) == pytest.approx(fixed.step(obs))
+    follower.step(obs)
+    assert follower.kp == 0.0 and not follower.runs_attitude
+
+
+def test_gain_schedule_keys_need_each_other_and_the_limit_aware_law():
+    with pytest.raises(ScenarioError, match=r"control.response_time_small_s = 0.8 needs control.law = 'limit_aware'"):
+        parse_scenario(_doc(response_time_small_s=0.8, response_schedule_rad=0.2))
+    with pytest.raises(ScenarioError, match=r"control.response_time_small_s = 0.8 needs control.response_schedule_rad > 0"):
+        parse_scenario(_doc(law="limit_aware", response_time_s=1.3, response_time_small_s=0.8))
+    with pytest.raises(ScenarioError, match=r"control.response_schedule_rad = 0.2 needs control.response_time_small_s > 0"):
+        parse_scenario(_doc(law="limit_aware", response_time_s=1.3, response_schedule_rad=0.2))
+    with pytest.raises(ScenarioError, match=r"control.response_time_small_s = 0.8 needs control.response_time_s > 0"):
+        parse_scenario(_doc(law="limit_aware", response_time_small_s=0.8, response_schedule_rad=0.2))
+    with pytest.raises(ScenarioError, match=r"control.response_schedule_rad = -0.1 is out of range"):
+        parse_scenario(_doc(law="limit_aware", response_time_s=1.3, response_time_small_s=0.8,
+                            response_schedule_rad=-0.1))
+    off = ControllerParams.from_scenario(parse_scenario(_doc(law="limit_aware", response_time_s=1.3)), 0)
+    assert off.schedule is None
+
+
+def test_numerical_linearization_with_a_gain_schedule_is_the_quartic_at_the_small_signal_time(nominal):
+    sc = _replace(nominal, plant={"velocity_lag_s": 0.8},
+                  control={"law": "limit_aware", "response_time_s": 1.3, "response_time_small_s": 0.8,
+                           "response_schedule_rad": 0.2})
+    quartic = analysis.lagged_attitude_loop_eigenvalues(design_loop_gain(sc), *matched_gains(design_loop_gain(sc), 0.8),
+                                                        0.8)
+    assert_same_eigenvalues(analysis.linearized_lagged_attitude_loop(sc), np.concatenate([quartic, quartic]), rtol=1e-5)
+    # the matched normalized poles at τ₀: the slowest decays at 0.084/τ₀, not 0.084/τ
+    assert max(quartic.real) == pytest.approx(-0.0840 / 0.8, rel=2e-2)

@@ -184,12 +184,15 @@ def max_stable_response_time(a: float, kp: float, kd: float, kq: float) -> float
 def linearized_lagged_attitude_loop(sc: Scenario) -> np.ndarray:
     """Eigenvalues of the numerically linearized rate + attitude loop with the plant's first-order
     velocity response τ = ``plant.velocity_lag_s`` > 0 and the scenario's controller gains (the
-    limit-aware law's matched gains and lag compensation when it has them): states
+    limit-aware law's matched gains, at θ = 0 of its gain schedule, and lag compensation when it has them): states
     (q_x, q_y, ω_x, ω_y, c_x, c_y, v_x, v_y)."""
     params = PlantParams.from_scenario(sc)
     if params.velocity_lag_s <= 0:
         raise ValueError("linearized_lagged_attitude_loop needs plant.velocity_lag_s > 0")
-    kp, kd, kq, _ = ControllerParams.from_scenario(sc, 0).law_gains
+    p = ControllerParams.from_scenario(sc, 0)
+    # with a gain schedule the gains at the equilibrium (θ = 0): the schedule's change of gain multiplies terms
+    # that vanish there, so it does not enter the linearization
+    kp, kd, kq = p.schedule.gains(0.0) if p.schedule is not None else p.law_gains[:3]
     comp = VehicleLimits(velocity_feedback_gain=sc.control.velocity_feedback_gain if sc.control.law == "limit_aware"
                          else 0.0)
     ref = np.zeros((sc.n, 3))

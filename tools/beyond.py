@@ -89,6 +89,21 @@ def response_envelope(dialect: str, sc: Scenario, cap_mps: float = 10.0, dt: flo
     return float(acc.max()), float(((acc[w:] - acc[:-w]) / window_s).max())
 
 
+STEP_AMPLITUDES_MPS = (0.5, 1.0, 2.0, 5.0, 10.0)
+"""Velocity steps [m/s] of :func:`step_response_time` in the docs' table (a nominal AM's commands to a leader's)."""
+
+
+def step_response_time(dialect: str, amp_mps: float, dt: float = 0.01, horizon_s: float = 15.0) -> float:
+    """Time [s] the dialect's motion model takes to reach 63 % of a velocity step 0 → ``amp_mps`` from rest (the
+    first-order fit's τ at that amplitude; a jerk- and acceleration-limited loop answers large steps slower)."""
+    model = make_motion(dialect, {})
+    for k in range(1, int(round(horizon_s / dt)) + 1):
+        model.step(np.array([amp_mps, 0.0, 0.0]), dt)
+        if model.state.vel[0] >= 0.632 * amp_mps:
+            return k * dt
+    raise ValueError(f"{dialect}: no 63 % of a {amp_mps} m/s step within {horizon_s} s")
+
+
 LF_HORIZON_S = 40.0
 """Horizon of the leader-follower bounds [s]: the longest j = 50 scenario's duration (beyond-nominal-px4-j50)."""
 LF_DT_S = 0.1
@@ -213,6 +228,18 @@ def main(argv: list[str] | None = None) -> int:
     poles = np.sort_complex(analysis.lagged_attitude_loop_eigenvalues(design_loop_gain(lag), *gains, tau))
     out += ["", f"Lag compensation K = {c.velocity_feedback_gain:g} (beyond-nominal-px4-j50): τ/K = {tau:.3g} s, "
             f"k_p, k_d, k_q = {', '.join(f'{g:.3g}' for g in gains)}, poles {', '.join(f'{p:.3g}' for p in poles)}"]
+    out += ["", "Velocity step response, time to 63 % [s] (plant motion models, from rest):", "",
+            "| response | " + " | ".join(f"{a:g} m/s" for a in STEP_AMPLITUDES_MPS) + " |",
+            "|---|" + "---|" * len(STEP_AMPLITUDES_MPS)]
+    for d in ("px4", "ardupilot"):
+        out.append(f"| {d} | " + " | ".join(f"{step_response_time(d, a):.2f}" for a in STEP_AMPLITUDES_MPS) + " |")
+    sched = load_scenario(sc_dir / "beyond-leader-follower-ardupilot.toml")
+    c = sched.control
+    a = design_loop_gain(sched)
+    for label, tau in (("θ = 0", c.response_time_small_s), (f"θ ≥ {c.response_schedule_rad:g} rad", c.response_time_s)):
+        poles = np.sort_complex(analysis.lagged_attitude_loop_eigenvalues(a, *matched_gains(a, tau), tau))
+        out.append(f"- gain schedule (beyond-leader-follower-ardupilot), {label}: gains matched to τ = {tau:g} s, "
+                   f"poles {', '.join(f'{p:.3g}' for p in poles)}")
     if args.quick:
         print("\n".join(out))
         return 0
@@ -243,6 +270,14 @@ def main(argv: list[str] | None = None) -> int:
         for k in (2.0, 3.0):
             lagged = _replace(variant(sc80, "px4", "limit_aware", **heavy), control={"velocity_feedback_gain": k})
             out.append(_row(f"{sc.name} heavy / px4 / limit_aware K = {k:g}", lagged, runs))
+    out += ["", "## Gain schedule on the attitude error (beyond-leader-follower-ardupilot)", "",
+            _header("scenario / response / law")]
+    c = sched.control
+    out.append(_row(f"beyond-leader-follower-ardupilot / ardupilot / limit_aware τ(θ) = {c.response_time_small_s:g}"
+                    f"–{c.response_time_s:g} s", sched, runs))
+    for tau in (c.response_time_small_s, c.response_time_s):
+        fixed = _replace(sched, control={"response_time_s": tau, "response_time_small_s": 0.0, "response_schedule_rad": 0.0})
+        out.append(_row(f"beyond-leader-follower-ardupilot / ardupilot / fixed τ = {tau:g} s", fixed, runs))
     print("\n".join(out))
     if args.figures:
         fig_dir = Path(args.figures)
@@ -254,6 +289,9 @@ def main(argv: list[str] | None = None) -> int:
             figure(runs, labels, fig_dir / f"beyond-{sc.name}-heavy.png", f"{sc.name}: j = 2000 kg m²")
         labels = [k for k in runs if k.startswith("beyond-nominal-px4-j50")]
         figure(runs, labels, fig_dir / "beyond-nominal-px4-j50.png", "beyond-nominal-px4-j50: j = 50 kg m², PX4")
+        labels = [k for k in runs if k.startswith("beyond-leader-follower-ardupilot")]
+        figure(runs, labels, fig_dir / "beyond-leader-follower-ardupilot.png",
+               "beyond-leader-follower-ardupilot: j = 2000 kg m², ArduCopter, gain schedule")
     return 0
 
 
