@@ -229,10 +229,10 @@ def main(argv: list[str] | None = None) -> int:
     out += ["", f"Lag compensation K = {c.velocity_feedback_gain:g} (beyond-nominal-px4-j50): τ/K = {tau:.3g} s, "
             f"k_p, k_d, k_q = {', '.join(f'{g:.3g}' for g in gains)}, poles {', '.join(f'{p:.3g}' for p in poles)}"]
     out += ["", "Velocity step response, time to 63 % [s] (plant motion models, from rest):", "",
-            "| response | " + " | ".join(f"{a:g} m/s" for a in STEP_AMPLITUDES_MPS) + " |",
-            "|---|" + "---|" * len(STEP_AMPLITUDES_MPS)]
-    for d in ("px4", "ardupilot"):
-        out.append(f"| {d} | " + " | ".join(f"{step_response_time(d, a):.2f}" for a in STEP_AMPLITUDES_MPS) + " |")
+            "| step | px4 | ardupilot |", "|---|---|---|"]
+    for amp in STEP_AMPLITUDES_MPS:
+        out.append(f"| 0 → {amp:g} m/s | " + " | ".join(f"{step_response_time(d, amp):.2f}" for d in ("px4", "ardupilot"))
+                   + " |")
     sched = load_scenario(sc_dir / "beyond-leader-follower-ardupilot.toml")
     c = sched.control
     a = design_loop_gain(sched)
