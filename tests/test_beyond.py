@@ -86,3 +86,54 @@ def test_the_unchanged_law_leaves_the_workspace():
     paper = dataclasses.replace(sc, control=dataclasses.replace(sc.control, law="paper", workspace_radius_m=0.0))
     tr = run_reference(paper)
     assert np.linalg.norm(tr.r - tr.r[0][None], axis=2).max() > sc.control.workspace_radius_m + 1.0
+
+
+def test_rotating_setpoint_speed_is_guideds_shaping_limit():
+    """A setpoint turning at ω keeps within ArduCopter's shaping only up to min(WPNAV_ACCEL_Z/ω, PSC_JERK/ω²):
+    defaults 1 m/s² and 5 m/s³ (WPNAV_ACCEL 2.5 m/s² does not bind), and a changed parameter moves it."""
+    from loadshare.tools.beyond import rotating_setpoint_speed  # noqa: PLC0415 - the CLI module, only here
+
+    assert rotating_setpoint_speed("ardupilot", 0.5) == pytest.approx(2.0)  # 1 m/s² / ω
+    assert rotating_setpoint_speed("ardupilot", 5.0) == pytest.approx(0.2)  # both 1/ω and 5/ω²
+    assert rotating_setpoint_speed("ardupilot", 10.0) == pytest.approx(0.05)  # 5 m/s³ / ω²
+    sc = load_scenario(SCENARIOS / "beyond-nominal-ardupilot.toml")
+    faster = dataclasses.replace(sc, plant=dataclasses.replace(sc.plant, autopilot_params={"WPNAV_ACCEL_Z": 200.0}))
+    assert rotating_setpoint_speed("ardupilot", 0.5, faster) == pytest.approx(4.0)
+
+
+def test_turnover_record_of_a_steady_spin():
+    """turnover_record on a payload turning at a constant 2 rad/s about y, the AMs 1 m off the COM flying 1 m/s along
+    body x: θ reaches π/2 at π/4 s, 10 s make 10/π turns, the flown world velocity turns too (2 m/s² in each axis)."""
+    from loadshare.bridge.records import Trajectory  # noqa: PLC0415
+    from loadshare.tools.beyond import turnover_record  # noqa: PLC0415
+
+    sc = load_scenario(SCENARIOS / "beyond-nominal-px4-j50.toml")
+    t = np.arange(0.0, 10.0 + 1e-9, 1e-3)
+    q = np.stack([np.cos(t), 0.0 * t, np.sin(t), 0.0 * t], axis=1)  # rotation by 2t about y
+    omega = np.tile([0.0, 2.0, 0.0], (t.size, 1))
+    r = np.tile([1.0, 0.0, 0.0], (t.size, sc.n, 1))
+    v = np.tile([1.0, 0.0, 0.0], (t.size, sc.n, 1))
+    rec = turnover_record(Trajectory(t, q, omega, r, v), sc)
+    assert rec["t_half_s"] == pytest.approx(np.pi / 4.0, abs=2e-3)
+    assert rec["omega_half_radps"] == pytest.approx(2.0) and rec["omega_end_radps"] == pytest.approx(2.0)
+    assert rec["offset_half_m"] == pytest.approx(1.0) and rec["offset_min_after_m"] == pytest.approx(1.0)
+    assert rec["turns"] == pytest.approx(10.0 / np.pi, rel=1e-3)
+    assert rec["acc_horizontal_max_mps2"] == pytest.approx(2.0, rel=1e-3)
+    assert rec["acc_vertical_max_mps2"] == pytest.approx(2.0, rel=1e-3)
+
+
+def test_arducopter_cannot_carry_the_paper_payload_through_the_turnover():
+    """The finding of docs "What did not work" (ArduCopter, j = 50): beyond-nominal-px4-j50's design on the ArduCopter
+    response reaches θ = π/2 with more torque arm and more spin than on PX4 (0.76 m at 2.5 rad/s against 0.46 m at
+    1.6 rad/s), never removes the arm (≥ 0.6 m), and the payload spins up for good. If a design makes this converge,
+    this test fails: ship it as beyond-nominal-ardupilot-j50 instead."""
+    from loadshare.tools.beyond import turnover_record  # noqa: PLC0415
+
+    px4 = dataclasses.replace(load_scenario(SCENARIOS / "beyond-nominal-px4-j50.toml"), duration_s=20.0)
+    ap = dataclasses.replace(px4, network=dataclasses.replace(px4.network, dialect="ardupilot"))
+    tr = run_reference(ap)
+    rec, ref = turnover_record(tr, ap), turnover_record(run_reference(px4), px4)
+    assert summarize(tr, ap)["converged"] is False
+    assert rec["offset_half_m"] > 0.7 > 0.5 > ref["offset_half_m"], (rec, ref)
+    assert rec["omega_half_radps"] > 2.3 > 1.7 > ref["omega_half_radps"], (rec, ref)
+    assert rec["offset_min_after_m"] > 0.6 and rec["omega_end_radps"] > 20.0, rec

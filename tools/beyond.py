@@ -22,6 +22,7 @@ from loadshare.agents.control import (
 )
 from loadshare.bridge import autopilots
 from loadshare.bridge.formation import Formation
+from loadshare.bridge.frames import quat_rotmat
 from loadshare.bridge.scenario import Scenario, load_scenario
 from loadshare.plant.motion import make_motion
 from loadshare.tools import analysis
@@ -87,6 +88,64 @@ def response_envelope(dialect: str, sc: Scenario, cap_mps: float = 10.0, dt: flo
     acc = np.diff(v) / dt
     w = int(round(window_s / dt))
     return float(acc.max()), float(((acc[w:] - acc[:-w]) / window_s).max())
+
+
+def turnover_record(tr, sc: Scenario) -> dict:
+    """What a run that turns the payload over did: the first time θ reaches π/2 (``t_half_s``; None: never), |ω|
+    [rad/s] and the AMs' centroid offset from the COM |c| [m, body xy] then (the torque arm still to remove), the
+    smallest |c| after it, how many turns the payload made (∫|ω| dt / 2π), |ω| at the end, and the largest flown
+    world-frame acceleration of any AM, horizontal and vertical [m/s²] (from the recorded velocities)."""
+    theta = attitude_errors(tr, sc)
+    w = np.linalg.norm(tr.omega, axis=1)
+    c = np.linalg.norm(tr.r[:, :, :2].mean(axis=1), axis=1)
+    dt = float(tr.t[1] - tr.t[0])
+    v_world = np.einsum("tij,tnj->tni", np.array([quat_rotmat(q) for q in tr.q]), tr.v)
+    acc = np.diff(v_world, axis=0) / dt
+    half = np.flatnonzero(theta >= 0.5 * np.pi)
+    k = int(half[0]) if half.size else None
+    return {"t_half_s": None if k is None else float(tr.t[k]),
+            "omega_half_radps": None if k is None else float(w[k]),
+            "offset_half_m": None if k is None else float(c[k]),
+            "offset_min_after_m": None if k is None else float(c[k:].min()),
+            "turns": float(np.sum(w[:-1]) * dt / (2.0 * np.pi)),
+            "omega_end_radps": float(w[-1]),
+            "acc_horizontal_max_mps2": float(np.linalg.norm(acc[:, :, :2], axis=2).max()),
+            "acc_vertical_max_mps2": float(np.abs(acc[:, :, 2]).max())}
+
+
+TURNOVER_KEYS = ("t_half_s", "omega_half_radps", "offset_half_m", "offset_min_after_m", "turns", "omega_end_radps",
+                 "acc_horizontal_max_mps2", "acc_vertical_max_mps2")
+
+
+def rotating_setpoint_speed(dialect: str, omega_radps: float, sc: Scenario | None = None) -> float:
+    """Largest speed [m/s] of a velocity setpoint that turns at ``omega_radps`` in a vertical plane (what keeps an AM's
+    velocity fixed in the frame of a payload turning about a horizontal axis) that ArduCopter GUIDED's shaping passes
+    unchanged: its horizontal and vertical components, of that amplitude, need V ω of acceleration and V ω² of jerk,
+    within WPNAV_ACCEL / PSC_JERK_XY and WPNAV_ACCEL_Z / PSC_JERK_Z (the vertical overspeed gain acts only above
+    WPNAV_SPEED_UP / _DN)."""
+    p = make_motion(dialect, dict(sc.plant.autopilot_params) if sc is not None else None).params
+    w = float(omega_radps)
+    return min(p.WPNAV_ACCEL * 0.01 / w, p.PSC_JERK_XY / w ** 2, p.WPNAV_ACCEL_Z * 0.01 / w, p.PSC_JERK_Z / w ** 2)
+
+
+def turnover_table(lag: Scenario) -> list[str]:
+    """Markdown lines: :func:`turnover_record` of ``lag`` (beyond-nominal-px4-j50) as shipped (PX4) and of its keys on the
+    ArduCopter response, with and without the lag compensation and with the gains matched to τ = 0.5 s and 2 s."""
+    out = ["## ArduCopter, j = 50: the turnover (beyond-nominal-px4-j50's keys on the ArduCopter response; "
+           "no variant converges)", "",
+           "| variant | " + " | ".join(TURNOVER_KEYS) + " | converged |", "|" + "---|" * (len(TURNOVER_KEYS) + 2)]
+    ap = _replace(lag, network={"dialect": "ardupilot"})
+    no_k = {"velocity_feedback_gain": 0.0}
+    for label, sc in (("px4, K = 3 (the shipped run, for comparison)", lag),
+                      ("ardupilot, K = 3", ap),
+                      ("ardupilot, K = 0", _replace(ap, control=no_k)),
+                      ("ardupilot, K = 0, τ = 0.5 s", _replace(ap, control={**no_k, "response_time_s": 0.5})),
+                      ("ardupilot, K = 0, τ = 2 s", _replace(ap, control={**no_k, "response_time_s": 2.0}))):
+        tr = run_reference(sc)
+        rec = turnover_record(tr, sc)
+        out.append(f"| {label} | " + " | ".join(_fmt(rec[k]) for k in TURNOVER_KEYS)
+                   + f" | {_fmt(summarize(tr, sc)['converged'])} |")
+    return out
 
 
 LF_HORIZON_S = 40.0
@@ -213,6 +272,9 @@ def main(argv: list[str] | None = None) -> int:
     poles = np.sort_complex(analysis.lagged_attitude_loop_eigenvalues(design_loop_gain(lag), *gains, tau))
     out += ["", f"Lag compensation K = {c.velocity_feedback_gain:g} (beyond-nominal-px4-j50): τ/K = {tau:.3g} s, "
             f"k_p, k_d, k_q = {', '.join(f'{g:.3g}' for g in gains)}, poles {', '.join(f'{p:.3g}' for p in poles)}"]
+    out += ["", "ArduCopter GUIDED: largest speed of a setpoint turning at ω in a vertical plane within its shaping "
+            "(rotating_setpoint_speed): " + ", ".join(f"ω = {w:g} rad/s: {rotating_setpoint_speed('ardupilot', w):.2g} m/s"
+                                                       for w in (1.0, 2.0, 2.5, 3.0, 5.0))]
     if args.quick:
         print("\n".join(out))
         return 0
@@ -243,6 +305,7 @@ def main(argv: list[str] | None = None) -> int:
         for k in (2.0, 3.0):
             lagged = _replace(variant(sc80, "px4", "limit_aware", **heavy), control={"velocity_feedback_gain": k})
             out.append(_row(f"{sc.name} heavy / px4 / limit_aware K = {k:g}", lagged, runs))
+    out += ["", *turnover_table(lag)]
     print("\n".join(out))
     if args.figures:
         fig_dir = Path(args.figures)
