@@ -130,7 +130,8 @@ def rotating_setpoint_speed(dialect: str, omega_radps: float, sc: Scenario | Non
 
 def turnover_table(lag: Scenario) -> list[str]:
     """Markdown lines: :func:`turnover_record` of ``lag`` (beyond-nominal-px4-j50) as shipped (PX4) and of its keys on the
-    ArduCopter response, with and without the lag compensation and with the gains matched to τ = 0.5 s and 2 s."""
+    ArduCopter response, with and without the lag compensation, with the gains matched to τ = 0.5 s and 2 s, and with
+    GUIDED's shaping limits raised to the top of their parameter ranges (a vehicle tuned for it, not the default)."""
     out = ["## ArduCopter, j = 50: the turnover (beyond-nominal-px4-j50's keys on the ArduCopter response; "
            "no variant converges)", "",
            "| variant | " + " | ".join(TURNOVER_KEYS) + " | converged |", "|" + "---|" * (len(TURNOVER_KEYS) + 2)]
@@ -140,7 +141,9 @@ def turnover_table(lag: Scenario) -> list[str]:
                       ("ardupilot, K = 3", ap),
                       ("ardupilot, K = 0", _replace(ap, control=no_k)),
                       ("ardupilot, K = 0, τ = 0.5 s", _replace(ap, control={**no_k, "response_time_s": 0.5})),
-                      ("ardupilot, K = 0, τ = 2 s", _replace(ap, control={**no_k, "response_time_s": 2.0}))):
+                      ("ardupilot, K = 0, τ = 2 s", _replace(ap, control={**no_k, "response_time_s": 2.0})),
+                      ("ardupilot, K = 3, shaping at the top of its ranges", _replace(ap, plant={"autopilot_params": {
+                          "WPNAV_ACCEL": 500.0, "PSC_JERK_XY": 20.0, "WPNAV_ACCEL_Z": 500.0, "PSC_JERK_Z": 50.0}}))):
         tr = run_reference(sc)
         rec = turnover_record(tr, sc)
         out.append(f"| {label} | " + " | ".join(_fmt(rec[k]) for k in TURNOVER_KEYS)
