@@ -23,7 +23,7 @@ from loadshare.tools.reference import run_reference
 CLI = [sys.executable, "-m", "loadshare.tools.cli"]
 integration = pytest.mark.integration
 SCENARIO_NAMES = ["beyond-nominal-px4", "beyond-leader-follower-px4", "beyond-workspace-leader-follower",
-                  "beyond-nominal-ardupilot", "beyond-nominal-px4-j50"]
+                  "beyond-nominal-ardupilot", "beyond-nominal-px4-j50", "beyond-nominal-ardupilot-j50"]
 
 
 @pytest.fixture(scope="module", params=SCENARIO_NAMES)
@@ -137,3 +137,16 @@ def test_arducopter_cannot_carry_the_paper_payload_through_the_turnover():
     assert rec["offset_half_m"] > 0.7 > 0.5 > ref["offset_half_m"], (rec, ref)
     assert rec["omega_half_radps"] > 2.3 > 1.7 > ref["omega_half_radps"], (rec, ref)
     assert rec["offset_min_after_m"] > 0.6 and rec["omega_end_radps"] > 20.0, rec
+
+
+def test_beyond_nominal_ardupilot_j50_needs_the_tuned_shaping():
+    """beyond-nominal-ardupilot-j50 with GUIDED's default shaping (no [plant.autopilot_params]) tumbles: the tuning,
+    not the law alone, makes it converge (in-process, same model as the lockstep run)."""
+    from loadshare.tools.beyond import turnover_record  # noqa: PLC0415
+
+    sc = load_scenario(SCENARIOS / "beyond-nominal-ardupilot-j50.toml")
+    assert dict(sc.plant.autopilot_params)["WPNAV_ACCEL"] == 500.0 and sc.payload.inertia_kgm2[0] == 50.0
+    default = dataclasses.replace(sc, duration_s=20.0, plant=dataclasses.replace(sc.plant, autopilot_params=()))
+    tr = run_reference(default)
+    assert summarize(tr, default)["converged"] is False
+    assert turnover_record(tr, default)["omega_end_radps"] > 20.0

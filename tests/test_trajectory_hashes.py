@@ -4,7 +4,8 @@
 
 * a 3 s lockstep ``loadshare run SCENARIO --lockstep --duration 3 --no-reference --dialect D`` of every
   scenario in ``scenarios/`` with its own dialect, and also with the other one where the dialect shapes
-  the trajectory (``plant.vehicle_response = 'autopilot'``: the dialect's motion model flies the setpoints);
+  the trajectory (``plant.vehicle_response = 'autopilot'``: the dialect's motion model flies the setpoints) and
+  the scenario sets no motion parameter only its own dialect has (``[plant.autopilot_params]``);
 * the in-process reference of every scenario over 3 s (``run_reference``, what ``loadshare reference
   SCENARIO --duration 3`` writes).
 
@@ -35,6 +36,7 @@ from plant_helpers import SCENARIOS, isolated_scenario
 
 from loadshare.bridge.autopilots import names as autopilot_names
 from loadshare.bridge.scenario import apply_overrides, load_scenario
+from loadshare.plant.motion import param_names
 from loadshare.tools.reference import run_reference
 
 HASHES = Path(__file__).parent / "data" / "trajectory_hashes.json"
@@ -53,13 +55,15 @@ def _scenario_files() -> list[Path]:
 
 
 def _runs() -> list[tuple[str, str]]:
-    """(scenario stem, dialect) of every recorded lockstep run."""
+    """(scenario stem, dialect) of every recorded lockstep run: its own dialect, and the other one where the dialect
+    shapes the motion, unless the scenario sets motion parameters only its own dialect has ([plant.autopilot_params])."""
     out = []
     for path in _scenario_files():
         sc = load_scenario(path)
         own, shaped = sc.network.dialect, sc.plant.vehicle_response == "autopilot"
+        params = {name for name, _ in sc.plant.autopilot_params}
         out += [(path.stem, d) for d in autopilot_names()
-                if (d == own or shaped) and (path.stem, d) not in NOT_REPRODUCIBLE]
+                if (d == own or (shaped and params <= set(param_names(d)))) and (path.stem, d) not in NOT_REPRODUCIBLE]
     return out
 
 
