@@ -131,7 +131,8 @@ def rotating_setpoint_speed(dialect: str, omega_radps: float, sc: Scenario | Non
 def turnover_table(lag: Scenario) -> list[str]:
     """Markdown lines: :func:`turnover_record` of ``lag`` (beyond-nominal-px4-j50) as shipped (PX4) and of its keys on the
     ArduCopter response, with and without the lag compensation, with the gains matched to τ = 0.5 s and 2 s, and with
-    GUIDED's shaping limits raised to the top of their parameter ranges (a vehicle tuned for it, not the default)."""
+    GUIDED's shaping limits raised to the top of their parameter ranges (a vehicle tuned for it, not the default),
+    and beyond-nominal-ardupilot-j50 (that vehicle with its own K and gate)."""
     out = ["## ArduCopter, j = 50: the turnover (beyond-nominal-px4-j50's keys on the ArduCopter response; "
            "no variant converges)", "",
            "| variant | " + " | ".join(TURNOVER_KEYS) + " | converged |", "|" + "---|" * (len(TURNOVER_KEYS) + 2)]
@@ -143,7 +144,9 @@ def turnover_table(lag: Scenario) -> list[str]:
                       ("ardupilot, K = 0, τ = 0.5 s", _replace(ap, control={**no_k, "response_time_s": 0.5})),
                       ("ardupilot, K = 0, τ = 2 s", _replace(ap, control={**no_k, "response_time_s": 2.0})),
                       ("ardupilot, K = 3, shaping at the top of its ranges", _replace(ap, plant={"autopilot_params": {
-                          "WPNAV_ACCEL": 500.0, "PSC_JERK_XY": 20.0, "WPNAV_ACCEL_Z": 500.0, "PSC_JERK_Z": 50.0}}))):
+                          "WPNAV_ACCEL": 500.0, "PSC_JERK_XY": 20.0, "WPNAV_ACCEL_Z": 500.0, "PSC_JERK_Z": 50.0}})),
+                      ("beyond-nominal-ardupilot-j50 (the same shaping, K = 2.5, U_g = 2 m/s)",
+                       load_scenario(ROOT / "scenarios" / "beyond-nominal-ardupilot-j50.toml"))):
         tr = run_reference(sc)
         rec = turnover_record(tr, sc)
         out.append(f"| {label} | " + " | ".join(_fmt(rec[k]) for k in TURNOVER_KEYS)
@@ -297,12 +300,16 @@ def main(argv: list[str] | None = None) -> int:
                 out.append(_row(f"{sc.name} heavy / {resp} / {law}", variant(sc80, resp, law, **heavy), runs))
     out += ["", "## Lag compensation (the beyond scenarios with velocity_feedback_gain and formation_gate_mps)", "",
             _header("scenario / response / law")]
-    for name in ("beyond-nominal-px4-j50",):
+    for name in ("beyond-nominal-px4-j50", "beyond-nominal-ardupilot-j50"):
         sc = load_scenario(sc_dir / f"{name}.toml")
-        out.append(_row(f"{name} / px4 / limit_aware K = {sc.control.velocity_feedback_gain:g}", sc, runs))
+        d = sc.network.dialect
+        out.append(_row(f"{name} / {d} / limit_aware K = {sc.control.velocity_feedback_gain:g}", sc, runs))
         for change, label in (({"velocity_feedback_gain": 0.0}, "without lag compensation"),
                               ({"formation_gate_mps": 0.0}, "without formation gate")):
-            out.append(_row(f"{name} / px4 / {label}", _replace(sc, control=change), runs))
+            out.append(_row(f"{name} / {d} / {label}", _replace(sc, control=change), runs))
+        if sc.plant.autopilot_params:
+            out.append(_row(f"{name} / {d} / default shaping (no autopilot_params)",
+                            _replace(sc, plant={"autopilot_params": ()}), runs))
     for sc in (nom, lf):
         sc80 = _replace(sc, duration_s=80.0)
         for k in (2.0, 3.0):
@@ -320,6 +327,9 @@ def main(argv: list[str] | None = None) -> int:
             figure(runs, labels, fig_dir / f"beyond-{sc.name}-heavy.png", f"{sc.name}: j = 2000 kg m²")
         labels = [k for k in runs if k.startswith("beyond-nominal-px4-j50")]
         figure(runs, labels, fig_dir / "beyond-nominal-px4-j50.png", "beyond-nominal-px4-j50: j = 50 kg m², PX4")
+        labels = [k for k in runs if k.startswith("beyond-nominal-ardupilot-j50")]
+        figure(runs, labels, fig_dir / "beyond-nominal-ardupilot-j50.png",
+               "beyond-nominal-ardupilot-j50: j = 50 kg m², ArduCopter, raised shaping")
     return 0
 
 
