@@ -126,7 +126,7 @@ def test_arducopter_cannot_carry_the_paper_payload_through_the_turnover():
     """The finding of docs "What did not work" (ArduCopter, j = 50): beyond-nominal-px4-j50's design on the ArduCopter
     response reaches θ = π/2 with more torque arm and more spin than on PX4 (0.76 m at 2.5 rad/s against 0.46 m at
     1.6 rad/s), never removes the arm (≥ 0.6 m), and the payload spins up for good. If a design makes this converge,
-    this test fails: ship it as beyond-nominal-ardupilot-j50 instead."""
+    this test fails: ship it (beyond-nominal-ardupilot-j50 converges on a vehicle with raised shaping only)."""
     from loadshare.tools.beyond import turnover_record  # noqa: PLC0415
 
     px4 = dataclasses.replace(load_scenario(SCENARIOS / "beyond-nominal-px4-j50.toml"), duration_s=20.0)
