@@ -139,6 +139,70 @@ def step_response_time(dialect: str, amp_mps: float, dt: float = 0.01, horizon_s
     raise ValueError(f"{dialect}: no 63 % of a {amp_mps} m/s step within {horizon_s} s")
 
 
+def turnover_record(tr, sc: Scenario) -> dict:
+    """What a run that turns the payload over did: the first time θ reaches π/2 (``t_half_s``; None: never), |ω|
+    [rad/s] and the AMs' centroid offset from the COM |c| [m, body xy] then (the torque arm still to remove), the
+    smallest |c| after it, how many turns the payload made (∫|ω| dt / 2π), |ω| at the end, and the largest flown
+    world-frame acceleration of any AM, horizontal and vertical [m/s²] (from the recorded velocities)."""
+    theta = attitude_errors(tr, sc)
+    w = np.linalg.norm(tr.omega, axis=1)
+    c = np.linalg.norm(tr.r[:, :, :2].mean(axis=1), axis=1)
+    dt = float(tr.t[1] - tr.t[0])
+    v_world = np.einsum("tij,tnj->tni", np.array([quat_rotmat(q) for q in tr.q]), tr.v)
+    acc = np.diff(v_world, axis=0) / dt
+    half = np.flatnonzero(theta >= 0.5 * np.pi)
+    k = int(half[0]) if half.size else None
+    return {"t_half_s": None if k is None else float(tr.t[k]),
+            "omega_half_radps": None if k is None else float(w[k]),
+            "offset_half_m": None if k is None else float(c[k]),
+            "offset_min_after_m": None if k is None else float(c[k:].min()),
+            "turns": float(np.sum(w[:-1]) * dt / (2.0 * np.pi)),
+            "omega_end_radps": float(w[-1]),
+            "acc_horizontal_max_mps2": float(np.linalg.norm(acc[:, :, :2], axis=2).max()),
+            "acc_vertical_max_mps2": float(np.abs(acc[:, :, 2]).max())}
+
+
+TURNOVER_KEYS = ("t_half_s", "omega_half_radps", "offset_half_m", "offset_min_after_m", "turns", "omega_end_radps",
+                 "acc_horizontal_max_mps2", "acc_vertical_max_mps2")
+
+
+def rotating_setpoint_speed(dialect: str, omega_radps: float, sc: Scenario | None = None) -> float:
+    """Largest speed [m/s] of a velocity setpoint that turns at ``omega_radps`` in a vertical plane (what keeps an AM's
+    velocity fixed in the frame of a payload turning about a horizontal axis) that ArduCopter GUIDED's shaping passes
+    unchanged: its horizontal and vertical components, of that amplitude, need V ω of acceleration and V ω² of jerk,
+    within WPNAV_ACCEL / PSC_JERK_XY and WPNAV_ACCEL_Z / PSC_JERK_Z (the vertical overspeed gain acts only above
+    WPNAV_SPEED_UP / _DN)."""
+    p = make_motion(dialect, dict(sc.plant.autopilot_params) if sc is not None else None).params
+    w = float(omega_radps)
+    return min(p.WPNAV_ACCEL * 0.01 / w, p.PSC_JERK_XY / w ** 2, p.WPNAV_ACCEL_Z * 0.01 / w, p.PSC_JERK_Z / w ** 2)
+
+
+def turnover_table(lag: Scenario) -> list[str]:
+    """Markdown lines: :func:`turnover_record` of ``lag`` (beyond-nominal-px4-j50) as shipped (PX4) and of its keys on the
+    ArduCopter response, with and without the lag compensation, with the gains matched to τ = 0.5 s and 2 s, and with
+    GUIDED's shaping limits raised to the top of their parameter ranges (a vehicle tuned for it, not the default),
+    and beyond-nominal-ardupilot-j50 (that vehicle with its own K and gate)."""
+    out = ["## ArduCopter, j = 50: the turnover (beyond-nominal-px4-j50's keys on the ArduCopter response; "
+           "no variant converges)", "",
+           "| variant | " + " | ".join(TURNOVER_KEYS) + " | converged |", "|" + "---|" * (len(TURNOVER_KEYS) + 2)]
+    ap = _replace(lag, network={"dialect": "ardupilot"})
+    no_k = {"velocity_feedback_gain": 0.0}
+    for label, sc in (("px4, K = 3 (the shipped run, for comparison)", lag),
+                      ("ardupilot, K = 3", ap),
+                      ("ardupilot, K = 0", _replace(ap, control=no_k)),
+                      ("ardupilot, K = 0, τ = 0.5 s", _replace(ap, control={**no_k, "response_time_s": 0.5})),
+                      ("ardupilot, K = 0, τ = 2 s", _replace(ap, control={**no_k, "response_time_s": 2.0})),
+                      ("ardupilot, K = 3, shaping at the top of its ranges", _replace(ap, plant={"autopilot_params": {
+                          "WPNAV_ACCEL": 500.0, "PSC_JERK_XY": 20.0, "WPNAV_ACCEL_Z": 500.0, "PSC_JERK_Z": 50.0}})),
+                      ("beyond-nominal-ardupilot-j50 (the same shaping, K = 2.5, U_g = 2 m/s)",
+                       load_scenario(ROOT / "scenarios" / "beyond-nominal-ardupilot-j50.toml"))):
+        tr = run_reference(sc)
+        rec = turnover_record(tr, sc)
+        out.append(f"| {label} | " + " | ".join(_fmt(rec[k]) for k in TURNOVER_KEYS)
+                   + f" | {_fmt(summarize(tr, sc)['converged'])} |")
+    return out
+
+
 LF_HORIZON_S = 40.0
 """Horizon of the leader-follower bounds [s]: the longest j = 50 scenario's duration (beyond-nominal-px4-j50)."""
 LF_DT_S = 0.1
@@ -399,6 +463,9 @@ def main(argv: list[str] | None = None) -> int:
         poles = np.sort_complex(analysis.lagged_attitude_loop_eigenvalues(a, *matched_gains(a, tau), tau))
         out.append(f"- gain schedule (beyond-leader-follower-ardupilot), {label}: gains matched to τ = {tau:g} s, "
                    f"poles {', '.join(f'{p:.3g}' for p in poles)}")
+    out += ["", "ArduCopter GUIDED: largest speed of a setpoint turning at ω in a vertical plane within its shaping "
+            "(rotating_setpoint_speed): " + ", ".join(f"ω = {w:g} rad/s: {rotating_setpoint_speed('ardupilot', w):.2g} m/s"
+                                                       for w in (1.0, 2.0, 2.5, 3.0, 5.0))]
     if args.quick:
         print("\n".join(out))
         return 0
@@ -418,12 +485,16 @@ def main(argv: list[str] | None = None) -> int:
                 out.append(_row(f"{sc.name} heavy / {resp} / {law}", variant(sc80, resp, law, **heavy), runs))
     out += ["", "## Lag compensation (the beyond scenarios with velocity_feedback_gain and formation_gate_mps)", "",
             _header("scenario / response / law")]
-    for name in ("beyond-nominal-px4-j50",):
+    for name in ("beyond-nominal-px4-j50", "beyond-nominal-ardupilot-j50"):
         sc = load_scenario(sc_dir / f"{name}.toml")
-        out.append(_row(f"{name} / px4 / limit_aware K = {sc.control.velocity_feedback_gain:g}", sc, runs))
+        d = sc.network.dialect
+        out.append(_row(f"{name} / {d} / limit_aware K = {sc.control.velocity_feedback_gain:g}", sc, runs))
         for change, label in (({"velocity_feedback_gain": 0.0}, "without lag compensation"),
                               ({"formation_gate_mps": 0.0}, "without formation gate")):
-            out.append(_row(f"{name} / px4 / {label}", _replace(sc, control=change), runs))
+            out.append(_row(f"{name} / {d} / {label}", _replace(sc, control=change), runs))
+        if sc.plant.autopilot_params:
+            out.append(_row(f"{name} / {d} / default shaping (no autopilot_params)",
+                            _replace(sc, plant={"autopilot_params": ()}), runs))
     for sc in (nom, lf):
         sc80 = _replace(sc, duration_s=80.0)
         for k in (2.0, 3.0):
@@ -439,6 +510,7 @@ def main(argv: list[str] | None = None) -> int:
     for tau in (c.response_time_small_s, c.response_time_s):
         fixed = _replace(sched, control={"response_time_s": tau, "response_time_small_s": 0.0, "response_schedule_rad": 0.0})
         out.append(_row(f"beyond-leader-follower-ardupilot / ardupilot / fixed τ = {tau:g} s", fixed, runs))
+    out += ["", *turnover_table(lag)]
     print("\n".join(out))
     if args.figures:
         fig_dir = Path(args.figures)
@@ -453,6 +525,9 @@ def main(argv: list[str] | None = None) -> int:
         labels = [k for k in runs if k.startswith("beyond-leader-follower-ardupilot")]
         figure(runs, labels, fig_dir / "beyond-leader-follower-ardupilot.png",
                "beyond-leader-follower-ardupilot: j = 2000 kg m², ArduCopter, gain schedule")
+        labels = [k for k in runs if k.startswith("beyond-nominal-ardupilot-j50")]
+        figure(runs, labels, fig_dir / "beyond-nominal-ardupilot-j50.png",
+               "beyond-nominal-ardupilot-j50: j = 50 kg m², ArduCopter, raised shaping")
     return 0
 
 
