@@ -19,8 +19,8 @@ Lockstep only: times are sim time since the start gate; ``--realtime`` applies t
 (on its sim clock, which counts from plant start).
 
 :func:`link_faults` gives the server its fault object: :class:`LinkFaults` when a link fault is
-configured, else :data:`NO_LINK_FAULTS`, whose methods do nothing (the server's hot path asks the
-object, never whether there is one).
+configured, else None (one fact, one mechanism: the server asks ``faults is not None`` once per step
+or answer and calls into the object only then).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from collections import defaultdict
 
 from loadshare.bridge.faults import uniform
 
-__all__ = ["LinkFaults", "NoLinkFaults", "NO_LINK_FAULTS", "link_faults", "DROPPED", "DELAYED"]
+__all__ = ["LinkFaults", "link_faults", "DROPPED", "DELAYED"]
 
 DROPPED = "dropped"
 """:meth:`LinkFaults.hold`: the setpoint is lost (counter ``fault_setpoint_dropped``)."""
@@ -117,28 +117,7 @@ class LinkFaults:
         return changes
 
 
-class NoLinkFaults:
-    """No link fault configured: nothing is cut, dropped or delayed (the null :class:`LinkFaults`)."""
-
-    active = False
-
-    def hold(self, i: int, step: int, stamp_ms: int, msg) -> None:
-        """Every setpoint goes on now."""
-        return None
-
-    def due(self, step: int) -> list[tuple[int, object]]:
-        """Nothing is ever queued."""
-        return []
-
-    def cut_changes(self, t: float, n: int) -> list[tuple[int, bool]]:
-        """No link is ever cut."""
-        return []
-
-
-NO_LINK_FAULTS = NoLinkFaults()
-
-
-def link_faults(sc) -> LinkFaults | NoLinkFaults:
-    """The fault object of scenario ``sc``'s vehicle links (:data:`NO_LINK_FAULTS` when none is configured)."""
+def link_faults(sc) -> LinkFaults | None:
+    """The fault object of scenario ``sc``'s vehicle links (None when no link fault is configured)."""
     faults = LinkFaults(sc)
-    return faults if faults.active else NO_LINK_FAULTS
+    return faults if faults.active else None

@@ -263,9 +263,8 @@ class PlantServer:
         self.wall0 = time.monotonic()
         self.stats = LoopStats(sc.n)
         self.stats_path = out_dir / "plant_stats.json" if out_dir is not None else None
-        self.faults = link_faults(sc)  # (the null object when no link fault is configured)
+        self.faults = link_faults(sc)  # None when no link fault is configured: no step or answer calls into it
         self._standing = False  # lockstep: the last publish was a service tick at a stamp that stands still
-        self._faulty = self.faults.active  # asked once: without a fault no step or answer calls into it
         self.sel = selectors.DefaultSelector()
         self._dirty: list[_Channel] = []  # links with frames queued (sent at the end of each loop turn)
         self.links: list[_Link] = []
@@ -365,7 +364,7 @@ class PlantServer:
         """Telemetry of step ``p.k`` to every vehicle (its sample first), the vehicles' checks, records."""
         t = p.k * self.ts
         fault_t = p.experiment_t if self.lockstep else t  # docs/faults.md
-        if fault_t is not None and self._faulty:
+        if fault_t is not None and self.faults is not None:
             self._apply_cuts(fault_t)
         views = self._views = self._views_at(p.stamp_ms)
         self._standing = self.lockstep and not p.step
@@ -420,7 +419,7 @@ class PlantServer:
 
     def _advance(self, a: Advance) -> None:
         """Integrate one control period with every vehicle's applied velocity."""
-        if self.lockstep and self._faulty and self.clock.gate_k is not None:
+        if self.lockstep and self.faults is not None and self.clock.gate_k is not None:
             self._deliver_delayed(a.k - self.clock.gate_k)
         if not self.lockstep:
             # real time: the period is over; the answers already in the sockets belong to it
@@ -615,7 +614,7 @@ class PlantServer:
             # depend on timing, so it is dropped
             veh.counters["stale_setpoint"] += 1
             return False
-        if verdict == ANSWER and self._faulty and self.clock.phase == RUNNING:
+        if verdict == ANSWER and self.faults is not None and self.clock.phase == RUNNING:
             return not self._fault_setpoint(i, m)
         return True
 

@@ -14,7 +14,7 @@ from loadshare.bridge import signing
 from loadshare.bridge.faults import EdgeFaults, uniform
 from loadshare.bridge.mav import mavutil
 from loadshare.bridge.scenario import ScenarioError, apply_fault_overrides, load_scenario, parse_scenario
-from loadshare.plant.faults import DELAYED, DROPPED, NO_LINK_FAULTS, LinkFaults, link_faults
+from loadshare.plant.faults import DELAYED, DROPPED, LinkFaults, link_faults
 
 CLI = [sys.executable, "-m", "loadshare.tools.cli"]
 mavlink = mavutil.mavlink
@@ -65,12 +65,10 @@ def test_link_fault_object_holds_setpoints_and_reports_cut_changes():
     assert [f.cut_changes(t, 3) for t in (0.5, 1.0, 1.2, 1.5, 1.6)] == [[], [(1, True)], [], [(1, False)], []]
 
 
-def test_no_link_fault_is_the_null_object():
-    """Other faults only (or none): the server gets the object that does nothing, not None."""
+def test_no_link_fault_is_none():
+    """Other faults only (or none): the server gets no fault object (one mechanism: ``faults is not None``)."""
     for sc in (_sc(), _sc(zenoh_loss_pct=10)):
-        f = link_faults(sc)
-        assert f is NO_LINK_FAULTS and not f.active
-        assert f.hold(0, 0, 0, "m") is None and f.due(0) == [] and f.cut_changes(1.0, 3) == []
+        assert link_faults(sc) is None
 
 
 def test_edge_faults_are_per_edge_and_deterministic():
