@@ -93,6 +93,34 @@ class Notes:
             log.info("event=%s %s", event, format_fields(fields))
 
 
+class _WallClocks:
+    """The wall clocks as the loop last read them: once per receive pass (every datagram of it), once per
+    publish (the tlog stamps, ``time_usec`` of SYSTEM_TIME / GPS_RAW_INT) and once per vehicle's sample
+    (its send time), not once per frame or message.
+
+    Attributes: ``wall`` [s, monotonic since the server started], ``unix_us`` [µs, UNIX time],
+    ``tlog`` (``unix_us`` as a tlog record's 8-byte big-endian stamp).
+    """
+
+    __slots__ = ("_wall0", "wall", "unix_us", "tlog")
+
+    def __init__(self, wall0: float):
+        self._wall0 = wall0
+        self.read()
+
+    def read(self) -> float:
+        """Read both clocks; returns ``wall``."""
+        self.wall = time.monotonic() - self._wall0
+        self.unix_us = int(time.time() * 1e6)
+        self.tlog = struct.pack(">Q", self.unix_us)
+        return self.wall
+
+    def read_wall(self) -> float:
+        """Read the monotonic clock only; returns ``wall``."""
+        self.wall = time.monotonic() - self._wall0
+        return self.wall
+
+
 class _Channel:
     """One MAVLink link of a vehicle (PX4 SITL: one MAVLink instance): its own encoder (sequence numbers),
     destinations and send queue, on the vehicle's socket.
@@ -115,7 +143,7 @@ class _Channel:
         if self.link.blocked:
             return
         if self.tlog:
-            self.tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + buf)
+            self.tlog.write(self.link.clocks.tlog + buf)
         if not self._out:
             self.link.dirty.append(self)
         elif len(self._out) + len(buf) > _MAX_DATAGRAM:
@@ -144,8 +172,9 @@ class _Link:
     """
 
     def __init__(self, i: int, sock: socket.socket, offboard: tuple[str, int], gcs: tuple[str, int] | None,
-                 tlog_path: Path | None, notes: Notes, dirty: list):
+                 tlog_path: Path | None, notes: Notes, dirty: list, clocks: _WallClocks):
         self.i = i
+        self.clocks = clocks  # shared by all links: the tlog stamps
         self.dirty = dirty  # shared by all links: the channels with frames queued
         self.sock = sock
         self.notes = notes
@@ -191,7 +220,7 @@ class _Link:
 
     def log_rx(self, buf: bytes) -> None:
         if self.tlog:
-            self.tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(buf))
+            self.tlog.write(self.clocks.tlog + buf)
 
     def parser(self, addr: tuple[str, int]):
         p = self.peers.get(addr)
@@ -261,6 +290,7 @@ class PlantServer:
         self.payload_ned = np.asarray(sc.payload.position_ned_m, dtype=float)
         self.stop = False
         self.wall0 = time.monotonic()
+        self._clocks = _WallClocks(self.wall0)
         self.stats = LoopStats(sc.n)
         self.stats_path = out_dir / "plant_stats.json" if out_dir is not None else None
         self.faults = link_faults(sc)  # None when no link fault is configured: no step or answer calls into it
@@ -318,7 +348,7 @@ class PlantServer:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
             gcs = (host, lay.gcs_port) if lay.gcs_port else None
             link = _Link(i, sock, (host, lay.offboard_port(i)), gcs, out_dir / f"vehicle{i}.tlog" if out_dir else None,
-                         self.notes, self._dirty)
+                         self.notes, self._dirty, self._clocks)
             key = signing.key_for(sc, i)
             if key is not None:
                 link.sign_with(key)
@@ -370,7 +400,7 @@ class PlantServer:
         self._standing = self.lockstep and not p.step
         heights = -views.pos[:, 2]  # the ground is the NED origin's height (z = 0)
         force = self.lockstep and p.step
-        wall = self.wall()
+        wall = self._clocks.read()
         for i, v in enumerate(self.vehicles):
             v.set_altitude(float(heights[i]))
             for m in v.tick(t, wall):
@@ -513,7 +543,7 @@ class PlantServer:
         """Message ``msg_id`` of vehicle ``i`` on one link (default: offboard; heartbeats go on every link)."""
         link = self.links[i]
         ch = channel or link.offboard
-        m = telemetry.build(ch.mav, msg_id, self.vehicles[i], views, i, int(time.time() * 1e6))
+        m = telemetry.build(ch.mav, msg_id, self.vehicles[i], views, i, self._clocks.unix_us)
         if m is None:
             return
         if msg_id == _HEARTBEAT:
@@ -526,9 +556,10 @@ class PlantServer:
             return
         ch.mav.send(m)
         if msg_id == _ATTITUDE_QUATERNION and ch is link.offboard:
-            self.stats.on_attitude(i, views.time_boot_ms, self.vehicles[i].active)
+            sent = self._clocks.read_wall()  # this vehicle's sample goes out now (the latency's start)
+            self.stats.on_attitude(i, views.time_boot_ms, self.vehicles[i].active, sent)
             if views.time_boot_ms == self.clock.stamp_ms:
-                self.clock.on_sample(i, self.wall())
+                self.clock.on_sample(i, sent)
 
     def _wall_heartbeats(self, now: float) -> None:
         """A heartbeat from every vehicle whose last one is a wall second old (time may stand still)."""
@@ -547,7 +578,10 @@ class PlantServer:
 
     def poll(self, timeout: float) -> None:
         """Receive and handle everything that arrives within ``timeout`` [s wall]."""
-        for key, _ in self.sel.select(max(0.0, timeout)):
+        ready = self.sel.select(max(0.0, timeout))
+        if ready:
+            self._clocks.read()  # every datagram of this pass arrived by now
+        for key, _ in ready:
             self._drain_socket(key.data)
 
     def _drain_socket(self, i: int) -> None:
@@ -607,8 +641,9 @@ class PlantServer:
         """Stamp bookkeeping of a setpoint; False when the clock drops it or a link fault holds it."""
         veh = self.vehicles[i]
         stamp = int(m.time_boot_ms)
-        self.stats.on_setpoint(i, stamp)
-        verdict = self.clock.on_setpoint(i, stamp, self.wall())
+        now = self._clocks.wall
+        self.stats.on_setpoint(i, stamp, now)
+        verdict = self.clock.on_setpoint(i, stamp, now)
         if verdict == STALE:
             # lockstep: an answer to an earlier sample is late; applying it would make the run
             # depend on timing, so it is dropped
@@ -623,7 +658,7 @@ class PlantServer:
         veh = self.vehicles[i]
         was = (veh.armed, veh.custom_mode)
         try:
-            replies = veh.handle(m, self.clock.t, self.wall(), self.plant.state.q, channel.kind)
+            replies = veh.handle(m, self.clock.t, self._clocks.wall, self.plant.state.q, channel.kind)
         except Exception as exc:  # noqa: BLE001 - one bad message must not stop the plant
             veh.counters["handler_error"] += 1
             self.notes("handler_error", vehicle=i, msg=m.get_type(), error=repr(exc))
