@@ -318,6 +318,8 @@ class PlantServer:
         self.clock = Clock(sc.n, self.ts, sc.steps, lockstep=lockstep, speed=speed, watchdog_s=lockstep_timeout_s,
                            linger_s=linger_s, payload=sc.payload.present, now=self.wall())
         self.fleet = _FleetView(self)
+        for i, v in enumerate(self.vehicles):  # the clock knows each vehicle's mode as soon as it changes
+            v.on_active = self._active_changer(i)
         self._views = self._views_at(0)
         # how a period is integrated is the scenario's, fixed for the run: chosen once, not asked each step
         self._integrate = self._integrate_ideal if sc.plant.vehicle_response == "ideal" else self._integrate_flown
@@ -358,6 +360,11 @@ class PlantServer:
                                          response=sc.plant.vehicle_response, motion_params=motion_params))
             self.vehicles[-1].gate_hold = self._settling
             self.sel.register(sock, selectors.EVENT_READ, i)
+
+    def _active_changer(self, i: int):
+        """What vehicle ``i`` calls when it became active or stopped being active: the clock hears of it."""
+        note = self.clock.note_active
+        return lambda active: note(i, active)
 
     def wall(self) -> float:
         """Monotonic wall clock [s since the server started]."""
@@ -405,7 +412,6 @@ class PlantServer:
             v.set_altitude(float(heights[i]))
             for m in v.tick(t, wall):
                 self._send(i, m)
-            self._note_active(i)
             if self._settling and v.gate_hold and self.clock.vehicles[i].paced:
                 v.open_gate()  # a client on its own clock (MAVSDK, MAVProxy) flies at once, as before the gate
             self.clock.note_autonomous(i, v.autonomous)
@@ -549,7 +555,6 @@ class PlantServer:
         if msg_id == _HEARTBEAT:
             link.send(m)
             self.last_hb_wall[i] = self.wall()
-            self._note_active(i)  # the clock knows the mode this HEARTBEAT shows
             self.clock.on_heartbeat(i, self.last_hb_wall[i])
             if self._release_ms is not None:
                 self._send_release(i)  # again with every heartbeat: a lost datagram or a late client
@@ -670,15 +675,8 @@ class PlantServer:
             # mode or arming by the HEARTBEAT (an ACK is not a change); it need not wait a wall second
             veh.counters["heartbeat_on_change"] += 1
             self._emit(i, _HEARTBEAT, self._views)
-        self._note_active(i)
         if veh.requested:
             self._drain_requests(i)
-
-    def _note_active(self, i: int) -> None:
-        """Tell the clock when vehicle ``i`` became active or stopped being active."""
-        active = self.vehicles[i].active
-        if active != self.clock.vehicles[i].active:
-            self.clock.note_active(i, active)
 
     def _count_signing(self, i: int) -> None:
         """Count frames pymavlink's signing refused; one STATUSTEXT per second at most."""
@@ -708,7 +706,6 @@ class PlantServer:
         for i, m in self.faults.due(step):
             for r in self.vehicles[i].handle(m, self.clock.t, self.wall(), self.plant.state.q):
                 self.links[i].offboard.mav.send(r)
-            self._note_active(i)
 
     def _apply_cuts(self, t: float) -> None:
         for i, cut in self.faults.cut_changes(t, len(self.links)):

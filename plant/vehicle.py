@@ -317,6 +317,8 @@ class Vehicle:
         self.requested: list[tuple[telemetry.Link, int]] = []
         """One-shot messages to send (MAV_CMD_REQUEST_MESSAGE): (link, message id), drained by the caller."""
         self._rx_link = telemetry.Link.OFFBOARD  # the link of the message being handled
+        self.on_active: Callable[[bool], None] | None = None
+        """Called with the new :attr:`active` whenever it changes (the server tells its clock; None: nobody)."""
         self._init_protocol_state()
         self._init_flight_state(start)
         self.response = response
@@ -347,7 +349,16 @@ class Vehicle:
 
     def _init_protocol_state(self) -> None:
         self.armed = False
+        """Armed (written by :meth:`set_armed` only)."""
         self.custom_mode = self.ap.initial_mode
+        """HEARTBEAT custom_mode (written by :meth:`enter_mode` only)."""
+        self.offboard = False
+        """In PX4 OFFBOARD / ArduPilot GUIDED (follows :attr:`custom_mode`)."""
+        self.active = False
+        """Armed and in OFFBOARD/GUIDED: a client commands it (contract 4; follows :attr:`armed` and
+        :attr:`custom_mode`). Attributes, not properties: the server and the clock ask them per vehicle and
+        message; their two writers keep them (:meth:`_mode_state_changed`)."""
+        self._mode_state_changed()
         self.u_cmd = np.zeros(3)
         """Last accepted setpoint u_i [m/s, body FLU]."""
         self.have_setpoint = False
@@ -408,15 +419,15 @@ class Vehicle:
         """The autopilot is still in MAV_STATE_BOOT."""
         return not self._boot_done
 
-    @property
-    def offboard(self) -> bool:
-        """In PX4 OFFBOARD / ArduPilot GUIDED."""
-        return self.custom_mode == self.ap.offboard_mode
-
-    @property
-    def active(self) -> bool:
-        """Armed and in OFFBOARD/GUIDED: a client commands it (contract 4)."""
-        return self.armed and self.offboard
+    def _mode_state_changed(self) -> None:
+        """:attr:`armed` or :attr:`custom_mode` was written: :attr:`offboard` and :attr:`active` follow, and
+        :attr:`on_active` hears of a change of :attr:`active`."""
+        self.offboard = self.custom_mode == self.ap.offboard_mode
+        active = self.armed and self.offboard
+        if active != self.active:
+            self.active = active
+            if self.on_active is not None:
+                self.on_active(active)
 
     @property
     def commanded(self) -> bool:
@@ -608,6 +619,7 @@ class Vehicle:
         old = self.custom_mode
         self.custom_mode = mode
         self._log("mode", vehicle=self.index, t=round(self.t, 3), mode=mode_name(self.dialect, mode))
+        self._mode_state_changed()
         if not keep_takeoff:
             self._end_takeoff()
         if mode == self.ap.offboard_mode and self.ap.fresh_setpoint_on_entry:
@@ -625,6 +637,7 @@ class Vehicle:
             return
         self.armed = armed
         self._log("arm", vehicle=self.index, t=round(self.t, 3), armed=int(armed), reason=reason)
+        self._mode_state_changed()
         if armed:
             self.armed_at = self.now
             self.airborne_since_arm = self.phase != FlightPhase.GROUND
