@@ -380,7 +380,10 @@ class Clock:
         self.payload = payload
         self.held_text_s = float(held_text_s)
         self.k = 0
-        """Current step (published, or next to publish) [control periods since plant start]."""
+        """Current step (published, or next to publish) [control periods since plant start]; written by
+        :meth:`_next_step` only."""
+        self.stamp_ms = 0
+        """time_boot_ms of the current step [ms] (kept with :attr:`k`: asked per sample and setpoint)."""
         self.gate_k: int | None = None
         """Step of the start gate (None before it)."""
         self.phase = HELD
@@ -419,11 +422,6 @@ class Clock:
     def t(self) -> float:
         """Simulation time of the current step [s since plant start]."""
         return self.k * self.ts
-
-    @property
-    def stamp_ms(self) -> int:
-        """time_boot_ms of the current step [ms]."""
-        return _stamp(self.k, self.ts)
 
     @property
     def experiment_t(self) -> float | None:
@@ -787,13 +785,17 @@ class Clock:
         control = frozenset(i for i, v in enumerate(self.vehicles) if v.active and v.answered and not (
             v.preparing or v.paced or v.autonomous or v.cut)) if held else frozenset()
         acts.append(Advance(self.k, held, control))
-        self.k += 1
+        self._next_step()
         self._new_stamp()
         self._published = False
         due = self._last_advance + self._pace
         # paced steps keep their cadence (catching up less than one period, never in a burst);
         # a step taken early (lockstep answers) restarts the cadence from now
         self._last_advance = due if 0.0 <= now - due < self._pace else now
+
+    def _next_step(self) -> None:
+        self.k += 1
+        self.stamp_ms = _stamp(self.k, self.ts)
 
     def _realtime_wake(self, now: float) -> float:
         """Real time: the due time of the next step, or the end of the grace for the answers still missing."""
@@ -817,7 +819,7 @@ class Clock:
             if self.phase != HELD or not self.payload or self._time_needed(fleet):
                 acts.append(Advance(self.k, self.phase == HELD))
             self._late = set(self._awaited)  # a silent client costs one grace, not one per period
-            self.k += 1
+            self._next_step()
             self._published = False
         if self.phase == HELD and self._controlled_all():
             self._open_gate(now, acts)  # the state the gate's sample shows is the released one

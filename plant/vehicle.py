@@ -165,7 +165,7 @@ def setpoint_to_body(
         raise SetpointError(f"setpoint type_mask {type_mask} is not velocity-only (plant supports velocity)")
     if (type_mask & mavlink.POSITION_TARGET_TYPEMASK_FORCE_SET) and (type_mask & _ACCEL_IGNORED) != _ACCEL_IGNORED:
         raise SetpointError("setpoint FORCE with accelerations is not supported")
-    vx, vy, vz = (float(x) for x in vel)  # checked on floats: numpy calls cost µs each per setpoint
+    vx, vy, vz = float(vel[0]), float(vel[1]), float(vel[2])  # checked on floats: numpy calls cost µs each
     if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz)):
         raise SetpointError("setpoint velocity is not finite")
     speed = math.hypot(vx, vy, vz)
@@ -787,8 +787,12 @@ class Vehicle:
             b = texts[self._boot_text_k]
             out.extend(self.statustexts(b.severity, b.text))
             self._boot_text_k += 1
-        self._say(self._fly(), out)
-        self._say(self.ap.tick(self), out)
+        texts = self._fly()
+        if texts:
+            self._say(texts, out)
+        texts = self.ap.tick(self)
+        if texts:
+            self._say(texts, out)
         self._note_landed_state()
         return out
 
