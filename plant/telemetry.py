@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
@@ -101,6 +101,9 @@ class AmViews:
         AM positions [m, world NED].
     vel : numpy.ndarray, shape (n, 3)
         AM velocities [m/s, world NED].
+    shared : dict
+        Messages whose fields are the same for every vehicle at this instant (the payload's attitude and
+        rates), by message id: encoded once, sent by every vehicle (each packs it with its own header).
     """
 
     time_boot_ms: int
@@ -108,11 +111,22 @@ class AmViews:
     rates: np.ndarray
     pos: np.ndarray
     vel: np.ndarray
+    shared: dict = field(default_factory=dict)
 
     @cached_property
     def euler(self) -> tuple[float, float, float]:
         """roll, pitch, yaw [rad], intrinsic ZYX of ``q`` (computed once, when a message needs it)."""
         return euler_zyx_from_quat(self.q)
+
+    @cached_property
+    def pos_rows(self) -> list[list[float]]:
+        """:attr:`pos` as Python floats, one row per AM (converted once for all vehicles)."""
+        return self.pos.tolist()
+
+    @cached_property
+    def vel_rows(self) -> list[list[float]]:
+        """:attr:`vel` as Python floats, one row per AM."""
+        return self.vel.tolist()
 
 
 def am_views(
@@ -175,7 +189,9 @@ def build(mav, msg_id: int, veh, views: AmViews, i: int, wall_unix_us: int):
     Returns
     -------
     pymavlink message or None
-        None if ``msg_id`` is not a message this plant produces.
+        None if ``msg_id`` is not a message this plant produces. A message whose fields are the same for
+        every vehicle (ATTITUDE_QUATERNION, ATTITUDE: the payload's attitude) is one object per ``views``
+        (:attr:`AmViews.shared`), to be sent at once: ``mav.send`` packs it with each vehicle's header.
     """
     encode = _ENCODERS.get(msg_id)
     return encode(mav, veh, views, i, wall_unix_us) if encode is not None else None
@@ -188,23 +204,28 @@ def _heartbeat(mav, veh, views, i, wall_us):
 
 
 def _attitude_quaternion(mav, veh, views, i, wall_us):
-    q, w = views.q, views.rates
-    return mav.attitude_quaternion_encode(
-        views.time_boot_ms, float(q[0]), float(q[1]), float(q[2]), float(q[3]), float(w[0]), float(w[1]), float(w[2]),
-        [0.0] * 4,
-    )
+    m = views.shared.get(_ATTITUDE_QUATERNION)  # the payload's attitude: the same for every AM
+    if m is None:
+        q, w = views.q, views.rates
+        m = views.shared[_ATTITUDE_QUATERNION] = mav.attitude_quaternion_encode(
+            views.time_boot_ms, float(q[0]), float(q[1]), float(q[2]), float(q[3]), float(w[0]), float(w[1]),
+            float(w[2]), [0.0] * 4,
+        )
+    return m
 
 
 def _local_position_ned(mav, veh, views, i, wall_us):
-    p, u = views.pos[i], views.vel[i]
-    return mav.local_position_ned_encode(
-        views.time_boot_ms, float(p[0]), float(p[1]), float(p[2]), float(u[0]), float(u[1]), float(u[2])
-    )
+    p, u = views.pos_rows[i], views.vel_rows[i]
+    return mav.local_position_ned_encode(views.time_boot_ms, p[0], p[1], p[2], u[0], u[1], u[2])
 
 
 def _attitude(mav, veh, views, i, wall_us):
-    (roll, pitch, yaw), w = views.euler, views.rates
-    return mav.attitude_encode(views.time_boot_ms, roll, pitch, yaw, float(w[0]), float(w[1]), float(w[2]))
+    m = views.shared.get(_ATTITUDE)
+    if m is None:
+        (roll, pitch, yaw), w = views.euler, views.rates
+        m = views.shared[_ATTITUDE] = mav.attitude_encode(
+            views.time_boot_ms, roll, pitch, yaw, float(w[0]), float(w[1]), float(w[2]))
+    return m
 
 
 def _sys_status(mav, veh, views, i, wall_us):
@@ -259,6 +280,9 @@ def _autopilot_version(mav, veh, views, i, wall_us):
         _CAPABILITIES, veh.ap.sw_version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, veh.sysid, [0] * 18
     )
 
+
+_ATTITUDE_QUATERNION = _ML.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+_ATTITUDE = _ML.MAVLINK_MSG_ID_ATTITUDE
 
 _ENCODERS = {  # keys: the telemetry table's ids (checked below)
     _ML.MAVLINK_MSG_ID_HEARTBEAT: _heartbeat,
