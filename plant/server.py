@@ -405,11 +405,11 @@ class PlantServer:
             self._apply_cuts(fault_t)
         views = self._views = self._views_at(p.stamp_ms)
         self._standing = self.lockstep and not p.step
-        heights = -views.pos[:, 2]  # the ground is the NED origin's height (z = 0)
+        rows = views.pos_rows  # (heights: the ground is the NED origin's height, z = 0)
         force = self.lockstep and p.step
         wall = self._clocks.read()
         for i, v in enumerate(self.vehicles):
-            v.set_altitude(float(heights[i]))
+            v.set_altitude(-rows[i][2])
             for m in v.tick(t, wall):
                 self._send(i, m)
             if self._settling and v.gate_hold and self.clock.vehicles[i].paced:

@@ -188,13 +188,22 @@ def setpoint_to_body(
 class MessageSchedule:
     """Per-message stream intervals and due times on one clock [s].
 
-    ``interval[msg_id]`` is the period [s] or None (stopped).
+    ``interval[msg_id]`` is the period [s] or None (stopped); it is changed through :meth:`set_interval`
+    only, which keeps the running streams and the earliest due time, so a publish at which nothing is due
+    (most of a low-rate link's) costs one compare.
     """
 
     def __init__(self, defaults_hz: dict[int, float]):
         self.defaults = {m: (1.0 / hz if hz > 0 else None) for m, hz in defaults_hz.items()}
         self.interval: dict[int, float | None] = dict(self.defaults)
         self.next_due: dict[int, float] = {m: 0.0 for m in self.interval}
+        self._running: list[tuple[int, float]] = []  # (msg_id, period) of the streams not stopped, in interval's order
+        self._earliest = math.inf  # the earliest next_due of a running stream
+        self._streams_changed()
+
+    def _streams_changed(self) -> None:
+        self._running = [(m, p) for m, p in self.interval.items() if p is not None]
+        self._earliest = min((self.next_due[m] for m, _ in self._running), default=math.inf)
 
     def set_interval(self, msg_id: int, interval_us: float, now: float) -> bool:
         """MAV_CMD_SET_MESSAGE_INTERVAL semantics: 0 default, −1 stop, > 0 period [µs]."""
@@ -210,26 +219,34 @@ class MessageSchedule:
             return False
         self.interval[msg_id] = period
         self.next_due[msg_id] = now
+        self._streams_changed()
         return True
 
     def reset(self, now: float) -> None:
         """Make every stream due at ``now`` (clock change)."""
         for m in self.next_due:
             self.next_due[m] = now
+        self._streams_changed()
 
     def due(self, now: float, tol: float = 1e-9) -> list[int]:
         """Message ids due at ``now``; advances their due times."""
+        at = now + tol
+        if at < self._earliest:
+            return []
         out = []
-        for m, period in self.interval.items():
-            if period is None:
-                continue
-            nd = self.next_due[m]
-            if now + tol >= nd:
+        next_due = self.next_due
+        earliest = math.inf
+        for m, period in self._running:
+            nd = next_due[m]
+            if at >= nd:
                 out.append(m)
                 nd += period
-                if nd <= now + tol:  # fell behind (or period < tick): no burst
+                if nd <= at:  # fell behind (or period < tick): no burst
                     nd = now + period
-                self.next_due[m] = nd
+                next_due[m] = nd
+            if nd < earliest:
+                earliest = nd
+        self._earliest = earliest
         return out
 
 

@@ -164,6 +164,39 @@ def test_schedule_interval_default_and_stop():
     assert sum(len(s.due(3.0 + k * 0.01)) for k in range(100)) == 100
 
 
+def _due_by_the_rule(interval: dict, next_due: dict, now: float, tol: float = 1e-9) -> list[int]:
+    """MessageSchedule.due's rule over every stream, as written before the schedule kept its running streams."""
+    out = []
+    for m, period in interval.items():
+        if period is None:
+            continue
+        if now + tol >= next_due[m]:
+            out.append(m)
+            nd = next_due[m] + period
+            next_due[m] = now + period if nd <= now + tol else nd
+    return out
+
+
+def test_schedule_due_skips_nothing_and_keeps_the_order():
+    """Mixed rates, streams stopped, started and added while it runs: the same ids in the same order at every
+    tick as the plain rule over all streams (the schedule answers a tick with nothing due at once)."""
+    s = MessageSchedule({0: 1.0, 1: 5.0, 30: 15.0, 31: 100.0, 32: 0.5, 242: 0.0})
+    interval, next_due = dict(s.interval), dict(s.next_due)
+    changes = {37: (31, -1), 80: (33, 25_000), 120: (31, 0), 150: (242, 1_000_000), 171: (1, -1), 230: (30, 7_000)}
+    seen = 0
+    for k in range(400):
+        now = k * 0.01
+        if k in changes:
+            mid, us = changes[k]
+            assert s.set_interval(mid, us, now)
+            interval[mid] = s.defaults.get(mid) if us == 0 else None if us == -1 else us * 1e-6
+            next_due[mid] = now
+        expected = _due_by_the_rule(interval, next_due, now)
+        assert s.due(now) == expected, (k, expected)
+        seen += len(expected)
+    assert s.next_due == next_due and seen > 400
+
+
 def test_telemetry_views_signs():
     # 30 deg roll about body x: quaternion [cos15, sin15, 0, 0] in both conventions, roll +30 deg
     q = np.array([math.cos(math.radians(15)), math.sin(math.radians(15)), 0.0, 0.0])
