@@ -610,17 +610,20 @@ class PlantServer:
         msgs, parser = self._parse(i, data, addr)
         channel = link.channel(addr)
         good = False
+        tlog = link.tlog
         for m in msgs:
-            if m.get_type() != "BAD_DATA":
+            mtype = m.get_type()
+            if mtype != "BAD_DATA":
                 good = True
-                link.log_rx(m.get_msgbuf())
-            if m.get_type() == _SETPOINT:
+                if tlog:
+                    link.log_rx(m.get_msgbuf())
+            if mtype == _SETPOINT:
                 # every setpoint that reached the plant, against the agents' link_tx_setpoints (run's soak summary)
                 veh.counters["setpoints_received"] += 1
                 if veh.accepts_target(m) and not self._setpoint_goes_on(i, m):
                     continue
             self._handle(i, m, channel)
-        if good:
+        if good and addr not in link.peers:
             link.add_peer(addr, parser)
         elif msgs:
             veh.counters["garbage_datagram"] += 1
