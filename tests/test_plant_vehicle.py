@@ -216,6 +216,28 @@ def _veh_response(dialect, response, **kw):
     return v
 
 
+@pytest.mark.parametrize("dialect", ["px4", "ardupilot"])
+def test_on_active_hears_every_change_of_active_once(dialect):
+    """The server's clock learns of a vehicle's activity from ``on_active`` alone (it no longer asks per step):
+    armed in OFFBOARD/GUIDED → True, out of that mode or disarmed → False, nothing for a repeated command."""
+    v = _veh(dialect)
+    heard = []
+    v.on_active = heard.append
+    offboard = (1, 6, 0) if dialect == "px4" else (1, 4)
+    hold = (1, 4, 3) if dialect == "px4" else (1, 5)  # PX4 AUTO.LOITER (Hold), ArduCopter LOITER
+    v.handle(_sp(0, 0, 0), 0.0, 0.0, IDENT)
+    assert _acks(v.handle(_cmd(400, 1), 0.0, 0.0, IDENT))[0].result == 0 and heard == []  # armed, not offboard
+    for _ in range(2):
+        assert _acks(v.handle(_cmd(176, *offboard), 0.0, 0.0, IDENT))[0].result == 0
+    assert heard == [True] and v.active and v.offboard
+    assert _acks(v.handle(_cmd(176, *hold), 0.0, 0.0, IDENT))[0].result == 0
+    assert heard == [True, False] and not v.active and not v.offboard
+    v.handle(_sp(0, 0, 0), 0.0, 0.0, IDENT)
+    assert _acks(v.handle(_cmd(176, *offboard), 0.0, 0.0, IDENT))[0].result == 0
+    assert _acks(v.handle(_cmd(400, 0, 21196), 0.0, 0.0, IDENT))[0].result == 0  # forced disarm in the air
+    assert heard == [True, False, True, False] and v.offboard and not v.active and not v.armed
+
+
 def _fly_offboard(v, vel_ned):
     """Into OFFBOARD / GUIDED, armed, with one setpoint (world NED) held."""
     v.handle(_sp(*vel_ned), 0.0, 0.0, IDENT)
