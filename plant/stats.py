@@ -1,7 +1,8 @@
 """Cheap always-on loop-timing counters of the plant (no I/O but in :meth:`LoopStats.write`).
 
 For every vehicle the plant notes the wall time at which it sent the ATTITUDE_QUATERNION
-of a control step and the wall time at which the setpoint stamped with that step arrived:
+of a control step and the wall time at which the setpoint stamped with that step arrived (the
+server's: the wake-up of the receive pass that read it, one clock reading for all its datagrams):
 the difference is the telemetry-to-setpoint latency seen at the plant. A step whose
 setpoint had not arrived when the next step's attitude went out is a missed deadline
 (only counted while the vehicle is active, i.e. armed in OFFBOARD/GUIDED, and once the swarm's
