@@ -94,9 +94,9 @@ class Notes:
 
 
 class _WallClocks:
-    """The wall clocks as the loop last read them: once per receive pass (every datagram of it), once per
-    publish (the tlog stamps, ``time_usec`` of SYSTEM_TIME / GPS_RAW_INT) and once per vehicle's sample
-    (its send time), not once per frame or message.
+    """The wall clocks as the loop last read them: once per loop turn, once per receive pass (every datagram
+    of it), once per publish (the tlog stamps, ``time_usec`` of SYSTEM_TIME / GPS_RAW_INT) and once per
+    vehicle's sample (its send time, the monotonic clock only), not once per frame or message.
 
     Attributes: ``wall`` [s, monotonic since the server started], ``unix_us`` [µs, UNIX time],
     ``tlog`` (``unix_us`` as a tlog record's 8-byte big-endian stamp).
@@ -376,7 +376,7 @@ class PlantServer:
         """Serve until the clock is done (or :attr:`stop`); returns the exit status."""
         clock, fleet = self.clock, self.fleet
         while not self.stop:
-            for act in clock.update(self.wall(), fleet):
+            for act in clock.update(self._clocks.read(), fleet):  # (a timer turn: the frames it sends get this stamp)
                 self._perform[type(act)](act)
             now = self.wall()
             if now >= self._hb_check:
