@@ -93,6 +93,34 @@ class Notes:
             log.info("event=%s %s", event, format_fields(fields))
 
 
+class _WallClocks:
+    """The wall clocks as the loop last read them: once per loop turn, once per receive pass (every datagram
+    of it), once per publish (the tlog stamps, ``time_usec`` of SYSTEM_TIME / GPS_RAW_INT) and once per
+    vehicle's sample (its send time, the monotonic clock only), not once per frame or message.
+
+    Attributes: ``wall`` [s, monotonic since the server started], ``unix_us`` [µs, UNIX time],
+    ``tlog`` (``unix_us`` as a tlog record's 8-byte big-endian stamp).
+    """
+
+    __slots__ = ("_wall0", "wall", "unix_us", "tlog")
+
+    def __init__(self, wall0: float):
+        self._wall0 = wall0
+        self.read()
+
+    def read(self) -> float:
+        """Read both clocks; returns ``wall``."""
+        self.wall = time.monotonic() - self._wall0
+        self.unix_us = int(time.time() * 1e6)
+        self.tlog = struct.pack(">Q", self.unix_us)
+        return self.wall
+
+    def read_wall(self) -> float:
+        """Read the monotonic clock only; returns ``wall``."""
+        self.wall = time.monotonic() - self._wall0
+        return self.wall
+
+
 class _Channel:
     """One MAVLink link of a vehicle (PX4 SITL: one MAVLink instance): its own encoder (sequence numbers),
     destinations and send queue, on the vehicle's socket.
@@ -115,7 +143,7 @@ class _Channel:
         if self.link.blocked:
             return
         if self.tlog:
-            self.tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + buf)
+            self.tlog.write(self.link.clocks.tlog + buf)
         if not self._out:
             self.link.dirty.append(self)
         elif len(self._out) + len(buf) > _MAX_DATAGRAM:
@@ -144,8 +172,9 @@ class _Link:
     """
 
     def __init__(self, i: int, sock: socket.socket, offboard: tuple[str, int], gcs: tuple[str, int] | None,
-                 tlog_path: Path | None, notes: Notes, dirty: list):
+                 tlog_path: Path | None, notes: Notes, dirty: list, clocks: _WallClocks):
         self.i = i
+        self.clocks = clocks  # shared by all links: the tlog stamps
         self.dirty = dirty  # shared by all links: the channels with frames queued
         self.sock = sock
         self.notes = notes
@@ -191,7 +220,7 @@ class _Link:
 
     def log_rx(self, buf: bytes) -> None:
         if self.tlog:
-            self.tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(buf))
+            self.tlog.write(self.clocks.tlog + buf)
 
     def parser(self, addr: tuple[str, int]):
         p = self.peers.get(addr)
@@ -261,11 +290,11 @@ class PlantServer:
         self.payload_ned = np.asarray(sc.payload.position_ned_m, dtype=float)
         self.stop = False
         self.wall0 = time.monotonic()
+        self._clocks = _WallClocks(self.wall0)
         self.stats = LoopStats(sc.n)
         self.stats_path = out_dir / "plant_stats.json" if out_dir is not None else None
-        self.faults = link_faults(sc)  # (the null object when no link fault is configured)
+        self.faults = link_faults(sc)  # None when no link fault is configured: no step or answer calls into it
         self._standing = False  # lockstep: the last publish was a service tick at a stamp that stands still
-        self._faulty = self.faults.active  # asked once: without a fault no step or answer calls into it
         self.sel = selectors.DefaultSelector()
         self._dirty: list[_Channel] = []  # links with frames queued (sent at the end of each loop turn)
         self.links: list[_Link] = []
@@ -289,6 +318,8 @@ class PlantServer:
         self.clock = Clock(sc.n, self.ts, sc.steps, lockstep=lockstep, speed=speed, watchdog_s=lockstep_timeout_s,
                            linger_s=linger_s, payload=sc.payload.present, now=self.wall())
         self.fleet = _FleetView(self)
+        for i, v in enumerate(self.vehicles):  # the clock knows each vehicle's mode as soon as it changes
+            v.on_active = self._active_changer(i)
         self._views = self._views_at(0)
         # how a period is integrated is the scenario's, fixed for the run: chosen once, not asked each step
         self._integrate = self._integrate_ideal if sc.plant.vehicle_response == "ideal" else self._integrate_flown
@@ -319,7 +350,7 @@ class PlantServer:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
             gcs = (host, lay.gcs_port) if lay.gcs_port else None
             link = _Link(i, sock, (host, lay.offboard_port(i)), gcs, out_dir / f"vehicle{i}.tlog" if out_dir else None,
-                         self.notes, self._dirty)
+                         self.notes, self._dirty, self._clocks)
             key = signing.key_for(sc, i)
             if key is not None:
                 link.sign_with(key)
@@ -329,6 +360,11 @@ class PlantServer:
                                          response=sc.plant.vehicle_response, motion_params=motion_params))
             self.vehicles[-1].gate_hold = self._settling
             self.sel.register(sock, selectors.EVENT_READ, i)
+
+    def _active_changer(self, i: int):
+        """What vehicle ``i`` calls when it became active or stopped being active: the clock hears of it."""
+        note = self.clock.note_active
+        return lambda active: note(i, active)
 
     def wall(self) -> float:
         """Monotonic wall clock [s since the server started]."""
@@ -340,7 +376,7 @@ class PlantServer:
         """Serve until the clock is done (or :attr:`stop`); returns the exit status."""
         clock, fleet = self.clock, self.fleet
         while not self.stop:
-            for act in clock.update(self.wall(), fleet):
+            for act in clock.update(self._clocks.read(), fleet):  # (a timer turn: the frames it sends get this stamp)
                 self._perform[type(act)](act)
             now = self.wall()
             if now >= self._hb_check:
@@ -365,18 +401,17 @@ class PlantServer:
         """Telemetry of step ``p.k`` to every vehicle (its sample first), the vehicles' checks, records."""
         t = p.k * self.ts
         fault_t = p.experiment_t if self.lockstep else t  # docs/faults.md
-        if fault_t is not None and self._faulty:
+        if fault_t is not None and self.faults is not None:
             self._apply_cuts(fault_t)
         views = self._views = self._views_at(p.stamp_ms)
         self._standing = self.lockstep and not p.step
-        heights = -views.pos[:, 2]  # the ground is the NED origin's height (z = 0)
+        rows = views.pos_rows  # (heights: the ground is the NED origin's height, z = 0)
         force = self.lockstep and p.step
-        wall = self.wall()
+        wall = self._clocks.read()
         for i, v in enumerate(self.vehicles):
-            v.set_altitude(float(heights[i]))
+            v.set_altitude(-rows[i][2])
             for m in v.tick(t, wall):
                 self._send(i, m)
-            self._note_active(i)
             if self._settling and v.gate_hold and self.clock.vehicles[i].paced:
                 v.open_gate()  # a client on its own clock (MAVSDK, MAVProxy) flies at once, as before the gate
             self.clock.note_autonomous(i, v.autonomous)
@@ -420,7 +455,7 @@ class PlantServer:
 
     def _advance(self, a: Advance) -> None:
         """Integrate one control period with every vehicle's applied velocity."""
-        if self.lockstep and self._faulty and self.clock.gate_k is not None:
+        if self.lockstep and self.faults is not None and self.clock.gate_k is not None:
             self._deliver_delayed(a.k - self.clock.gate_k)
         if not self.lockstep:
             # real time: the period is over; the answers already in the sockets belong to it
@@ -514,22 +549,22 @@ class PlantServer:
         """Message ``msg_id`` of vehicle ``i`` on one link (default: offboard; heartbeats go on every link)."""
         link = self.links[i]
         ch = channel or link.offboard
-        m = telemetry.build(ch.mav, msg_id, self.vehicles[i], views, i, int(time.time() * 1e6))
+        m = telemetry.build(ch.mav, msg_id, self.vehicles[i], views, i, self._clocks.unix_us)
         if m is None:
             return
         if msg_id == _HEARTBEAT:
             link.send(m)
             self.last_hb_wall[i] = self.wall()
-            self._note_active(i)  # the clock knows the mode this HEARTBEAT shows
             self.clock.on_heartbeat(i, self.last_hb_wall[i])
             if self._release_ms is not None:
                 self._send_release(i)  # again with every heartbeat: a lost datagram or a late client
             return
         ch.mav.send(m)
         if msg_id == _ATTITUDE_QUATERNION and ch is link.offboard:
-            self.stats.on_attitude(i, views.time_boot_ms, self.vehicles[i].active)
+            sent = self._clocks.read_wall()  # this vehicle's sample goes out now (the latency's start)
+            self.stats.on_attitude(i, views.time_boot_ms, self.vehicles[i].active, sent)
             if views.time_boot_ms == self.clock.stamp_ms:
-                self.clock.on_sample(i, self.wall())
+                self.clock.on_sample(i, sent)
 
     def _wall_heartbeats(self, now: float) -> None:
         """A heartbeat from every vehicle whose last one is a wall second old (time may stand still)."""
@@ -548,7 +583,10 @@ class PlantServer:
 
     def poll(self, timeout: float) -> None:
         """Receive and handle everything that arrives within ``timeout`` [s wall]."""
-        for key, _ in self.sel.select(max(0.0, timeout)):
+        ready = self.sel.select(max(0.0, timeout))
+        if ready:
+            self._clocks.read()  # every datagram of this pass arrived by now
+        for key, _ in ready:
             self._drain_socket(key.data)
 
     def _drain_socket(self, i: int) -> None:
@@ -572,17 +610,20 @@ class PlantServer:
         msgs, parser = self._parse(i, data, addr)
         channel = link.channel(addr)
         good = False
+        tlog = link.tlog
         for m in msgs:
-            if m.get_type() != "BAD_DATA":
+            mtype = m.get_type()
+            if mtype != "BAD_DATA":
                 good = True
-                link.log_rx(m.get_msgbuf())
-            if m.get_type() == _SETPOINT:
+                if tlog:
+                    link.log_rx(m.get_msgbuf())
+            if mtype == _SETPOINT:
                 # every setpoint that reached the plant, against the agents' link_tx_setpoints (run's soak summary)
                 veh.counters["setpoints_received"] += 1
                 if veh.accepts_target(m) and not self._setpoint_goes_on(i, m):
                     continue
             self._handle(i, m, channel)
-        if good:
+        if good and addr not in link.peers:
             link.add_peer(addr, parser)
         elif msgs:
             veh.counters["garbage_datagram"] += 1
@@ -608,14 +649,15 @@ class PlantServer:
         """Stamp bookkeeping of a setpoint; False when the clock drops it or a link fault holds it."""
         veh = self.vehicles[i]
         stamp = int(m.time_boot_ms)
-        self.stats.on_setpoint(i, stamp)
-        verdict = self.clock.on_setpoint(i, stamp, self.wall())
+        now = self._clocks.wall
+        self.stats.on_setpoint(i, stamp, now)
+        verdict = self.clock.on_setpoint(i, stamp, now)
         if verdict == STALE:
             # lockstep: an answer to an earlier sample is late; applying it would make the run
             # depend on timing, so it is dropped
             veh.counters["stale_setpoint"] += 1
             return False
-        if verdict == ANSWER and self._faulty and self.clock.phase == RUNNING:
+        if verdict == ANSWER and self.faults is not None and self.clock.phase == RUNNING:
             return not self._fault_setpoint(i, m)
         return True
 
@@ -624,7 +666,7 @@ class PlantServer:
         veh = self.vehicles[i]
         was = (veh.armed, veh.custom_mode)
         try:
-            replies = veh.handle(m, self.clock.t, self.wall(), self.plant.state.q, channel.kind)
+            replies = veh.handle(m, self.clock.t, self._clocks.wall, self.plant.state.q, channel.kind)
         except Exception as exc:  # noqa: BLE001 - one bad message must not stop the plant
             veh.counters["handler_error"] += 1
             self.notes("handler_error", vehicle=i, msg=m.get_type(), error=repr(exc))
@@ -636,15 +678,8 @@ class PlantServer:
             # mode or arming by the HEARTBEAT (an ACK is not a change); it need not wait a wall second
             veh.counters["heartbeat_on_change"] += 1
             self._emit(i, _HEARTBEAT, self._views)
-        self._note_active(i)
         if veh.requested:
             self._drain_requests(i)
-
-    def _note_active(self, i: int) -> None:
-        """Tell the clock when vehicle ``i`` became active or stopped being active."""
-        active = self.vehicles[i].active
-        if active != self.clock.vehicles[i].active:
-            self.clock.note_active(i, active)
 
     def _count_signing(self, i: int) -> None:
         """Count frames pymavlink's signing refused; one STATUSTEXT per second at most."""
@@ -674,7 +709,6 @@ class PlantServer:
         for i, m in self.faults.due(step):
             for r in self.vehicles[i].handle(m, self.clock.t, self.wall(), self.plant.state.q):
                 self.links[i].offboard.mav.send(r)
-            self._note_active(i)
 
     def _apply_cuts(self, t: float) -> None:
         for i, cut in self.faults.cut_changes(t, len(self.links)):

@@ -165,7 +165,7 @@ def setpoint_to_body(
         raise SetpointError(f"setpoint type_mask {type_mask} is not velocity-only (plant supports velocity)")
     if (type_mask & mavlink.POSITION_TARGET_TYPEMASK_FORCE_SET) and (type_mask & _ACCEL_IGNORED) != _ACCEL_IGNORED:
         raise SetpointError("setpoint FORCE with accelerations is not supported")
-    vx, vy, vz = (float(x) for x in vel)  # checked on floats: numpy calls cost µs each per setpoint
+    vx, vy, vz = float(vel[0]), float(vel[1]), float(vel[2])  # checked on floats: numpy calls cost µs each
     if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz)):
         raise SetpointError("setpoint velocity is not finite")
     speed = math.hypot(vx, vy, vz)
@@ -188,13 +188,22 @@ def setpoint_to_body(
 class MessageSchedule:
     """Per-message stream intervals and due times on one clock [s].
 
-    ``interval[msg_id]`` is the period [s] or None (stopped).
+    ``interval[msg_id]`` is the period [s] or None (stopped); it is changed through :meth:`set_interval`
+    only, which keeps the running streams and the earliest due time, so a publish at which nothing is due
+    (most of a low-rate link's) costs one compare.
     """
 
     def __init__(self, defaults_hz: dict[int, float]):
         self.defaults = {m: (1.0 / hz if hz > 0 else None) for m, hz in defaults_hz.items()}
         self.interval: dict[int, float | None] = dict(self.defaults)
         self.next_due: dict[int, float] = {m: 0.0 for m in self.interval}
+        self._running: list[tuple[int, float]] = []  # (msg_id, period) of the streams not stopped, in interval's order
+        self._earliest = math.inf  # the earliest next_due of a running stream
+        self._streams_changed()
+
+    def _streams_changed(self) -> None:
+        self._running = [(m, p) for m, p in self.interval.items() if p is not None]
+        self._earliest = min((self.next_due[m] for m, _ in self._running), default=math.inf)
 
     def set_interval(self, msg_id: int, interval_us: float, now: float) -> bool:
         """MAV_CMD_SET_MESSAGE_INTERVAL semantics: 0 default, −1 stop, > 0 period [µs]."""
@@ -210,26 +219,34 @@ class MessageSchedule:
             return False
         self.interval[msg_id] = period
         self.next_due[msg_id] = now
+        self._streams_changed()
         return True
 
     def reset(self, now: float) -> None:
         """Make every stream due at ``now`` (clock change)."""
         for m in self.next_due:
             self.next_due[m] = now
+        self._streams_changed()
 
     def due(self, now: float, tol: float = 1e-9) -> list[int]:
         """Message ids due at ``now``; advances their due times."""
+        at = now + tol
+        if at < self._earliest:
+            return []
         out = []
-        for m, period in self.interval.items():
-            if period is None:
-                continue
-            nd = self.next_due[m]
-            if now + tol >= nd:
+        next_due = self.next_due
+        earliest = math.inf
+        for m, period in self._running:
+            nd = next_due[m]
+            if at >= nd:
                 out.append(m)
                 nd += period
-                if nd <= now + tol:  # fell behind (or period < tick): no burst
+                if nd <= at:  # fell behind (or period < tick): no burst
                     nd = now + period
-                self.next_due[m] = nd
+                next_due[m] = nd
+            if nd < earliest:
+                earliest = nd
+        self._earliest = earliest
         return out
 
 
@@ -317,6 +334,8 @@ class Vehicle:
         self.requested: list[tuple[telemetry.Link, int]] = []
         """One-shot messages to send (MAV_CMD_REQUEST_MESSAGE): (link, message id), drained by the caller."""
         self._rx_link = telemetry.Link.OFFBOARD  # the link of the message being handled
+        self.on_active: Callable[[bool], None] | None = None
+        """Called with the new :attr:`active` whenever it changes (the server tells its clock; None: nobody)."""
         self._init_protocol_state()
         self._init_flight_state(start)
         self.response = response
@@ -347,7 +366,16 @@ class Vehicle:
 
     def _init_protocol_state(self) -> None:
         self.armed = False
+        """Armed (written by :meth:`set_armed` only)."""
         self.custom_mode = self.ap.initial_mode
+        """HEARTBEAT custom_mode (written by :meth:`enter_mode` only)."""
+        self.offboard = False
+        """In PX4 OFFBOARD / ArduPilot GUIDED (follows :attr:`custom_mode`)."""
+        self.active = False
+        """Armed and in OFFBOARD/GUIDED: a client commands it (contract 4; follows :attr:`armed` and
+        :attr:`custom_mode`). Attributes, not properties: the server and the clock ask them per vehicle and
+        message; their two writers keep them (:meth:`_mode_state_changed`)."""
+        self._mode_state_changed()
         self.u_cmd = np.zeros(3)
         """Last accepted setpoint u_i [m/s, body FLU]."""
         self.have_setpoint = False
@@ -408,15 +436,15 @@ class Vehicle:
         """The autopilot is still in MAV_STATE_BOOT."""
         return not self._boot_done
 
-    @property
-    def offboard(self) -> bool:
-        """In PX4 OFFBOARD / ArduPilot GUIDED."""
-        return self.custom_mode == self.ap.offboard_mode
-
-    @property
-    def active(self) -> bool:
-        """Armed and in OFFBOARD/GUIDED: a client commands it (contract 4)."""
-        return self.armed and self.offboard
+    def _mode_state_changed(self) -> None:
+        """:attr:`armed` or :attr:`custom_mode` was written: :attr:`offboard` and :attr:`active` follow, and
+        :attr:`on_active` hears of a change of :attr:`active`."""
+        self.offboard = self.custom_mode == self.ap.offboard_mode
+        active = self.armed and self.offboard
+        if active != self.active:
+            self.active = active
+            if self.on_active is not None:
+                self.on_active(active)
 
     @property
     def commanded(self) -> bool:
@@ -608,6 +636,7 @@ class Vehicle:
         old = self.custom_mode
         self.custom_mode = mode
         self._log("mode", vehicle=self.index, t=round(self.t, 3), mode=mode_name(self.dialect, mode))
+        self._mode_state_changed()
         if not keep_takeoff:
             self._end_takeoff()
         if mode == self.ap.offboard_mode and self.ap.fresh_setpoint_on_entry:
@@ -625,6 +654,7 @@ class Vehicle:
             return
         self.armed = armed
         self._log("arm", vehicle=self.index, t=round(self.t, 3), armed=int(armed), reason=reason)
+        self._mode_state_changed()
         if armed:
             self.armed_at = self.now
             self.airborne_since_arm = self.phase != FlightPhase.GROUND
@@ -774,8 +804,12 @@ class Vehicle:
             b = texts[self._boot_text_k]
             out.extend(self.statustexts(b.severity, b.text))
             self._boot_text_k += 1
-        self._say(self._fly(), out)
-        self._say(self.ap.tick(self), out)
+        texts = self._fly()
+        if texts:
+            self._say(texts, out)
+        texts = self.ap.tick(self)
+        if texts:
+            self._say(texts, out)
         self._note_landed_state()
         return out
 
