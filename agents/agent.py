@@ -220,6 +220,10 @@ class Agent:
         self._payload_world = ned_to_paper_world(np.asarray(sc.payload.position_ned_m, dtype=float))
         self._feed_velocity = sc.control.law == "limit_aware" and sc.control.velocity_feedback_gain > 0.0
         self.state = AgentState.NEW
+        self.done = False
+        """True once the agent finished (state ``done``: link and bus closed); set with the state in
+        :meth:`_finish` (a plain attribute: the host loop asks it after every callback)."""
+        self._fd: int | None = None  # fileno(): the link's descriptor from start() until the end
         self.deadline = math.inf
         """When :meth:`on_timer` has work next [s, monotonic]."""
         self.exit_code: int | None = None
@@ -277,14 +281,11 @@ class Agent:
 
     # ------------------------------------------------------------------ host interface
 
-    @property
-    def done(self) -> bool:
-        """True once the agent finished (link and bus closed)."""
-        return self.state == AgentState.DONE
-
     def fileno(self) -> int | None:
-        """The MAVLink descriptor to wait on (None before :meth:`start` or without one)."""
-        return None if self.link is None or self.done else self.link.fileno()
+        """The MAVLink descriptor to wait on (None before :meth:`start`, after the end, or without one).
+
+        It changes only in :meth:`start` and when the agent finishes (:attr:`done`)."""
+        return self._fd
 
     def start(self, now: float) -> None:
         """Open the MAVLink link and start waiting for the vehicle's first HEARTBEAT."""
@@ -295,6 +296,7 @@ class Agent:
         except LinkError as exc:
             self._finish(2, str(exc))
             return
+        self._fd = self.link.fileno()
         if self.opts.mavlink_key is not None:
             self._sig_rejections = sign_connection(self.link.conn, self.opts.mavlink_key)
         self.link.start_heartbeat(now=now)
@@ -317,7 +319,7 @@ class Agent:
         if self.state == AgentState.CONNECTING:
             self.log.event("stopped", reason=reason, state=AgentState.CONNECTING.value)
             self._finish(0)
-        elif self.state != AgentState.DONE:
+        elif not self.done:
             self.deadline = 0.0  # act on it at the next timer pass
 
     def on_readable(self, now: float) -> None:
@@ -921,9 +923,11 @@ class Agent:
 
     def _finish(self, code: int, error: str | None = None) -> None:
         """Close the bus and the link; record the exit (structured event ``exit``)."""
-        if self.state == AgentState.DONE:
+        if self.done:
             return
         self.state = AgentState.DONE
+        self.done = True
+        self._fd = None
         self.deadline = math.inf
         self.exit_code = code
         self.error = error

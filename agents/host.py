@@ -147,7 +147,8 @@ class Host:
                     a = by_id[what]
                     if not a.done:
                         a.on_readable(now)
-                        self._track(a)
+                        if a.done:
+                            self._track(a)
                         acted[a.id] = a
                 self._notify(now)
             now = time.monotonic()
@@ -163,7 +164,8 @@ class Host:
             for i in sorted(acted):
                 a = acted[i]
                 a.flush()
-                self._track(a)
+                if a.done:
+                    self._track(a)
             acted.clear()
 
     def _watch_zenoh(self, now: float) -> None:
@@ -197,7 +199,8 @@ class Host:
                     a.log.warning("zenoh_link_lost", cause="no Zenoh router or peer connected")
 
     def _settle(self, a: Agent, now: float) -> None:
-        self._track(a)
+        if a.done:
+            self._track(a)
         self._notify(now)
 
     def _notify(self, now: float) -> None:
@@ -218,7 +221,8 @@ class Host:
             a = self._by_id.get(bus.agent_id)
             if a is not None and a.bus is bus and not a.done:
                 a.on_bus(now)
-                self._track(a)
+                if a.done:
+                    self._track(a)
                 self._acted[a.id] = a
 
     def _drain_signal(self) -> None:
@@ -229,7 +233,10 @@ class Host:
             pass
 
     def _track(self, a: Agent) -> None:
-        """Keep the selector in step with the agent's socket (registered while it is open)."""
+        """Keep the selector in step with the agent's socket (registered while it is open).
+
+        An agent's descriptor changes only in :meth:`Agent.start` and when it finishes
+        (:meth:`Agent.fileno`): the loop calls this after the start and once an agent is done."""
         if a.done and a in self._alive:
             self._alive.remove(a)
         fd = a.fileno()

@@ -225,7 +225,9 @@ class _Retransmitter:
 
     def next_deadline(self) -> float:
         """Earliest retransmission or timeout [s, monotonic] (inf when nothing is pending)."""
-        return min((item.deadline for item in self.pending.values()), default=math.inf)
+        if not self.pending:  # the usual case in flight (asked per agent and event)
+            return math.inf
+        return min(item.deadline for item in self.pending.values())
 
     def tick(self, now: float) -> list:
         """Retransmit the due requests; return the ones that timed out now."""
