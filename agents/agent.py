@@ -48,6 +48,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import zenoh
@@ -132,9 +133,9 @@ class AgentOptions:
         return neighbour_mode(self.lockstep, self.realtime_wait)
 
 
-@dataclass(frozen=True, slots=True)
-class _Sample:
-    """What one control sample saw when it began (the neighbour wait may come in between)."""
+class _Sample(NamedTuple):
+    """What one control sample saw when it began (the neighbour wait may come in between; immutable, a
+    NamedTuple: one per sample, built in less than half the time of a frozen dataclass)."""
 
     stamp: int
     """time_boot_ms of the ATTITUDE_QUATERNION [ms]."""

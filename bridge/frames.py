@@ -62,6 +62,7 @@ __all__ = [
 C_FLIP = np.diag([1.0, -1.0, -1.0])
 _FLIP = np.array([1.0, -1.0, -1.0])
 _CONJ = np.array([1.0, -1.0, -1.0, -1.0])
+_QFLIP = np.array([1.0, 1.0, -1.0, -1.0])  # [w, x, y, z] → [w, x, -y, -z]: conjugation by C_FLIP
 
 
 def quat_multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -169,8 +170,7 @@ def paper_quat_to_mavlink(q_ib: np.ndarray) -> np.ndarray:
 
     Returns ``[w, x, -y, -z]`` (conjugation by the half turn ``C_FLIP``).
     """
-    q = np.asarray(q_ib, dtype=float)
-    return np.array([q[0], q[1], -q[2], -q[3]])
+    return np.asarray(q_ib, dtype=float) * _QFLIP  # × ±1 is exact: the same numbers as negating y, z
 
 
 def mavlink_quat_to_paper(q_ned_frd: np.ndarray) -> np.ndarray:

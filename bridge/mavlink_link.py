@@ -28,6 +28,7 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -68,10 +69,11 @@ class LinkError(RuntimeError):
 
 
 # --------------------------------------------------------------------------- typed view
+# The received records are NamedTuples: immutable like a frozen dataclass, built in half its time (one
+# ATTITUDE_QUATERNION and one LOCAL_POSITION_NED per agent and control step; docs/benchmarks.md).
 
 
-@dataclass(frozen=True)
-class AttitudeSample:
+class AttitudeSample(NamedTuple):
     """One ATTITUDE_QUATERNION."""
 
     time_boot_ms: int
@@ -84,8 +86,7 @@ class AttitudeSample:
     """Receive time [s, time.monotonic()]."""
 
 
-@dataclass(frozen=True)
-class LocalPosition:
+class LocalPosition(NamedTuple):
     """One LOCAL_POSITION_NED."""
 
     time_boot_ms: int
@@ -98,8 +99,7 @@ class LocalPosition:
     """Receive time [s, time.monotonic()]."""
 
 
-@dataclass(frozen=True)
-class GlobalPosition:
+class GlobalPosition(NamedTuple):
     """One GLOBAL_POSITION_INT."""
 
     time_boot_ms: int

@@ -49,8 +49,8 @@ import select
 import struct
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass
 from threading import get_ident
+from typing import NamedTuple
 
 import numpy as np
 import zenoh
@@ -96,9 +96,9 @@ COUNTER_NAMES = (
 )
 
 
-@dataclass(frozen=True, slots=True)
-class NeighbourState:
-    """One received neighbour state.
+class NeighbourState(NamedTuple):
+    """One received neighbour state (immutable; a NamedTuple is built in less than half the time of a
+    frozen dataclass, and every received message builds one).
 
     Attributes
     ----------
@@ -591,7 +591,7 @@ class NeighbourBus:
     def _sync(self) -> None:
         """Apply what the callbacks queued so far (any bus of the inbox)."""
         inbox = self.inbox
-        if inbox.queued:
+        if inbox._q:  # (Inbox.queued without the property call: asked by every query of a sample)
             inbox.dispatch(clear=inbox.signalled)  # own posts only: no descriptor to read
 
     # ------------------------------------------------------------------ API
