@@ -75,6 +75,7 @@ KEEPALIVE_S = 0.25  # real time only: re-send the last setpoint when telemetry p
 VEHICLE_GONE_S = 3.0  # while leaving: no heartbeat this long = the vehicle is gone
 SERVICE_IDLE_S = 0.02  # lifecycle update period without traffic, before control starts
 SERVICE_ACTIVE_S = 0.05  # ... and once the control loop owns the setpoints
+SERVICE_PACED_S = 0.5  # lockstep, in control: the lifecycle pass rides on the samples; a timer only this long after the last
 CONNECT_PROGRESS_S = 5.0  # a "waiting for HEARTBEAT" line this often
 POLL_S = 0.005  # links without a descriptor (rare serial setups) are read this often
 LINK_LOST_S = 2.5  # no HEARTBEAT this long [s wall] (PX4, ArduPilot and the plant send 1 Hz): vehicle_link_lost
@@ -249,6 +250,8 @@ class Agent:
         self._cap_reads: list = []  # the pending PARAM_REQUEST_READs of the speed caps (state CAPS)
         self._ready_deadline = 0.0
         self._next_service = 0.0
+        self._next_service_ms = 0  # lockstep, in control: the next lifecycle pass also waits for this sample stamp
+        self._last_sample_wall = 0.0  # when the last control sample began [s, monotonic]
         self._next_stream = 0.0
         self._pending = False  # an unanswered ATTITUDE_QUATERNION sample
         self._wait: _NeighbourWait | None = None
@@ -614,6 +617,8 @@ class Agent:
             lc.request_stop(self.stop_reason)
         step = lc.update(self._status(now, texts))
         self._next_service = now + (SERVICE_ACTIVE_S if lc.active else SERVICE_IDLE_S)
+        if link.view.attitude is not None:
+            self._next_service_ms = link.view.attitude.time_boot_ms + round(1000 * SERVICE_ACTIVE_S)
         for ev, fields in step.log:
             self.log.event(ev, **fields)
         if step.command is not None:
@@ -627,12 +632,30 @@ class Agent:
             return
         self._after_step(now)
 
+    def _paced(self) -> bool:
+        """Lockstep in control, nothing to stop: the lifecycle pass rides on the samples (:meth:`_service_due`)."""
+        return self.opts.lockstep and self.lc.active and self.stop_reason is None
+
+    def _service_due(self, now: float) -> bool:
+        """The lifecycle's next pass is due: ``SERVICE_ACTIVE_S`` of wall time since the last one and, when
+        :meth:`_paced`, as much simulated time too. In lockstep the vehicle changes only when the plant steps:
+        a run slower than real time (n = 128 on 2 cores: 60–100 ms of wall time a step) would otherwise pass
+        the lifecycle once or twice per sample with nothing new to see, and a timer pass between the samples
+        costs a loop pass of its own. Without samples (the plant stopped) the timer still passes it,
+        ``SERVICE_PACED_S`` after the last one began (docs/benchmarks.md, issue 22 third session)."""
+        if now < self._next_service:
+            return False
+        if self._paced():
+            att = self.link.view.attitude  # stamp 0: lockstep time stands still before the gate (wall time only)
+            return att is None or att.time_boot_ms == 0 or att.time_boot_ms >= self._next_service_ms
+        return True
+
     def _steady(self, now: float) -> bool:
         """In control with nothing for the lifecycle to see: no stop, no command result, no
         STATUSTEXT, and its last pass less than one service period ago (it still runs at
         least every ``SERVICE_ACTIVE_S``: mode changes, heartbeat gaps)."""
         link = self.link
-        return (self.lc.active and now < self._next_service and self.stop_reason is None
+        return (self.lc.active and not self._service_due(now) and self.stop_reason is None
                 and not link.finished and not link.view.statustexts and not self._pending)
 
     def _stream(self, now: float, stream: Stream) -> None:
@@ -728,6 +751,7 @@ class Agent:
             self.stop_reason = self.stop_reason or "end_of_scenario"
             return
         self._last_stamp = stamp
+        self._last_sample_wall = now
         self.log.sim_time_s = stamp / 1000.0
         t0 = time.perf_counter()
         q, omega, R = self._attitude(att)
@@ -954,7 +978,11 @@ class Agent:
         return min(d, self._ready_deadline)
 
     def _deadline_flying(self, now: float, d: float) -> float:
-        return min(d, self._wait.deadline if self._wait is not None else self._next_service)
+        if self._wait is not None:
+            return min(d, self._wait.deadline)
+        if self._paced():
+            return min(d, max(self._next_service, self._last_sample_wall + SERVICE_PACED_S))
+        return min(d, self._next_service)
 
     def _input_connecting(self, now: float, new_att: bool) -> None:
         self._connecting(now)
