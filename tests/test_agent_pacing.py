@@ -24,10 +24,13 @@ class _Events:
         pass
 
 
+_INBOX = Inbox()  # never posted to: the agents here open no bus
+
+
 def _flying_agent(lockstep: bool, stamp_ms: int) -> Agent:
     sc = load_scenario(SCENARIOS / "paper-nominal.toml")
     agent = Agent(sc, 0, AgentOptions("udpin:127.0.0.1:0", lockstep=lockstep), log=EventLog(0, events=_Events()),
-                  inbox=Inbox(), zenoh_config=object())
+                  inbox=_INBOX, zenoh_config=object())
     agent.state = AgentState.FLYING
     agent.lc = SimpleNamespace(active=True)
     agent.link = SimpleNamespace(view=SimpleNamespace(attitude=SimpleNamespace(time_boot_ms=stamp_ms)))
