@@ -48,6 +48,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import zenoh
@@ -74,6 +75,7 @@ KEEPALIVE_S = 0.25  # real time only: re-send the last setpoint when telemetry p
 VEHICLE_GONE_S = 3.0  # while leaving: no heartbeat this long = the vehicle is gone
 SERVICE_IDLE_S = 0.02  # lifecycle update period without traffic, before control starts
 SERVICE_ACTIVE_S = 0.05  # ... and once the control loop owns the setpoints
+SERVICE_PACED_S = 0.5  # lockstep, in control: the lifecycle pass rides on the samples; a timer only this long after the last
 CONNECT_PROGRESS_S = 5.0  # a "waiting for HEARTBEAT" line this often
 POLL_S = 0.005  # links without a descriptor (rare serial setups) are read this often
 LINK_LOST_S = 2.5  # no HEARTBEAT this long [s wall] (PX4, ArduPilot and the plant send 1 Hz): vehicle_link_lost
@@ -132,9 +134,9 @@ class AgentOptions:
         return neighbour_mode(self.lockstep, self.realtime_wait)
 
 
-@dataclass(frozen=True, slots=True)
-class _Sample:
-    """What one control sample saw when it began (the neighbour wait may come in between)."""
+class _Sample(NamedTuple):
+    """What one control sample saw when it began (the neighbour wait may come in between; immutable, a
+    NamedTuple: one per sample, built in less than half the time of a frozen dataclass)."""
 
     stamp: int
     """time_boot_ms of the ATTITUDE_QUATERNION [ms]."""
@@ -220,6 +222,10 @@ class Agent:
         self._payload_world = ned_to_paper_world(np.asarray(sc.payload.position_ned_m, dtype=float))
         self._feed_velocity = sc.control.law == "limit_aware" and sc.control.velocity_feedback_gain > 0.0
         self.state = AgentState.NEW
+        self.done = False
+        """True once the agent finished (state ``done``: link and bus closed); set with the state in
+        :meth:`_finish` (a plain attribute: the host loop asks it after every callback)."""
+        self._fd: int | None = None  # fileno(): the link's descriptor from start() until the end
         self.deadline = math.inf
         """When :meth:`on_timer` has work next [s, monotonic]."""
         self.exit_code: int | None = None
@@ -244,6 +250,8 @@ class Agent:
         self._cap_reads: list = []  # the pending PARAM_REQUEST_READs of the speed caps (state CAPS)
         self._ready_deadline = 0.0
         self._next_service = 0.0
+        self._next_service_ms = 0  # lockstep, in control: the next lifecycle pass also waits for this sample stamp
+        self._last_sample_wall = 0.0  # when the last control sample began [s, monotonic]
         self._next_stream = 0.0
         self._pending = False  # an unanswered ATTITUDE_QUATERNION sample
         self._wait: _NeighbourWait | None = None
@@ -277,14 +285,11 @@ class Agent:
 
     # ------------------------------------------------------------------ host interface
 
-    @property
-    def done(self) -> bool:
-        """True once the agent finished (link and bus closed)."""
-        return self.state == AgentState.DONE
-
     def fileno(self) -> int | None:
-        """The MAVLink descriptor to wait on (None before :meth:`start` or without one)."""
-        return None if self.link is None or self.done else self.link.fileno()
+        """The MAVLink descriptor to wait on (None before :meth:`start`, after the end, or without one).
+
+        It changes only in :meth:`start` and when the agent finishes (:attr:`done`)."""
+        return self._fd
 
     def start(self, now: float) -> None:
         """Open the MAVLink link and start waiting for the vehicle's first HEARTBEAT."""
@@ -295,6 +300,7 @@ class Agent:
         except LinkError as exc:
             self._finish(2, str(exc))
             return
+        self._fd = self.link.fileno()
         if self.opts.mavlink_key is not None:
             self._sig_rejections = sign_connection(self.link.conn, self.opts.mavlink_key)
         self.link.start_heartbeat(now=now)
@@ -317,7 +323,7 @@ class Agent:
         if self.state == AgentState.CONNECTING:
             self.log.event("stopped", reason=reason, state=AgentState.CONNECTING.value)
             self._finish(0)
-        elif self.state != AgentState.DONE:
+        elif not self.done:
             self.deadline = 0.0  # act on it at the next timer pass
 
     def on_readable(self, now: float) -> None:
@@ -611,6 +617,8 @@ class Agent:
             lc.request_stop(self.stop_reason)
         step = lc.update(self._status(now, texts))
         self._next_service = now + (SERVICE_ACTIVE_S if lc.active else SERVICE_IDLE_S)
+        if link.view.attitude is not None:
+            self._next_service_ms = link.view.attitude.time_boot_ms + round(1000 * SERVICE_ACTIVE_S)
         for ev, fields in step.log:
             self.log.event(ev, **fields)
         if step.command is not None:
@@ -624,12 +632,30 @@ class Agent:
             return
         self._after_step(now)
 
+    def _paced(self) -> bool:
+        """Lockstep in control, nothing to stop: the lifecycle pass rides on the samples (:meth:`_service_due`)."""
+        return self.opts.lockstep and self.lc.active and self.stop_reason is None
+
+    def _service_due(self, now: float) -> bool:
+        """The lifecycle's next pass is due: ``SERVICE_ACTIVE_S`` of wall time since the last one and, when
+        :meth:`_paced`, as much simulated time too. In lockstep the vehicle changes only when the plant steps:
+        a run slower than real time (n = 128 on 2 cores: 60–100 ms of wall time a step) would otherwise pass
+        the lifecycle once or twice per sample with nothing new to see, and a timer pass between the samples
+        costs a loop pass of its own. Without samples (the plant stopped) the timer still passes it,
+        ``SERVICE_PACED_S`` after the last one began (docs/benchmarks.md, issue 22 third session)."""
+        if now < self._next_service:
+            return False
+        if self._paced():
+            att = self.link.view.attitude  # stamp 0: lockstep time stands still before the gate (wall time only)
+            return att is None or att.time_boot_ms == 0 or att.time_boot_ms >= self._next_service_ms
+        return True
+
     def _steady(self, now: float) -> bool:
         """In control with nothing for the lifecycle to see: no stop, no command result, no
         STATUSTEXT, and its last pass less than one service period ago (it still runs at
         least every ``SERVICE_ACTIVE_S``: mode changes, heartbeat gaps)."""
         link = self.link
-        return (self.lc.active and now < self._next_service and self.stop_reason is None
+        return (self.lc.active and not self._service_due(now) and self.stop_reason is None
                 and not link.finished and not link.view.statustexts and not self._pending)
 
     def _stream(self, now: float, stream: Stream) -> None:
@@ -725,6 +751,7 @@ class Agent:
             self.stop_reason = self.stop_reason or "end_of_scenario"
             return
         self._last_stamp = stamp
+        self._last_sample_wall = now
         self.log.sim_time_s = stamp / 1000.0
         t0 = time.perf_counter()
         q, omega, R = self._attitude(att)
@@ -921,9 +948,11 @@ class Agent:
 
     def _finish(self, code: int, error: str | None = None) -> None:
         """Close the bus and the link; record the exit (structured event ``exit``)."""
-        if self.state == AgentState.DONE:
+        if self.done:
             return
         self.state = AgentState.DONE
+        self.done = True
+        self._fd = None
         self.deadline = math.inf
         self.exit_code = code
         self.error = error
@@ -949,7 +978,11 @@ class Agent:
         return min(d, self._ready_deadline)
 
     def _deadline_flying(self, now: float, d: float) -> float:
-        return min(d, self._wait.deadline if self._wait is not None else self._next_service)
+        if self._wait is not None:
+            return min(d, self._wait.deadline)
+        if self._paced():
+            return min(d, max(self._next_service, self._last_sample_wall + SERVICE_PACED_S))
+        return min(d, self._next_service)
 
     def _input_connecting(self, now: float, new_att: bool) -> None:
         self._connecting(now)
