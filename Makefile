@@ -24,10 +24,14 @@ run: $(STAMP)
 reference: $(STAMP)
 	$(BIN)/loadshare reference $(SCENARIO) --out $(OUT)-reference
 
-# in parallel, one worker per core (pytest-xdist; every test's ports come from the plugin's cross-process
-# registry), idle workers take tests from busy ones (worksteal: the long swarm runs do not pile up on one)
+# in parallel, two workers per core (pytest-xdist; every test's ports come from the plugin's cross-process
+# registry): many tests wait in wall time (heartbeats, real-time runs, start-up). The suite needs ≈ 800 s of CPU
+# (user + sys at two workers per core); one worker per core took 740 s on 2 cores (≈ 54 % busy), two per core
+# 442 s (docs/benchmarks.md, "Issue 22, third session: the test suite").
+# Idle workers take tests from busy ones (worksteal: the long swarm runs do not pile up on one).
+TEST_WORKERS ?= $(shell $(PYTHON) -c 'import os; print(2 * len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 2 * (os.cpu_count() or 1))')
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n auto --dist worksteal
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist worksteal
 
 # opt-in: agents against real SITL autopilots named by LOADSHARE_ARDUCOPTER / LOADSHARE_PX4
 # (docs/real-autopilots.md); skipped with a reason when neither is set

@@ -22,8 +22,12 @@ pytestmark = pytest.mark.integration
 
 N = 8
 DURATION_S = 180.0
-GROWTH_BOUND_KB = 256
-"""Largest growth [kB] of a process's resident memory after the warm-up (pages are 4 kB)."""
+GROWTH_BOUND_KB = 512
+"""Largest growth [kB] of a process's resident memory over the second half of the run (pages are 4 kB).
+
+The leak this guards against (every latency sample kept in a list) grows 2 272 kB there; a one-off step of an
+agent host under load was 324 kB (a full suite beside six other jobs, load ≈ 17) and 320 kB (the suite with two
+workers per core), where an unloaded run grows 8 kB: 512 kB keeps a factor 4 to the leak and above the steps."""
 
 
 def _late_growth_kb(samples: list[list[float]]) -> float:
