@@ -124,8 +124,10 @@ def test_takeoff_land_statustext(plant):
     texts = _texts(c, 0.5)
     if dialect == "px4":
         assert any("Already higher than takeoff altitude" in t for t in texts), texts
-    else:  # ArduCopter refuses a takeoff in the air without a STATUSTEXT
-        assert ack.result == 4 and texts == [], texts
+    else:  # ArduCopter refuses a takeoff in the air without a STATUSTEXT (the plant's periodic "payload held: …"
+        # notice before the gate, plant/clock.py held_text_s, can fall into the window: it answers no command)
+        answers = [t for t in texts if not t.startswith(("payload held:", "moving as commanded;"))]
+        assert ack.result == 4 and answers == [], texts
 
 
 def test_legacy_set_mode(plant):
