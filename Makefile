@@ -24,12 +24,13 @@ run: $(STAMP)
 reference: $(STAMP)
 	$(BIN)/loadshare reference $(SCENARIO) --out $(OUT)-reference
 
-# in parallel, two workers per core (pytest-xdist; every test's ports come from the plugin's cross-process
-# registry): many tests wait in wall time (heartbeats, real-time runs, start-up). The suite needs ≈ 800 s of CPU
-# (user + sys at two workers per core); one worker per core took 740 s on 2 cores (≈ 54 % busy), two per core
-# 442 s (docs/benchmarks.md, "Issue 22, third session: the test suite").
-# Idle workers take tests from busy ones (worksteal: the long swarm runs do not pile up on one).
-TEST_WORKERS ?= $(shell $(PYTHON) -c 'import os; print(2 * len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 2 * (os.cpu_count() or 1))')
+# in parallel, one worker per core (pytest-xdist; every test's ports come from the plugin's cross-process
+# registry), idle workers take tests from busy ones (worksteal: the long swarm runs do not pile up on one).
+# Two workers per core would take 442 s instead of 740 s on the 2-core machine (many tests wait in wall time),
+# but three of three fresh-clone suites run that way had one load-bound failure each (docs/benchmarks.md,
+# "Issue 22, third session: … the test suite"), so the default stays one per core; TEST_WORKERS=4 make test
+# runs it the fast way.
+TEST_WORKERS ?= auto
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist worksteal
 
