@@ -27,7 +27,7 @@ reference: $(STAMP)
 # in parallel, one worker per core (pytest-xdist; every test's ports come from the plugin's cross-process
 # registry), idle workers take tests from busy ones (worksteal: the long swarm runs do not pile up on one).
 # Two workers per core would take 442 s instead of 740 s on the 2-core machine (many tests wait in wall time),
-# but three of three fresh-clone suites run that way had one load-bound failure each (docs/benchmarks.md,
+# but three of four fresh-clone suites run that way had one load-bound failure (docs/benchmarks.md,
 # "Issue 22, third session: … the test suite"), so the default stays one per core; TEST_WORKERS=4 make test
 # runs it the fast way.
 TEST_WORKERS ?= auto
