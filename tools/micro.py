@@ -16,6 +16,7 @@ Nothing here asserts a figure (benchmarks are not tests).
 
 from __future__ import annotations
 
+import dataclasses
 import socket
 import statistics
 import time
@@ -107,7 +108,15 @@ def measure(sc: Scenario, number: int = 2000) -> dict[str, float]:
             plant_mav.send(build(plant_mav, mid, veh, views, 0, 0))
         return sink.take()
 
-    out["plant_encode_sample"] = time_call_us(send_sample, number)
+    def send_step() -> None:  # one step's samples of all n vehicles on this step's views (fresh: what every
+        # vehicle shares, the payload's attitude messages and the position rows, is built once per step, as in the plant)
+        fresh = dataclasses.replace(views, shared={})
+        for i in range(n):
+            for mid in SAMPLE_MESSAGES:
+                plant_mav.send(build(plant_mav, mid, veh, fresh, i, 0))
+        sink.take()
+
+    out["plant_encode_sample"] = time_call_us(send_step, max(1, number // n)) / n
     sample_datagram = send_sample()
 
     agent_mav = mavlink.MAVLink(sink, srcSystem=1, srcComponent=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER)
