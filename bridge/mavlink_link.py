@@ -24,7 +24,10 @@ from (sysid, 1); no answer after the retries = the autopilot has no such paramet
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import math
+import termios
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -62,6 +65,9 @@ __all__ = [
 COMMAND_TRY_S = 0.5
 COMMAND_RETRIES = 3
 COMMAND_IN_PROGRESS_S = 3.0
+
+
+_NONE_QUEUED = bytes(4)  # FIONREAD's answer when no datagram (or an empty one) is queued
 
 
 class LinkError(RuntimeError):
@@ -391,6 +397,15 @@ class MavlinkLink:
         # UDP: each datagram holds whole frames and is parsed on its own, so a torn or lying
         # frame from a stranger cannot swallow the vehicle's next datagram (tests/test_fuzz.py)
         self._udp = isinstance(self.conn, mavutil.mavudp)
+        # a listening UDP link without a client timeout (``udpin:``, the agents' PX4-style link) reads and
+        # sends on pymavlink's socket itself: mavudp.recv stamps every datagram's address with time.time()
+        # and mavudp.write walks its client set with a clock read per datagram, where only a new address
+        # changes anything (``_clients``: mavudp's own set, which it keeps sending to). Other links go
+        # through pymavlink's recv and write.
+        self._clients: set | None = None
+        if self._udp and self.conn.udp_server and self.conn.timeout <= 0:
+            self._clients = self.conn.clients
+        self._inq = bytearray(4)  # FIONREAD's answer: bytes of the next queued datagram (0: none, or an empty one)
         self._parser = None
         self._out: list[bytes] = []
         if batch_sends:
@@ -404,9 +419,19 @@ class MavlinkLink:
         """Send the held frames, in order, one datagram each (nothing to do without ``batch_sends``)."""
         if self._out:
             out, self._out = self._out, []
-            write = self.conn.write
+            clients = self._clients
+            if clients is None:
+                write = self.conn.write
+                for buf in out:
+                    write(buf)
+                return
+            sendto = self.conn.port.sendto  # what mavudp.write does for a listening link without a timeout
             for buf in out:
-                write(buf)
+                for addr in clients:
+                    try:
+                        sendto(buf, addr)
+                    except OSError:
+                        break  # as mavudp.write: a failed send drops this frame (the peer is gone or not there yet)
 
     def fileno(self) -> int | None:
         """The descriptor to wait on for incoming traffic (None: poll instead, e.g. some serial ports)."""
@@ -517,13 +542,31 @@ class MavlinkLink:
         conn = self.conn
         if self._parser is None:
             self._parser = self._new_parser()
+        clients = self._clients
+        if clients is not None:
+            sock, fd, inq = conn.port, self._fd, self._inq
         while True:
-            try:
-                data = conn.recv()
-            except (OSError, ValueError) as exc:
-                raise LinkError(f"MAVLink connection {self.url!r} failed: {exc}") from None
-            if not data:
-                return
+            if clients is None:
+                try:
+                    data = conn.recv()
+                except (OSError, ValueError) as exc:
+                    raise LinkError(f"MAVLink connection {self.url!r} failed: {exc}") from None
+                if not data:
+                    return
+            else:
+                try:
+                    data, addr = sock.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
+                except (BlockingIOError, InterruptedError):
+                    return
+                except OSError as exc:
+                    if exc.errno == errno.ECONNREFUSED:  # as mavudp.recv: an ICMP error of an earlier send
+                        return
+                    raise LinkError(f"MAVLink connection {self.url!r} failed: {exc}") from None
+                if addr not in clients:  # as mavudp.recv: later sends go to every address heard from
+                    clients.add(addr)
+                    conn.clients_last_alive[addr] = time.time()
+                if not data:
+                    return
             dg = parse_datagram(self._parser, data)
             msgs = dg.messages
             if dg.error is not None:
@@ -533,6 +576,13 @@ class MavlinkLink:
                 self._parser = self._new_parser()
             for m in msgs:  # (no conn.post_message: nothing reads pymavlink's per-type cache)
                 self._handle(m, now)
+            if clients is not None:
+                # anything more queued? FIONREAD (0.9 µs) instead of a recvfrom that fails with EAGAIN (2.5–2.9 µs,
+                # the exception): the loop reads one datagram per turn in the usual case. 0 is also an empty
+                # datagram: the socket stays readable and the next read takes it.
+                fcntl.ioctl(fd, termios.FIONREAD, inq)
+                if inq == _NONE_QUEUED:
+                    return
 
     def take_finished(self) -> list[PendingCommand]:
         """Commands that finished since the last call (acked or timed out)."""
