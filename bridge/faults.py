@@ -24,7 +24,7 @@ from __future__ import annotations
 import hashlib
 import struct
 
-from loadshare.bridge.neighbours import DecodeError, NeighbourBus, decode_state
+from loadshare.bridge.neighbours import DecodeError, NeighbourBus, decode_state, pick_stamp
 
 __all__ = ["uniform", "EdgeFaults", "FaultyNeighbourBus"]
 
@@ -116,8 +116,12 @@ class FaultyNeighbourBus(NeighbourBus):
             return
         super()._on_state(key_id, payload, t)
 
+    # The queries of a wait first hand over what is visible at the asked stamp and then answer with the
+    # edge's latency: the plain bus has no held messages and no latency, so it has no such step at all.
+
     def _release(self, time_boot_ms: int) -> None:
         """Hand every held message visible at ``time_boot_ms`` to the bus, in arrival order."""
+        self._sync()
         if not self._held:
             return
         due = [h for h in self._held if h[0] <= time_boot_ms]
@@ -133,5 +137,28 @@ class FaultyNeighbourBus(NeighbourBus):
             return None
         return target
 
-    def _pick_target(self, j: int, time_boot_ms: int) -> int:
-        return time_boot_ms - self._delay[j]
+    def pending(self, time_boot_ms: int, *, skip_stale: bool = True) -> dict[int, int]:
+        """:meth:`NeighbourBus.pending` with each neighbour's target ``stamp − latency``; a message the
+        faults drop is not waited for."""
+        self._release(time_boot_ms)
+        hist = self._history
+        out: dict[int, int] = {}
+        for j in super().pending(time_boot_ms, skip_stale=skip_stale):  # not at the stamp yet, not stale
+            target = self._target(j, time_boot_ms)
+            if target is None or (hist[j] and hist[j][-1].time_boot_ms >= target):
+                continue
+            out[j] = target
+        return out
+
+    def still_pending(self, pending: dict[int, int], time_boot_ms: int) -> dict[int, int]:
+        self._release(time_boot_ms)
+        return super().still_pending(pending, time_boot_ms)
+
+    def pick(self, time_boot_ms: int) -> dict:
+        self._release(time_boot_ms)
+        delay = self._delay
+        return {j: pick_stamp(h, time_boot_ms - delay[j]) for j, h in self._history.items() if h}
+
+    def fresh(self, now_ms: int) -> dict:
+        self._release(now_ms)
+        return super().fresh(now_ms)

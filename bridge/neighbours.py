@@ -640,13 +640,6 @@ class NeighbourBus:
         self._sync()
         return [j for j in self.neighbours if j not in self._alive]
 
-    def _release(self, time_boot_ms: int) -> None:
-        """Hook: make the messages visible at ``time_boot_ms`` visible (the faulty bus holds some)."""
-
-    def _target(self, j: int, time_boot_ms: int) -> int | None:
-        """Hook: least stamp of neighbour j that answers a wait for ``time_boot_ms`` (None: none will)."""
-        return time_boot_ms
-
     def pending(self, time_boot_ms: int, *, skip_stale: bool = True) -> dict[int, int]:
         """Start of a wait for stamp ``time_boot_ms``: the neighbours still to be heard from.
 
@@ -656,21 +649,19 @@ class NeighbourBus:
         are not waited for. Returns id → least stamp that answers (for :meth:`still_pending`).
         """
         self._sync()
-        self._release(time_boot_ms)
         out: dict[int, int] = {}
+        stale_skip = skip_stale and self.clock == "sim"
         for j, hist in self._history.items():
-            target = self._target(j, time_boot_ms)
-            if target is None or (hist and hist[-1].time_boot_ms >= target):
-                continue
-            if skip_stale and hist and self.clock == "sim" and time_boot_ms - hist[-1].time_boot_ms > self._staleness_ms:
-                continue
-            out[j] = target
+            if hist:
+                last = hist[-1].time_boot_ms
+                if last >= time_boot_ms or (stale_skip and time_boot_ms - last > self._staleness_ms):
+                    continue
+            out[j] = time_boot_ms
         return out
 
     def still_pending(self, pending: dict[int, int], time_boot_ms: int) -> dict[int, int]:
         """The part of a :meth:`pending` result that has not arrived yet."""
         self._sync()
-        self._release(time_boot_ms)
         hist = self._history
         return {j: s for j, s in pending.items() if not (hist[j] and hist[j][-1].time_boot_ms >= s)}
 
@@ -678,15 +669,11 @@ class NeighbourBus:
         """Count one wait for a stamp that ended at its deadline (counter ``wait_timeouts``)."""
         self._counters["wait_timeouts"] += 1
 
-    def _pick_target(self, j: int, time_boot_ms: int) -> int:
-        return time_boot_ms
-
     def pick(self, time_boot_ms: int) -> dict[int, NeighbourState]:
         """id → state for every neighbour heard from: the message with exactly the stamp that
         answers ``time_boot_ms`` if it is among the recent ones, else the latest."""
         self._sync()
-        self._release(time_boot_ms)
-        return {j: pick_stamp(h, self._pick_target(j, time_boot_ms)) for j, h in self._history.items() if h}
+        return {j: pick_stamp(h, time_boot_ms) for j, h in self._history.items() if h}
 
     def latest(self) -> dict[int, NeighbourState]:
         """Latest accepted state of every neighbour heard from."""
@@ -701,7 +688,6 @@ class NeighbourBus:
         ``now_ms`` exceeds the bound) and one info line when it recovers.
         """
         self._sync()
-        self._release(now_ms)
         now_wall = time.monotonic()
         out: dict[int, NeighbourState] = {}
         for j, hist in self._history.items():
