@@ -327,11 +327,7 @@ class Agent:
             self.deadline = 0.0  # act on it at the next timer pass
 
     def on_readable(self, now: float) -> None:
-        """The MAVLink socket is readable: parse everything queued and act on it."""
-        self._read_link(now)
-
-    def _read_link(self, now: float) -> None:
-        """Parse what the link has queued and act on it; a broken link ends the agent."""
+        """The MAVLink socket is readable: parse everything queued and act on it (a broken link ends the agent)."""
         try:
             new_att = self.link.read(now)
         except LinkError as exc:
@@ -364,7 +360,7 @@ class Agent:
             return
         self.link.tick(now)
         if self.link.fileno() is None:
-            self._read_link(now)
+            self.on_readable(now)
             if self.done:
                 return
         self._STATES[self.state].timer(self, now)
@@ -778,11 +774,10 @@ class Agent:
 
     def _wait_bound_s(self, stamp: int) -> float:
         """Wall-clock bound of the neighbour wait of one sample [s]."""
-        period = self.sc.control_period_s
         if not self.opts.lockstep:
-            return self.opts.realtime_wait * period
+            return self.opts.realtime_wait * self.sc.control_period_s
         if self._degraded and stamp != 0:
-            return 0.3 * period  # after a miss: do not stall every sample on a dead neighbour
+            return 0.3 * self.sc.control_period_s  # after a miss: do not stall every sample on a dead neighbour
         return self.sc.agent.lockstep_wait_s
 
     def _end_wait(self, now: float, timed_out: bool) -> None:
@@ -805,8 +800,7 @@ class Agent:
         if self._waits:
             if timed_out:
                 bus.count_wait_timeout()
-            got = bus.pick(stamp)
-            arrived = [j for j in self.neighbours if j in got and got[j].time_boot_ms >= stamp]
+            arrived = bus.answered(stamp)
             fresh = None
             counter = "wait_missed" if self.opts.lockstep else "wait_late"
         else:
@@ -852,7 +846,7 @@ class Agent:
         if self._grasp_home is not None and sample.pos is not None:
             grasp = (ned_to_paper_world(sample.pos) - self._payload_world) @ sample.R - self._grasp_home
         u = self.ctrl.step(Observation(t=stamp / 1000.0, q=sample.q, omega=sample.omega, rel=rel, grasp_offset=grasp,
-                                       velocity=self._own_velocity(sample)))
+                                       velocity=self._own_velocity(sample) if self._feed_velocity else None))
         v_ned = C_FLIP @ (sample.R @ u)
         stop_at = self.opts.stop_setpoints_at_s
         if stop_at is not None and stamp / 1000.0 >= stop_at - 1e-9:

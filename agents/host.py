@@ -37,6 +37,8 @@ __all__ = ["Host", "ZENOH_WATCH_S"]
 _SIGNALS = (signal.SIGINT, signal.SIGTERM)
 ZENOH_WATCH_S = 0.5
 """How often [s wall] the loop looks whether each Zenoh session still has a router or peer."""
+_INBOX = "inbox"  # the selector's data of the inbox descriptor and of the signal wake-up (an agent's is the agent)
+_SIGNAL = "signal"
 
 
 class Host:
@@ -81,7 +83,7 @@ class Host:
         r.setblocking(False)
         w.setblocking(False)
         self._signal_r, self._signal_w = r, w
-        self._sel.register(r, selectors.EVENT_READ, "signal")
+        self._sel.register(r, selectors.EVENT_READ, _SIGNAL)
         old_fd = signal.set_wakeup_fd(w.fileno(), warn_on_full_buffer=False)
         old = {s: signal.signal(s, self._on_signal) for s in _SIGNALS}
         return old_fd, old
@@ -101,7 +103,7 @@ class Host:
         """Start every agent and serve them until all are done (a signal stops them via their lifecycles)."""
         self._stop_all = False
         saved = self._install_signals()
-        self._sel.register(self.inbox.fileno(), selectors.EVENT_READ, "inbox")
+        self._sel.register(self.inbox.fileno(), selectors.EVENT_READ, _INBOX)
         try:
             now = time.monotonic()
             self._alive = list(self.agents)
@@ -120,7 +122,7 @@ class Host:
             self._sel.close()
 
     def _loop(self) -> None:
-        sel, by_id = self._sel, self._by_id
+        sel = self._sel
         alive = self._alive
         stopped = False
         while alive:
@@ -138,13 +140,12 @@ class Host:
             now = time.monotonic()
             acted = self._acted
             for key, _ in events:
-                what = key.data
-                if what == "inbox":
+                a = key.data  # the agent whose socket is readable, or the inbox / signal tag
+                if a is _INBOX:
                     self.inbox.dispatch()
-                elif what == "signal":
+                elif a is _SIGNAL:
                     self._drain_signal()
                 else:
-                    a = by_id[what]
                     if not a.done:
                         a.on_readable(now)
                         if a.done:
@@ -245,7 +246,7 @@ class Host:
             return
         self._untrack(a)
         if fd is not None:
-            self._sel.register(fd, selectors.EVENT_READ, a.id)
+            self._sel.register(fd, selectors.EVENT_READ, a)
             self._registered[a.id] = fd
 
     def _untrack(self, a: Agent) -> None:

@@ -159,6 +159,9 @@ class FaultyNeighbourBus(NeighbourBus):
         delay = self._delay
         return {j: pick_stamp(h, time_boot_ms - delay[j]) for j, h in self._history.items() if h}
 
+    def answered(self, time_boot_ms: int) -> list[int]:
+        return [j for j, st in self.pick(time_boot_ms).items() if st.time_boot_ms >= time_boot_ms]
+
     def fresh(self, now_ms: int) -> dict:
         self._release(now_ms)
         return super().fresh(now_ms)

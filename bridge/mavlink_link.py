@@ -495,6 +495,8 @@ class MavlinkLink:
 
     def next_deadline(self) -> float:
         """When :meth:`tick` has work next [s, monotonic]: heartbeat or command retransmission/timeout."""
+        if not self.commands.pending and not self.params.pending:  # in flight: asked per agent and event
+            return self._next_heartbeat
         return min(self._next_heartbeat, self.commands.next_deadline(), self.params.next_deadline())
 
     def tick(self, now: float) -> None:

@@ -669,6 +669,12 @@ class NeighbourBus:
         """Count one wait for a stamp that ended at its deadline (counter ``wait_timeouts``)."""
         self._counters["wait_timeouts"] += 1
 
+    def answered(self, time_boot_ms: int) -> list[int]:
+        """The neighbours whose message that answers ``time_boot_ms`` (:meth:`pick`'s) is stamped ≥ it: on
+        this bus, those whose latest message is (pick's exact stamp, if present, is no later than the latest)."""
+        self._sync()
+        return [j for j, h in self._history.items() if h and h[-1].time_boot_ms >= time_boot_ms]
+
     def pick(self, time_boot_ms: int) -> dict[int, NeighbourState]:
         """id → state for every neighbour heard from: the message with exactly the stamp that
         answers ``time_boot_ms`` if it is among the recent ones, else the latest."""
