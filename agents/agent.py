@@ -359,7 +359,7 @@ class Agent:
         if self.done:
             return
         self.link.tick(now)
-        if self.link.fileno() is None:
+        if self._fd is None:  # a link without a descriptor (self._fd is the link's until the end)
             self.on_readable(now)
             if self.done:
                 return
@@ -882,7 +882,7 @@ class Agent:
         d = self._STATES[self.state].deadline(self, now, d)
         if self.stop_reason is not None and self.state != AgentState.FLYING:
             d = now
-        if self.link is not None and self.link.fileno() is None:
+        if self.link is not None and self._fd is None:  # polled: a link without a descriptor
             d = min(d, now + POLL_S)
         self.deadline = d
 

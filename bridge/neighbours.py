@@ -436,6 +436,7 @@ class NeighbourBus:
         self._shared_session = session
         self._own_inbox = inbox is None
         self.inbox = Inbox() if inbox is None else inbox
+        self._queue = self.inbox._q  # the inbox's queue (its deque, never replaced): asked before a sync
         self._neighbour_set = frozenset(self.neighbours)
         self._counters = dict.fromkeys(COUNTER_NAMES, 0)
         self._last_seq: dict[int, int] = {}
@@ -648,7 +649,8 @@ class NeighbourBus:
         ``time_boot_ms`` (sim clock; heard from before but older than the staleness bound)
         are not waited for. Returns id → least stamp that answers (for :meth:`still_pending`).
         """
-        self._sync()
+        if self._queue:  # the sample's queries: nothing queued in the usual case
+            self._sync()
         out: dict[int, int] = {}
         stale_skip = skip_stale and self.clock == "sim"
         for j, hist in self._history.items():
@@ -661,7 +663,8 @@ class NeighbourBus:
 
     def still_pending(self, pending: dict[int, int], time_boot_ms: int) -> dict[int, int]:
         """The part of a :meth:`pending` result that has not arrived yet."""
-        self._sync()
+        if self._queue:  # the sample's queries: nothing queued in the usual case
+            self._sync()
         hist = self._history
         return {j: s for j, s in pending.items() if not (hist[j] and hist[j][-1].time_boot_ms >= s)}
 
@@ -672,7 +675,8 @@ class NeighbourBus:
     def answered(self, time_boot_ms: int) -> list[int]:
         """The neighbours whose message that answers ``time_boot_ms`` (:meth:`pick`'s) is stamped ≥ it: on
         this bus, those whose latest message is (pick's exact stamp, if present, is no later than the latest)."""
-        self._sync()
+        if self._queue:  # the sample's queries: nothing queued in the usual case
+            self._sync()
         return [j for j, h in self._history.items() if h and h[-1].time_boot_ms >= time_boot_ms]
 
     def pick(self, time_boot_ms: int) -> dict[int, NeighbourState]:
@@ -693,8 +697,9 @@ class NeighbourBus:
         warning when an edge goes stale (also when a neighbour was never heard from once
         ``now_ms`` exceeds the bound) and one info line when it recovers.
         """
-        self._sync()
-        now_wall = time.monotonic()
+        if self._queue:  # the sample's queries: nothing queued in the usual case
+            self._sync()
+        now_wall = time.monotonic() if self.clock == "wall" else 0.0  # (ages by receipt only with the wall clock)
         out: dict[int, NeighbourState] = {}
         for j, hist in self._history.items():
             st = hist[-1] if hist else None
