@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import select
+import socket
 import time
 
 import numpy as np
@@ -123,3 +125,45 @@ def test_wait_heartbeat_times_out_with_a_clear_error():
 def test_bad_connection_string_is_a_link_error():
     with pytest.raises(LinkError, match="cannot open MAVLink connection"):
         MavlinkLink("udpin:127.0.0.1:notaport", 1)
+
+
+def test_one_read_takes_every_queued_datagram_and_a_flush_reaches_every_sender():
+    """The agent's udpin link reads its socket itself: one read() takes every datagram queued (FIONREAD
+    says when none is left), an empty datagram loses nothing behind it, and the held frames go out at
+    the flush to every address heard from, as pymavlink's mavudp would send them."""
+    port = free_port_block(1)
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", 3, batch_sends=True)
+    veh = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=3, source_component=1)
+    other = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=4, source_component=1)
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        veh.mav.heartbeat_send(2, ml.MAV_AUTOPILOT_PX4, 1, Px4Mode.OFFBOARD, 4)  # one datagram per message
+        veh.mav.local_position_ned_send(120, 1.0, 2.0, -3.0, 0.1, 0.2, 0.3)
+        veh.mav.attitude_quaternion_send(120, 1.0, 0.0, 0.0, 0.0, 0.1, 0.2, 0.3)
+        other.mav.heartbeat_send(2, ml.MAV_AUTOPILOT_PX4, 1, Px4Mode.OFFBOARD, 4)  # another system: ignored
+        assert select.select([link.fileno()], [], [], 2.0)[0]
+        assert link.read() is True  # loopback: all four are queued before the first is read
+        assert link.counters["rx"] == 3, f"expected the vehicle's 3 messages in one read, got {link.counters}"
+        assert link.view.custom_mode == Px4Mode.OFFBOARD and link.view.local.time_boot_ms == 120
+        assert link.read() is False and link.counters["rx"] == 3  # nothing left
+
+        raw.sendto(b"", ("127.0.0.1", port))
+        veh.mav.local_position_ned_send(130, 4.0, 5.0, -6.0, 0.0, 0.0, 0.0)
+        for _ in range(3):  # the empty datagram ends one read; the socket stays readable for the next
+            if link.view.local.time_boot_ms == 130:
+                break
+            assert select.select([link.fileno()], [], [], 2.0)[0], "a datagram behind an empty one was lost"
+            link.read()
+        assert link.view.local.time_boot_ms == 130
+
+        link.send_velocity(120, np.array([0.5, -0.25, 0.125]))
+        assert veh.recv_match(type="SET_POSITION_TARGET_LOCAL_NED", blocking=True, timeout=0.2) is None  # held
+        link.flush()
+        for peer in (veh, other):
+            sp = peer.recv_match(type="SET_POSITION_TARGET_LOCAL_NED", blocking=True, timeout=2.0)
+            assert sp is not None and (sp.time_boot_ms, sp.vx, sp.vy, sp.vz) == (120, 0.5, -0.25, 0.125)
+    finally:
+        link.close()
+        veh.close()
+        other.close()
+        raw.close()
