@@ -408,12 +408,28 @@ class MavlinkLink:
         self._inq = bytearray(4)  # FIONREAD's answer: bytes of the next queued datagram (0: none, or an empty one)
         self._parser = None
         self._out: list[bytes] = []
-        if batch_sends:
+        self._batch = bool(batch_sends)
+        if batch_sends or self._clients is not None:
             self.conn.mav.file = self  # pymavlink's encoder writes its frames through write() below
 
     def write(self, buf: bytes) -> None:
-        """The encoder's file: hold the frame for :meth:`flush` (``batch_sends``)."""
-        self._out.append(buf)
+        """The encoder's file: hold the frame for :meth:`flush` (``batch_sends``), else send it at once."""
+        if self._batch:
+            self._out.append(buf)
+        elif self._clients is not None:
+            self._send_to_clients(buf)
+        else:
+            self.conn.write(buf)
+
+    def _send_to_clients(self, buf: bytes) -> None:
+        """One datagram to every address heard from: what mavudp.write does for a listening link without a
+        client timeout, without its clock read and set per datagram."""
+        sendto = self.conn.port.sendto
+        for addr in self._clients:
+            try:
+                sendto(buf, addr)
+            except OSError:
+                return  # as mavudp.write: a failed send drops this frame (the peer is gone or not there yet)
 
     def flush(self) -> None:
         """Send the held frames, in order, one datagram each (nothing to do without ``batch_sends``)."""
@@ -425,13 +441,9 @@ class MavlinkLink:
                 for buf in out:
                     write(buf)
                 return
-            sendto = self.conn.port.sendto  # what mavudp.write does for a listening link without a timeout
+            send = self._send_to_clients
             for buf in out:
-                for addr in clients:
-                    try:
-                        sendto(buf, addr)
-                    except OSError:
-                        break  # as mavudp.write: a failed send drops this frame (the peer is gone or not there yet)
+                send(buf)
 
     def fileno(self) -> int | None:
         """The descriptor to wait on for incoming traffic (None: poll instead, e.g. some serial ports)."""
