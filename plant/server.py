@@ -623,10 +623,11 @@ class PlantServer:
                 if veh.accepts_target(m) and not self._setpoint_goes_on(i, m):
                     continue
             self._handle(i, m, channel)
-        if good and addr not in link.peers:
-            link.add_peer(addr, parser)
+        if good:
+            if addr not in link.peers:
+                link.add_peer(addr, parser)
         elif msgs:
-            veh.counters["garbage_datagram"] += 1
+            veh.counters["garbage_datagram"] += 1  # nothing but BAD_DATA in it
 
     def _parse(self, i: int, data: bytes, addr) -> tuple[list, object]:
         """Messages of a datagram (a torn tail dropped, signing rejections counted) and its parser."""

@@ -212,6 +212,8 @@ def test_garbage_and_wrong_targets_counted(tmp_path):
     counts = next(e["counters"] for e in read_events(events) if e["event"] == "counters" and e["vehicle"] == 1)
     assert counts.get("wrong_target") == 2
     assert counts.get("bad_data", 0) + counts.get("truncated", 0) >= 3
+    # the three datagrams from the raw socket held no valid frame; the client's (valid frames) are not garbage
+    assert counts.get("garbage_datagram", 0) == 3, counts
 
 
 def test_cli_errors_one_line(tmp_path):
