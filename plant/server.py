@@ -66,6 +66,8 @@ _RECORD_FLUSH_S = 0.1
 _HEARTBEAT_WALL_S = 1.0
 _MAX_DATAGRAM = 1472
 """Bytes of MAVLink frames packed into one UDP datagram at most (an Ethernet MTU less IP/UDP headers)."""
+_MAX_PASSES = 64
+"""Receive passes (one datagram per ready socket each) of one :meth:`PlantServer.poll` at most."""
 
 _HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 _ATTITUDE_QUATERNION = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
@@ -582,27 +584,40 @@ class PlantServer:
     # ------------------------------------------------------------------ receiving
 
     def poll(self, timeout: float) -> None:
-        """Receive and handle everything that arrives within ``timeout`` [s wall]."""
-        ready = self.sel.select(max(0.0, timeout))
-        if ready:
-            self._clocks.read()  # every datagram of this pass arrived by now
-        for key, _ in ready:
-            self._drain_socket(key.data)
+        """Receive and handle everything that arrives within ``timeout`` [s wall], and what arrives meanwhile.
 
-    def _drain_socket(self, i: int) -> None:
-        link, veh = self.links[i], self.vehicles[i]
-        while True:
-            try:
-                data, addr = link.sock.recvfrom(65535)
-            except (BlockingIOError, InterruptedError):
+        One datagram per ready socket and pass, passes until no socket is ready: the selector is level-triggered,
+        so a socket holding more is ready again in the next pass, and no ``recvfrom`` is made only to find a
+        socket empty (one per vehicle and step before: a raised BlockingIOError, 2.2 µs, against 0.9 µs for the
+        next pass's select). Datagrams that arrived while a pass handled the others are read without another
+        wake-up. At most :data:`_MAX_PASSES` passes: under a flood the loop's timers still run.
+        """
+        select = self.sel.select
+        ready = select(max(0.0, timeout))
+        passes = 0
+        while ready:
+            self._clocks.read()  # every datagram of this pass arrived by now
+            for key, _ in ready:
+                self._receive(key.data)
+            passes += 1
+            if passes == _MAX_PASSES:
                 return
-            except OSError:
-                veh.counters["recv_error"] += 1
-                return
-            if link.blocked:
-                veh.counters["fault_cut_rx"] += 1
-                continue
-            self._datagram(i, data, addr)
+            ready = select(0.0)
+
+    def _receive(self, i: int) -> None:
+        """One datagram from vehicle ``i``'s socket (the selector said it is ready)."""
+        link = self.links[i]
+        try:
+            data, addr = link.sock.recvfrom(65535)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            self.vehicles[i].counters["recv_error"] += 1
+            return
+        if link.blocked:
+            self.vehicles[i].counters["fault_cut_rx"] += 1
+            return
+        self._datagram(i, data, addr)
 
     def _datagram(self, i: int, data: bytes, addr) -> None:
         """One received datagram: parse it, then hand every message to the clock and the vehicle."""
@@ -620,9 +635,12 @@ class PlantServer:
             if mtype == _SETPOINT:
                 # every setpoint that reached the plant, against the agents' link_tx_setpoints (run's soak summary)
                 veh.counters["setpoints_received"] += 1
-                if veh.accepts_target(m) and not self._setpoint_goes_on(i, m):
+                targeted = veh.accepts_target(m)  # asked once: the vehicle does not ask again
+                if targeted and not self._setpoint_goes_on(i, m):
                     continue
-            self._handle(i, m, channel)
+                self._handle(i, m, channel, mtype, targeted)
+            else:
+                self._handle(i, m, channel, mtype)
         if good:
             if addr not in link.peers:
                 link.add_peer(addr, parser)
@@ -662,12 +680,14 @@ class PlantServer:
             return not self._fault_setpoint(i, m)
         return True
 
-    def _handle(self, i: int, m, channel: _Channel) -> None:
-        """One message from a client on ``channel``: the replies go back on that link."""
+    def _handle(self, i: int, m, channel: _Channel, mtype: str, targeted: bool | None = None) -> None:
+        """One message (of type ``mtype``) from a client on ``channel``: the replies go back on that link.
+        ``targeted``: the vehicle's target check, when it was made already (``Vehicle.handle``)."""
         veh = self.vehicles[i]
         was = (veh.armed, veh.custom_mode)
         try:
-            replies = veh.handle(m, self.clock.t, self._clocks.wall, self.plant.state.q, channel.kind)
+            replies = veh.handle(m, self.clock.t, self._clocks.wall, self.plant.state.q, channel.kind, mtype=mtype,
+                                 targeted=targeted)
         except Exception as exc:  # noqa: BLE001 - one bad message must not stop the plant
             veh.counters["handler_error"] += 1
             self.notes("handler_error", vehicle=i, msg=m.get_type(), error=repr(exc))

@@ -862,7 +862,8 @@ class Vehicle:
         return True
 
     def handle(self, msg, t: float, wall: float, q_ib: np.ndarray,
-               link: telemetry.Link = telemetry.Link.OFFBOARD) -> list:
+               link: telemetry.Link = telemetry.Link.OFFBOARD, *, mtype: str | None = None,
+               targeted: bool | None = None) -> list:
         """Process one decoded message; return the messages to send (on ``link``, the one it came in on).
 
         Parameters
@@ -877,8 +878,13 @@ class Vehicle:
             Payload attitude q_IB (body FLU → world NWU) now (setpoint conversion).
         link : Link
             The link the message came in on (its stream requests act on that link's schedule).
+        mtype : str, optional
+            ``msg.get_type()``, when the caller has asked it already.
+        targeted : bool, optional
+            :meth:`accepts_target` of ``msg``, when the caller has asked it already (the server, for setpoints).
         """
-        mtype = msg.get_type()
+        if mtype is None:
+            mtype = msg.get_type()
         out: list = []
         self._rx_link = link
         self._advance(t, wall)
@@ -888,7 +894,7 @@ class Vehicle:
         if mtype.startswith("UNKNOWN_"):
             self.counters["unknown_msg"] += 1
             return out
-        if not self.accepts_target(msg):
+        if not (self.accepts_target(msg) if targeted is None else targeted):
             self.counters["wrong_target"] += 1
             return out
         handler = self._HANDLERS.get(mtype)
