@@ -862,8 +862,9 @@ class Clock:
         if self._waited:
             # wait for the answers (heartbeats go on); the step's sample goes again only to a
             # vehicle that became active after it went out
-            acts.extend(Resend(i) for i in sorted(self._needs_sample & self._waited))
-            self._needs_sample.clear()
+            if self._needs_sample:  # (empty in nearly every pass: no set, list and generator built for nothing)
+                acts.extend(Resend(i) for i in sorted(self._needs_sample & self._waited))
+                self._needs_sample.clear()
             if now >= self._resend_due:  # a lost sample or answer: the sample again
                 for i in sorted(self._waited):
                     v = self.vehicles[i]

@@ -393,9 +393,12 @@ class PlantServer:
         return 0
 
     def _send_pending(self) -> None:
-        dirty, self._dirty[:] = list(self._dirty), []
-        for link in dirty:
-            link.send_pending()
+        """Send every channel's queued frames (sending queues nothing: the list does not change meanwhile)."""
+        dirty = self._dirty
+        if dirty:
+            for ch in dirty:
+                ch.send_pending()
+            dirty.clear()
 
     # ------------------------------------------------------------------ what the clock asks for
 
