@@ -24,13 +24,12 @@ run: $(STAMP)
 reference: $(STAMP)
 	$(BIN)/loadshare reference $(SCENARIO) --out $(OUT)-reference
 
-# in parallel, one worker per core (pytest-xdist; every test's ports come from the plugin's cross-process
-# registry), idle workers take tests from busy ones (worksteal: the long swarm runs do not pile up on one).
-# Two workers per core would take 442 s instead of 740 s on the 2-core machine (many tests wait in wall time),
-# but three of four fresh-clone suites run that way had one load-bound failure (docs/benchmarks.md,
-# "Issue 22, third session: … the test suite"), so the default stays one per core; TEST_WORKERS=4 make test
-# runs it the fast way.
-TEST_WORKERS ?= auto
+# in parallel, two workers per core (pytest-xdist; every test's ports come from the plugin's cross-process
+# registry): many tests wait (HEARTBEATs, real-time runs, start-ups), so a second worker per core fills the waits
+# (docs/benchmarks.md, "Issue 22, fourth session: the test suite"). Idle workers take tests from busy ones
+# (worksteal), and tests/conftest.py puts the known-long tests at the head of every worker's share, so none of them
+# starts last. TEST_WORKERS=auto make test runs one worker per core.
+TEST_WORKERS ?= $(shell $(PYTHON) -c 'import os; print(2 * len(os.sched_getaffinity(0)))')
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist worksteal
 

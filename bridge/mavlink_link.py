@@ -36,6 +36,7 @@ from loadshare.bridge import autopilots, signing
 from loadshare.bridge.mav import (
     MAV_COMP_ID_AUTOPILOT,
     MAV_COMP_ID_ONBOARD_COMPUTER,
+    NOT_A_SAMPLE_MS,
     RELEASE_VALUE_NAME,
     VELOCITY_TYPE_MASK,
     mavlink,
@@ -383,7 +384,7 @@ class MavlinkLink:
         self.params = ParamReader(self._send_param_request_read)
         self.finished: list[PendingCommand] = []
         """Commands finished (acked or timed out) since the last :meth:`take_finished`."""
-        self.counters = {"rx": 0, "rx_bad": 0, "tx_setpoints": 0, "tx_commands": 0, "tx_heartbeats": 0, "tx_param_reads": 0}
+        self.counters = {"rx": 0, "rx_bad": 0, "tx_setpoints": 0, "tx_setpoints_streamed": 0, "tx_commands": 0, "tx_heartbeats": 0, "tx_param_reads": 0}
         self.heartbeat_period_s = float(heartbeat_period_s)
         self._next_heartbeat = math.inf  # no heartbeat before start_heartbeat()
         self._fd = self.conn.fd if getattr(self.conn, "fd", None) is not None else None
@@ -455,6 +456,8 @@ class MavlinkLink:
             0.0, 0.0,
         )
         self.counters["tx_setpoints"] += 1
+        if time_boot_ms == NOT_A_SAMPLE_MS:  # a stream setpoint (lifecycle, keepalive): it answers no sample
+            self.counters["tx_setpoints_streamed"] += 1
 
     def command(self, name: str, command: int, params, now: float | None = None) -> PendingCommand:
         """Start a COMMAND_LONG (ack wait and retransmission run in :meth:`tick`)."""

@@ -30,7 +30,14 @@ from loadshare.bridge import autopilots, signing
 from loadshare.bridge.affinity import parse_cpus, pin
 from loadshare.bridge.errors import UserError
 from loadshare.bridge.events import EventWriter, NullEvents, format_fields
-from loadshare.bridge.mav import MAV_COMP_ID_AUTOPILOT, RELEASE_VALUE_NAME, mavlink, new_parser, parse_datagram
+from loadshare.bridge.mav import (
+    MAV_COMP_ID_AUTOPILOT,
+    NOT_A_SAMPLE_MS,
+    RELEASE_VALUE_NAME,
+    mavlink,
+    new_parser,
+    parse_datagram,
+)
 from loadshare.bridge.ports import layout
 from loadshare.bridge.records import TruthRecorder
 from loadshare.bridge.scenario import Scenario, add_override_arguments, scenario_from_args
@@ -620,6 +627,8 @@ class PlantServer:
             if mtype == _SETPOINT:
                 # every setpoint that reached the plant, against the agents' link_tx_setpoints (run's soak summary)
                 veh.counters["setpoints_received"] += 1
+                if m.time_boot_ms == NOT_A_SAMPLE_MS:  # of them the stream setpoints (tools/soak.py)
+                    veh.counters["setpoints_streamed_received"] += 1
                 if veh.accepts_target(m) and not self._setpoint_goes_on(i, m):
                     continue
             self._handle(i, m, channel)

@@ -26,12 +26,19 @@ from loadshare.bridge.scenario import load_scenario
 pytestmark = pytest.mark.integration
 
 DURATION_S = 3.0
+WATCHDOG_S = 60.0
+"""The plant's lockstep watchdog [s wall] in these runs (``--lockstep-timeout``, default 5 s): what they test is
+simulated time (two runs byte-identical, the gate after the takeoff), so the wall bound is only a failure guard.
+At the default an agent host starved of CPU for 5 s at t = 0 (a suite at two workers per core beside other
+work) was given up by the watchdog, and the run then depends on the wall clock; the watchdog itself is
+tests/test_plant_lockstep.py's subject (``test_setpoint_loss_in_sim_time``)."""
 
 
 def _run(scenario: Path, dialect: str, out: Path) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "loadshare.tools.cli", "run", str(scenario), "--lockstep", "--duration", str(DURATION_S),
-         "--no-reference", "--quiet", "--dialect", dialect, "--out", str(out)],
+         "--no-reference", "--quiet", "--dialect", dialect, "--out", str(out),
+         f"--plant-arg=--lockstep-timeout={WATCHDOG_S:g}"],
         capture_output=True, text=True, timeout=240)
 
 

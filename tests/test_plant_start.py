@@ -213,7 +213,13 @@ def test_lockstep_paced_client_does_not_freeze_the_swarm(tmp_path):
     traj = load_truth(tmp_path / "rec" / "truth.csv")
     assert len(traj.t) == 101 and traj.t[0] == 0.0
     stats = json.loads((tmp_path / "rec" / "plant_stats.json").read_text())
-    assert 0.6 < stats["realtime_factor"] < 1.4  # paced for vehicle 1: about real time
+    # paced for vehicle 1: its setpoints apply on receipt and the experiment runs at most at real time (the
+    # upper bound: a lockstep plant not pacing would step this 3-vehicle swarm several times faster). The lower
+    # bound tells waiting for vehicle 1 apart from a loaded machine: a plant waiting for the paced client would
+    # resend its sample every RESEND_S = 0.2 s each step (rtf ≤ 0.01 / 0.21 ≈ 0.05) or give it up on the 5 s
+    # watchdog (asserted above); 0.2 keeps a factor 4 to that and lets the two lockstep clients this test
+    # serves in Python take up to 5 periods per step under load (0.6 failed so in a suite at two workers per core)
+    assert 0.2 < stats["realtime_factor"] < 1.4, f"expected a paced real-time experiment, got {stats}"
 
 
 MAVSDK_SCRIPT = r"""
@@ -271,7 +277,15 @@ def test_mavsdk_flies_one_vehicle_of_a_lockstep_plant(tmp_path):
     assert line is not None, res.stderr[-3000:]
     r = json.loads(line[7:])
     assert r["v"] == pytest.approx([0.0, 1.0], abs=0.02)
-    assert abs(r["d"][0]) < 0.05 and r["d"][1] == pytest.approx(r["wall"], rel=0.3)  # east, about real time
+    # east at 1 m/s, paced at most at real time: the distance is simulated time and may not outrun the wall
+    # clock (a lockstep plant not pacing a client without stamp echo would step far faster than that, nobody
+    # waits for the seven others); it may fall behind on a loaded machine (the plant starved of CPU: 0.55 m in
+    # 2.08 s in a suite at two workers per core), so the lower bound tells only a plant that waits for the
+    # MAVSDK client (a resent sample every RESEND_S = 0.2 s each step: rtf ≈ 0.05, then the 5 s watchdog)
+    # from a slow one: rtf 0.2, a factor 4 above it
+    assert abs(r["d"][0]) < 0.05 and 0.2 * r["wall"] < r["d"][1] < 1.3 * r["wall"], (
+        f"expected {r['wall']:.2f} s of wall to fly east at most {1.3 * r['wall']:.2f} m and at least "
+        f"{0.2 * r['wall']:.2f} m, got {r['d']}")
 
 
 def test_ground_start_climbs_and_lands_on_the_ground(tmp_path):

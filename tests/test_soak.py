@@ -5,8 +5,11 @@ resident memory of the plant and of the agent host, sampled from /proc by ``load
 may not grow by more than :data:`GROWTH_BOUND_KB` over the second half of the run (:func:`_late_growth_kb`). The plant that kept every
 latency sample (8 bytes per vehicle-step, 800 a simulated second) grew by ≈ 520 kB in two simulated
 minutes of this run once its heap's slack was used up (measured on the 2-core machine, loaded);
-the histogram keeps it at 0 kB. Every step is a truth row, every setpoint reaches the plant, every
-neighbour message its subscriber.
+the histogram keeps it at 0 kB. Every step is a truth row, every answer setpoint reaches the plant, every
+neighbour message its subscriber. (The stream setpoints are counted apart and not judged: one the PX4 agent
+streams as the plant closes is never read, tools/soak.py ``_setpoints``; before they were apart, one of 18 022
+was "lost" so in one of four fresh-clone suites at two workers per core. Checked: the plant dropping one answer
+datagram of vehicle 3 before counting it fails this test.)
 """
 
 from __future__ import annotations
@@ -65,7 +68,7 @@ def test_three_simulated_minutes_keep_memory_flat_and_lose_nothing(tmp_path):
     assert soak["truth"]["missing"] == 0 and soak["truth"]["rows"] == round(DURATION_S * 100) + 1
     assert len(soak["setpoints"]) == N
     for v, c in soak["setpoints"].items():
-        assert c["sent"] > DURATION_S * 100 and c["lost"] == 0, (v, c)
+        assert c["sent"] >= DURATION_S * 100 and c["lost"] == 0, (v, c)  # every step answered, every answer in
     assert len(soak["neighbours"]) == N
     for i, c in soak["neighbours"].items():
         assert c["received"] >= DURATION_S * 100 and c["unexplained"] == 0, (i, c)

@@ -31,6 +31,7 @@ def test_growth_is_the_slope_after_the_warm_up():
 
 def _summary(agent, received, sent_while_alive, **extra):
     return {"event": "summary", "agent": agent, "link_tx_setpoints": extra.pop("tx", 0),
+            "link_tx_setpoints_streamed": extra.pop("streamed", 0),
             "bus_edges": {"received_from": received, "sent_while_alive": sent_while_alive}, **extra}
 
 
@@ -44,13 +45,26 @@ def test_losses_are_counted_per_vehicle_and_per_agent_and_faults_explain_theirs(
     s = soak_summary(MemorySampler(), 0.0, 1001, {"steps": 1000}, vehicles, agents)
     assert s["truth"] == {"rows": 1001, "steps_due": 1001, "missing": 0}
     assert s["setpoints"]["0"]["lost"] == 0
-    assert s["setpoints"]["1"] == {"sent": 499, "received": 497, "lost": 2, "fault_cut_datagrams": 2}
+    assert s["setpoints"]["1"] == {"sent": 499, "received": 497, "lost": 2, "streamed": {"sent": 0, "received": 0},
+                                   "fault_cut_datagrams": 2}
     # agent 0 got 95 of the 100 + 20 agent 1 sent while it was visible; agent 1 lost nothing
     assert s["neighbours"]["0"]["lost"] == 25 and s["neighbours"]["0"]["unexplained"] == 25
     assert s["neighbours"]["1"] == {"sent_to_it": 120, "received": 120, "lost": 0, "explained": 5, "unexplained": 0,
                                     "per_neighbour": {"0": {"sent": 120, "received": 120}}}
     text = "\n".join(report_lines(s))
     assert "truth.csv rows 1001 of 1001" in text and "| 0 | 120 | 95 | 25 | 0 | 25 |" in text
+
+
+def test_answers_are_judged_apart_from_the_stream_setpoints_the_plant_may_close_on():
+    # vehicle 0: 1000 answers all in, 30 stream setpoints of which the last one came as the plant closed;
+    # vehicle 1: the same stream, but one answer of 1000 lost
+    agents = [_summary(0, {}, {}, tx=1030, streamed=30), _summary(1, {}, {}, tx=1030, streamed=30)]
+    vehicles = {"0": {"setpoints_received": 1029, "setpoints_streamed_received": 29},
+                "1": {"setpoints_received": 1028, "setpoints_streamed_received": 29}}
+    s = soak_summary(MemorySampler(), 0.0, 1001, {"steps": 1000}, vehicles, agents)["setpoints"]
+    assert s["0"] == {"sent": 1000, "received": 1000, "lost": 0, "streamed": {"sent": 30, "received": 29},
+                      "fault_cut_datagrams": 0}
+    assert s["1"]["lost"] == 1 and s["1"]["streamed"] == {"sent": 30, "received": 29}
 
 
 def test_the_warm_up_counts_from_the_start_gate_not_the_first_sample():

@@ -13,9 +13,12 @@ builds the ``soak`` key of ``summary.json`` and :func:`report_lines` its section
   start gate, at least ``WARMUP_MIN_S``), ``growth_kb_per_h`` (least-squares slope over the samples after the warm-up);
 * ``truth`` — rows of ``truth.csv`` against the steps the plant was due (``plant_stats.json``
   ``steps`` + 1: the initial state is row 0);
-* ``setpoints`` — per vehicle: SET_POSITION_TARGET_LOCAL_NED sent by its agents (``link_tx_setpoints``,
-  a restarted agent's included) against those that reached the plant (the plant's
-  ``setpoints_received``), and the datagrams a configured link cut dropped;
+* ``setpoints`` — per vehicle: the answers (SET_POSITION_TARGET_LOCAL_NED stamped with a sample's
+  time_boot_ms) sent by its agents (``link_tx_setpoints`` less ``link_tx_setpoints_streamed``, a
+  restarted agent's included) against those that reached the plant (the plant's ``setpoints_received``
+  less ``setpoints_streamed_received``): ``lost``; the stream setpoints (``NOT_A_SAMPLE_MS``) sent and
+  received apart (``streamed``: one sent as the plant closes is never read, see :func:`_setpoints`); and
+  the datagrams a configured link cut dropped;
 * ``neighbours`` — per agent: messages its graph neighbours published while its liveliness token
   was visible to them (``bus_edges.sent_while_alive``) against what its bus accepted from them
   (``received_from``), and how many of the difference the injected Zenoh faults and the bus's
@@ -127,11 +130,26 @@ def _memory(sampler: MemorySampler, t0: float) -> dict[str, Any]:
 
 
 def _setpoints(vehicles: dict[str, dict[str, int]], agents: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
+    """Per vehicle: the answers (setpoints stamped with a sample's time_boot_ms) sent against received, which
+    must match, and the stream setpoints (``NOT_A_SAMPLE_MS``: lifecycle streams, keepalives) apart.
+
+    A stream setpoint has no end the plant knows of: PX4's agent streams zero velocity until it sees its
+    end-state mode, the plant closes as the last vehicle leaves OFFBOARD, so one sent in that window is never
+    read (the plant's own end, not a loss). No answer can be in flight then: the agents answer no sample
+    after the experiment's last step and the plant lingers until every vehicle left, so a lost answer is lost.
+    """
+    def total(v: str, key: str) -> int:
+        return sum(int(s.get(key, 0)) for s in agents.get(v, []))
+
     out = {}
     for v, counters in sorted(vehicles.items(), key=lambda kv: int(kv[0])):
-        sent = sum(int(s.get("link_tx_setpoints", 0)) for s in agents.get(v, []))
-        got = int(counters.get("setpoints_received", 0))
-        out[v] = {"sent": sent, "received": got, "lost": sent - got, "fault_cut_datagrams": int(counters.get("fault_cut_rx", 0))}
+        streamed = total(v, "link_tx_setpoints_streamed")
+        got_streamed = int(counters.get("setpoints_streamed_received", 0))
+        sent = total(v, "link_tx_setpoints") - streamed
+        got = int(counters.get("setpoints_received", 0)) - got_streamed
+        out[v] = {"sent": sent, "received": got, "lost": sent - got,
+                  "streamed": {"sent": streamed, "received": got_streamed},
+                  "fault_cut_datagrams": int(counters.get("fault_cut_rx", 0))}
     return out
 
 
@@ -215,8 +233,11 @@ def report_lines(soak: dict[str, Any]) -> list[str]:
         sent = sum(v["sent"] for v in sp.values())
         got = sum(v["received"] for v in sp.values())
         cut = sum(v["fault_cut_datagrams"] for v in sp.values())
-        lines.append(f"Setpoints sent {sent}, received by the plant {got} (lost {sent - got}; datagrams dropped by "
-                     f"a configured link cut {cut}).")
+        streamed = sum(v["streamed"]["sent"] for v in sp.values())
+        streamed_got = sum(v["streamed"]["received"] for v in sp.values())
+        lines.append(f"Answer setpoints sent {sent}, received by the plant {got} (lost {sent - got}; datagrams dropped "
+                     f"by a configured link cut {cut}); stream setpoints (lifecycle, keepalives) sent {streamed}, "
+                     f"received {streamed_got} (the plant closes while the last ones stream).")
     nb = soak["neighbours"]
     if nb:
         lines += ["", "| agent | neighbour msgs sent to it | received | lost | explained by faults/checks | unexplained |",
