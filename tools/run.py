@@ -112,6 +112,11 @@ KEPT_EVENTS = frozenset({"lifecycle_failed", "summary", "counters", "mode"})
 :meth:`Swarm.plant_events` / :meth:`Swarm.agent_events`); the rest it acts on as they come and lets go,
 so its memory stays flat over a run of any length (a real-time soak writes thousands of
 ``neighbours_missing`` / ``neighbours_back`` pairs an hour)."""
+END_WAIT_S = 60.0
+"""Once the plant ended, how long [s wall] the run waits for the agent processes and the plant to exit by
+themselves before it stops them (SIGTERM, then SIGKILL): a failure guard, not a pace. They end within a second
+or two of the plant on an idle machine; 15 s ran out in a test suite at two workers per core beside other work,
+and the agent it then stopped with SIGTERM, done and its summary written, made the run fail."""
 REALTIME_WAIT_PERIODS = 0.5
 """Real time: bound of the agents' same-stamp neighbour wait [control periods] (``loadshare agent
 --realtime-wait``). Every vehicle of our plant shares one clock, so the neighbours' messages of a
@@ -551,7 +556,7 @@ def run(args: argparse.Namespace) -> int:
             swarm.start()
             failure = _follow(swarm, tail, progress, args, t_start)
             if failure is None:
-                swarm.wait_end(15.0)
+                swarm.wait_end(END_WAIT_S)
         except _Interrupted:
             interrupted = True
             progress.show("interrupted: stopping the swarm", force=True)
