@@ -26,19 +26,12 @@ from loadshare.bridge.scenario import load_scenario
 pytestmark = pytest.mark.integration
 
 DURATION_S = 3.0
-WATCHDOG_S = 60.0
-"""The plant's lockstep watchdog [s wall] in these runs (``--lockstep-timeout``, default 5 s): what they test is
-simulated time (two runs byte-identical, the gate after the takeoff), so the wall bound is only a failure guard.
-At the default an agent host starved of CPU for 5 s at t = 0 (a suite at two workers per core beside other
-work) was given up by the watchdog, and the run then depends on the wall clock; the watchdog itself is
-tests/test_plant_lockstep.py's subject (``test_setpoint_loss_in_sim_time``)."""
 
 
 def _run(scenario: Path, dialect: str, out: Path) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "loadshare.tools.cli", "run", str(scenario), "--lockstep", "--duration", str(DURATION_S),
-         "--no-reference", "--quiet", "--dialect", dialect, "--out", str(out),
-         f"--plant-arg=--lockstep-timeout={WATCHDOG_S:g}"],
+         "--no-reference", "--quiet", "--dialect", dialect, "--out", str(out)],
         capture_output=True, text=True, timeout=240)
 
 
@@ -52,8 +45,12 @@ def test_free_formation_from_the_ground_is_repeatable_in_lockstep(tmp_path, dial
     tr = load_truth(a)
     if ta != tb:
         other = load_truth(b)
-        k = next(k for k in range(min(len(tr.t), len(other.t))) if not (
-            np.array_equal(tr.r[k], other.r[k]) and np.array_equal(tr.v[k], other.v[k])))
+        k = next((k for k in range(min(len(tr.t), len(other.t))) if not (
+            np.array_equal(tr.r[k], other.r[k]) and np.array_equal(tr.v[k], other.v[k]))), None)
+        if k is None:  # r and v agree where both have rows: one run is shorter, or q / omega differ
+            pytest.fail(f"{dialect}: expected byte-identical truth.csv of two seeded lockstep runs; r and v agree "
+                        f"over the {min(len(tr.t), len(other.t))} rows both have, the runs have {len(tr.t)} and "
+                        f"{len(other.t)} rows (exit codes {[r.returncode for r in runs]})")
         pytest.fail(f"{dialect}: expected byte-identical truth.csv of two seeded lockstep runs; first differing row "
                     f"{k} (t = {tr.t[k]:g} s): v {tr.v[k].tolist()} vs {other.v[k].tolist()}")
     for res in runs:  # after the comparison: a run that fails to repeat says so first

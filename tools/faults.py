@@ -109,8 +109,13 @@ class FaultDirector:
             sw.agents.append(self.restarted)
             self.events["restarted_at_s"] = t
         if self.restarted is not None and t >= sw.sc.duration_s - 0.5 * sw.sc.control_period_s:
-            if self.restarted.proc.poll() is None and "end_sent" not in self.events:
-                # it counts its duration from its own first sample: end it with the scenario
+            # (its events as the run last read them, Swarm.poll_events: polling them here would hide new ones from it)
+            if (self.restarted.proc.poll() is None and "end_sent" not in self.events
+                    and not self.restarted.events.seen("summary")):
+                # one that counts its duration from its own first sample: end it with the scenario. One that
+                # learned the gate from the plant's HEARTBEAT ended by itself (its summary is written): a SIGTERM
+                # now would reach it after its loop restored the default handler and kill it (exit -15; this
+                # director reads the sim time from truth.csv, up to ~1 s late, later still on a loaded machine)
                 self.restarted.proc.send_signal(signal.SIGTERM)
                 self.events["end_sent"] = t
 

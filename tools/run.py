@@ -102,9 +102,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="extra argument for every agent process (repeatable; e.g. --agent-arg=--realtime-wait=0: "
                         f"the freshest neighbour states at once instead of a same-stamp wait of {REALTIME_WAIT_PERIODS:g} "
                         "periods in real time)")
-    p.add_argument("--plant-arg", action="append", default=[], metavar="ARG",
-                   help="extra argument for the plant process (repeatable; e.g. --plant-arg=--lockstep-timeout=60: "
-                        "the lockstep watchdog's wall-time bound, default 5 s)")
 
 
 KEPT_EVENTS = frozenset({"lifecycle_failed", "summary", "counters", "mode"})
@@ -416,8 +413,7 @@ class Swarm:
         plant_argv = plant_command(PlantOptions(
             self.file, self._clock(), self.out, events, self._overrides(),
             speed=None if self.args.lockstep else self.args.speed, dialect=self.args.dialect or None,
-            cpus=self.pinning[0] if self.pinning is not None else None,
-            extra=tuple(self.args.plant_arg)))
+            cpus=self.pinning[0] if self.pinning is not None else None))
         self.plant = self._spawn("plant", plant_argv, events)
         for k, ids in enumerate(self.hosts):
             self.agents.append(self.spawn_agents(f"agents{k}", ids))
