@@ -45,8 +45,12 @@ def test_free_formation_from_the_ground_is_repeatable_in_lockstep(tmp_path, dial
     tr = load_truth(a)
     if ta != tb:
         other = load_truth(b)
-        k = next(k for k in range(min(len(tr.t), len(other.t))) if not (
-            np.array_equal(tr.r[k], other.r[k]) and np.array_equal(tr.v[k], other.v[k])))
+        k = next((k for k in range(min(len(tr.t), len(other.t))) if not (
+            np.array_equal(tr.r[k], other.r[k]) and np.array_equal(tr.v[k], other.v[k]))), None)
+        if k is None:  # r and v agree where both have rows: one run is shorter, or q / omega differ
+            pytest.fail(f"{dialect}: expected byte-identical truth.csv of two seeded lockstep runs; r and v agree "
+                        f"over the {min(len(tr.t), len(other.t))} rows both have, the runs have {len(tr.t)} and "
+                        f"{len(other.t)} rows (exit codes {[r.returncode for r in runs]})")
         pytest.fail(f"{dialect}: expected byte-identical truth.csv of two seeded lockstep runs; first differing row "
                     f"{k} (t = {tr.t[k]:g} s): v {tr.v[k].tolist()} vs {other.v[k].tolist()}")
     for res in runs:  # after the comparison: a run that fails to repeat says so first
