@@ -706,6 +706,10 @@ class PlantServer:
             replies = []
         for r in replies:
             channel.mav.send(r)
+        if mtype != _SETPOINT:
+            # a takeoff accepted changes what the clock waits for now, not at the next publish: a lockstep
+            # clock standing on a stamp would wait for an answer its client (waiting for the takeoff) never sends
+            self.clock.note_autonomous(i, veh.autonomous)
         if self._standing and (veh.armed, veh.custom_mode) != was:
             # time stands still: the 1 Hz heartbeat runs on wall seconds only, and a client confirms a
             # mode or arming by the HEARTBEAT (an ACK is not a change); it need not wait a wall second

@@ -309,6 +309,40 @@ def test_ground_start_climbs_and_lands_on_the_ground(tmp_path):
     assert down.z == pytest.approx(0.0, abs=1e-6) and down.vz == pytest.approx(0.0, abs=1e-6)
 
 
+def test_lockstep_takeoff_of_a_silent_client_while_time_runs_is_not_waited_for(tmp_path):
+    """ArduCopter from the ground in lockstep: while vehicle 1 climbs on its NAV_TAKEOFF (time runs for it
+    before the gate), vehicle 0 is armed in GUIDED (active: the clock waits for its answer) and sent its
+    own NAV_TAKEOFF by a client that then only waits, as the agent does. The clock learns of the takeoff
+    when it is accepted, not at the next publish (which would wait for that answer until the watchdog):
+    vehicle 0 climbs in simulated time and no watchdog fires."""
+    path, off, _ = write_scenario(tmp_path / "s.toml", n=3, dialect="ardupilot", present=False, duration_s=600,
+                                  extra='[plant]\nstart = "ground"\n')
+    events = tmp_path / "plant.events.jsonl"
+    proc = PlantProcess(path, "--lockstep", "--events", str(events), log_path=tmp_path / "plant.log")
+    c0, c1 = Client(off), Client(off + 1)
+    try:
+        p1 = PlainClient(c1, "ardupilot")
+        p1.engage()
+        ack = c1.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 10.0)  # a climb of several seconds
+        assert ack is not None and ack.result == ACCEPTED, ack
+        c0.heartbeat()
+        assert c0.command(SET_MODE, 1, 4).result == ACCEPTED  # GUIDED, not armed: not active yet
+        deadline = time.monotonic() + 20
+        while (ack := c0.command(ARM, 1)) is not None and ack.result != ACCEPTED and time.monotonic() < deadline:
+            time.sleep(0.2)  # no setpoint: a client that only commands
+        assert ack is not None and ack.result == ACCEPTED, ack
+        ack = c0.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0)
+        assert ack is not None and ack.result == ACCEPTED, ack
+        top = c0.recv(["LOCAL_POSITION_NED"], cond=lambda m: m.z < -2.9, timeout=30)  # silent meanwhile
+    finally:
+        c0.close()
+        c1.close()
+        assert proc.stop() == 0
+    ev = read_events(events)
+    assert top is not None, "expected vehicle 0's takeoff to climb to 3 m in simulated time"
+    assert not _named(ev, "watchdog"), f"expected no watchdog (the takeoff is not an answer to wait for), got {_named(ev, 'watchdog')}"
+
+
 def test_lockstep_ground_start_client_on_its_own_clock_flies_after_its_takeoff(tmp_path):
     """ArduCopter from the ground in lockstep, one vehicle of three flown by a plain client (its own stamps):
     NAV_TAKEOFF climbs in simulated time while the client waits (not waited for, no watchdog), and once the
