@@ -763,7 +763,7 @@ class Agent:
                 self.counters["position_stamp_mismatch"] += 1
             self._last_published = stamp
             if self._stats is not None:
-                self._stats["publish"].append([stamp, time.monotonic()])
+                self._stats["publish"].append((stamp, time.monotonic()))  # a tuple of numbers: untracked by the collector
             self.bus.publish(self._next_seq(stamp), stamp, pos)
         sample = _Sample(stamp, q, omega, R, pos)
         if self.neighbours and self._waits:

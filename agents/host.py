@@ -14,6 +14,11 @@ After every callback into an agent the loop gives the buses that took something 
 (``inbox.touched``) to their agents (:meth:`Agent.on_bus`), so a same-stamp neighbour wait
 ends as soon as its last message has been decoded.
 
+Python's cyclic collector runs on the loop's schedule (:class:`~loadshare.bridge.gc_schedule.GcSchedule`):
+the start-up heap frozen, the automatic collector off, a due collection run just before the loop waits with
+nothing readable, so a collection does not fall inside a burst of samples (a full one walked 20–110 ms on a
+host of 32 agents).
+
 Every :data:`ZENOH_WATCH_S` the loop also looks at each Zenoh session of its agents
 (``bridge.neighbours.session_links``: its routers and peers): once a session has been connected, losing
 its last router and peer is told by every agent on it as a ``zenoh_link_lost`` event and the
@@ -30,6 +35,7 @@ import socket
 import time
 
 from loadshare.agents.agent import Agent
+from loadshare.bridge.gc_schedule import GcSchedule
 from loadshare.bridge.neighbours import Inbox, session_links
 
 __all__ = ["Host", "ZENOH_WATCH_S"]
@@ -69,6 +75,8 @@ class Host:
         self._acted: dict[int, Agent] = {}  # agents called in the current loop turn (their output is flushed)
         self._next_watch = 0.0
         self._zenoh_links: dict[int, tuple[bool, float]] = {}  # id(session) -> (connected, since [s monotonic])
+        self.gc = GcSchedule()
+        """The collector's schedule: due collections run before the loop waits, not inside a burst of samples."""
 
     # ---- signals: the handler only names the signal; the wake-up fd makes select return
 
@@ -109,8 +117,10 @@ class Host:
                 a.start(now)
                 self._track(a)
                 self._acted[a.id] = a  # its first heartbeat goes with the first turn
+            self.gc.start()
             self._loop()
         finally:
+            self.gc.stop()
             self._sel.unregister(self.inbox.fileno())
             self._restore_signals(saved)
             for a in self.agents:  # an exception escaped: leave nothing open
@@ -120,7 +130,7 @@ class Host:
             self._sel.close()
 
     def _loop(self) -> None:
-        sel, by_id = self._sel, self._by_id
+        sel, by_id, gcs = self._sel, self._by_id, self.gc
         alive = self._alive
         stopped = False
         while alive:
@@ -133,6 +143,8 @@ class Host:
                 continue
             deadline = min(min(a.deadline for a in alive), self._next_watch)
             timeout = max(0.0, deadline - time.monotonic()) if deadline < math.inf else None
+            if gcs.before_sleep(timeout, lambda: bool(sel.select(0))) is not None and timeout is not None:
+                timeout = max(0.0, deadline - time.monotonic())  # the collection took some of the wait
             events = sel.select(timeout)
             self.iterations += 1
             now = time.monotonic()

@@ -568,7 +568,7 @@ class NeighbourBus:
         counters["received"] += 1
         self._received_from[aid] += 1
         if self.receipts is not None:
-            self.receipts[aid].append([st.time_boot_ms, t])
+            self.receipts[aid].append((st.time_boot_ms, t))  # a tuple of numbers: untracked by the collector
         self._touch()
 
     def _on_alive(self, j: int, put: bool, _unused) -> None:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import gc
 import logging
 import math
 import selectors
@@ -30,6 +29,7 @@ from loadshare.bridge import autopilots, signing
 from loadshare.bridge.affinity import parse_cpus, pin
 from loadshare.bridge.errors import UserError
 from loadshare.bridge.events import EventWriter, NullEvents, format_fields
+from loadshare.bridge.gc_schedule import GcSchedule
 from loadshare.bridge.mav import MAV_COMP_ID_AUTOPILOT, RELEASE_VALUE_NAME, mavlink, new_parser, parse_datagram
 from loadshare.bridge.ports import layout
 from loadshare.bridge.records import TruthRecorder
@@ -292,6 +292,9 @@ class PlantServer:
         self.wall0 = time.monotonic()
         self._clocks = _WallClocks(self.wall0)
         self.stats = LoopStats(sc.n)
+        self.gc = GcSchedule()
+        """Python's collector on the loop's schedule (started by :func:`run`; a server driven otherwise keeps
+        CPython's automatic collector)."""
         self.stats_path = out_dir / "plant_stats.json" if out_dir is not None else None
         self.faults = link_faults(sc)  # None when no link fault is configured: no step or answer calls into it
         self._standing = False  # lockstep: the last publish was a service tick at a stamp that stands still
@@ -387,8 +390,16 @@ class PlantServer:
                 self._flush_records()
             if clock.done:
                 break
-            self.poll(min(clock.wake_at(now), self._hb_check, self._next_record_flush) - self.wall())
+            wake = min(clock.wake_at(now), self._hb_check, self._next_record_flush)
+            # a due collection of Python's collector runs here, before a wait with nothing readable, not inside a
+            # step's burst of samples or setpoints (bridge/gc_schedule.py)
+            self.gc.before_sleep(wake - self.wall(), self._readable)
+            self.poll(wake - self.wall())
         return 0
+
+    def _readable(self) -> bool:
+        """Some socket has a datagram waiting (no wait)."""
+        return bool(self.sel.select(0))
 
     def _send_pending(self) -> None:
         dirty, self._dirty[:] = list(self._dirty), []
@@ -727,7 +738,7 @@ class PlantServer:
             self.truth.close()
         if self.stats_path is not None:
             try:
-                self.stats.write(self.stats_path, self.ts, self.sc.steps)
+                self.stats.write(self.stats_path, self.ts, self.sc.steps, extra={"gc": self.gc.summary()})
             except OSError as exc:  # e.g. --out removed meanwhile: the sockets are still released below
                 self.record_error = f"cannot write {self.stats_path}: {exc.strerror or exc}"
                 log.error("event=record_error %s", self.record_error)
@@ -819,13 +830,14 @@ def run(args: argparse.Namespace) -> int:
             server.notes("signal", signal=signal.Signals(signum).name)
 
         old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
-        # everything built so far (modules, the scenario, the vehicles) lives as long as the process:
-        # out of the collector's reach, its full collections no longer walk it in the loop
-        gc.collect()  # (garbage of the start-up first: frozen, it would stay)
-        gc.freeze()
+        # everything built so far (modules, the scenario, the vehicles) lives as long as the process: frozen,
+        # out of the collector's reach (its collections no longer walk it in the loop), the start-up's garbage
+        # first; from here on the loop runs the collector between steps (bridge/gc_schedule.py)
+        server.gc.start()
         try:
             code = server.run()
         finally:
+            server.gc.stop()
             server.close()
             for s, h in old.items():
                 signal.signal(s, h)

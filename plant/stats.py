@@ -255,6 +255,6 @@ class LoopStats:
             out["cpu_per_step_ms"] = 1e3 * cpu / steps_done if steps_done > 0 else None
         return out
 
-    def write(self, path: Path, ts: float, steps_done: int) -> None:
-        """Write :meth:`summary` as JSON to ``path``."""
-        Path(path).write_text(json.dumps(self.summary(ts, steps_done), indent=2) + "\n")
+    def write(self, path: Path, ts: float, steps_done: int, extra: dict | None = None) -> None:
+        """Write :meth:`summary` (and the keys of ``extra``, e.g. the server's ``gc`` counts) as JSON to ``path``."""
+        Path(path).write_text(json.dumps({**self.summary(ts, steps_done), **(extra or {})}, indent=2) + "\n")

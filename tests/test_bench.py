@@ -116,12 +116,23 @@ def test_verdict_rows_are_exactly_the_rows_the_issue_22_rules_read():
 
 
 def test_verdicts_and_quick_or_n_are_refused_with_one_line(tmp_path):
-    for extra in (["--quick"], ["--n", "8"]):
+    for extra in (["--quick"], ["--n", "8"], ["--rate", "50"]):
         r = subprocess.run([sys.executable, "-m", "loadshare.tools.cli", "bench", "--verdicts", *extra,
                             "--out", str(tmp_path / "b")], capture_output=True, text=True, timeout=60)
         assert r.returncode != 0
         lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
         assert len(lines) == 1 and "--verdicts" in lines[0], r.stderr
+
+
+def test_rate_and_n_select_one_real_time_row(tmp_path):
+    """``--n 64 --rate 50 --layout hosted``: exactly the verdicts' n = 64 row (what --verdicts runs for it)."""
+    cfg = dict(FULL, lockstep_n=[64], realtime_n=[64], rates_hz=[50.0])
+    assert plan_rows(cfg, "hosted")["realtime"] == [(50.0, 64, "hosted")]
+    assert (50.0, 64, "hosted") in plan_rows(VERDICTS, "hosted")["realtime"]
+    r = subprocess.run([sys.executable, "-m", "loadshare.tools.cli", "bench", "--rate", "0", "--out", str(tmp_path / "b")],
+                       capture_output=True, text=True, timeout=60)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode != 0 and len(lines) == 1 and "--rate" in lines[0], r.stderr
 
 
 def test_layout_label():

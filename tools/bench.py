@@ -99,6 +99,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="scenarios/paper-nominal.toml", help="scenario (default paper-nominal)")
     p.add_argument("--n", type=int, action="append", default=None, metavar="N",
                    help="swarm size to measure (repeatable; default lockstep 3 8 16 32 64 128, real time 3 8 16 32 64; --quick 8)")
+    p.add_argument("--rate", type=float, action="append", default=None, metavar="HZ",
+                   help="control rate of the real-time rows (repeatable; default 50 and 100, --quick 100); e.g. "
+                        "--skip lockstep --skip micro --n 64 --rate 50 --layout hosted: the verdicts' n = 64 row alone")
     p.add_argument("--window", type=float, default=None, metavar="S",
                    help="real-time window in simulated seconds (default 60, --quick 5)")
     p.add_argument("--agent-arg", action="append", default=[], metavar="ARG",
@@ -697,12 +700,16 @@ def run(args: argparse.Namespace) -> int:
     if args.quick and args.verdicts:
         raise UserError("--quick and --verdicts are two row sets: choose one")
     cfg = dict(QUICK if args.quick else VERDICTS if args.verdicts else FULL)
-    if args.n and args.verdicts:
-        raise UserError("--verdicts measures fixed rows: --n does not apply")
+    if (args.n or args.rate) and args.verdicts:
+        raise UserError(f"--verdicts measures fixed rows: {'--n' if args.n else '--rate'} does not apply")
     if args.n:
         if any(n < 1 for n in args.n):
             raise UserError("--n must be >= 1")
         cfg["lockstep_n"] = cfg["realtime_n"] = sorted(set(args.n))
+    if args.rate:
+        if not all(0 < r < float("inf") for r in args.rate):
+            raise UserError("--rate must be > 0 Hz")
+        cfg["rates_hz"] = sorted(set(args.rate))
     if args.window is not None:
         if not args.window > 0:
             raise UserError(f"--window {args.window} must be > 0")
@@ -731,8 +738,8 @@ def run(args: argparse.Namespace) -> int:
         if "realtime" not in args.skip:
             bench["floor"]["timer_lateness_ms"] = timer_lateness_ms(cfg["timer_s"])
             bench["floor"]["timer_s"] = cfg["timer_s"]
-        for n in sorted({n for n, _ in rows["lockstep"]}):
-            floors[n] = reference_floor(args.scenario, n, cfg["lockstep_s"])
+        for n in sorted({n for n, _ in rows["lockstep"]}) if "lockstep" not in args.skip else ():
+            floors[n] = reference_floor(args.scenario, n, cfg["lockstep_s"])  # (the lockstep rows' floors only)
             bench["floor"]["reference"][str(n)] = floors[n]
     if "lockstep" not in args.skip:
         log("lockstep")
