@@ -44,6 +44,7 @@ import json
 import math
 import resource
 import time
+from array import array
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
@@ -61,7 +62,7 @@ from loadshare.bridge.formation import Formation
 from loadshare.bridge.frames import C_FLIP, frd_to_paper_body, mavlink_quat_to_paper, ned_to_paper_world, quat_rotmat
 from loadshare.bridge.mav import NOT_A_SAMPLE_MS, lifecycle_answer_ms, msg_name, result_name
 from loadshare.bridge.mavlink_link import LinkError, MavlinkLink, geodetic_to_ned
-from loadshare.bridge.neighbours import Inbox, NeighbourBus
+from loadshare.bridge.neighbours import Inbox, NeighbourBus, stamp_time_rows
 from loadshare.bridge.scenario import Scenario
 from loadshare.bridge.signing import sign_connection
 from loadshare.bridge.telemetry_table import agent_requests
@@ -240,7 +241,8 @@ class Agent:
             "samples": 0, "setpoints": 0, "lifecycle_setpoints": 0, "keepalives": 0, "duplicates": 0, "answers_repeated": 0,
             "wait_late": 0, "wait_missed": 0, "not_fresh": 0, "no_position": 0, "position_stamp_mismatch": 0,
         }
-        self._stats: dict | None = {"publish": []} if options.stats_path is not None else None
+        # benchmark record: flat (stamp, wall time) pairs, no object per sample for the collector to walk
+        self._stats: dict | None = {"publish": array("d")} if options.stats_path is not None else None
         self._sig_rejections = None
         self._dialect: str | None = None
         self._t_connect = 0.0
@@ -763,7 +765,7 @@ class Agent:
                 self.counters["position_stamp_mismatch"] += 1
             self._last_published = stamp
             if self._stats is not None:
-                self._stats["publish"].append((stamp, time.monotonic()))  # a tuple of numbers: untracked by the collector
+                self._stats["publish"].extend((stamp, time.monotonic()))
             self.bus.publish(self._next_seq(stamp), stamp, pos)
         sample = _Sample(stamp, q, omega, R, pos)
         if self.neighbours and self._waits:
@@ -908,10 +910,10 @@ class Agent:
         lc, link, bus = self.lc, self.link, self.bus
         if self._stats is not None:
             ru = resource.getrusage(resource.RUSAGE_SELF)  # the whole process (shared by hosted agents)
-            self._stats.update(cpu_user_s=ru.ru_utime, cpu_system_s=ru.ru_stime, max_rss_kb=ru.ru_maxrss,
-                               samples=self.counters["samples"],
-                               receive={str(j): rows for j, rows in (bus.receipts or {}).items()})
-            self.opts.stats_path.write_text(json.dumps(self._stats))
+            record = {"publish": stamp_time_rows(self._stats["publish"]), "cpu_user_s": ru.ru_utime,
+                      "cpu_system_s": ru.ru_stime, "max_rss_kb": ru.ru_maxrss, "samples": self.counters["samples"],
+                      "receive": {str(j): stamp_time_rows(rows) for j, rows in (bus.receipts or {}).items()}}
+            self.opts.stats_path.write_text(json.dumps(record))
         n = max(self.counters["samples"], 1)
         self.log.event(
             "summary", stop=self.stop_reason or lc.phase.value, phases=",".join(p.value for p in lc.history),

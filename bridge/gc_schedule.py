@@ -65,7 +65,7 @@ class GcSchedule:
         A due collection runs anyway once the youngest count exceeds this many times its threshold.
     thresholds : sequence of 3 int, optional
         CPython's thresholds to apply (default ``gc.get_threshold()`` at construction).
-    counts, collect, freeze, enable, disable, clock : callables
+    counts, collect, freeze, unfreeze, enable, disable, clock : callables
         The ``gc`` functions and a monotonic clock [s] (injected: unit tests pass fakes).
 
     Attributes
@@ -81,14 +81,15 @@ class GcSchedule:
     def __init__(self, *, quiet_s: float = QUIET_S, force_factor: float = FORCE_FACTOR,
                  thresholds: Sequence[int] | None = None,
                  counts: Callable[[], Sequence[int]] = gc.get_count, collect: Callable[[int], int] = gc.collect,
-                 freeze: Callable[[], None] = gc.freeze, enable: Callable[[], None] = gc.enable,
+                 freeze: Callable[[], None] = gc.freeze, unfreeze: Callable[[], None] = gc.unfreeze,
+                 enable: Callable[[], None] = gc.enable,
                  disable: Callable[[], None] = gc.disable, clock: Callable[[], float] = time.perf_counter):
         if not quiet_s >= 0 or not force_factor >= 1:
             raise ValueError(f"need quiet_s >= 0 and force_factor >= 1, got {quiet_s!r}, {force_factor!r}")
         self.quiet_s = float(quiet_s)
         self.force_factor = float(force_factor)
         self.thresholds = tuple(gc.get_threshold() if thresholds is None else thresholds)
-        self._counts, self._collect, self._freeze = counts, collect, freeze
+        self._counts, self._collect, self._freeze, self._unfreeze = counts, collect, freeze, unfreeze
         self._enable, self._disable, self._clock = enable, disable, clock
         self.collections = [0, 0, 0]
         self.forced = 0
@@ -105,8 +106,10 @@ class GcSchedule:
         self.running = True
 
     def stop(self) -> None:
-        """Give the collector back to CPython (automatic collection on again)."""
+        """Give the collector back to CPython: the frozen heap unfrozen, automatic collection on again (a
+        process that goes on, e.g. a test that ran a host loop in its own process, collects as before)."""
         if self.running:
+            self._unfreeze()
             self._enable()
             self.running = False
 

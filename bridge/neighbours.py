@@ -48,6 +48,7 @@ import os
 import select
 import struct
 import time
+from array import array
 from collections.abc import Iterable
 from threading import get_ident
 from typing import NamedTuple
@@ -57,6 +58,7 @@ import zenoh
 
 __all__ = [
     "session_links",
+    "stamp_time_rows",
     "MAGIC",
     "SCHEMA_VERSION",
     "MESSAGE_SIZE",
@@ -339,6 +341,12 @@ class Inbox:
             os.close(self._wfd)
 
 
+def stamp_time_rows(record: array) -> list[list]:
+    """``[[time_boot_ms, wall time], …]`` of a flat benchmark record of pairs (:attr:`NeighbourBus.receipts`,
+    the agents' publish times), as ``agent{i}_stats.json`` stores them."""
+    return [[int(record[k]), record[k + 1]] for k in range(0, len(record) - 1, 2)]
+
+
 def session_links(session: zenoh.Session) -> tuple[int, int] | None:
     """(routers, peers) a Zenoh session is connected to now; None when Zenoh cannot tell (closed)."""
     try:
@@ -378,8 +386,9 @@ class NeighbourBus:
     logger : logging.Logger, optional
         Default: this module's logger.
     record_receipts : bool
-        Keep ``[time_boot_ms, receive_wall_time]`` of every accepted message per neighbour in
-        :attr:`receipts` (benchmarks).
+        Keep ``time_boot_ms, receive_wall_time`` of every accepted message per neighbour in
+        :attr:`receipts` (benchmarks): a flat ``array('d')`` of pairs per neighbour, no object per
+        message for Python's collector to walk (:func:`stamp_time_rows` gives the rows).
 
     Notes
     -----
@@ -452,7 +461,7 @@ class NeighbourBus:
         self._entities: list = []
         self.changed = False
         """Set when a message or a liveliness change was accepted; the consumer clears it."""
-        self.receipts: dict[int, list] | None = {j: [] for j in self.neighbours} if record_receipts else None
+        self.receipts: dict[int, array] | None = {j: array("d") for j in self.neighbours} if record_receipts else None
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -568,7 +577,7 @@ class NeighbourBus:
         counters["received"] += 1
         self._received_from[aid] += 1
         if self.receipts is not None:
-            self.receipts[aid].append((st.time_boot_ms, t))  # a tuple of numbers: untracked by the collector
+            self.receipts[aid].extend((st.time_boot_ms, t))
         self._touch()
 
     def _on_alive(self, j: int, put: bool, _unused) -> None:

@@ -57,7 +57,8 @@ class FakeGc:
 
     def schedule(self, **kw) -> GcSchedule:
         s = GcSchedule(thresholds=T, counts=self.get_count, collect=self.collect, clock=self.clock,
-                       freeze=lambda: self.calls.append("freeze"), enable=lambda: self.calls.append("enable"),
+                       freeze=lambda: self.calls.append("freeze"),
+                       unfreeze=lambda: self.calls.append("unfreeze"), enable=lambda: self.calls.append("enable"),
                        disable=lambda: self.calls.append("disable"), **kw)
         counts = list(self.counts)
         s.start()  # (collects everything: the test's counts start after it)
@@ -69,14 +70,15 @@ class FakeGc:
 def test_start_collects_freezes_and_disables_then_stop_enables():
     f = FakeGc()
     s = GcSchedule(thresholds=T, counts=f.get_count, collect=f.collect, clock=f.clock,
-                   freeze=lambda: f.calls.append("freeze"), enable=lambda: f.calls.append("enable"),
+                   freeze=lambda: f.calls.append("freeze"), unfreeze=lambda: f.calls.append("unfreeze"),
+                   enable=lambda: f.calls.append("enable"),
                    disable=lambda: f.calls.append("disable"))
     assert s.before_sleep(1.0, lambda: False) is None  # not started: CPython's collector still runs
     s.start()
     assert f.calls == [("collect", 2), "freeze", "disable"]
     s.stop()
     s.stop()
-    assert f.calls[-1] == "enable" and f.calls.count("enable") == 1
+    assert f.calls[-2:] == ["unfreeze", "enable"] and f.calls.count("enable") == 1
 
 
 def test_nothing_due_nothing_collected_and_readiness_not_asked():
@@ -150,7 +152,6 @@ def test_rejects_bad_parameters():
 
 def test_real_collector_is_taken_over_and_given_back():
     """On CPython's own collector: automatic collection off while the schedule runs, a due one collected."""
-    was = gc.isenabled()
     s = GcSchedule(quiet_s=0.0)
     try:
         s.start()
@@ -166,7 +167,4 @@ def test_real_collector_is_taken_over_and_given_back():
         assert gc.get_count()[0] < gc.get_threshold()[0]
     finally:
         s.stop()
-        gc.unfreeze()
-        if was:
-            gc.enable()
-    assert gc.isenabled() == was
+    assert gc.isenabled() and gc.get_freeze_count() == 0

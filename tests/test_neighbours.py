@@ -8,6 +8,7 @@ callbacks) and buses sharing one session (the agents of one host process) are te
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import select
@@ -22,7 +23,7 @@ import pytest
 import zenoh
 from blocking import wait_event, wait_for, wait_ready
 
-from loadshare.bridge.neighbours import Inbox, NeighbourBus, encode_state, state_key
+from loadshare.bridge.neighbours import Inbox, NeighbourBus, encode_state, stamp_time_rows, state_key
 from loadshare.bridge.zenoh_config import session_config
 from loadshare.tools.pytest_plugin import free_port_block
 
@@ -161,7 +162,7 @@ def test_never_heard_neighbour_warns_once_after_the_bound(caplog):
 
 def test_malformed_payloads_are_dropped_and_counted():
     port = free_port_block(1, tcp=True)
-    bus = NeighbourBus("raw", 1, [0, 2], range(4), staleness_s=0.5,
+    bus = NeighbourBus("raw", 1, [0, 2], range(4), staleness_s=0.5, record_receipts=True,
                        config=session_config(listen=[_ep(port)], connect=[]))
     raw_cfg = session_config(listen=[], connect=[_ep(port)])
     with bus, zenoh.open(raw_cfg) as raw:
@@ -206,6 +207,12 @@ def test_malformed_payloads_are_dropped_and_counted():
         assert c["dropped_not_neighbour"] == 1
         assert c["dropped_id_mismatch"] == 1
         assert set(bus.latest()) == {0, 2}
+        # the benchmark record keeps the accepted messages only, in one flat array per neighbour: the collector
+        # walks one object per neighbour (its referents: its type), none per message
+        rows = {j: stamp_time_rows(r) for j, r in bus.receipts.items()}
+        assert [s for s, _ in rows[0]] == [50, 60] and [s for s, _ in rows[2]] == [60]
+        assert all(isinstance(s, int) and t > 0 for r in rows.values() for s, t in r)
+        assert all(isinstance(x, type) for r in bus.receipts.values() for x in gc.get_referents(r))
 
 
 def test_inbox_wakes_its_consumer_once_until_drained():
