@@ -272,7 +272,8 @@ def verdicts(bench: dict) -> list[dict[str, Any]]:
         ok = None if ours is None else (ours == 0 and looped and r.get("exit_code") == 0 and not r.get("overruns"))
         out.append({"rule": f"real time n = {n} at {rate:g} Hz: every missed deadline explained by the stall probe",
                     "measured": missed, "floor": expl, "holds": ok,
-                    "how": (f"{missed} missed in {_fmt(r.get('deadline_window_s'), 1)} s, ≤ {expl} explained by the probe's "
+                    "how": (f"{missed} missed of {r.get('deadlines') or '–'} deadlines in {_fmt(r.get('deadline_window_s'), 1)} s, "
+                            f"≤ {expl} explained by the probe's "
                             f"stalls > slack; ours {ours}; window {_fmt(window, 0)} s (the target: 60 s)"
                             + ("" if looped else "; the loop ran < 80 % of the window"))})
         if n == 8:
@@ -657,6 +658,8 @@ def _realtime_row(n: int, rate: float, window: float, layout: str, res: dict) ->
         "latency_p50_ms": lat.get("p50"), "latency_p99_ms": lat.get("p99"), "latency_max_ms": lat.get("max"),
         "samples": lat.get("count"), "missed_deadlines": ps.get("missed_deadlines"), "overruns": res.get("overruns"),
         "loop_after_gate_s": ps.get("loop_after_gate_s"), "deadline_window_s": ps.get("deadline_window_s"),
+        "deadlines": sum(ps["deadlines_per_vehicle"]) if ps.get("deadlines_per_vehicle") is not None else None,
+        "plant_gc": ps.get("gc"),
         "neighbour_latency_p50_ms": nb["p50"], "neighbour_latency_p99_ms": nb["p99"],
         "neighbour_latency_max_ms": nb["max"],
         "plant_cpu_pct": plant.get("cpu_pct"), "plant_rss_mb": plant.get("rss_mb"),
