@@ -214,6 +214,8 @@ def test_lockstep_paced_client_does_not_freeze_the_swarm(tmp_path):
     assert len(traj.t) == 101 and traj.t[0] == 0.0
     stats = json.loads((tmp_path / "rec" / "plant_stats.json").read_text())
     assert 0.6 < stats["realtime_factor"] < 1.4  # paced for vehicle 1: about real time
+    # the loop ran Python's collector on its own schedule (bridge/gc_schedule.py) and says what it did
+    assert len(stats["gc"]["collections"]) == 3 and stats["gc"]["forced"] >= 0 and stats["gc"]["max_ms"] >= 0
 
 
 MAVSDK_SCRIPT = r"""
