@@ -220,6 +220,8 @@ def test_lockstep_paced_client_does_not_freeze_the_swarm(tmp_path):
     # watchdog (asserted above); 0.2 keeps a factor 4 to that and lets the two lockstep clients this test
     # serves in Python take up to 5 periods per step under load (0.6 failed so in a suite at two workers per core)
     assert 0.2 < stats["realtime_factor"] < 1.4, f"expected a paced real-time experiment, got {stats}"
+    # the loop ran Python's collector on its own schedule (bridge/gc_schedule.py) and says what it did
+    assert len(stats["gc"]["collections"]) == 3 and stats["gc"]["forced"] >= 0 and stats["gc"]["max_ms"] >= 0
 
 
 MAVSDK_SCRIPT = r"""

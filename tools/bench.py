@@ -99,6 +99,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="scenarios/paper-nominal.toml", help="scenario (default paper-nominal)")
     p.add_argument("--n", type=int, action="append", default=None, metavar="N",
                    help="swarm size to measure (repeatable; default lockstep 3 8 16 32 64 128, real time 3 8 16 32 64; --quick 8)")
+    p.add_argument("--rate", type=float, action="append", default=None, metavar="HZ",
+                   help="control rate of the real-time rows (repeatable; default 50 and 100, --quick 100); e.g. "
+                        "--skip lockstep --skip micro --n 64 --rate 50 --layout hosted: the verdicts' n = 64 row alone")
     p.add_argument("--window", type=float, default=None, metavar="S",
                    help="real-time window in simulated seconds (default 60, --quick 5)")
     p.add_argument("--agent-arg", action="append", default=[], metavar="ARG",
@@ -269,7 +272,8 @@ def verdicts(bench: dict) -> list[dict[str, Any]]:
         ok = None if ours is None else (ours == 0 and looped and r.get("exit_code") == 0 and not r.get("overruns"))
         out.append({"rule": f"real time n = {n} at {rate:g} Hz: every missed deadline explained by the stall probe",
                     "measured": missed, "floor": expl, "holds": ok,
-                    "how": (f"{missed} missed in {_fmt(r.get('deadline_window_s'), 1)} s, ≤ {expl} explained by the probe's "
+                    "how": (f"{missed} missed of {r.get('deadlines') or '–'} deadlines in {_fmt(r.get('deadline_window_s'), 1)} s, "
+                            f"≤ {expl} explained by the probe's "
                             f"stalls > slack; ours {ours}; window {_fmt(window, 0)} s (the target: 60 s)"
                             + ("" if looped else "; the loop ran < 80 % of the window"))})
         if n == 8:
@@ -654,6 +658,8 @@ def _realtime_row(n: int, rate: float, window: float, layout: str, res: dict) ->
         "latency_p50_ms": lat.get("p50"), "latency_p99_ms": lat.get("p99"), "latency_max_ms": lat.get("max"),
         "samples": lat.get("count"), "missed_deadlines": ps.get("missed_deadlines"), "overruns": res.get("overruns"),
         "loop_after_gate_s": ps.get("loop_after_gate_s"), "deadline_window_s": ps.get("deadline_window_s"),
+        "deadlines": sum(ps["deadlines_per_vehicle"]) if ps.get("deadlines_per_vehicle") is not None else None,
+        "plant_gc": ps.get("gc"),
         "neighbour_latency_p50_ms": nb["p50"], "neighbour_latency_p99_ms": nb["p99"],
         "neighbour_latency_max_ms": nb["max"],
         "plant_cpu_pct": plant.get("cpu_pct"), "plant_rss_mb": plant.get("rss_mb"),
@@ -697,12 +703,16 @@ def run(args: argparse.Namespace) -> int:
     if args.quick and args.verdicts:
         raise UserError("--quick and --verdicts are two row sets: choose one")
     cfg = dict(QUICK if args.quick else VERDICTS if args.verdicts else FULL)
-    if args.n and args.verdicts:
-        raise UserError("--verdicts measures fixed rows: --n does not apply")
+    if (args.n or args.rate) and args.verdicts:
+        raise UserError(f"--verdicts measures fixed rows: {'--n' if args.n else '--rate'} does not apply")
     if args.n:
         if any(n < 1 for n in args.n):
             raise UserError("--n must be >= 1")
         cfg["lockstep_n"] = cfg["realtime_n"] = sorted(set(args.n))
+    if args.rate:
+        if not all(0 < r < float("inf") for r in args.rate):
+            raise UserError("--rate must be > 0 Hz")
+        cfg["rates_hz"] = sorted(set(args.rate))
     if args.window is not None:
         if not args.window > 0:
             raise UserError(f"--window {args.window} must be > 0")
@@ -731,8 +741,8 @@ def run(args: argparse.Namespace) -> int:
         if "realtime" not in args.skip:
             bench["floor"]["timer_lateness_ms"] = timer_lateness_ms(cfg["timer_s"])
             bench["floor"]["timer_s"] = cfg["timer_s"]
-        for n in sorted({n for n, _ in rows["lockstep"]}):
-            floors[n] = reference_floor(args.scenario, n, cfg["lockstep_s"])
+        for n in sorted({n for n, _ in rows["lockstep"]}) if "lockstep" not in args.skip else ():
+            floors[n] = reference_floor(args.scenario, n, cfg["lockstep_s"])  # (the lockstep rows' floors only)
             bench["floor"]["reference"][str(n)] = floors[n]
     if "lockstep" not in args.skip:
         log("lockstep")
