@@ -133,6 +133,10 @@ class Host:
 
     def _loop(self) -> None:
         sel, gcs = self._sel, self.gc
+
+        def readable() -> bool:  # asked by the collector's schedule only when a collection is due
+            return bool(sel.select(0))
+
         alive = self._alive
         stopped = False
         while alive:
@@ -145,7 +149,7 @@ class Host:
                 continue
             deadline = min(min(a.deadline for a in alive), self._next_watch)
             timeout = max(0.0, deadline - time.monotonic()) if deadline < math.inf else None
-            if gcs.before_sleep(timeout, lambda: bool(sel.select(0))) is not None and timeout is not None:
+            if gcs.before_sleep(timeout, readable) is not None and timeout is not None:
                 timeout = max(0.0, deadline - time.monotonic())  # the collection took some of the wait
             events = sel.select(timeout)
             self.iterations += 1

@@ -14,7 +14,6 @@ processes would. See docs/agents.md.
 from __future__ import annotations
 
 import argparse
-import gc
 import math
 import re
 from pathlib import Path
@@ -146,8 +145,6 @@ def run(args: argparse.Namespace) -> int:
                 raise UserError(f"cannot open the Zenoh neighbour bus: {exc}") from None
         agents = [Agent(sc, i, options[i], log=lg, inbox=inbox, zenoh_session=session,
                         zenoh_config=None if shared else configs[i]) for i, lg in zip(ids, logs, strict=True)]
-        gc.collect()  # the start-up's garbage first, then the long-lived setup out of the
-        gc.freeze()  # collector's reach (see plant/server.py)
         if cpus is not None:
             pin(cpus)  # the loop's thread, after the shared session started its own threads: those stay free
         Host(agents, inbox).run()
