@@ -743,9 +743,11 @@ class Agent:
         if self._first_stamp is None:
             self._first_stamp = stamp
         # the scenario's duration counts from the loadshare plant's start gate when it says so (an agent
-        # that took control before the others did would stop early), else from the first control sample
-        start = view.released_ms if view.released_ms is not None else self._first_stamp
-        if (stamp - start) / 1000.0 >= self.sc.duration_s - 1e-9:
+        # that took control before the others did would stop early), not at all while the plant says the
+        # gate is pending (lockstep: time may run long before it, for another vehicle's late takeoff), and
+        # from the first control sample when the peer says neither (a real autopilot)
+        start = view.released_ms if view.released_ms is not None else None if view.gate_pending else self._first_stamp
+        if start is not None and (stamp - start) / 1000.0 >= self.sc.duration_s - 1e-9:
             self.stop_reason = self.stop_reason or "end_of_scenario"
             return
         self._last_stamp = stamp

@@ -35,6 +35,7 @@ __all__ = [
     "lifecycle_answer_ms",
     "lifecycle_answered_ms",
     "RELEASE_VALUE_NAME",
+    "GATE_PENDING",
     "FORCE_ARM_MAGIC",
     "SET_MODE_ACK_COMMAND",
     "new_parser",
@@ -84,10 +85,16 @@ def lifecycle_answered_ms(time_boot_ms: int) -> int | None:
     return int(time_boot_ms) & ~LIFECYCLE_ANSWER_FLAG
 
 #: NAMED_VALUE_INT name (≤ 10 characters) of the loadshare plant's start gate: its ``value`` is the
-#: time_boot_ms [ms] of the experiment's first step (the payload's release). The plant sends it at the
-#: gate, before the gate's sample, and with every HEARTBEAT after it; an agent counts the scenario's
-#: duration from it. A real autopilot never sends it: the agent then counts from its first control sample.
+#: time_boot_ms [ms] of the experiment's first step (the payload's release), or :data:`GATE_PENDING` while
+#: the gate is still closed. The plant sends it before every HEARTBEAT (so a client has it before the
+#: HEARTBEAT that shows it its mode) and at the gate, before the gate's sample; an agent counts the
+#: scenario's duration from the gate, and not at all while it is pending. A real autopilot never sends it:
+#: the agent then counts from its first control sample.
 RELEASE_VALUE_NAME = "LS_RELEASE"
+
+#: ``RELEASE_VALUE_NAME``'s value before the gate (a time_boot_ms is never negative): the plant holds the
+#: experiment's start until every vehicle is active and controlled (docs/plant.md, "the start gate").
+GATE_PENDING = -1
 
 #: MAV_CMD_COMPONENT_ARM_DISARM param2 values that force arming (PX4 21196, ArduPilot 2989).
 FORCE_ARM_MAGIC = (21196.0, 2989.0)

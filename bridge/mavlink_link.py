@@ -37,6 +37,7 @@ import numpy as np
 
 from loadshare.bridge import autopilots, signing
 from loadshare.bridge.mav import (
+    GATE_PENDING,
     MAV_COMP_ID_AUTOPILOT,
     MAV_COMP_ID_ONBOARD_COMPUTER,
     NOT_A_SAMPLE_MS,
@@ -146,7 +147,10 @@ class VehicleView:
     """(severity, text) of the last STATUSTEXTs."""
     released_ms: int | None = None
     """The loadshare plant's start gate: time_boot_ms [ms] of the experiment's first step
-    (NAMED_VALUE_INT :data:`~loadshare.bridge.mav.RELEASE_VALUE_NAME`); None from a real autopilot."""
+    (NAMED_VALUE_INT :data:`~loadshare.bridge.mav.RELEASE_VALUE_NAME`); None before it and from a real autopilot."""
+    gate_pending: bool = False
+    """The loadshare plant said its start gate is still closed (``RELEASE_VALUE_NAME`` =
+    :data:`~loadshare.bridge.mav.GATE_PENDING`) and has not opened it since; never set by a real autopilot."""
 
     @property
     def armed(self) -> bool:
@@ -651,7 +655,10 @@ class MavlinkLink:
         elif mtype == "STATUSTEXT":
             v.statustexts.append((int(msg.severity), str(msg.text)))
         elif mtype == "NAMED_VALUE_INT" and msg.name == RELEASE_VALUE_NAME:
-            v.released_ms = int(msg.value)
+            value = int(msg.value)
+            v.gate_pending = value == GATE_PENDING
+            if not v.gate_pending:
+                v.released_ms = value
 
     def dialect(self) -> str | None:
         """The autopilot's registry name (:func:`loadshare.bridge.autopilots.names`) once a HEARTBEAT

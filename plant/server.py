@@ -31,6 +31,7 @@ from loadshare.bridge.errors import UserError
 from loadshare.bridge.events import EventWriter, NullEvents, format_fields
 from loadshare.bridge.gc_schedule import GcSchedule
 from loadshare.bridge.mav import (
+    GATE_PENDING,
     MAV_COMP_ID_AUTOPILOT,
     NOT_A_SAMPLE_MS,
     RELEASE_VALUE_NAME,
@@ -534,12 +535,13 @@ class PlantServer:
             self.clock.forget_answers()  # the released payload spins: the held answers are outdated
         self._release_ms = self.clock.stamp_ms
         for i in range(self.sc.n):  # before the gate's sample: the clients count the experiment from it
-            self._send_release(i)
+            self._send_gate(i)
 
-    def _send_release(self, i: int) -> None:
-        """NAMED_VALUE_INT ``RELEASE_VALUE_NAME`` = the gate's time_boot_ms to vehicle ``i``'s clients (bridge/mav.py)."""
-        self._send(i, self.links[i].mav.named_value_int_encode(self.clock.stamp_ms, RELEASE_VALUE_NAME.encode(),
-                                                                self._release_ms))
+    def _send_gate(self, i: int) -> None:
+        """NAMED_VALUE_INT ``RELEASE_VALUE_NAME`` to vehicle ``i``'s clients (bridge/mav.py): the gate's
+        time_boot_ms, or ``GATE_PENDING`` while it is closed (a client then does not count its duration yet)."""
+        value = GATE_PENDING if self._release_ms is None else self._release_ms
+        self._send(i, self.links[i].mav.named_value_int_encode(self.clock.stamp_ms, RELEASE_VALUE_NAME.encode(), value))
 
     def _end(self, e: End) -> None:
         self.notes("end", t=e.t, steps=e.steps)
@@ -576,11 +578,12 @@ class PlantServer:
         if m is None:
             return
         if msg_id == _HEARTBEAT:
+            # the gate (pending or open) before every heartbeat: a client that takes control on the HEARTBEAT
+            # showing its mode knows by then whether to count its duration; a lost datagram or a late client
+            self._send_gate(i)
             link.send(m)
             self.last_hb_wall[i] = self.wall()
             self.clock.on_heartbeat(i, self.last_hb_wall[i])
-            if self._release_ms is not None:
-                self._send_release(i)  # again with every heartbeat: a lost datagram or a late client
             return
         ch.mav.send(m)
         if msg_id == _ATTITUDE_QUATERNION and ch is link.offboard:
