@@ -22,7 +22,7 @@ import pytest
 
 from loadshare.bridge.autopilots import CopterMode, Px4Mode, px4_main_sub
 from loadshare.bridge.events import read_events
-from loadshare.bridge.mav import NOT_A_SAMPLE_MS, RELEASE_VALUE_NAME, mavutil
+from loadshare.bridge.mav import GATE_PENDING, NOT_A_SAMPLE_MS, RELEASE_VALUE_NAME, mavutil
 from loadshare.tools.cli import main
 from loadshare.tools.pytest_plugin import free_port_block
 
@@ -489,18 +489,23 @@ def test_hosted_agents_fail_alone_and_the_host_names_who_failed(tmp_path):
 
 
 class ReleasingVehicle(FakeVehicle):
-    """A fake vehicle that announces the loadshare plant's start gate (NAMED_VALUE_INT LS_RELEASE) one second
-    after the agent's first control setpoint, with every sample from then on."""
+    """A fake vehicle that announces the loadshare plant's start gate (NAMED_VALUE_INT LS_RELEASE) ``delay_ms``
+    after the agent's first control setpoint, with every sample from then on; with ``pending``, it says
+    GATE_PENDING with every sample before (as the plant does before the gate)."""
 
     release_ms: int | None = None
+    delay_ms = 1000
+    pending = False
 
     def _sample(self, stamp: int) -> None:
         with self.lock:
             control = [s["stamp"] for s in self.setpoints if s["stamp"] != NOT_A_SAMPLE_MS]
         if self.release_ms is None and control:
-            self.release_ms = control[0] + 1000
+            self.release_ms = control[0] + self.delay_ms
         if self.release_ms is not None and stamp >= self.release_ms:
             self.conn.mav.named_value_int_send(stamp, RELEASE_VALUE_NAME.encode(), self.release_ms)
+        elif self.pending:
+            self.conn.mav.named_value_int_send(stamp, RELEASE_VALUE_NAME.encode(), GATE_PENDING)
         super()._sample(stamp)
 
 
@@ -519,3 +524,24 @@ def test_the_scenario_duration_counts_from_the_plants_start_gate(tmp_path):
     assert veh.release_ms is not None and veh.release_ms - control[0] >= 1000
     # the last control setpoint answers the sample just before gate + duration (50 Hz: 20 ms apart)
     assert veh.release_ms + 2000 - 40 <= control[-1] < veh.release_ms + 2000
+
+
+def test_the_scenario_duration_does_not_count_while_the_plant_says_the_gate_is_pending(tmp_path):
+    """An agent in control while the plant says its gate is pending (GATE_PENDING) for longer than the scenario's
+    duration keeps flying until the gate and stops duration after it (lockstep: the others' late takeoffs ran
+    simulated time before the gate; counted from the first sample, it would leave the gate unopened)."""
+    base = free_port_block(140, tcp=True) + 93  # zenoh at base − 93, offboard at base, local at base + 40
+    sc = write_scenario(tmp_path, "wire-pending", "px4", base, duration=2.0)
+    veh = ReleasingVehicle("px4", base)
+    veh.delay_ms, veh.pending = 3000, True  # the gate opens 3 s after the first control sample, 1 s after 2 s
+    with flying(veh, sc) as agent:
+        try:
+            agent.wait(60)
+        except subprocess.TimeoutExpired:
+            pytest.fail("the agent did not reach its scenario's end")
+    assert agent.returncode == 0, agent.stderr.read()[-2000:]
+    control = [s["stamp"] for s in veh.setpoints if s["stamp"] != NOT_A_SAMPLE_MS]
+    assert veh.release_ms is not None and veh.release_ms - control[0] == 3000
+    assert veh.release_ms + 2000 - 40 <= control[-1] < veh.release_ms + 2000, (
+        f"expected the last control setpoint within 40 ms before the gate + 2 s ({veh.release_ms + 2000} ms), "
+        f"got {control[-1]} ms (first control sample {control[0]} ms)")

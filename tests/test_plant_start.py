@@ -20,7 +20,7 @@ import pytest
 from plant_helpers import Client, PlantProcess, write_scenario
 
 from loadshare.bridge.events import read_events
-from loadshare.bridge.mav import mavlink
+from loadshare.bridge.mav import GATE_PENDING, RELEASE_VALUE_NAME, mavlink
 from loadshare.bridge.records import load_truth
 
 pytestmark = pytest.mark.integration
@@ -373,3 +373,59 @@ def test_lockstep_ground_start_client_on_its_own_clock_flies_after_its_takeoff(t
     assert [e["vehicle"] for e in _named(ev, "paced_realtime")] == [1]
     assert not _named(ev, "gate_open")  # the experiment waits for all three
     assert span > 1.0 and v == pytest.approx((1.0, 0.0, 0.0), abs=0.02), (v, span)
+
+
+def _gate_and_heartbeats(clients: list[PlainClient], seconds: float, sending: bool) -> list[tuple[str, int | None]]:
+    """The first client's HEARTBEAT and LS_RELEASE (value) messages of ``seconds`` of wall time in arrival order;
+    with ``sending``, every client streams zero setpoints meanwhile (the others' backlog is read and dropped)."""
+    seen: list[tuple[str, int | None]] = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        if sending:
+            for q in clients:
+                q.c.setpoint(q._stamp(), 0.0, 0.0, 0.0)
+        for q in clients[1:]:
+            q.c.drain()
+        m = clients[0].c.recv(["HEARTBEAT", "NAMED_VALUE_INT"], timeout=0.05)
+        if m is not None and m.get_type() == "HEARTBEAT":
+            seen.append(("HEARTBEAT", None))
+        elif m is not None and m.name == RELEASE_VALUE_NAME:
+            seen.append((RELEASE_VALUE_NAME, int(m.value)))
+    return seen
+
+
+@pytest.mark.parametrize("clock", ["default", "lockstep"])
+def test_the_start_gate_is_announced_before_every_heartbeat_pending_then_with_its_stamp(tmp_path, clock):
+    """Before the gate every HEARTBEAT comes right after NAMED_VALUE_INT LS_RELEASE = GATE_PENDING (a client
+    that takes control on the HEARTBEAT showing its mode knows by then not to count its duration yet); from
+    the gate on, LS_RELEASE carries the gate's time_boot_ms, again before every HEARTBEAT."""
+    path, off, _ = write_scenario(tmp_path / "s.toml", n=3, dialect="ardupilot", present=False, duration_s=600)
+    events = tmp_path / "plant.events.jsonl"
+    proc = PlantProcess(path, *(["--lockstep"] if clock == "lockstep" else []), "--events", str(events),
+                        log_path=tmp_path / "plant.log")
+    clients = [PlainClient(Client(off + i), "ardupilot") for i in range(3)]
+    try:
+        clients[0].c.heartbeat(ready=False, ask=False)
+        windows = [_gate_and_heartbeats(clients, 2.5, sending=False)]
+        for q in clients:
+            q.engage()
+        # streaming: controlled (real time) / paced (lockstep), so the gate opens
+        windows.append(_gate_and_heartbeats(clients, 4.0, sending=True))
+    finally:
+        for q in clients:
+            q.c.close()
+        assert proc.stop() == 0
+    gate = _named(read_events(events), "gate_open")
+    assert len(gate) == 1, f"expected the gate to open once, got {gate}"
+    gate_ms = round(gate[0]["t"] * 1000)
+    for seen in windows:
+        beats = [k for k, (kind, _) in enumerate(seen) if kind == "HEARTBEAT"]
+        assert len(beats) >= 2, f"expected at least 2 heartbeats in a window of 2.5 s or more, got {seen}"
+        assert all(seen[k - 1][0] == RELEASE_VALUE_NAME for k in beats if k > 0), (
+            f"expected every HEARTBEAT right after an {RELEASE_VALUE_NAME}, got {seen}")
+    values = [value for seen in windows for kind, value in seen if kind == RELEASE_VALUE_NAME]
+    pending = values.index(gate_ms) if gate_ms in values else len(values)
+    assert pending >= 2 and values == [GATE_PENDING] * pending + [gate_ms] * (len(values) - pending) \
+        and len(values) - pending >= 2, (
+            f"expected {RELEASE_VALUE_NAME} = {GATE_PENDING} (pending) before the gate, then its time_boot_ms "
+            f"{gate_ms} (each at least twice), got {values}")
