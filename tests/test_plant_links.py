@@ -119,9 +119,11 @@ def test_ardupilot_gcs_and_agent_get_their_own_rates_at_once(tmp_path):
         gcs.m.target_system = 1  # the GCS port hears every vehicle: talk to the agent's
         idle = _collect({"agent": agent, "gcs": gcs}, 1.5)
         # ArduCopter's MAVn_* stream rates are 0 (params.txt, the recording): a client that asks nothing gets
-        # heartbeats, on either link
+        # heartbeats, on either link (and the loadshare plant's own start-gate announcement before each,
+        # NAMED_VALUE_INT LS_RELEASE: one per heartbeat, no stream)
         for who in ("agent", "gcs"):
-            assert set(idle[who]) <= {"HEARTBEAT", "STATUSTEXT"}, (who, sorted(idle[who]))
+            assert set(idle[who]) <= {"HEARTBEAT", "STATUSTEXT", "NAMED_VALUE_INT"}, (who, sorted(idle[who]))
+            assert len(idle[who]["NAMED_VALUE_INT"]) <= len(idle[who]["HEARTBEAT"]) + 1, (who, dict(idle[who]))
         agent.ask_streams(recorded)
         gcs.mav.request_data_stream_send(1, 1, ml.MAV_DATA_STREAM_POSITION, 4, 1)
         gcs.mav.request_data_stream_send(1, 1, ml.MAV_DATA_STREAM_EXTRA1, 10, 1)
