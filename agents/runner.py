@@ -24,7 +24,7 @@ from loadshare.agents.agent import Agent, AgentOptions
 from loadshare.agents.faults import agent_fault_options
 from loadshare.agents.host import Host
 from loadshare.agents.logs import EventLog
-from loadshare.bridge.affinity import parse_cpus, pin
+from loadshare.bridge.affinity import batch_scheduling, parse_cpus, pin
 from loadshare.bridge.errors import UserError
 from loadshare.bridge.events import EventWriter, NullEvents
 from loadshare.bridge.neighbours import Inbox
@@ -147,7 +147,10 @@ def run(args: argparse.Namespace) -> int:
                         zenoh_config=None if shared else configs[i]) for i, lg in zip(ids, logs, strict=True)]
         if cpus is not None:
             pin(cpus)  # the loop's thread, after the shared session started its own threads: those stay free
-        Host(agents, inbox).run()
+        # lockstep: a sample's wake-up does not preempt the plant's publish burst (bridge/affinity.py); the loop's
+        # thread only, as with the pinning: the Zenoh session's threads started before keep theirs
+        with batch_scheduling(args.lockstep):
+            Host(agents, inbox).run()
     finally:
         if session is not None:
             session.close()

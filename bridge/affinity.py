@@ -10,16 +10,27 @@ cannot dodge other work on its core, so single stalls can be longer). ``loadshar
 (it starts no threads), ``loadshare agent`` pins its loop's thread once its shared Zenoh
 session is open, so Zenoh's own threads stay free to run on any core (:func:`pin` pins the
 calling thread and the threads it starts later).
+
+In lockstep the plant's and the agent hosts' loops also run under ``SCHED_BATCH`` (:func:`batch_scheduling`):
+a UDP datagram wakes its receiver as a synchronous wake-up, which the scheduler places on the sender's
+core, and under the default policy the woken process preempts the sender there. A lockstep step is a
+chain of such bursts (the plant's n samples, the host's n setpoints), so each datagram of a burst
+cost a switch to the receiver and back (the agent host's 8 setpoint sends: ≈ 42 µs each instead of
+≈ 4 µs, docs/benchmarks.md, issue 22 fifth session). A ``SCHED_BATCH`` process woken by a datagram
+does not preempt the running one (it runs at the next tick or where a core is free), so a burst
+completes and its receiver takes it in one pass. Lockstep has no deadline, only throughput: the
+policy made for it. Real time keeps the default policy (a wake-up there is a deadline).
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 
 from loadshare.bridge.errors import UserError
 
-__all__ = ["parse_cpus", "format_cpus", "pin", "available_cpus", "plan_pinning"]
+__all__ = ["parse_cpus", "format_cpus", "pin", "available_cpus", "plan_pinning", "batch_scheduling"]
 
 
 def available_cpus() -> list[int]:
@@ -74,3 +85,29 @@ def plan_pinning(hosts: int, cpus: Sequence[int]) -> tuple[tuple[int, ...], list
         raise UserError(f"--pin-cpus needs at least 2 cores (available: {cpus})")
     rest = cpus[1:]
     return (cpus[0],), [(rest[k % len(rest)],) for k in range(hosts)]
+
+
+@contextmanager
+def batch_scheduling(enabled: bool = True) -> Iterator[bool]:
+    """Run the calling thread (and the threads it starts meanwhile) under ``SCHED_BATCH`` (Linux) inside the block.
+
+    For lockstep loops (module docstring): their wake-ups by a datagram no longer preempt the process that sent
+    it. The thread's policy before the block is restored after it (a command run in-process, as tests do, leaves
+    its caller as it was). Yields True when the policy is set, False when ``enabled`` is false or the platform
+    has no such policy (the thread then keeps its own: this changes speed only, never results).
+    """
+    old = None
+    if enabled and hasattr(os, "sched_setscheduler") and hasattr(os, "SCHED_BATCH"):
+        try:
+            old = (os.sched_getscheduler(0), os.sched_getparam(0))
+            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+        except OSError:
+            old = None
+    try:
+        yield old is not None
+    finally:
+        if old is not None:
+            try:
+                os.sched_setscheduler(0, *old)
+            except OSError:
+                pass  # (from SCHED_BATCH back to a normal policy is always allowed)

@@ -14,11 +14,12 @@ from pathlib import Path
 import pytest
 from plant_helpers import SCENARIOS, isolated_scenario
 
-from loadshare.bridge.affinity import available_cpus, parse_cpus, plan_pinning
+from loadshare.bridge.affinity import available_cpus, batch_scheduling, parse_cpus, plan_pinning
 from loadshare.bridge.errors import UserError
 from loadshare.bridge.events import read_events
 from loadshare.bridge.mav import mavutil
 from loadshare.bridge.records import load_truth
+from loadshare.tools.cli import main
 from loadshare.tools.run import default_agent_hosts, plan_agent_hosts, vehicle_counters
 
 CLI = [sys.executable, "-m", "loadshare.tools.cli"]
@@ -272,6 +273,61 @@ def _cpus_allowed(pid: int) -> str | None:
     except OSError:
         return None
     return None
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_BATCH"), reason="SCHED_BATCH is Linux's")
+def test_batch_scheduling_holds_only_inside_its_block_and_a_lockstep_agent_run_in_process_leaves_its_caller_as_it_was(
+        tmp_path, capsys):
+    before = os.sched_getscheduler(0)
+    assert before != os.SCHED_BATCH, "the test process itself must not be a batch process"
+    with batch_scheduling() as on:
+        assert on and os.sched_getscheduler(0) == os.SCHED_BATCH
+    assert os.sched_getscheduler(0) == before
+    with batch_scheduling(False) as on:
+        assert not on and os.sched_getscheduler(0) == before
+    # `loadshare agent` in this process (lockstep by default), failing in its loop: the caller keeps its policy
+    sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", tmp_path)
+    assert main(["agent", "--scenario", str(sc), "--id", "0", "--mavlink", "bogus:nothing"]) != 0
+    assert "cannot open MAVLink connection" in capsys.readouterr().err
+    assert os.sched_getscheduler(0) == before
+
+
+@integration
+@pytest.mark.skipif(not hasattr(os, "SCHED_BATCH"), reason="SCHED_BATCH is Linux's")
+def test_lockstep_plant_and_agents_run_under_sched_batch_real_time_ones_under_the_default_policy(tmp_path):
+    """bridge/affinity.batch_scheduling: in lockstep a datagram's wake-up must not preempt the burst that sent it."""
+    procs = {}
+    try:
+        for role, clock in (("plant", "lockstep"), ("plant", "realtime"), ("agent", "lockstep"), ("agent", "realtime")):
+            d = tmp_path / f"{role}-{clock}"
+            d.mkdir()
+            sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", d)  # its own ports: the four do not meet
+            events = d / "events.jsonl"
+            argv = [role, str(sc)] if role == "plant" else [role, "--id", "0", "--scenario", str(sc)]
+            procs[(role, clock)] = (subprocess.Popen(CLI + argv + [f"--{clock}", "--events", str(events)],
+                                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True), events)
+        # a process sets its policy before its first event (the plant's start, the agent's wait for a HEARTBEAT)
+        first = {"plant": "start", "agent": "waiting_heartbeat"}
+        deadline = time.monotonic() + 60
+        policies = {}
+        while len(policies) < len(procs) and time.monotonic() < deadline:
+            for (role, clock), (proc, events) in procs.items():
+                assert proc.poll() is None, f"{role} --{clock} exited: {proc.communicate()[1][-2000:]}"
+                if (role, clock) not in policies and events.exists() and \
+                        any(e["event"] == first[role] for e in read_events(events)):
+                    policies[(role, clock)] = os.sched_getscheduler(proc.pid)
+            time.sleep(0.1)
+        want = {(r, c): os.SCHED_BATCH if c == "lockstep" else os.SCHED_OTHER for r, c in procs}
+        assert policies == want, f"expected {want}, got {policies}"
+    finally:
+        for proc, _ in procs.values():
+            proc.terminate()
+        for proc, _ in procs.values():
+            try:
+                proc.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.communicate()
 
 
 @integration
