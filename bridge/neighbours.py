@@ -95,6 +95,7 @@ COUNTER_NAMES = (
     "stale_edges",
     "recovered_edges",
     "wait_timeouts",
+    "wait_skipped_gone",
 )
 
 
@@ -399,7 +400,8 @@ class NeighbourBus:
     neighbour), ``dropped_id_mismatch`` (payload id ≠ id in the key), ``dropped_duplicate``
     (seq equal to the last accepted), ``dropped_out_of_order`` (seq lower), else
     ``received``. ``stale_edges`` / ``recovered_edges`` count edge transitions seen by
-    :meth:`fresh`, ``wait_timeouts`` the waits for a stamp that timed out.
+    :meth:`fresh`, ``wait_timeouts`` the waits for a stamp that timed out, ``wait_skipped_gone`` the
+    neighbours a real-time wait did not wait for because their liveliness token had gone (:meth:`pending`).
     A publisher that restarts must continue its seq (use the control step index).
 
     Event-driven use (no blocking): after :meth:`open`, the owner of the inbox calls
@@ -452,6 +454,7 @@ class NeighbourBus:
         self._history: dict[int, collections.deque] = {j: collections.deque(maxlen=_HISTORY) for j in self.neighbours}
         self._edge_fresh: dict[int, bool | None] = dict.fromkeys(self.neighbours)
         self._alive: set[int] = set()
+        self._gone: set[int] = set()  # neighbours whose token was visible and went away (not back yet)
         self.alive_changes: list[tuple[int, bool, float]] = []
         """Liveliness transitions (neighbour, visible, ``time.monotonic()``) not yet taken by the consumer
         (:meth:`take_alive_changes`); only changes are queued, so it stays as short as the changes."""
@@ -586,8 +589,10 @@ class NeighbourBus:
             return
         if put:
             self._alive.add(j)
+            self._gone.discard(j)
         else:
             self._alive.discard(j)
+            self._gone.add(j)
         self.alive_changes.append((j, put, time.monotonic()))
         del self.alive_changes[:-len(self.neighbours) * 4]  # a consumer that never takes them keeps the latest only
         self._touch()
@@ -654,28 +659,55 @@ class NeighbourBus:
         """Start of a wait for stamp ``time_boot_ms``: the neighbours still to be heard from.
 
         A neighbour counts as arrived once a message with a stamp ≥ ``time_boot_ms`` was
-        accepted (delivery is in order). With ``skip_stale``, neighbours already stale at
-        ``time_boot_ms`` (sim clock; heard from before but older than the staleness bound)
-        are not waited for. Returns id → least stamp that answers (for :meth:`still_pending`).
+        accepted (delivery is in order). With ``skip_stale``, neighbours already stale
+        (heard from before but older than the staleness bound: by stamp on the sim clock, by
+        receipt on the wall clock) are not waited for. On the wall clock (real time) a neighbour
+        whose liveliness token was visible and has gone (its agent ended, disarmed and left, or
+        crashed; or the Zenoh path to it broke) is not waited for either, whatever ``skip_stale``:
+        nothing from it is coming, and waiting the whole bound every sample would make this
+        agent late at every step (counted: ``wait_skipped_gone``, one per neighbour and sample).
+        The sim clock (lockstep) keeps waiting: there a restarted neighbour answers the same
+        stamp, and what a run does must not depend on when a token's loss arrives.
+        Returns id → least stamp that answers (for :meth:`still_pending`).
         """
         if self._queue:  # the sample's queries: nothing queued in the usual case
             self._sync()
         out: dict[int, int] = {}
-        stale_skip = skip_stale and self.clock == "sim"
+        sim = self.clock == "sim"
+        gone = self._gone if not sim else ()
+        now_wall = None
         for j, hist in self._history.items():
+            if j in gone:
+                self._counters["wait_skipped_gone"] += 1
+                continue
             if hist:
-                last = hist[-1].time_boot_ms
-                if last >= time_boot_ms or (stale_skip and time_boot_ms - last > self._staleness_ms):
+                last = hist[-1]
+                if last.time_boot_ms >= time_boot_ms:
                     continue
+                if skip_stale:
+                    if sim:
+                        if time_boot_ms - last.time_boot_ms > self._staleness_ms:
+                            continue
+                    else:
+                        if now_wall is None:
+                            now_wall = time.monotonic()
+                        if now_wall - last.receive_wall_time > self.staleness_s:
+                            continue
             out[j] = time_boot_ms
         return out
 
     def still_pending(self, pending: dict[int, int], time_boot_ms: int) -> dict[int, int]:
-        """The part of a :meth:`pending` result that has not arrived yet."""
+        """The part of a :meth:`pending` result that has not arrived yet (on the wall clock: nor gone meanwhile,
+        see :meth:`pending`)."""
         if self._queue:  # the sample's queries: nothing queued in the usual case
             self._sync()
         hist = self._history
-        return {j: s for j, s in pending.items() if not (hist[j] and hist[j][-1].time_boot_ms >= s)}
+        left = {j: s for j, s in pending.items() if not (hist[j] and hist[j][-1].time_boot_ms >= s)}
+        if left and self._gone and self.clock != "sim":
+            for j in self._gone.intersection(left):
+                del left[j]
+                self._counters["wait_skipped_gone"] += 1
+        return left
 
     def count_wait_timeout(self) -> None:
         """Count one wait for a stamp that ended at its deadline (counter ``wait_timeouts``)."""

@@ -300,3 +300,61 @@ def test_buses_sharing_one_session_each_receive_their_own_neighbours_only():
             b.close()
         session.close()
         inbox.close()
+
+
+def _until(bus: NeighbourBus, what, timeout_s: float) -> None:
+    """Drain ``bus``'s inbox until ``what()`` holds (failure guard ``timeout_s``)."""
+    deadline = time.monotonic() + timeout_s
+    while not what():
+        assert time.monotonic() < deadline, f"gave up after {timeout_s:g} s; missing {bus.missing()}"
+        bus.inbox.wait(0.05)
+
+
+@pytest.mark.parametrize("clock", ["wall", "sim"])
+def test_a_wait_does_not_wait_for_a_neighbour_whose_liveliness_token_is_gone_in_real_time(clock):
+    """Path 0 - 1 - 2, three sessions on loopback: agent 2 ends (its bus closes, its token goes). Real time
+    (bus clock 'wall'): agent 1 no longer waits for it, neither in a wait under way nor in the next ones,
+    and counts it; its token back, 2 is waited for again. Lockstep (clock 'sim') keeps waiting for it."""
+    base = free_port_block(3, tcp=True)
+    b0 = NeighbourBus("gone", 0, [1], range(3), staleness_s=0.5,
+                      config=session_config(listen=[_ep(base)], connect=[]))
+    b1 = NeighbourBus("gone", 1, [0, 2], range(3), staleness_s=0.5, clock=clock,
+                      config=session_config(listen=[_ep(base + 1)], connect=[_ep(base), _ep(base + 2)]))
+
+    def agent2() -> NeighbourBus:
+        return NeighbourBus("gone", 2, [1], range(3), staleness_s=0.5,
+                            config=session_config(listen=[_ep(base + 2)], connect=[]))
+
+    b2 = agent2()
+    with b0, b1:
+        b2.open()
+        try:
+            assert wait_ready(b1, 20), b1.missing()
+            b0.publish(0, 0, np.zeros(3))
+            b2.publish(0, 0, np.zeros(3))
+            assert set(wait_for(b1, 0, 10.0)) == {0, 2}
+            left = b1.pending(20)
+            assert left == {0: 20, 2: 20}, "both alive: both waited for"
+            b0.publish(1, 20, np.zeros(3))
+            _until(b1, lambda: b1.still_pending(left, 20) != {0: 20, 2: 20}, 10.0)
+            b2.close()  # agent 2 ends in the middle of the wait for stamp 20
+            _until(b1, lambda: b1.missing() == [2], 20.0)
+            if clock == "sim":
+                assert b1.still_pending(left, 20) == {2: 20}, "lockstep waits for the stamp"
+                assert b1.pending(40) == {0: 40, 2: 40}
+                assert b1.counters["wait_skipped_gone"] == 0
+                return
+            assert b1.still_pending(left, 20) == {}, "a wait under way ends when the token goes"
+            assert b1.counters["wait_skipped_gone"] == 1
+            t0 = time.monotonic()
+            b0.publish(2, 40, np.zeros(3))
+            got = wait_for(b1, 40, 10.0)
+            assert time.monotonic() - t0 < 5.0 and got[0].time_boot_ms == 40 and got[2].time_boot_ms == 0
+            c = b1.counters
+            assert (c["wait_skipped_gone"], c["wait_timeouts"]) == (2, 0), c
+            b2 = agent2().open()  # agent 2 back (a restarted agent): waited for again
+            _until(b1, b1.ready, 20.0)
+            assert b1.pending(60, skip_stale=False) == {0: 60, 2: 60}  # (its last message is stale by now)
+            assert b1.counters["wait_skipped_gone"] == 2
+        finally:
+            b2.close()

@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import platform
 import re
@@ -46,15 +47,17 @@ import subprocess
 import sys
 import threading
 import time
+import tomllib
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from loadshare.agents.control import design_loop_gain
 from loadshare.bridge.errors import UserError
 from loadshare.bridge.events import EventReader, read_events
-from loadshare.bridge.scenario import load_scenario
+from loadshare.bridge.scenario import Scenario, load_scenario, parse_scenario
 from loadshare.plant.stats import percentiles
 from loadshare.tools import micro
 from loadshare.tools.procs import Overrides, RunOptions, events_path, role_of, run_command
@@ -65,11 +68,13 @@ from loadshare.tools.stalls import TIMER_PERIOD_S, lateness_summary, lateness_te
 __all__ = [
     "add_arguments", "run", "parse_proc_stat", "parse_proc_status", "neighbour_latencies_ms",
     "largest_holding", "markdown_table", "scenario_text_with_rate", "plan_rows", "layout_label", "micro_part",
+    "scaled_to_n", "row_scenario_text", "scenario_lines",
     "lateness_summary", "timer_lateness_ms", "verdicts", "TARGETS",
 ]
 
-HOSTED, PER_AGENT = "hosted", "per-agent"
-"""Agent layouts of a row: ``loadshare run``'s own host count, or ``--agent-hosts n``."""
+HOSTED, PER_AGENT, HOSTS = "hosted", "per-agent", "hosts="
+"""Agent layouts of a row: ``loadshare run``'s own host count, ``--agent-hosts n``, or ``hosts=K`` (the bench's
+``--agent-hosts K``: a layout to compare, never read by the verdicts)."""
 
 FULL = {"lockstep_n": [3, 8, 16, 32, 64, 128], "lockstep_s": 10.0, "realtime_n": [3, 8, 16, 32, 64],
         "rates_hz": [50.0, 100.0], "window_s": 60.0, "udp_pings": 5000,
@@ -108,6 +113,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="extra argument for every agent of the real-time runs (e.g. --agent-arg=--realtime-wait=0)")
     p.add_argument("--pin-cpus", action="store_true",
                    help="every run with loadshare run --pin-cpus (plant and agent hosts on separate cores; rows say 'pinned')")
+    p.add_argument("--agent-hosts", type=int, action="append", default=None, metavar="K",
+                   help="real-time rows with loadshare run --agent-hosts K instead of the layout's own (repeatable: "
+                        "each row once per K, alternating; rows say 'hosts=K' and no verdict reads them)")
+    p.add_argument("--repeat", type=int, default=1, metavar="R",
+                   help="run the real-time rows R times (each repeat runs every row and layout once: A/B alternate)")
+    p.add_argument("--unscaled", action="store_true",
+                   help="real-time rows fly the scenario with n AMs as it is (Scenario.with_n) instead of scaled to n "
+                        "the paper's way (tools/bench.py scaled_to_n: the same attitude loop and payload size)")
     p.add_argument("--skip", action="append", default=[], choices=("floor", "lockstep", "realtime", "micro"),
                    help="leave a part out (repeatable)")
     p.add_argument("--layout", choices=("key", HOSTED, PER_AGENT, "both"), default=None,
@@ -202,6 +215,55 @@ def scenario_text_with_rate(text: str, rate_hz: float) -> str:
     return with_keys(text, "control", {"rate_hz": repr(float(rate_hz))})
 
 
+def scaled_to_n(sc: Scenario, n: int) -> dict[str, float]:
+    """The paper's design of ``sc`` carried to n AMs: the keys a real-time row at n changes, key → value.
+
+    ``Scenario.with_n`` keeps every number of the file, so the paper-nominal swarm scaled to n = 64 is
+    another system: F = m g / n falls with n, the rate loop's gain a = F²/j (``design_loop_gain``) with
+    it (n = 64: 64× below n = 8), the payload falls over and the AMs hit the ground (in the in-process
+    reference too; docs/benchmarks.md, "Issue 22, fifth session"). Two keys keep the design:
+
+    * ``control.kp``, ``control.kd`` × a(n₀) / a(n): the same a k_p and a k_d, so the same closed attitude
+      loop as the file's n₀ (eqs. 6, 7; the paper's own rule in Sec. IV-B, where the leader's gains are
+      multiplied by n "to obtain the same closed loop attitude system response"). Only for the paper's law
+      with a payload (the limit-aware law with τ > 0 matches its gains to a itself).
+    * ``formation.z_ref_m`` × sin(π/n) / sin(π/n₀): the polygon keeps its circumradius, i.e. the same
+      payload carried by more AMs (the file's side at n = 64 would make an 80 m wide formation whose
+      far AMs touch the ground at a 0.25 rad tilt).
+
+    Empty when n is the file's n (the row flies the file as it is).
+    """
+    n0 = sc.n
+    if n == n0:
+        return {}
+    out = {"formation.z_ref_m": sc.formation.z_ref_m * math.sin(math.pi / n) / math.sin(math.pi / n0)}
+    matched = sc.control.law == "limit_aware" and sc.control.response_time_s > 0
+    if sc.payload.present and not matched:
+        gain = design_loop_gain(sc) / design_loop_gain(sc.with_n(n))
+        out["control.kp"] = sc.control.kp * gain
+        out["control.kd"] = sc.control.kd * gain
+    return out
+
+
+def row_scenario_text(text: str, rate_hz: float, n: int, scale: bool = True) -> tuple[str, dict[str, float]]:
+    """The scenario TOML of a real-time row: ``text`` at ``rate_hz`` with n AMs, scaled to n by
+    :func:`scaled_to_n` (unless ``scale`` is False: ``Scenario.with_n`` at run time, as before); also the
+    keys changed (for the row's record)."""
+    out = scenario_text_with_rate(text, rate_hz)
+    if not scale:
+        return out, {}
+    keys = scaled_to_n(parse_scenario(tomllib.loads(out)), n)
+    tables: dict[str, dict[str, str]] = {}
+    for key, value in keys.items():
+        table, name = key.split(".")
+        tables.setdefault(table, {})[name] = repr(float(value))
+    if keys:
+        tables.setdefault("formation", {})["n"] = str(int(n))
+    for table, values in tables.items():
+        out = with_keys(out, table, values)
+    return out, keys
+
+
 def _fmt(v: Any, nd: int = 2) -> str:
     if v is None:
         return "–"
@@ -236,6 +298,12 @@ def explained_misses(row: dict, stalls: dict | None, timer_s: float | None) -> i
     over = sum(1 for x in stalls.get("stalls_ms", []) if x > slack)
     window = row.get("deadline_window_s") or row.get("window_s") or 0.0
     return int(np.ceil(over * window / timer_s)) * row["n"]
+
+
+def _flown(row: dict) -> str:
+    """``; scaled to n: control.kp = 640, …`` for a row whose scenario was scaled to its n (else empty)."""
+    keys = row.get("scaled_keys")
+    return "; scenario scaled to n: " + ", ".join(f"{k} = {v:.4g}" for k, v in keys.items()) if keys else ""
 
 
 def verdicts(bench: dict) -> list[dict[str, Any]]:
@@ -275,7 +343,8 @@ def verdicts(bench: dict) -> list[dict[str, Any]]:
                     "how": (f"{missed} missed of {r.get('deadlines') or '–'} deadlines in {_fmt(r.get('deadline_window_s'), 1)} s, "
                             f"≤ {expl} explained by the probe's "
                             f"stalls > slack; ours {ours}; window {_fmt(window, 0)} s (the target: 60 s)"
-                            + ("" if looped else "; the loop ran < 80 % of the window"))})
+                            + ("" if looped else "; the loop ran < 80 % of the window")
+                            + _flown(r))})
         if n == 8:
             p99, half = r.get("latency_p99_ms"), TARGETS["p99_share_of_period"] * 1e3 / rate
             out.append({"rule": f"real time n = 8 at {rate:g} Hz: p99 latency < half the period ({half:g} ms)",
@@ -290,6 +359,20 @@ def verdicts(bench: dict) -> list[dict[str, Any]]:
                 "how": "" if flat is None else f"n = {big}: {per[big]:.3f} ÷ n = 8: {per[8]:.3f} ms"
                        + ("" if big == 128 else " (the target: n = 128)")})
     return out
+
+
+def scenario_lines(bench: dict) -> list[str]:
+    """What the real-time rows flew: per (rate, n) the row's scenario file and the keys scaled to n."""
+    seen: dict[tuple, str] = {}
+    for r in bench.get("realtime", []):
+        key = (r["rate_hz"], r["n"])
+        if key in seen or "scenario_file" not in r:
+            continue
+        keys = r.get("scaled_keys") or {}
+        how = (", scaled to n the paper's way (the same attitude loop and payload size, tools/bench.py scaled_to_n): "
+               + ", ".join(f"{k} = {v:.4g}" for k, v in keys.items())) if keys else " as it is"
+        seen[key] = f"Real time n = {r['n']} at {r['rate_hz']:g} Hz flies {bench.get('scenario', '?')}{how} ({r['scenario_file']})."
+    return [*seen.values(), ""] if seen else []
 
 
 def markdown_table(bench: dict) -> str:
@@ -335,6 +418,7 @@ def markdown_table(bench: dict) -> str:
                 f"{_fmt(r.get('agent_cpu_pct_max'), 0)} / {_fmt(r.get('agent_rss_mb_mean'), 0)} | {_fmt(r.get('startup_s'), 1)} | "
                 f"{_fmt(r.get('total_rss_mb'), 0)} | {_fmt(r.get('other_cpu_pct'), 0)} | {_fmt(r.get('holds'))} |")
         lines.append("")
+        lines += scenario_lines(bench)
         for key, what in (("largest_realtime_n", ""), ("largest_realtime_n_per_agent", ", one process per agent")):
             for rate, n in sorted(bench.get(key, {}).items()):
                 lines.append(f"Largest n holding real time at {rate} Hz{what}: {_fmt(n)}.")
@@ -557,15 +641,17 @@ def reference_floor(scenario: str, n: int, duration_s: float) -> dict[str, float
 
 
 def _swarm(scenario: str, out: Path, n: int, duration_s: float, lockstep: bool, layout: str, log,
-           agent_args: list[str] = (), run_args: list[str] = ()) -> dict[str, Any]:
-    """One ``loadshare run`` in a subprocess, sampled from /proc; its records and usage."""
+           agent_args: list[str] = (), run_args: list[str] = (), agent_hosts: int | None = None) -> dict[str, Any]:
+    """One ``loadshare run`` in a subprocess, sampled from /proc; its records and usage (``agent_hosts``:
+    ``--agent-hosts`` of the run, None: the layout's)."""
     out.mkdir(parents=True, exist_ok=True)
     argv = run_command(RunOptions(
         scenario, out, "lockstep" if lockstep else "realtime", Overrides(n=n, duration_s=duration_s), quiet=True,
-        reference=False, agent_hosts=n if layout == PER_AGENT else None, startup_timeout_s=400,
+        reference=False, agent_hosts=agent_hosts or (n if layout == PER_AGENT else None), startup_timeout_s=400,
         agent_args=(f"--stats-dir={out}", *agent_args), extra=tuple(run_args)))
     log(f"  {'lockstep' if lockstep else 'realtime'} n={n} {layout} {duration_s:g} s -> {out}")
     window = _SteppingWindow(events_path(out, "plant"))
+    load_start = _loadavg()
     t0, t0_unix = time.monotonic(), time.time()
     with open(out / "run.log", "w") as rlog:
         proc = subprocess.Popen(argv, stdout=rlog, stderr=subprocess.STDOUT)
@@ -578,6 +664,7 @@ def _swarm(scenario: str, out: Path, n: int, duration_s: float, lockstep: bool, 
     window()
     window.reader.close()
     res: dict[str, Any] = {"exit_code": code, "wall_total_s": time.monotonic() - t0, "usage": sampler.usage(),
+                           "loadavg": [load_start, _loadavg()],
                            "total_rss_mb": sampler.total_rss_kb / 1024.0 if sampler.total_rss_kb else None,
                            "startup_s": window.gate_unix - t0_unix if window.gate_unix is not None else None}
     for name in ("plant_stats", "summary"):
@@ -646,6 +733,13 @@ def _lockstep_row(n: int, layout: str, res: dict, floor: dict | None) -> dict[st
     return row
 
 
+def _steady_probe(summary: dict) -> dict[str, Any] | None:
+    """p99 / max [ms] and the wake-ups later than 2 / 5 / 10 ms of the run's own stall probe (beside the swarm)
+    in its steady window (``summary.json`` ``stall_probe``), None without one."""
+    st = (summary.get("stall_probe") or {}).get("steady")
+    return None if not st else {k: st.get(k) for k in ("p99", "max", "count", "over_ms")}
+
+
 def _realtime_row(n: int, rate: float, window: float, layout: str, res: dict) -> dict[str, Any]:
     ps = res.get("plant_stats") or {}
     lat = ps.get("latency_ms") or {}
@@ -659,7 +753,8 @@ def _realtime_row(n: int, rate: float, window: float, layout: str, res: dict) ->
         "samples": lat.get("count"), "missed_deadlines": ps.get("missed_deadlines"), "overruns": res.get("overruns"),
         "loop_after_gate_s": ps.get("loop_after_gate_s"), "deadline_window_s": ps.get("deadline_window_s"),
         "deadlines": sum(ps["deadlines_per_vehicle"]) if ps.get("deadlines_per_vehicle") is not None else None,
-        "plant_gc": ps.get("gc"),
+        "plant_gc": ps.get("gc"), "loadavg": res.get("loadavg"),
+        "run_stall_probe": _steady_probe(res.get("summary") or {}),
         "neighbour_latency_p50_ms": nb["p50"], "neighbour_latency_p99_ms": nb["p99"],
         "neighbour_latency_max_ms": nb["max"],
         "plant_cpu_pct": plant.get("cpu_pct"), "plant_rss_mb": plant.get("rss_mb"),
@@ -713,6 +808,10 @@ def run(args: argparse.Namespace) -> int:
         if not all(0 < r < float("inf") for r in args.rate):
             raise UserError("--rate must be > 0 Hz")
         cfg["rates_hz"] = sorted(set(args.rate))
+    if args.agent_hosts and any(k < 1 for k in args.agent_hosts):
+        raise UserError("--agent-hosts must be >= 1")
+    if args.repeat < 1:
+        raise UserError(f"--repeat {args.repeat} must be >= 1")
     if args.window is not None:
         if not args.window > 0:
             raise UserError(f"--window {args.window} must be > 0")
@@ -759,17 +858,26 @@ def run(args: argparse.Namespace) -> int:
     if "realtime" not in args.skip:
         log("real time")
         bench["realtime"] = []
-        scenarios: dict[float, Path] = {}
-        for rate, n, layout in rows["realtime"]:
-            if rate not in scenarios:
-                scenarios[rate] = out / f"scenario-{rate:g}hz.toml"
-                scenarios[rate].write_text(scenario_text_with_rate(src, rate))
-                if load_scenario(scenarios[rate]).control.rate_hz != rate:
-                    raise UserError(f"could not set control.rate_hz = {rate:g} in {args.scenario}")
-            res = _swarm(str(scenarios[rate]), out / f"realtime-{rate:g}hz-n{n}-{layout}", n, cfg["window_s"], False,
-                         layout, log, args.agent_arg, run_args)
-            bench["realtime"].append(_realtime_row(n, rate, cfg["window_s"], layout, res))
-            _save(out, bench)
+        scenarios: dict[tuple[float, int], tuple[Path, dict]] = {}
+        for repeat in range(args.repeat):
+            for rate, n, layout in rows["realtime"]:
+                if (rate, n) not in scenarios:
+                    path = out / f"scenario-{rate:g}hz-n{n}.toml"
+                    text, keys = row_scenario_text(src, rate, n, scale=not args.unscaled)
+                    path.write_text(text)
+                    if load_scenario(path).control.rate_hz != rate:
+                        raise UserError(f"could not set control.rate_hz = {rate:g} in {args.scenario}")
+                    scenarios[rate, n] = path, keys
+                path, keys = scenarios[rate, n]
+                for hosts in args.agent_hosts or [None]:
+                    lay = layout if hosts is None else f"{HOSTS}{hosts}"
+                    run_dir = out / (f"realtime-{rate:g}hz-n{n}-{lay}" + (f"-{repeat + 1}" if args.repeat > 1 else ""))
+                    res = _swarm(str(path), run_dir, n, cfg["window_s"], False, lay, log, args.agent_arg, run_args,
+                                 agent_hosts=hosts)
+                    row = _realtime_row(n, rate, cfg["window_s"], lay, res)
+                    row.update(scenario_file=str(path), scaled_keys=keys, repeat=repeat + 1)
+                    bench["realtime"].append(row)
+                    _save(out, bench)
         rates = sorted({r for r, _, _ in rows["realtime"]})
         bench["largest_realtime_n"] = {f"{r:g}": largest_holding(bench["realtime"], r, HOSTED) for r in rates}
         if any(lay == PER_AGENT for _, _, lay in rows["realtime"]):
