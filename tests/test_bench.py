@@ -1,5 +1,6 @@
 """Unit tests of the benchmark's own pure functions (no benchmark is run here)."""
 
+import dataclasses
 import subprocess
 import sys
 from pathlib import Path
@@ -7,6 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from loadshare.agents.control import design_loop_gain
+from loadshare.bridge.formation import Formation
+from loadshare.bridge.frames import quat_rotmat
 from loadshare.bridge.scenario import load_scenario
 from loadshare.plant.stats import LogHistogram, LoopStats, percentiles
 from loadshare.tools.bench import (
@@ -23,10 +27,12 @@ from loadshare.tools.bench import (
     parse_proc_stat,
     parse_proc_status,
     plan_rows,
+    row_scenario_text,
     scenario_text_with_rate,
     timer_lateness_ms,
     verdicts,
 )
+from loadshare.tools.reference import run_reference
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -124,6 +130,14 @@ def test_verdicts_and_quick_or_n_are_refused_with_one_line(tmp_path):
         assert len(lines) == 1 and "--verdicts" in lines[0], r.stderr
 
 
+def test_bad_agent_hosts_or_repeat_is_refused_with_one_line(tmp_path):
+    for extra, word in ((["--agent-hosts", "0"], "--agent-hosts"), (["--repeat", "0"], "--repeat")):
+        r = subprocess.run([sys.executable, "-m", "loadshare.tools.cli", "bench", *extra, "--out", str(tmp_path / "b")],
+                           capture_output=True, text=True, timeout=60)
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+        assert r.returncode != 0 and len(lines) == 1 and word in lines[0], r.stderr
+
+
 def test_rate_and_n_select_one_real_time_row(tmp_path):
     """``--n 64 --rate 50 --layout hosted``: exactly the verdicts' n = 64 row (what --verdicts runs for it)."""
     cfg = dict(FULL, lockstep_n=[64], realtime_n=[64], rates_hz=[50.0])
@@ -153,6 +167,52 @@ def test_rate_override_keeps_the_scenario_valid(tmp_path):
     assert sc.control.rate_hz == 50.0
     assert sc.control.kp == load_scenario(ROOT / "scenarios" / "paper-nominal.toml").control.kp
     assert "rate_hz = 50.0" in scenario_text_with_rate("[scenario]\nname = 'x'\n", 50.0)
+
+
+def _row_scenario(tmp_path, n: int, rate: float, scale: bool = True):
+    src = (ROOT / "scenarios" / "paper-nominal.toml").read_text()
+    text, keys = row_scenario_text(src, rate, n, scale=scale)
+    p = tmp_path / f"row-{n}-{rate:g}-{scale}.toml"
+    p.write_text(text)
+    return load_scenario(p).with_n(n), keys, text
+
+
+def test_a_real_time_row_scaled_to_n_keeps_the_attitude_loop_and_the_payload_size(tmp_path):
+    """n = 64: a k_p and a k_d (a = F²/j, F = m g / n) and the polygon's circumradius as at the file's n = 8;
+    every other number of the file as it is; n = 8 and --unscaled: the file with the row's rate only."""
+    base = load_scenario(ROOT / "scenarios" / "paper-nominal.toml")
+    sc, keys, _ = _row_scenario(tmp_path, 64, 50.0)
+    assert sc.n == 64 and sc.control.rate_hz == 50.0
+    assert set(keys) == {"control.kp", "control.kd", "formation.z_ref_m"}
+    assert design_loop_gain(sc) * sc.control.kp == pytest.approx(design_loop_gain(base) * base.control.kp, rel=1e-12)
+    assert design_loop_gain(sc) * sc.control.kd == pytest.approx(design_loop_gain(base) * base.control.kd, rel=1e-12)
+    radius = [np.linalg.norm(Formation.from_scenario(s).reference_positions()[0] - s.formation.com_estimate_m)
+              for s in (sc, base)]
+    assert radius[0] == pytest.approx(radius[1], rel=1e-12)
+    assert (sc.payload, sc.control.kq, sc.control.k_form, sc.formation.com_estimate_m, sc.seed) == \
+           (base.payload, base.control.kq, base.control.k_form, base.formation.com_estimate_m, base.seed)
+    src = (ROOT / "scenarios" / "paper-nominal.toml").read_text()
+    for n, scale in ((8, True), (64, False)):
+        _, keys, text = _row_scenario(tmp_path, n, 50.0, scale)
+        assert keys == {} and text == scenario_text_with_rate(src, 50.0)
+
+
+def test_the_n64_row_scaled_to_n_flies_where_the_file_at_n64_falls_over(tmp_path):
+    """In-process reference, 20 s at 50 Hz: scaled, the payload settles as at n = 8 and every AM stays
+    above 9 m; the file's numbers at n = 64 (what the row flew before) tilt the payload over and put AMs
+    below the ground (the plant's AMs land and their agents leave)."""
+
+    def flight(sc):
+        tr = run_reference(dataclasses.replace(sc, duration_s=20.0))
+        err = 2.0 * np.arccos(np.clip(np.abs(tr.q @ np.asarray(sc.control.q_d)), 0.0, 1.0))
+        up = np.stack([quat_rotmat(q)[2] for q in tr.q])  # world z (up) of body x, y, z per sample
+        heights = -sc.payload.position_ned_m[2] + np.einsum("tj,tnj->tn", up, tr.r)
+        return float(err.max()), float(err[-1]), float(heights.min())
+
+    peak, end, low = flight(_row_scenario(tmp_path, 64, 50.0)[0])
+    assert peak < 0.1 and end < 1e-4 and low > 9.0, (peak, end, low)
+    peak, end, low = flight(_row_scenario(tmp_path, 64, 50.0, scale=False)[0])
+    assert peak > 1.0 and low < 0.0, (peak, end, low)
 
 
 def test_loop_stats_latency_and_missed_deadline():
