@@ -10,7 +10,8 @@ One invocation measures, on the machine it runs on:
 2. **lockstep** — ``loadshare run --lockstep`` for every n: sim/wall ratio of the stepping
    phase (the plant's ``plant_stats.json``; the run's own ``realtime_factor`` includes the
    stop) and its ratio to the in-process floor of the same n, CPU per control step;
-3. **realtime** — ``loadshare run --realtime`` at each control rate for every n: the plant's
+3. **realtime** — ``loadshare run --realtime`` at each control rate for every n (the scenario scaled
+   to that n the paper's way, :func:`scaled_to_n`, so that the row measures a swarm that flies): the plant's
    telemetry-to-setpoint latency (p50/p99/max) and missed deadlines, the Zenoh neighbour
    message latency (agents' ``--stats-dir`` records: publish → subscriber receipt), CPU and
    RSS of the plant and the agents (``/proc/<pid>/stat`` and ``status`` while running);
@@ -101,7 +102,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="only the rows the issue-22 rules read, hosted layout, about 6 minutes: lockstep n = 8, 32, 128 "
                         "(10 s), real time n = 8 at 100 Hz and n = 64 at 50 Hz (60 s windows)")
     p.add_argument("--out", type=Path, default=None, help="output directory (default runs/bench-<timestamp>)")
-    p.add_argument("--scenario", default="scenarios/paper-nominal.toml", help="scenario (default paper-nominal)")
+    p.add_argument("--scenario", default="scenarios/paper-nominal.toml",
+                   help="scenario (default paper-nominal); a real-time row at another n than the file's flies it scaled to "
+                        "that n (the same attitude loop and payload size: tools/bench.py scaled_to_n; --unscaled: as it is)")
     p.add_argument("--n", type=int, action="append", default=None, metavar="N",
                    help="swarm size to measure (repeatable; default lockstep 3 8 16 32 64 128, real time 3 8 16 32 64; --quick 8)")
     p.add_argument("--rate", type=float, action="append", default=None, metavar="HZ",

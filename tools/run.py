@@ -135,7 +135,10 @@ def default_agent_hosts(n: int, cpus: int | None, realtime: bool = False, pinned
     Real time: one per core. The plant sleeps most of each period and the hosts serve their
     agents side by side (2-core machine, 30 s runs, n = 8 at 100 Hz: median latency 2.7 → 1.75
     ms, p99 4.9 → 3.4 ms, misses 3–19 → 0–1; n = 64 at 50 Hz: misses 3 937 → 528; three hosts
-    are worse again; docs/benchmarks.md).
+    are worse again; docs/benchmarks.md). Beside other work (fifth session, other processes 120–175 % of
+    the two cores, 60 s, three A/B pairs each) one host did better at n = 8 (40–1 562 misses against
+    929–9 056, pinned or not) and worse at n = 64 unpinned in two pairs of three; no layout removed the
+    contention at n = 64, so the default stays (docs/benchmarks.md, "Issue 22, fifth session").
     """
     per_core = (cpus or 1) if realtime and not pinned else (cpus or 1) - 1
     return max(1, min(n, per_core))
