@@ -113,6 +113,9 @@ class VehicleTrack:
     lon_deg: float | None = None
     relative_alt_m: float | None = None
     position_wall: float = 0.0
+    truth_lat_deg: float | None = None
+    """The simulator's ground truth (PX4 SIH: HIL_STATE_QUATERNION; ArduCopter SITL: SIMSTATE) [deg]."""
+    truth_lon_deg: float | None = None
     modes: list[tuple[float, int]] = field(default_factory=list)
     """(time, custom_mode) at every mode change seen."""
 
@@ -140,9 +143,13 @@ class Watcher:
             self.conns.append(c)
 
     def _request_streams(self, conn, sysid: int) -> None:
-        """GLOBAL_POSITION_INT at 5 Hz on this link (ArduCopter's SERIAL1 streams little by default)."""
-        conn.mav.command_long_send(sysid, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                   mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 1e6 / 5.0, 0, 0, 0, 0, 0)
+        """GLOBAL_POSITION_INT (the estimate) and the simulator's ground truth at 5 Hz on this link
+        (ArduCopter's SERIAL1 streams little by default)."""
+        truth = (mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION if self.autopilot == "px4"
+                 else mavlink.MAVLINK_MSG_ID_SIMSTATE)
+        for msg_id in (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, truth):
+            conn.mav.command_long_send(sysid, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 1e6 / 5.0,
+                                       0, 0, 0, 0, 0)
 
     def poll(self, seconds: float) -> None:
         """Read everything for ``seconds``."""
@@ -184,14 +191,20 @@ class Watcher:
             tr.position_wall = now
             if tr.relative_alt_m > 2.0 and tr.airborne_s is None:
                 tr.airborne_s = now
+        elif kind == "HIL_STATE_QUATERNION":
+            tr.truth_lat_deg, tr.truth_lon_deg = m.lat * 1e-7, m.lon * 1e-7
+        elif kind == "SIMSTATE":
+            tr.truth_lat_deg, tr.truth_lon_deg = m.lat * 1e-7, m.lng * 1e-7
 
-    def pair_distances_m(self) -> list[float] | None:
-        """Horizontal distances [m] of every pair from GLOBAL_POSITION_INT, None until all reported."""
+    def pair_distances_m(self, truth: bool = False) -> list[float] | None:
+        """Horizontal distances [m] of every pair from GLOBAL_POSITION_INT (the autopilots' estimates) or,
+        with ``truth``, from the simulator's ground truth; None until all reported."""
         pts = []
         for tr in self.tracks.values():
-            if tr.lat_deg is None:
+            lat, lon = (tr.truth_lat_deg, tr.truth_lon_deg) if truth else (tr.lat_deg, tr.lon_deg)
+            if lat is None:
                 return None
-            pts.append((tr.lat_deg, tr.lon_deg))
+            pts.append((lat, lon))
         out = []
         for a in range(len(pts)):
             for b in range(a + 1, len(pts)):
@@ -199,6 +212,18 @@ class Watcher:
                 dn = math.radians(lb - la) * 6378137.0
                 de = math.radians(lob - lo) * 6378137.0 * math.cos(math.radians((la + lb) / 2))
                 out.append(math.hypot(dn, de))
+        return out
+
+    def estimate_errors_m(self) -> list[float] | None:
+        """Horizontal distance [m] of every vehicle's estimate (GLOBAL_POSITION_INT) from its ground truth,
+        None until all reported both."""
+        out = []
+        for tr in self.tracks.values():
+            if tr.lat_deg is None or tr.truth_lat_deg is None:
+                return None
+            dn = math.radians(tr.lat_deg - tr.truth_lat_deg) * 6378137.0
+            de = math.radians(tr.lon_deg - tr.truth_lon_deg) * 6378137.0 * math.cos(math.radians(tr.lat_deg))
+            out.append(math.hypot(dn, de))
         return out
 
     def close(self) -> None:

@@ -132,8 +132,11 @@ def _fly_formation(autopilot: str, scenario: Path, tmp_path: Path) -> dict[int, 
         formed_since = None
         formed_s = None
         worst: list[float] | None = None
+        trace: list[list] = []  # [t, estimates' pairs, truth's pairs, estimate errors, agents running] per poll: timeline.json
         try:
-            while time.monotonic() - sw.t0 < WITHIN_S and formed_s is None:
+            # past the formation, the watch goes on while an agent flies (the trace of the whole flight; the
+            # agents are waited for below anyway)
+            while time.monotonic() - sw.t0 < WITHIN_S and (formed_s is None or any(a.poll() is None for a in agents)):
                 watcher.poll(0.5)
                 now = time.monotonic() - sw.t0
                 d = watcher.pair_distances_m()
@@ -141,11 +144,15 @@ def _fly_formation(autopilot: str, scenario: Path, tmp_path: Path) -> dict[int, 
                                for t in watcher.tracks.values())
                 ok = airborne and d is not None and all(abs(x - FORMATION_M) <= TOLERANCE_M for x in d)
                 worst = d
+                if d is not None:
+                    truth, err = watcher.pair_distances_m(truth=True), watcher.estimate_errors_m()
+                    trace.append([round(now, 2), [round(x, 3) for x in d], truth and [round(x, 3) for x in truth],
+                                  err and [round(x, 3) for x in err], sum(a.poll() is None for a in agents)])
                 if ok and formed_since is None:
                     formed_since = now
                 elif not ok:
                     formed_since = None
-                if formed_since is not None and now - formed_since >= HOLD_FOR_S:
+                if formed_s is None and formed_since is not None and now - formed_since >= HOLD_FOR_S:
                     formed_s = formed_since
             codes = []
             for a in agents:
@@ -169,9 +176,11 @@ def _fly_formation(autopilot: str, scenario: Path, tmp_path: Path) -> dict[int, 
                      for s, t in watcher.tracks.items()},
         "last_pair_distances_m": worst,
         "agent_exit_codes": codes,
+        "pair_distance_trace": trace,
     }
     (tmp_path / "timeline.json").write_text(json.dumps(timeline, indent=2))
-    print(json.dumps(timeline, indent=2))
+    print(json.dumps({k: v for k, v in timeline.items() if k != "pair_distance_trace"}, indent=2))
+    print(f"timeline with the pair distances every poll: {tmp_path / 'timeline.json'}")
     logs = "\n".join(f"--- agent{i}\n" + (tmp_path / f"agent{i}.log").read_text()[-2000:] for i in range(N))
     assert formed_s is not None, (
         f"expected all {N} airborne and every pair {FORMATION_M} ± {TOLERANCE_M} m for {HOLD_FOR_S} s within "
