@@ -47,6 +47,7 @@ from loadshare.bridge.frames import quat_from_euler_zyx, rotate, yaw_from_quat
 from loadshare.bridge.mav import MAV_COMP_ID_ONBOARD_COMPUTER, mavlink, mavutil
 from loadshare.bridge.ports import layout
 from loadshare.bridge.scenario import load_scenario
+from loadshare.tools.cpu_report import CpuReport
 from loadshare.tools.procs import CLOCKS, Overrides, PlantOptions, events_path, plant_command
 from loadshare.tools.scenario_text import with_keys
 
@@ -765,3 +766,18 @@ def loadshare_plant(tmp_path: Path) -> Iterator[Callable[..., RunningPlant]]:
                             f"{plant.process.log_tail()}")
     if problems:
         pytest.fail("\n".join(problems), pytrace=False)
+
+
+# ---------------------------------------------------------------------- --cpu-report
+
+
+def pytest_addoption(parser):
+    parser.addoption("--cpu-report", metavar="FILE", type=Path, default=None,
+                     help="write each test's CPU (its worker's and its processes') and process starts to FILE as "
+                          "JSON lines and print the top 30 (loadshare.tools.cpu_report)")
+
+
+def pytest_configure(config):
+    path = config.getoption("--cpu-report", None)
+    if path is not None:
+        config.pluginmanager.register(CpuReport(path.resolve(), config), "loadshare-cpu-report")

@@ -1,0 +1,182 @@
+"""``pytest --cpu-report FILE``: the CPU each test costs, its own and its processes', and how many processes it starts.
+
+Per test (setup, call and teardown together, so a module fixture's run is charged to the test that builds it),
+one JSON line is appended to FILE (under a file lock: every xdist worker writes to the same file):
+
+``cpu_s``
+    CPU (user + sys) of the worker process (every thread: in-process runs, probes, Zenoh) plus that of its
+    children that were waited for (``resource.getrusage(RUSAGE_CHILDREN)`` delta: ``loadshare run`` waits for
+    its plant and agents, so grandchildren count too).
+``self_s``, ``children_s``
+    The two parts.
+``wall_s``
+    Wall time of the test.
+``starts``
+    Processes of the worker's tree first seen during the test, by their command (``loadshare run``,
+    ``loadshare plant``, ``loadshare agent-host`` …): /proc is sampled every :data:`SAMPLE_S`, so a process that
+    lived shorter than that may be missed.
+
+At the end the controlling process prints the top :data:`TOP` tests by CPU and the totals.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import resource
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+SAMPLE_S = 0.1
+"""Period of the /proc sampler [s, wall]."""
+TOP = 30
+"""Tests listed in the terminal summary."""
+
+
+def _cpu(who: int) -> float:
+    r = resource.getrusage(who)
+    return r.ru_utime + r.ru_stime
+
+
+def _command(pid: int) -> str | None:
+    """A short name of a process: ``loadshare <sub-command>``, or the executable's name."""
+    try:
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return None
+    words = [a.decode(errors="replace") for a in argv if a]
+    if not words:
+        return None
+    for i, w in enumerate(words):
+        if w.endswith("/loadshare") or w == "loadshare" or w.startswith("loadshare.tools"):
+            rest = [x for x in words[i + 1:] if not x.startswith("-")]
+            return "loadshare " + rest[0] if rest else "loadshare"
+    if len(words) > 2 and words[1] == "-m":
+        return f"python -m {words[2]}"
+    if len(words) > 1 and words[0].endswith(("python", "python3")) or "/python3" in words[0]:
+        return "python " + Path(words[1]).name if len(words) > 1 else "python"
+    return Path(words[0]).name
+
+
+class _Sampler:
+    """A thread that notes every descendant of this process it sees, with the command it runs."""
+
+    def __init__(self) -> None:
+        self.root = os.getpid()
+        self.known: set[tuple[int, str]] = set()  # (pid, start time) of every process seen
+        self.new: list[str] = []  # commands of those first seen since the last take()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="cpu-report-sampler", daemon=True)
+        self._thread.start()
+
+    def _scan(self) -> None:
+        parents: dict[int, int] = {}
+        starts: dict[int, str] = {}
+        for entry in os.scandir("/proc"):
+            if not entry.name.isdigit():
+                continue
+            try:
+                stat = Path(f"/proc/{entry.name}/stat").read_text()
+            except OSError:
+                continue
+            fields = stat[stat.rfind(")") + 2:].split()
+            pid = int(entry.name)
+            parents[pid] = int(fields[1])
+            starts[pid] = fields[19]
+        for pid, ppid in parents.items():
+            chain, p = 0, ppid
+            while p not in (self.root, 0, 1) and p in parents and chain < 32:
+                p, chain = parents[p], chain + 1
+            key = (pid, starts[pid])
+            if p == self.root and key not in self.known:
+                self.known.add(key)
+                self.new.append(_command(pid) or "?")
+
+    def _loop(self) -> None:
+        while not self._stop.wait(SAMPLE_S):
+            with self._lock:
+                self._scan()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+
+    def take(self) -> Counter:
+        """The processes seen since the last call, counted by command."""
+        with self._lock:
+            self._scan()
+            got, self.new = Counter(self.new), []
+        return got
+
+
+class CpuReport:
+    """The pytest plugin object (registered by loadshare.tools.pytest_plugin when ``--cpu-report FILE`` is given).
+
+    The controlling process (or a run without xdist) empties FILE; every process that runs tests appends to it.
+    """
+
+    def __init__(self, path: Path, config):
+        self.path = path
+        self.controller = not hasattr(config, "workerinput")
+        self.sampler: _Sampler | None = None
+        self.worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+        if self.controller:
+            path.write_text("")
+
+    def _append(self, record: dict) -> None:
+        with open(self.path, "a") as f:
+            fcntl.flock(f, fcntl.LOCK_EX)
+            f.write(json.dumps(record) + "\n")
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_protocol(self, item, nextitem):
+        if self.sampler is None:
+            self.sampler = _Sampler()
+            self.sampler.take()  # the processes alive before the first test are not its starts
+        wall, own, kids = time.monotonic(), _cpu(resource.RUSAGE_SELF), _cpu(resource.RUSAGE_CHILDREN)
+        yield
+        own_s = _cpu(resource.RUSAGE_SELF) - own
+        kids_s = _cpu(resource.RUSAGE_CHILDREN) - kids
+        self._append({"nodeid": item.nodeid, "worker": self.worker, "cpu_s": round(own_s + kids_s, 3),
+                      "self_s": round(own_s, 3), "children_s": round(kids_s, 3),
+                      "wall_s": round(time.monotonic() - wall, 3), "starts": dict(self.sampler.take())})
+
+    def pytest_unconfigure(self, config):
+        if self.sampler is not None:
+            self.sampler.stop()
+
+    def pytest_terminal_summary(self, terminalreporter):
+        if self.controller:
+            for line in summary(self.path):
+                terminalreporter.write_line(line)
+
+
+def summary(path: Path, top: int = TOP) -> list[str]:
+    """The lines of the terminal summary: the top ``top`` tests by CPU, the totals."""
+    try:
+        rows = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+    except OSError as e:
+        return [f"cpu report: cannot read {path}: {e}"]
+    if not rows:
+        return [f"cpu report: no test recorded in {path}"]
+    rows.sort(key=lambda r: -r["cpu_s"])
+    total = sum(r["cpu_s"] for r in rows)
+    starts = Counter()
+    for r in rows:
+        starts.update(r["starts"])
+    lines = [f"cpu report ({path}): {len(rows)} tests, {total:.1f} s of CPU "
+             f"(workers {sum(r['self_s'] for r in rows):.1f} s, their processes "
+             f"{sum(r['children_s'] for r in rows):.1f} s); processes started: "
+             + ", ".join(f"{k} {v}" for k, v in starts.most_common()),
+             f"{'cpu s':>8} {'self':>7} {'procs':>7} {'wall s':>7}  starts  test"]
+    for r in rows[:top]:
+        n = sum(r["starts"].values())
+        lines.append(f"{r['cpu_s']:8.1f} {r['self_s']:7.1f} {r['children_s']:7.1f} {r['wall_s']:7.1f}  {n:6d}  "
+                     f"{r['nodeid']}")
+    return lines
