@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from plant_helpers import SCENARIOS
+from plant_helpers import SCENARIOS, GroundStartPair, ground_start_pair
 
 LONG_TESTS: dict[str, float] = {
     # node id prefix: wall seconds of each test it names (the longest prefix that matches counts), from
@@ -44,11 +44,16 @@ def _weight(nodeid: str) -> float:
 
 
 def _group(item) -> object:
-    """Tests that must stay on one worker: those reading one module-scoped fixture instance (else the test alone)."""
+    """Tests that must stay on one worker: those reading one module-scoped fixture instance, or one parametrized
+    session-scoped fixture instance (across modules: ``ground_start_runs``); else the test alone."""
     info = getattr(item, "_fixtureinfo", None)
     params = getattr(getattr(item, "callspec", None), "params", {})
-    shared = sorted((name, repr(params.get(name))) for name, defs in (info.name2fixturedefs.items() if info else ())
-                    if defs and defs[-1].scope in ("module", "class", "package"))
+    defs = {name: d[-1].scope for name, d in (info.name2fixturedefs.items() if info else ()) if d}
+    session = sorted((name, repr(params[name])) for name, scope in defs.items() if scope == "session" and name in params)
+    if session:
+        return ("session", tuple(session))
+    shared = sorted((name, repr(params.get(name))) for name, scope in defs.items()
+                    if scope in ("module", "class", "package"))
     return (item.nodeid.split("::")[0], tuple(shared)) if shared else item.nodeid
 
 
@@ -96,3 +101,11 @@ def pytest_collection_modifyitems(config, items):
 def scenario_dir() -> Path:
     """The repository's scenarios/ folder."""
     return SCENARIOS
+
+
+@pytest.fixture(scope="session")
+def ground_start_runs(request, tmp_path_factory) -> GroundStartPair:
+    """The ground-start run pair of the dialect given as the indirect parameter (``parametrize("ground_start_runs",
+    ["px4"], indirect=True)``), flown once per worker and read by both the repeatability and the hash test (the
+    ordering below keeps the tests of one dialect on one worker)."""
+    return ground_start_pair(request.param, tmp_path_factory.mktemp(f"ground-start-{request.param}"))

@@ -7,10 +7,12 @@ private ports, the plant subprocess and free ports come from the public testing 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import select
 import socket
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -29,7 +31,8 @@ from loadshare.tools.pytest_plugin import (
 from loadshare.tools.scenario_text import with_keys
 
 __all__ = ["write_scenario", "PlantProcess", "Client", "Driver", "free_port_block", "isolated_scenario", "SCENARIOS",
-           "EAST", "with_initial_attitude", "fly_leg"]
+           "EAST", "with_initial_attitude", "fly_leg", "CLI", "HASH_DURATION_S", "lockstep_run", "GROUND_START_STEM",
+           "GroundStartPair", "ground_start_pair"]
 
 
 _ML = mavutil.mavlink
@@ -235,6 +238,43 @@ class Driver:
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
+
+
+CLI = [sys.executable, "-m", "loadshare.tools.cli"]
+"""The ``loadshare`` command as the tests start it (this interpreter)."""
+HASH_DURATION_S = 3.0
+"""Simulated seconds of the recorded lockstep runs (tests/data/trajectory_hashes.json) [s]."""
+GROUND_START_STEM = "free-formation"
+"""The scenario of the ground-start repeatability test, whose first run of each pair is also its hash entry's run."""
+
+
+def lockstep_run(scenario: Path, dialect: str, out: Path, duration_s: float = HASH_DURATION_S,
+                 timeout_s: float = 300.0) -> subprocess.CompletedProcess:
+    """``loadshare run SCENARIO --lockstep --duration D --no-reference --quiet --dialect DIALECT --out OUT``, to its end:
+    the run of every trajectory hash entry and of the ground-start repeatability test."""
+    return subprocess.run(CLI + ["run", str(scenario), "--lockstep", "--duration", str(duration_s), "--no-reference",
+                                 "--quiet", "--dialect", dialect, "--out", str(out)],
+                          capture_output=True, text=True, timeout=timeout_s)
+
+
+@dataclasses.dataclass(frozen=True)
+class GroundStartPair:
+    """Two identical seeded lockstep runs of :data:`GROUND_START_STEM` from the ground in one dialect."""
+
+    dialect: str
+    scenario: Path
+    """The private-port copy both runs flew."""
+    outs: tuple[Path, Path]
+    """Their ``--out`` directories (run a, run b)."""
+    runs: tuple[subprocess.CompletedProcess, subprocess.CompletedProcess]
+
+
+def ground_start_pair(dialect: str, tmp: Path) -> GroundStartPair:
+    """Fly the pair (tests/conftest.py holds it as a session fixture: the repeatability test reads both runs, the
+    trajectory hash test run a, so the suite flies each pair once)."""
+    scenario = isolated_scenario(SCENARIOS / f"{GROUND_START_STEM}.toml", tmp)
+    outs = (tmp / "a", tmp / "b")
+    return GroundStartPair(dialect, scenario, outs, tuple(lockstep_run(scenario, dialect, out) for out in outs))
 
 
 EAST = (math.cos(math.pi / 4), 0.0, 0.0, -math.sin(math.pi / 4))

@@ -11,13 +11,9 @@ velocity that had grown on the wall clock).
 
 from __future__ import annotations
 
-import subprocess
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
-from plant_helpers import SCENARIOS, isolated_scenario
+from plant_helpers import HASH_DURATION_S as DURATION_S
 
 from loadshare.bridge.events import read_events
 from loadshare.bridge.records import load_truth
@@ -25,22 +21,14 @@ from loadshare.bridge.scenario import load_scenario
 
 pytestmark = pytest.mark.integration
 
-DURATION_S = 3.0
 
-
-def _run(scenario: Path, dialect: str, out: Path) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "loadshare.tools.cli", "run", str(scenario), "--lockstep", "--duration", str(DURATION_S),
-         "--no-reference", "--quiet", "--dialect", dialect, "--out", str(out)],
-        capture_output=True, text=True, timeout=240)
-
-
-@pytest.mark.parametrize("dialect", ["ardupilot", "px4"])
-def test_free_formation_from_the_ground_is_repeatable_in_lockstep(tmp_path, dialect):
-    scenario = isolated_scenario(SCENARIOS / "free-formation.toml", tmp_path)
-    sc = load_scenario(scenario)
-    runs = [_run(scenario, dialect, tmp_path / tag) for tag in ("a", "b")]
-    a, b = tmp_path / "a" / "truth.csv", tmp_path / "b" / "truth.csv"
+@pytest.mark.parametrize("ground_start_runs", ["ardupilot", "px4"], indirect=True)
+def test_free_formation_from_the_ground_is_repeatable_in_lockstep(ground_start_runs):
+    # the pair (tests/conftest.py, plant_helpers.ground_start_pair) is flown once: run a is also the trajectory hash
+    # test's free-formation run of this dialect
+    dialect, runs = ground_start_runs.dialect, ground_start_runs.runs
+    sc = load_scenario(ground_start_runs.scenario)
+    a, b = (out / "truth.csv" for out in ground_start_runs.outs)
     ta, tb = a.read_bytes(), b.read_bytes()
     tr = load_truth(a)
     if ta != tb:
@@ -57,7 +45,7 @@ def test_free_formation_from_the_ground_is_repeatable_in_lockstep(tmp_path, dial
         assert res.returncode == 0, f"expected loadshare run to exit 0, got {res.returncode}:\n{res.stderr[-3000:]}"
     steps = round(DURATION_S / sc.control_period_s)
     assert len(tr.t) == steps + 1, f"expected {steps + 1} truth rows, got {len(tr.t)}"
-    events = list(read_events(tmp_path / "a" / "plant.events.jsonl"))
+    events = list(read_events(ground_start_runs.outs[0] / "plant.events.jsonl"))
     watchdog = [e for e in events if e["event"] == "watchdog"]
     assert not watchdog, f"expected no vehicle given up by the watchdog before or after the gate, got {watchdog}"
     # the formation moved during the experiment (not a trivial constant file)

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
-from conftest import LONG_TESTS, _shares, _weight, deal
+from conftest import LONG_TESTS, _group, _shares, _weight, deal
 
 
 @dataclass(frozen=True)
@@ -31,7 +31,7 @@ def _item_weight(item: _Item) -> float:
     return WEIGHTS.get(item.nodeid.split("::")[0], 0.0)
 
 
-def _group(item: _Item) -> str:
+def _item_group(item: _Item) -> str:
     """test_long_a's tests read one module fixture (they stay together); every other test is alone."""
     return "a" if item.nodeid.startswith("tests/test_long_a.py") else item.nodeid
 
@@ -42,7 +42,7 @@ def test_shares_are_xdist_worksteals_first_split():
 
 def test_the_long_modules_head_the_shares_whole_and_by_weight():
     items = _items()
-    out = deal(items, 4, _item_weight, _group)
+    out = deal(items, 4, _item_weight, _item_group)
     assert sorted(i.nodeid for i in out) == sorted(i.nodeid for i in items)  # nothing lost or doubled
     heads, start = [], 0
     for size in _shares(len(items), 4):
@@ -76,3 +76,49 @@ def test_every_listed_long_test_exists():
         fn = name.split("[")[0]
         assert not fn or re.search(rf"^def {re.escape(fn)}\w*\(", (root / path).read_text(), re.M), (
             f"LONG_TESTS names {prefix}: no such test function in {path}")
+
+
+@dataclass(frozen=True)
+class _Def:
+    scope: str
+
+
+@dataclass(frozen=True)
+class _Info:
+    name2fixturedefs: dict
+
+
+@dataclass(frozen=True)
+class _Spec:
+    params: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class _Fixtured:
+    """What _group reads of a pytest item: its node id, fixture definitions (by name) and parameters."""
+
+    nodeid: str
+    _fixtureinfo: _Info
+    callspec: _Spec
+
+
+def _fixtured(nodeid: str, scopes: dict[str, str], params: dict | None = None) -> _Fixtured:
+    return _Fixtured(nodeid, _Info({name: [_Def(scope)] for name, scope in scopes.items()}), _Spec(params or {}))
+
+
+def test_a_parametrized_session_fixture_groups_its_readers_across_modules():
+    """The ground-start pair (one session fixture instance per dialect) is read by the repeatability and the hash
+    test: the tests of one dialect are one group, whatever their module; the unparametrized session fixtures
+    (tmp_path_factory, scenario_dir) group nothing; module fixtures group within their module only."""
+    session = {"ground_start_runs": "session", "tmp_path_factory": "session", "scenario_dir": "session"}
+    hashed = _fixtured("tests/test_trajectory_hashes.py::test_h[px4]", session, {"ground_start_runs": "px4"})
+    repeat = _fixtured("tests/test_ground_start_repeatable.py::test_r[px4]", session, {"ground_start_runs": "px4"})
+    other = _fixtured("tests/test_ground_start_repeatable.py::test_r[ardupilot]", session,
+                      {"ground_start_runs": "ardupilot"})
+    assert _group(hashed) == _group(repeat) != _group(other)
+    alone = _fixtured("tests/test_x.py::test_a", {"tmp_path_factory": "session", "scenario_dir": "session"})
+    assert _group(alone) == "tests/test_x.py::test_a"
+    mod_a = _fixtured("tests/test_x.py::test_a", {"run": "module"}, {"run": "p"})
+    mod_b = _fixtured("tests/test_y.py::test_b", {"run": "module"}, {"run": "p"})
+    assert _group(mod_a) != _group(mod_b)
+    assert _group(mod_a) == _group(_fixtured("tests/test_x.py::test_c", {"run": "module"}, {"run": "p"}))

@@ -13,7 +13,9 @@ The values were recorded on main at c937c47 (their first 16 hex digits are the l
 baseline, ``/work/baseline/main.txt``, checked); a refactor must reproduce every one. A run that
 main itself does not reproduce is left out (:data:`NOT_REPRODUCIBLE`; free-formation/ardupilot was, until its
 ground start was made repeatable, and is recorded since). The runs use a private block
-of ports (``isolated_scenario``), which does not enter the trajectory.
+of ports (``isolated_scenario``), which does not enter the trajectory. The ground-start scenario's entries are
+checked on the first run of the ground-start repeatability test's pair (the same command; tests/conftest.py
+``ground_start_runs``), so the suite flies it once.
 
 After an *intended* change of a trajectory, regenerate the file and say why in the commit::
 
@@ -27,12 +29,10 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-from plant_helpers import SCENARIOS, isolated_scenario
+from plant_helpers import GROUND_START_STEM, HASH_DURATION_S, SCENARIOS, isolated_scenario, lockstep_run
 
 from loadshare.bridge.autopilots import names as autopilot_names
 from loadshare.bridge.scenario import apply_overrides, load_scenario
@@ -40,9 +40,8 @@ from loadshare.plant.motion import param_names
 from loadshare.tools.reference import run_reference
 
 HASHES = Path(__file__).parent / "data" / "trajectory_hashes.json"
-DURATION_S = 3.0
+DURATION_S = HASH_DURATION_S
 WRITE = os.environ.get("LOADSHARE_WRITE_HASHES") == "1"
-CLI = [sys.executable, "-m", "loadshare.tools.cli"]
 
 #: Runs whose 3 s trajectory is not reproducible on main itself, with why (not recorded). None left: the
 #: free-formation ground starts (ArduCopter's takeoff, PX4's climb) are stepped in simulated time and end in
@@ -97,13 +96,26 @@ def test_reference_trajectory_is_byte_identical(stem, tmp_path):
     _check("reference", stem, _sha256(tmp_path / "truth.csv"))
 
 
+def _own_runs() -> list[tuple[str, str]]:
+    """The runs this module flies itself: all but the ground-start scenario's, whose runs the repeatability test
+    flies anyway (tests/conftest.py ``ground_start_runs``)."""
+    return [(s, d) for s, d in _runs() if s != GROUND_START_STEM]
+
+
 @pytest.mark.integration
-@pytest.mark.parametrize(("stem", "dialect"), _runs(), ids=[f"{s}-{d}" for s, d in _runs()])
+@pytest.mark.parametrize(("stem", "dialect"), _own_runs(), ids=[f"{s}-{d}" for s, d in _own_runs()])
 def test_lockstep_trajectory_is_byte_identical(stem, dialect, tmp_path):
     sc = isolated_scenario(SCENARIOS / f"{stem}.toml", tmp_path)
     out = tmp_path / "out"
-    proc = subprocess.run(CLI + ["run", str(sc), "--lockstep", "--duration", str(DURATION_S), "--no-reference",
-                                 "--quiet", "--dialect", dialect, "--out", str(out)],
-                          capture_output=True, text=True, timeout=300)
+    proc = lockstep_run(sc, dialect, out, DURATION_S)
     assert proc.returncode == 0, proc.stderr[-3000:]
     _check("run", f"{stem} {dialect}", _sha256(out / "truth.csv"))
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("ground_start_runs", [d for s, d in _runs() if s == GROUND_START_STEM], indirect=True)
+def test_lockstep_trajectory_from_the_ground_is_byte_identical(ground_start_runs):
+    """The same for the ground-start scenario, on the first run of the repeatability test's pair (the same command)."""
+    proc, out = ground_start_runs.runs[0], ground_start_runs.outs[0]
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    _check("run", f"{GROUND_START_STEM} {ground_start_runs.dialect}", _sha256(out / "truth.csv"))
