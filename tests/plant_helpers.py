@@ -250,10 +250,11 @@ GROUND_START_STEM = "free-formation"
 
 def lockstep_run(scenario: Path, dialect: str, out: Path, duration_s: float = HASH_DURATION_S,
                  timeout_s: float = 300.0) -> subprocess.CompletedProcess:
-    """``loadshare run SCENARIO --lockstep --duration D --no-reference --quiet --dialect DIALECT --out OUT``, to its end:
-    the run of every trajectory hash entry and of the ground-start repeatability test."""
+    """``loadshare run SCENARIO --lockstep --duration D --no-reference --no-plots --quiet --dialect DIALECT --out OUT``,
+    to its end: the run of every trajectory hash entry and of the ground-start repeatability test (neither reads the
+    figures, tests/test_run.py does)."""
     return subprocess.run(CLI + ["run", str(scenario), "--lockstep", "--duration", str(duration_s), "--no-reference",
-                                 "--quiet", "--dialect", dialect, "--out", str(out)],
+                                 "--no-plots", "--quiet", "--dialect", dialect, "--out", str(out)],
                           capture_output=True, text=True, timeout=timeout_s)
 
 

@@ -33,7 +33,7 @@ def test_agents_take_off_and_hold_the_triangle_from_the_ground(tmp_path, dialect
     out = tmp_path / "run"
     res = subprocess.run(
         [sys.executable, "-m", "loadshare.tools.cli", "run", str(path), "--realtime", "--speed", str(speed),
-         "--dialect", dialect, "--duration", "30", "--no-reference", "--quiet", "--startup-timeout", "120",
+         "--dialect", dialect, "--duration", "30", "--no-reference", "--no-plots", "--quiet", "--startup-timeout", "120",
          "--out", str(out)], capture_output=True, text=True, timeout=240)
     assert res.returncode == 0, f"expected loadshare run to exit 0, got {res.returncode}:\n{res.stderr[-3000:]}"
     summary = json.loads((out / "summary.json").read_text())

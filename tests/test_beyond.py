@@ -37,7 +37,7 @@ def beyond_run(request, tmp_path_factory):
     d = tmp_path_factory.mktemp(request.param)
     sc = isolated_scenario(SCENARIOS / f"{request.param}.toml", d)
     out = d / "out"
-    proc = subprocess.run(CLI + ["run", str(sc), "--out", str(out), "--quiet"], capture_output=True, text=True,
+    proc = subprocess.run(CLI + ["run", str(sc), "--out", str(out), "--quiet", "--no-plots"], capture_output=True, text=True,
                           timeout=1800)
     return request.param, proc, out
 

@@ -18,7 +18,7 @@ CLI = [sys.executable, "-m", "loadshare.tools.cli"]
 
 
 def _run(scenario: Path, out: Path, *extra: str) -> subprocess.CompletedProcess:
-    return subprocess.run(CLI + ["run", str(scenario), "--out", str(out), "--quiet", *extra],
+    return subprocess.run(CLI + ["run", str(scenario), "--out", str(out), "--quiet", "--no-plots", *extra],
                           capture_output=True, text=True, timeout=300)
 
 

@@ -87,7 +87,7 @@ def fuzzed_run(tmp_path_factory):
     sc = load_scenario(path).with_n(N)
     lay = layout(sc)
     out = d / "out"
-    proc = subprocess.Popen(CLI + ["run", str(path), "--out", str(out), "--quiet", "--n", str(N), "--duration", str(DURATION_S)],
+    proc = subprocess.Popen(CLI + ["run", str(path), "--out", str(out), "--quiet", "--no-plots", "--n", str(N), "--duration", str(DURATION_S)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:

@@ -66,6 +66,8 @@ def test_run_command_reads_back(tmp_path):
     assert (a.scenario, Path(a.out), a.lockstep, a.n, a.duration, a.quiet, a.no_reference) == \
         ("s.toml", tmp_path, True, 8, 3.0, True, True)
     assert (a.agent_hosts, a.startup_timeout, a.agent_arg, a.pin_cpus) == (8, 400.0, ["--stats-dir=x"], True)
+    assert _parse(run_command(RunOptions("s.toml", tmp_path, plots=False))).no_plots is True
+    assert _parse(run_command(RunOptions("s.toml", tmp_path))).no_plots is False
 
 
 def test_roles_and_bad_clock(tmp_path):

@@ -48,7 +48,7 @@ def test_realtime_paper_run_is_released_controlled_and_matches_the_reference(tmp
     sc = isolated_scenario(ROOT / "scenarios" / f"{scenario}.toml", tmp_path)
     out = tmp_path / "out"
     proc = subprocess.run([sys.executable, "-m", "loadshare.tools.cli", "run", str(sc), "--realtime", "--speed", str(SPEED),
-                           "--duration", "8", "--quiet", "--out", str(out), *extra], capture_output=True, text=True,
+                           "--duration", "8", "--quiet", "--no-plots", "--out", str(out), *extra], capture_output=True, text=True,
                            timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     s = json.loads((out / "summary.json").read_text())

@@ -350,3 +350,22 @@ def test_a_run_whose_out_directory_vanishes_ends_with_one_line(tmp_path):
     assert proc.returncode == 2 and len(lines) == 1, (proc.returncode, stderr[-2000:])
     assert lines[0].startswith(f"loadshare: error: cannot write the run's records into {out}: "), lines[0]
     assert "run failed: plant exited with status 2" in lines[0]  # the plant could not write its stats either
+
+
+@integration
+def test_no_plots_writes_no_figures_and_a_report_without_them(tmp_path):
+    """``--no-plots`` (the suite's runs that read no figure): the records and report.md without states.png,
+    trajectories.png and the report's Figures section; and the ``run`` command's modules do not load matplotlib
+    (0.3-0.6 s of CPU per process start) until a figure is drawn."""
+    sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", tmp_path)
+    out = tmp_path / "out"
+    proc = _run(sc, out, "--n", "3", "--duration", "1", "--no-reference", "--no-plots", timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert (out / "truth.csv").is_file() and (out / "summary.json").is_file()
+    assert not (out / "states.png").exists() and not (out / "trajectories.png").exists()
+    report = (out / "report.md").read_text()
+    assert "## Run" in report and "## Figures" not in report and ".png" not in report, report
+    probe = subprocess.run([sys.executable, "-c", "import sys, loadshare.tools.cli, loadshare.tools.run; "
+                            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'matplotlib'))"],
+                           capture_output=True, text=True, timeout=60)
+    assert probe.returncode == 0 and probe.stdout.strip() == "[]", probe.stdout + probe.stderr

@@ -86,7 +86,7 @@ def test_signed_swarm_runs_like_the_reference_and_signs_every_frame(tmp_path):
     key = tmp_path / "k.bin"
     key.write_bytes(KEY)  # 32 raw bytes
     out = tmp_path / "out"
-    proc = subprocess.run(CLI + ["run", str(sc), "--out", str(out), "--quiet", "--n", "3", "--duration", "2",
+    proc = subprocess.run(CLI + ["run", str(sc), "--out", str(out), "--quiet", "--no-plots", "--n", "3", "--duration", "2",
                                  "--mavlink-key", str(key)], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     s = json.loads((out / "summary.json").read_text())

@@ -52,7 +52,7 @@ def test_three_simulated_minutes_keep_memory_flat_and_lose_nothing(tmp_path):
     sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", tmp_path, n=N)
     out = tmp_path / "out"
     proc = subprocess.run([sys.executable, "-m", "loadshare.tools.cli", "run", str(sc), "--out", str(out), "--quiet",
-                           "--no-reference", "--n", str(N), "--duration", str(DURATION_S)],
+                           "--no-reference", "--no-plots", "--n", str(N), "--duration", str(DURATION_S)],
                           capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     s = json.loads((out / "summary.json").read_text())

@@ -231,7 +231,7 @@ def test_agents_keep_to_the_caps_their_vehicles_report(tmp_path, dialect, param,
     src.write_text(_RUN.format(dialect=dialect, duration=4.0, param=param, value=value))
     sc = isolated_scenario(src, tmp_path)
     out = tmp_path / "out"
-    proc = subprocess.run(CLI + ["run", str(sc), "--out", str(out), "--quiet"], capture_output=True, text=True,
+    proc = subprocess.run(CLI + ["run", str(sc), "--out", str(out), "--quiet", "--no-plots"], capture_output=True, text=True,
                           timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     events = [json.loads(x) for f in sorted(out.glob("**/*.jsonl")) for x in f.read_text().splitlines()]
@@ -260,7 +260,7 @@ def test_a_vehicle_without_a_usable_cap_stops_the_run_with_one_line(tmp_path):
     src.parent.mkdir()
     src.write_text(_RUN.format(dialect="px4", duration=2.0, param="MPC_XY_VEL_MAX", value=0.0))
     sc = isolated_scenario(src, tmp_path)
-    proc = subprocess.run(CLI + ["run", str(sc), "--out", str(tmp_path / "out"), "--quiet", "--no-reference"],
+    proc = subprocess.run(CLI + ["run", str(sc), "--out", str(tmp_path / "out"), "--quiet", "--no-reference", "--no-plots"],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0
     lines = proc.stderr.strip().splitlines()

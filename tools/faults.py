@@ -22,8 +22,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-import matplotlib.pyplot as plt
 import numpy as np
 
 from loadshare.tools.metrics import attitude_errors, edge_errors
@@ -177,8 +175,9 @@ def _sweep(args: argparse.Namespace) -> int:
                      f"| {fmt(r['formation_error_final_m'])} | {fmt(r['centroid_to_com_final_m'])} |")
     print("\n".join(lines))
     if args.plot:
-        matplotlib.use("Agg")
-        fig, ax = plt.subplots(figsize=(6, 4))
+        from loadshare.tools.plots import pyplot  # noqa: PLC0415 - matplotlib only for the figure
+
+        fig, ax = pyplot().subplots(figsize=(6, 4))
         for lat in args.latency_ms:
             pts = [(r["loss_pct"], r["formation_error_final_m"]) for r in rows
                    if r["latency_ms"] == lat and r["formation_error_final_m"] is not None]

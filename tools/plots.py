@@ -10,10 +10,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 
 from loadshare.bridge.formation import Formation
@@ -21,13 +17,25 @@ from loadshare.bridge.records import Trajectory
 from loadshare.bridge.scenario import Scenario
 from loadshare.tools.metrics import desired_rates, edge_errors
 
-__all__ = ["plot_states", "plot_trajectories", "render_all"]
+__all__ = ["pyplot", "plot_states", "plot_trajectories", "render_all"]
+
+
+def pyplot():
+    """matplotlib.pyplot on the Agg backend, imported at the first figure (0.3-0.4 s of CPU that a process which
+    renders none, e.g. ``loadshare run --no-plots``, does not pay)."""
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    return plt
 
 
 def plot_states(tr: Trajectory, sc: Scenario, path: str | Path, title: str = "") -> Path:
     """Fig. 4-style state evolution; writes a PNG and returns its path."""
     omega_d = desired_rates(tr, sc)
     err = np.linalg.norm(edge_errors(tr, sc), axis=2)
+    plt = pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(8, 9), sharex=True)
     ax = axes[0]
     for k, name in enumerate(("q_x", "q_y", "q_z"), start=1):
@@ -65,6 +73,7 @@ def plot_states(tr: Trajectory, sc: Scenario, path: str | Path, title: str = "")
 
 def plot_trajectories(tr: Trajectory, sc: Scenario, path: str | Path, title: str = "") -> Path:
     """Fig. 5/6-style AM paths in the body xy plane; writes a PNG and returns its path."""
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 7))
     leaders = set(i for i, r in enumerate(sc.roles) if r == "leader")
     for i in range(tr.n):

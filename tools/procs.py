@@ -152,6 +152,8 @@ class RunOptions:
     """``--quiet``: no progress lines."""
     reference: bool = True
     """False: ``--no-reference`` (no in-process reference run, no comparison)."""
+    plots: bool = True
+    """False: ``--no-plots`` (no figures)."""
     agent_hosts: int | None = None
     """``--agent-hosts``: agent host processes (None: ``run`` plans them)."""
     startup_timeout_s: float | None = None
@@ -169,6 +171,8 @@ def run_command(o: RunOptions) -> list[str]:
         argv.append("--quiet")
     if not o.reference:
         argv.append("--no-reference")
+    if not o.plots:
+        argv.append("--no-plots")
     argv += ["--out", str(o.out), *_clock_argv(o.clock)]
     if o.startup_timeout_s is not None:
         argv += ["--startup-timeout", f"{o.startup_timeout_s:g}"]

@@ -98,8 +98,10 @@ def load_run_scenario(run_dir: Path) -> tuple[Scenario, dict[str, Any]]:
     return sc, summary
 
 
-def write_report(run_dir: Path, summary: dict[str, Any], reference: dict[str, Any] | None = None) -> Path:
-    """``report.md``: the metrics next to the paper's and the reference's, with the figures."""
+def write_report(run_dir: Path, summary: dict[str, Any], reference: dict[str, Any] | None = None,
+                 figures: bool = True) -> Path:
+    """``report.md``: the metrics next to the paper's and the reference's, with the figures (``figures``: they were
+    rendered, ``states.png`` and ``trajectories.png`` beside it)."""
     lines = [f"# {summary.get('scenario')} — {summary.get('mode')} run", ""]
     lines.append(metrics_table(summary, reference, markdown=True))
     lines.append("")
@@ -126,7 +128,8 @@ def write_report(run_dir: Path, summary: dict[str, Any], reference: dict[str, An
         lines += ["## Run", ""] + [f"- {k}: {format_value(v)}" for k, v in extra.items()] + [""]
     if summary.get("limits"):
         lines += limits_table(summary["limits"])
-    lines += ["## Figures", "", "![state evolution](states.png)", "", "![AM trajectories](trajectories.png)", ""]
+    if figures:
+        lines += ["## Figures", "", "![state evolution](states.png)", "", "![AM trajectories](trajectories.png)", ""]
     path = run_dir / "report.md"
     path.write_text("\n".join(lines))
     return path

@@ -92,6 +92,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stall-timeout", type=float, default=60.0, metavar="S",
                    help="fail when simulated time does not advance for S wall seconds (default 60)")
     p.add_argument("--no-reference", action="store_true", help="skip the in-process reference comparison")
+    p.add_argument("--no-plots", action="store_true",
+                   help="skip the figures (states.png, trajectories.png; matplotlib is then not loaded)")
     p.add_argument("--agent-hosts", type=int, default=None, metavar="K",
                    help="agent host processes (default: one per CPU core in real time, one per core but one in "
                         "lockstep or with --pin-cpus; at most n; K = n: one process per agent)")
@@ -721,8 +723,9 @@ def _report(sc: Scenario, out: Path, swarm: Swarm, args: argparse.Namespace, wal
             extra["realtime_fidelity"] = fidelity(summarize(tr, sc), ref_metrics, tr, ref, sc)
     extra["soak"] = _soak(swarm, out, len(tr.t), extra["vehicles"], t0=swarm.gate_wall)
     summary = write_summary(out, sc, tr, extra)
-    render_all(tr, sc, out)
-    write_report(out, summary, ref_metrics)
+    if not args.no_plots:
+        render_all(tr, sc, out)
+    write_report(out, summary, ref_metrics, figures=not args.no_plots)
     with open(out / "report.md", "a", encoding="utf-8") as f:
         f.write("\n".join(report_lines(extra["soak"])) + "\n")
     return summary
