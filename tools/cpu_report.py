@@ -44,7 +44,8 @@ def _cpu(who: int) -> float:
 
 
 def _command(pid: int) -> str | None:
-    """A short name of a process: ``loadshare <sub-command>``, or the executable's name."""
+    """A short name of a process: ``loadshare <sub-command>``, ``python -m <module>``, ``python <script>`` or the
+    executable's name."""
     try:
         argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
     except OSError:
@@ -52,14 +53,16 @@ def _command(pid: int) -> str | None:
     words = [a.decode(errors="replace") for a in argv if a]
     if not words:
         return None
-    for i, w in enumerate(words):
-        if w.endswith("/loadshare") or w == "loadshare" or w.startswith("loadshare.tools"):
-            rest = [x for x in words[i + 1:] if not x.startswith("-")]
-            return "loadshare " + rest[0] if rest else "loadshare"
-    if len(words) > 2 and words[1] == "-m":
-        return f"python -m {words[2]}"
-    if len(words) > 1 and words[0].endswith(("python", "python3")) or "/python3" in words[0]:
-        return "python " + Path(words[1]).name if len(words) > 1 else "python"
+    if Path(words[0]).name == "loadshare":
+        return "loadshare " + words[1] if len(words) > 1 else "loadshare"
+    if "-m" in words[:-1]:
+        module = words[words.index("-m") + 1]
+        rest = words[words.index("-m") + 2:]
+        if module == "loadshare.tools.cli" and rest:
+            return "loadshare " + rest[0]
+        return "python -m " + module
+    if Path(words[0]).name.startswith("python") and len(words) > 1:
+        return "python " + Path(words[1]).name
     return Path(words[0]).name
 
 
