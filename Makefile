@@ -24,13 +24,13 @@ run: $(STAMP)
 reference: $(STAMP)
 	$(BIN)/loadshare reference $(SCENARIO) --out $(OUT)-reference
 
-# in parallel, one worker per core (pytest-xdist; every test's ports come from the plugin's cross-process
-# registry). Idle workers take tests from busy ones (worksteal), and tests/conftest.py puts the known-long tests at
-# the head of every worker's share, so none of them starts last. Two workers per core fill the waits (587-620 s of
-# pytest against 664-740 s on the 2-core machine; docs/benchmarks.md, "Issue 22, fourth session") and passed two
-# idle suites, but a third failed the ArduCopter ground-start repeatability test (a staggered arming retry, still
-# open), so the default stays one per core: TEST_WORKERS=4 make test is the fast way.
-TEST_WORKERS ?= auto
+# in parallel, two workers per core (pytest-xdist; every test's ports come from the plugin's cross-process
+# registry): many tests wait on the wall clock (real-time runs, HEARTBEATs, start-ups), so a second worker per core
+# fills the waits (docs/benchmarks.md, "Issue 22, fifth session: the test suite"). Idle workers take tests from busy
+# ones (worksteal), and tests/conftest.py puts the known-long tests at the head of every worker's share, so none of
+# them starts last. TEST_WORKERS=auto make test runs one worker per core; `--cpu-report FILE` (pytest) lists what
+# each test costs in CPU.
+TEST_WORKERS ?= $(shell $(PYTHON) -c 'import os; print(2 * len(os.sched_getaffinity(0)))')
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist worksteal
 
