@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -227,6 +228,14 @@ def _stiff_follower_gain(sc: Scenario) -> float:
     return matched_formation_gain(5.0, TAU_S / 3.0, float(lam[0]), float(lam[-1]))
 
 
+@functools.cache
+def _min_peak_swing(b: float, offset_m: float, accel_mps2: float, jerk_mps3: float, speed_mps: float) -> float | None:
+    """analysis.min_peak_swing (a pure function of its numbers) once per set of them: the best-case list and the
+    leader-follower table's first column ask the same linear programs (paper-nominal and paper-leader-follower share
+    n, F and the formation), 0.6 s of CPU each."""
+    return analysis.min_peak_swing(b, offset_m, accel_mps2, jerk_mps3, speed_mps)
+
+
 def leader_follower_bounds(dialect: str, sc: Scenario, j: float) -> tuple:
     """(all AMs, leader only, followers k_form = 5 ideal, followers stiffest gain at τ/K = 1/3 s): the smallest
     peak swing [rad] any motion of that kind allows with the dialect's envelope (None: none within the horizon)."""
@@ -236,7 +245,7 @@ def leader_follower_bounds(dialect: str, sc: Scenario, j: float) -> tuple:
     lap, leader = _laplacian(sc), sc.leaders()[0]
     kw = {"leader": leader, "horizon_s": LF_HORIZON_S, "dt": LF_DT_S}
     lf = analysis.min_peak_swing_leader_follower
-    return (analysis.min_peak_swing(b, x0, acc, jerk, 10.0),
+    return (_min_peak_swing(b, x0, acc, jerk, 10.0),
             lf(b, x0, sc.n, acc, jerk, 10.0, **kw),
             lf(b, x0, sc.n, acc, jerk, 10.0, lap, 5.0, 0.0, **kw),
             lf(b, x0, sc.n, acc, jerk, 10.0, lap, _stiff_follower_gain(sc), TAU_S / 3.0, **kw))
@@ -429,7 +438,7 @@ def main(argv: list[str] | None = None) -> int:
     for d in ("px4", "ardupilot"):
         acc, jerk = response_envelope(d, nom)
         for j in (50.0, 2000.0):
-            peak = analysis.min_peak_swing(nom.n * nom.force_n / j, x0, acc, jerk, 10.0)
+            peak = _min_peak_swing(nom.n * nom.force_n / j, x0, acc, jerk, 10.0)
             out.append(f"- {d} (≤ {acc:.3g} m/s², ≤ {jerk:.3g} m/s³), j = {j:g} kg m²: the payload turns at least "
                        f"{_fmt(peak)} rad")
     out += ["", "Leader-follower: only the leader stabilizes (tools/analysis.py min_peak_swing_leader_follower, "
