@@ -28,7 +28,7 @@ reference: $(STAMP)
 # registry): many tests wait on the wall clock (real-time runs, HEARTBEATs, start-ups), so a second worker per core
 # fills the waits (docs/benchmarks.md, "Issue 22, fifth session: the test suite"). Idle workers take tests from busy
 # ones (worksteal), and tests/conftest.py puts the known-long tests at the head of every worker's share, so none of
-# them starts last. TEST_WORKERS=auto make test runs one worker per core; `--cpu-report FILE` (pytest) lists what
+# them starts last. TEST_WORKERS=auto make test runs one worker per core; `--cpu-report=FILE` (pytest) lists what
 # each test costs in CPU.
 TEST_WORKERS ?= $(shell $(PYTHON) -c 'import os; print(2 * len(os.sched_getaffinity(0)))')
 test: $(STAMP)

@@ -81,3 +81,43 @@ def test_body_velocity_turns_with_the_heading_only():
     np.testing.assert_allclose(body_to_ned(1.0, 0.0, 0.0, 0.0), (1.0, 0.0, 0.0), atol=1e-12)
     np.testing.assert_allclose(body_to_ned(1.0, 0.0, 0.0, math.pi / 2), (0.0, 1.0, 0.0), atol=1e-12)
     np.testing.assert_allclose(body_to_ned(0.0, 1.0, 0.5, math.pi / 2), (-1.0, 0.0, 0.5), atol=1e-12)
+
+
+CPU_TESTS = '''
+import subprocess, sys
+
+BURN = "import time\\nt = time.process_time()\\nwhile time.process_time() - t < 0.4: pass"
+
+
+def test_burns_in_a_child():
+    subprocess.run([sys.executable, "-c", "import time; time.sleep(0.3)" + chr(10) + BURN], check=True)
+
+
+def test_burns_itself():
+    exec(BURN)
+
+
+def test_idle():
+    pass
+'''
+
+
+def test_cpu_report_charges_each_test_its_own_and_its_processes_cpu(tmp_path):
+    """``pytest --cpu-report=FILE``: one JSON line per test with the worker's CPU (self_s), its waited-for children's
+    (children_s) and the processes it started; the summary lists the tests by CPU."""
+    (tmp_path / "test_cpu.py").write_text(CPU_TESTS)
+    report = tmp_path / "cpu.jsonl"
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:xdist", "-p", "no:cacheprovider",
+                           f"--cpu-report={report}", "test_cpu.py"], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    rows = {r["nodeid"].split("::")[1]: r for r in map(json.loads, report.read_text().splitlines())}
+    assert set(rows) == {"test_burns_in_a_child", "test_burns_itself", "test_idle"}, rows
+    child, own, idle = rows["test_burns_in_a_child"], rows["test_burns_itself"], rows["test_idle"]
+    assert child["children_s"] >= 0.35 and child["self_s"] < 0.3, child
+    assert child["starts"] == {"python -c": 1}, child
+    assert own["self_s"] >= 0.35 and own["children_s"] == 0.0 and own["starts"] == {}, own
+    assert idle["cpu_s"] < 0.1, idle
+    lines = proc.stdout.splitlines()
+    top = next(k for k, x in enumerate(lines) if x.startswith("cpu report")) + 2
+    assert {x.split()[-1].split("::")[1] for x in lines[top:top + 2]} == {"test_burns_in_a_child", "test_burns_itself"}

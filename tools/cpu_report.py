@@ -1,4 +1,4 @@
-"""``pytest --cpu-report FILE``: the CPU each test costs, its own and its processes', and how many processes it starts.
+"""``pytest --cpu-report=FILE``: the CPU each test costs, its own and its processes', and how many processes it starts.
 
 Per test (setup, call and teardown together, so a module fixture's run is charged to the test that builds it),
 one JSON line is appended to FILE (under a file lock: every xdist worker writes to the same file):
@@ -13,10 +13,13 @@ one JSON line is appended to FILE (under a file lock: every xdist worker writes 
     Wall time of the test.
 ``starts``
     Processes of the worker's tree first seen during the test, by their command (``loadshare run``,
-    ``loadshare plant``, ``loadshare agent-host`` …): /proc is sampled every :data:`SAMPLE_S`, so a process that
-    lived shorter than that may be missed.
+    ``loadshare plant``, ``loadshare agent`` …): the tree is walked down from the worker every :data:`SAMPLE_S`
+    (``/proc/PID/task/TID/children``, about 0.1-0.3 ms a walk), so a process that lived shorter than that may be
+    missed.
 
-At the end the controlling process prints the top :data:`TOP` tests by CPU and the totals.
+At the end the controlling process prints the top :data:`TOP` tests by CPU and the totals. Write the option with
+``=``: pytest reads a separate ``FILE`` word as a path to collect from before the plugin's options are known (it
+then takes the common ancestor of that path and the tests as its root, and misses pyproject.toml's settings).
 """
 
 from __future__ import annotations
@@ -79,27 +82,29 @@ class _Sampler:
         self._thread.start()
 
     def _scan(self) -> None:
-        parents: dict[int, int] = {}
-        starts: dict[int, str] = {}
-        for entry in os.scandir("/proc"):
-            if not entry.name.isdigit():
-                continue
+        """Walk the tree down from this process (``/proc/PID/task/TID/children`` of every thread), noting new pids."""
+        frontier = [self.root]
+        while frontier:
+            pid = frontier.pop()
             try:
-                stat = Path(f"/proc/{entry.name}/stat").read_text()
+                tids = os.listdir(f"/proc/{pid}/task")
             except OSError:
                 continue
-            fields = stat[stat.rfind(")") + 2:].split()
-            pid = int(entry.name)
-            parents[pid] = int(fields[1])
-            starts[pid] = fields[19]
-        for pid, ppid in parents.items():
-            chain, p = 0, ppid
-            while p not in (self.root, 0, 1) and p in parents and chain < 32:
-                p, chain = parents[p], chain + 1
-            key = (pid, starts[pid])
-            if p == self.root and key not in self.known:
-                self.known.add(key)
-                self.new.append(_command(pid) or "?")
+            for tid in tids:
+                try:
+                    kids = Path(f"/proc/{pid}/task/{tid}/children").read_text().split()
+                except OSError:
+                    continue
+                for kid in kids:
+                    frontier.append(int(kid))
+                    try:
+                        stat = Path(f"/proc/{kid}/stat").read_text()
+                    except OSError:
+                        continue
+                    key = (int(kid), stat[stat.rfind(")") + 2:].split()[19])  # pid, start time (pids are reused)
+                    if key not in self.known:
+                        self.known.add(key)
+                        self.new.append(_command(int(kid)) or "?")
 
     def _loop(self) -> None:
         while not self._stop.wait(SAMPLE_S):

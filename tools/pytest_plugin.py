@@ -773,7 +773,7 @@ def loadshare_plant(tmp_path: Path) -> Iterator[Callable[..., RunningPlant]]:
 
 def pytest_addoption(parser):
     parser.addoption("--cpu-report", metavar="FILE", type=Path, default=None,
-                     help="write each test's CPU (its worker's and its processes') and process starts to FILE as "
+                     help="(give it as --cpu-report=FILE) write each test's CPU (its worker's and its processes') and process starts to FILE as "
                           "JSON lines and print the top 30 (loadshare.tools.cpu_report)")
 
 
