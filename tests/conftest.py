@@ -8,27 +8,34 @@ import pytest
 from plant_helpers import SCENARIOS, GroundStartPair, ground_start_pair
 
 LONG_TESTS: dict[str, float] = {
-    # node id prefix: wall seconds of each test it names (the longest prefix that matches counts), from
-    # `--durations=60` of a suite at two workers per core on the 2-core machine beside other helpers' work
-    # (load average 6-13; docs/benchmarks.md, "Issue 22, fourth session"). Setup included: a module fixture's
-    # run is charged to the test that uses it.
-    "tests/test_beyond.py::test_limit_aware_law_converges_within_the_caps_in_lockstep": 90.0,
-    "tests/test_beyond.py::test_limit_aware_law_converges_within_the_caps_in_lockstep[beyond-nominal-ardupilot]": 154.0,
+    # node id prefix: wall seconds of each test it names (the longest prefix that matches counts), setup and teardown
+    # included (a module or session fixture's run is charged to the test that builds it), from `--cpu-report=FILE` of a
+    # suite at one worker per core on the 2-core machine beside other helpers' work (load average 6-13;
+    # docs/benchmarks.md, "Issue 22, fifth session: the test suite"; the record has each test's CPU too).
+    "tests/test_control_limits.py::test_beyond_quick_prints": 174.0,  # in-process, 22-32 s of CPU (HiGHS)
+    "tests/test_beyond.py::test_limit_aware_law_converges_within_the_caps_in_lockstep": 36.0,
+    "tests/test_beyond.py::test_limit_aware_law_converges_within_the_caps_in_lockstep[beyond-leader-follower-px4]": 81.0,
+    "tests/test_beyond.py::test_limit_aware_law_converges_within_the_caps_in_lockstep[beyond-nominal-px4]": 64.0,
+    "tests/test_beyond.py::test_limit_aware_law_converges_within_the_caps_in_lockstep[beyond-nominal-ardupilot-j50]":
+        64.0,
     "tests/test_beyond.py::test_limit_aware_law_converges_within_the_caps_in_lockstep[beyond-leader-follower-ardupilot]":
-        103.0,
-    "tests/test_soak.py": 142.0,
-    "tests/test_multihost.py::test_swarm_over_three_hosts": 77.0,
-    "tests/test_beyond.py::test_the_ardupilot_leader_needs_the_gain_schedule": 55.0,
-    "tests/test_faults_restart.py::test_killed_agent_restarts": 53.0,
-    "tests/test_ground_start_repeatable.py": 44.0,
-    "tests/test_realtime_fidelity.py::test_realtime_paper_run_is_released": 41.0,
-    "tests/test_reference.py::test_reference_cli_writes_the_contract": 39.0,
-    "tests/test_control_limits.py::test_beyond_quick_prints": 33.0,
-    "tests/test_plant_mavsdk.py": 30.0,
-    "tests/test_agent_ground_start.py::test_agents_take_off_and_hold": 27.0,
-    "tests/test_speed_caps.py::test_agents_keep_to_the_caps": 25.0,
-    "tests/test_beyond.py::test_the_unchanged_law_fails_on_the_same_vehicles": 24.0,
-    "tests/test_trajectory_hashes.py::test_lockstep_trajectory_is_byte_identical": 26.0,
+        62.0,
+    "tests/test_beyond.py::test_limit_aware_law_converges_within_the_caps_in_lockstep[beyond-nominal-ardupilot]": 48.0,
+    "tests/test_beyond.py::test_limit_aware_law_converges_within_the_caps_in_lockstep[beyond-workspace": 19.0,
+    "tests/test_reference.py::test_reference_cli_writes_the_contract": 58.0,
+    "tests/test_soak.py": 51.0,
+    "tests/test_realtime_fidelity.py::test_realtime_paper_run_is_released": 50.0,
+    "tests/test_multihost.py::test_swarm_over_three_hosts": 44.0,
+    "tests/test_faults_restart.py::test_killed_agent_restarts": 42.0,
+    "tests/test_agent_ground_start.py::test_agents_take_off_and_hold": 37.0,
+    "tests/test_ground_start_repeatable.py": 36.0,  # the pair of runs, which the hash test's ground entries read too
+    "tests/test_plant_mavsdk.py": 32.0,
+    "tests/test_control_limits.py::test_followers_running_the_formation_law": 34.0,
+    "tests/test_faults_run.py::test_link_loss_latency_jitter_cut": 34.0,
+    "tests/test_plant_lockstep.py::test_lockstep_repeatable_and_records": 32.0,
+    "tests/test_run.py::test_realtime_run_serves_its_agents": 30.0,
+    "tests/test_run.py::test_nominal_lockstep_matches_reference": 30.0,
+    "tests/test_beyond.py::test_the_ardupilot_leader_needs_the_gain_schedule": 29.0,
 }
 """The known-long tests, kept here only. With ``--dist worksteal`` each worker first gets a contiguous share of
 the collection and an idle one takes the *tail* of the longest queue; a 150 s test near the end of a share starts

@@ -64,7 +64,7 @@ def test_the_long_modules_head_the_shares_whole_and_by_weight():
 def test_the_longest_matching_prefix_weighs():
     name = "tests/test_beyond.py::test_limit_aware_law_converges_within_the_caps_in_lockstep"
     assert _weight(name + "[beyond-nominal-ardupilot]") == LONG_TESTS[name + "[beyond-nominal-ardupilot]"]
-    assert _weight(name + "[beyond-nominal-px4]") == LONG_TESTS[name]
+    assert _weight(name + "[beyond-nominal-px4-j50]") == LONG_TESTS[name]
     assert _weight("tests/test_frames.py::test_x") == 0.0
 
 
