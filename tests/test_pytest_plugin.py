@@ -104,7 +104,7 @@ def test_idle():
 
 def test_cpu_report_charges_each_test_its_own_and_its_processes_cpu(tmp_path):
     """``pytest --cpu-report=FILE``: one JSON line per test with the worker's CPU (self_s), its waited-for children's
-    (children_s) and the processes it started; the summary lists the tests by CPU."""
+    (children_s) and the processes it started; the summary lists the tests by CPU, of its own session only."""
     (tmp_path / "test_cpu.py").write_text(CPU_TESTS)
     report = tmp_path / "cpu.jsonl"
     proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:xdist", "-p", "no:cacheprovider",
@@ -121,3 +121,10 @@ def test_cpu_report_charges_each_test_its_own_and_its_processes_cpu(tmp_path):
     lines = proc.stdout.splitlines()
     top = next(k for k, x in enumerate(lines) if x.startswith("cpu report")) + 2
     assert {x.split()[-1].split("::")[1] for x in lines[top:top + 2]} == {"test_burns_in_a_child", "test_burns_itself"}
+    # a second session appends to the file; its summary counts its own tests only
+    again = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:xdist", "-p", "no:cacheprovider",
+                            f"--cpu-report={report}", "test_cpu.py", "-k", "idle"], cwd=tmp_path, capture_output=True,
+                           text=True, timeout=120)
+    sessions = [json.loads(x)["session"] for x in report.read_text().splitlines()]
+    assert len(sessions) == 4 and len(set(sessions)) == 2, sessions
+    assert f"cpu report ({report}): 1 tests" in again.stdout, again.stdout

@@ -30,6 +30,7 @@ import os
 import resource
 import threading
 import time
+import uuid
 from collections import Counter
 from pathlib import Path
 
@@ -39,6 +40,8 @@ SAMPLE_S = 0.1
 """Period of the /proc sampler [s, wall]."""
 TOP = 30
 """Tests listed in the terminal summary."""
+SESSION_ENV = "LOADSHARE_CPU_REPORT_SESSION"
+"""Environment variable carrying the session's id from the controlling process to its xdist workers."""
 
 
 def _cpu(who: int) -> float:
@@ -126,16 +129,20 @@ class _Sampler:
 class CpuReport:
     """The pytest plugin object (registered by loadshare.tools.pytest_plugin when ``--cpu-report FILE`` is given).
 
-    The controlling process (or a run without xdist) empties FILE; every process that runs tests appends to it.
+    FILE is appended to, never emptied: every line carries its session (:data:`SESSION_ENV`, drawn by the controlling
+    process, or a run without xdist, and inherited by its workers), and the summary reads its own session's lines.
+    A pytest run inside a test (the plugin's own tests) that inherits the option (``PYTEST_ADDOPTS``) draws its own
+    session and leaves the outer one's lines alone.
     """
 
     def __init__(self, path: Path, config):
         self.path = path
         self.controller = not hasattr(config, "workerinput")
-        self.sampler: _Sampler | None = None
-        self.worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
         if self.controller:
-            path.write_text("")
+            os.environ[SESSION_ENV] = uuid.uuid4().hex  # before xdist starts the workers, which inherit it
+        self.session = os.environ.get(SESSION_ENV, "")
+        self.sampler: _Sampler | None = None
+        self.worker = os.environ.get("PYTEST_XDIST_WORKER", "main") if not self.controller else "main"
 
     def _append(self, record: dict) -> None:
         with open(self.path, "a") as f:
@@ -151,7 +158,7 @@ class CpuReport:
         yield
         own_s = _cpu(resource.RUSAGE_SELF) - own
         kids_s = _cpu(resource.RUSAGE_CHILDREN) - kids
-        self._append({"nodeid": item.nodeid, "worker": self.worker, "cpu_s": round(own_s + kids_s, 3),
+        self._append({"session": self.session, "nodeid": item.nodeid, "worker": self.worker, "cpu_s": round(own_s + kids_s, 3),
                       "self_s": round(own_s, 3), "children_s": round(kids_s, 3),
                       "wall_s": round(time.monotonic() - wall, 3), "starts": dict(self.sampler.take())})
 
@@ -161,14 +168,15 @@ class CpuReport:
 
     def pytest_terminal_summary(self, terminalreporter):
         if self.controller:
-            for line in summary(self.path):
+            for line in summary(self.path, session=self.session):
                 terminalreporter.write_line(line)
 
 
-def summary(path: Path, top: int = TOP) -> list[str]:
-    """The lines of the terminal summary: the top ``top`` tests by CPU, the totals."""
+def summary(path: Path, top: int = TOP, session: str | None = None) -> list[str]:
+    """The lines of the terminal summary: the top ``top`` tests by CPU, the totals (of ``session`` only, if given)."""
     try:
         rows = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+        rows = [r for r in rows if session is None or r.get("session") == session]
     except OSError as e:
         return [f"cpu report: cannot read {path}: {e}"]
     if not rows:
