@@ -21,7 +21,7 @@ __all__ = ["pyplot", "plot_states", "plot_trajectories", "render_all"]
 
 
 def pyplot():
-    """matplotlib.pyplot on the Agg backend, imported at the first figure (0.3-0.4 s of CPU that a process which
+    """matplotlib.pyplot on the Agg backend, imported at the first figure (≈ 0.6 s of CPU that a process which
     renders none, e.g. ``loadshare run --no-plots``, does not pay)."""
     import matplotlib  # noqa: PLC0415
 
