@@ -7,16 +7,21 @@ private ports, the plant subprocess and free ports come from the public testing 
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import os
 import select
+import signal
 import socket
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 from loadshare.bridge.autopilots import CopterMode, Px4Mode, set_mode_params
 from loadshare.bridge.events import read_events
 from loadshare.bridge.mav import mavutil
+from loadshare.bridge.scenario import load_scenario
 from loadshare.tools.procs import AgentHostOptions, PlantOptions, agent_command, plant_command
 from loadshare.tools.pytest_plugin import (
     Motion,
@@ -29,7 +34,8 @@ from loadshare.tools.pytest_plugin import (
 from loadshare.tools.scenario_text import with_keys
 
 __all__ = ["write_scenario", "PlantProcess", "Client", "Driver", "free_port_block", "isolated_scenario", "SCENARIOS",
-           "EAST", "with_initial_attitude", "fly_leg"]
+           "EAST", "with_initial_attitude", "fly_leg", "CLI", "HASH_DURATION_S", "lockstep_run", "GROUND_START_STEM",
+           "GroundStartPair", "ground_start_pair", "lockstep_run_agent0_late", "GROUND_START_STOP_S"]
 
 
 _ML = mavutil.mavlink
@@ -235,6 +241,93 @@ class Driver:
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
+
+
+CLI = [sys.executable, "-m", "loadshare.tools.cli"]
+"""The ``loadshare`` command as the tests start it (this interpreter)."""
+HASH_DURATION_S = 3.0
+"""Simulated seconds of the recorded lockstep runs (tests/data/trajectory_hashes.json) [s]."""
+GROUND_START_STEM = "free-formation"
+"""The scenario of the ground-start repeatability test, whose first run of each pair is also its hash entry's run."""
+
+
+def lockstep_run(scenario: Path, dialect: str, out: Path, duration_s: float = HASH_DURATION_S,
+                 timeout_s: float = 300.0) -> subprocess.CompletedProcess:
+    """``loadshare run SCENARIO --lockstep --duration D --no-reference --no-plots --quiet --dialect DIALECT --out OUT``,
+    to its end: the run of every trajectory hash entry and of the ground-start repeatability test (neither reads the
+    figures, tests/test_run.py does)."""
+    return subprocess.run(CLI + ["run", str(scenario), "--lockstep", "--duration", str(duration_s), "--no-reference",
+                                 "--no-plots", "--quiet", "--dialect", dialect, "--out", str(out)],
+                          capture_output=True, text=True, timeout=timeout_s)
+
+
+@dataclasses.dataclass(frozen=True)
+class GroundStartPair:
+    """Two identical seeded lockstep runs of :data:`GROUND_START_STEM` from the ground in one dialect."""
+
+    dialect: str
+    scenario: Path
+    """The private-port copy both runs flew."""
+    outs: tuple[Path, Path]
+    """Their ``--out`` directories (run a, run b)."""
+    runs: tuple[subprocess.CompletedProcess, subprocess.CompletedProcess]
+
+
+GROUND_START_STOP_S = 4.0
+"""Wall seconds agent 0's process is stopped from its start in the disturbed run b of the ground-start pair (its
+arming then comes 2-3 s of simulated time after the others' on the 2-core machine; the experiment's 3 s would
+be used up)."""
+
+
+def _children(pid: int) -> dict[int, str]:
+    """Child processes of ``pid`` (Linux /proc): pid → command line."""
+    out = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            if ppid == pid:
+                out[int(entry.name)] = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except (OSError, IndexError, ValueError):
+            continue  # gone meanwhile
+    return out
+
+
+def lockstep_run_agent0_late(scenario: Path, dialect: str, out: Path, stop_s: float = GROUND_START_STOP_S,
+                             duration_s: float = HASH_DURATION_S) -> subprocess.CompletedProcess:
+    """:func:`lockstep_run` with one agent process per AM (``--agent-hosts`` n) and agent 0's process stopped
+    (SIGSTOP) for ``stop_s`` wall seconds from its start: it arms late in wall time while the others' takeoffs
+    already run simulated time."""
+    n = load_scenario(scenario).n
+    argv = CLI + ["run", str(scenario), "--lockstep", "--duration", str(duration_s), "--no-reference", "--no-plots",
+                  "--quiet", "--dialect", dialect, "--out", str(out), "--agent-hosts", str(n)]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        events0 = str(out / "agents0.events.jsonl")  # agent host 0 runs agent 0 alone
+        deadline = time.monotonic() + 60
+        while not (host := [pid for pid, cmd in _children(proc.pid).items() if events0 in cmd]):
+            assert proc.poll() is None and time.monotonic() < deadline, "expected agent host 0 to start"
+            time.sleep(0.005)
+        os.kill(host[0], signal.SIGSTOP)
+        time.sleep(stop_s)
+        os.kill(host[0], signal.SIGCONT)
+        stdout, stderr = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    return subprocess.CompletedProcess(argv, proc.returncode, stdout, stderr)
+
+
+def ground_start_pair(dialect: str, tmp: Path) -> GroundStartPair:
+    """Fly the pair (tests/conftest.py holds it as a session fixture: the repeatability test reads both runs, the
+    trajectory hash test run a, so the suite flies each pair once). Run b is disturbed on purpose
+    (:func:`lockstep_run_agent0_late`)."""
+    scenario = isolated_scenario(SCENARIOS / f"{GROUND_START_STEM}.toml", tmp)
+    outs = (tmp / "a", tmp / "b")
+    runs = (lockstep_run(scenario, dialect, outs[0]), lockstep_run_agent0_late(scenario, dialect, outs[1]))
+    return GroundStartPair(dialect, scenario, outs, runs)
 
 
 EAST = (math.cos(math.pi / 4), 0.0, 0.0, -math.sin(math.pi / 4))

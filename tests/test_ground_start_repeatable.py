@@ -8,26 +8,20 @@ byte-identical truth.csv, and the experiment must start with the takeoff over: e
 the takeoff height (before the fix the gate opened on the watchdog, mid-takeoff, with a climb
 velocity that had grown on the wall clock).
 
-The second run is disturbed on purpose: one agent process per AM (``--agent-hosts 3``, the first run has the
-default hosts), and agent 0's process is stopped (SIGSTOP) for :data:`STOP_S` wall seconds from its start, so
-it arms late in wall time while the others' takeoffs already run simulated time (its ``arm`` event has t > 0).
-The trajectory must not depend on it. (Before the gate was announced pending, the agents in control counted
-their 3 s from their first sample, used them up before the gate, left GUIDED/OFFBOARD, and the run failed on
-its start-up timeout: the failure seen at two test workers per core, issue 22.)
+The second run is disturbed on purpose: one agent process per AM, and agent 0's process is stopped (SIGSTOP) for
+:data:`plant_helpers.GROUND_START_STOP_S` wall seconds from its start, so it arms late in wall time while the
+others' takeoffs already run simulated time (its ``arm`` event has t > 0). The trajectory must not depend on it.
+(Before the gate was announced pending, the agents in control counted their 3 s from their first sample, used
+them up before the gate, left GUIDED/OFFBOARD, and the run failed on its start-up timeout: the failure seen at
+two test workers per core, issue 22.)
 """
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
-import time
-from pathlib import Path
-
 import numpy as np
 import pytest
-from plant_helpers import SCENARIOS, isolated_scenario
+from plant_helpers import GROUND_START_STOP_S
+from plant_helpers import HASH_DURATION_S as DURATION_S
 
 from loadshare.bridge.events import read_events
 from loadshare.bridge.records import load_truth
@@ -35,64 +29,19 @@ from loadshare.bridge.scenario import load_scenario
 
 pytestmark = pytest.mark.integration
 
-DURATION_S = 3.0
-STOP_S = 4.0
-"""Wall seconds agent 0's process is stopped from its start in the disturbed run (its arming then comes
-2-3 s of simulated time after the others' on the 2-core machine; the experiment's 3 s would be used up)."""
 
-
-def _children(pid: int) -> dict[int, str]:
-    """Child processes of ``pid`` (Linux /proc): pid → command line."""
-    out = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            if ppid == pid:
-                out[int(entry.name)] = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except (OSError, IndexError, ValueError):
-            continue  # gone meanwhile
-    return out
-
-
-def _run(scenario: Path, dialect: str, out: Path, stop_agent0_s: float = 0.0) -> subprocess.CompletedProcess:
-    """``loadshare run --lockstep``; with ``stop_agent0_s``, one agent process per AM and agent 0's stopped for
-    that many wall seconds from its start."""
-    argv = [sys.executable, "-m", "loadshare.tools.cli", "run", str(scenario), "--lockstep", "--duration",
-            str(DURATION_S), "--no-reference", "--quiet", "--dialect", dialect, "--out", str(out)]
-    if stop_agent0_s:
-        argv += ["--agent-hosts", "3"]
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        if stop_agent0_s:
-            events0 = str(out / "agents0.events.jsonl")  # agent host 0 runs agent 0 alone
-            deadline = time.monotonic() + 60
-            while not (host := [p for p, cmd in _children(proc.pid).items() if events0 in cmd]):
-                assert proc.poll() is None and time.monotonic() < deadline, "expected agent host 0 to start"
-                time.sleep(0.005)
-            os.kill(host[0], signal.SIGSTOP)
-            time.sleep(stop_agent0_s)
-            os.kill(host[0], signal.SIGCONT)
-        stdout, stderr = proc.communicate(timeout=240)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    return subprocess.CompletedProcess(argv, proc.returncode, stdout, stderr)
-
-
-@pytest.mark.parametrize("dialect", ["ardupilot", "px4"])
-def test_free_formation_from_the_ground_is_repeatable_in_lockstep(tmp_path, dialect):
-    scenario = isolated_scenario(SCENARIOS / "free-formation.toml", tmp_path)
-    sc = load_scenario(scenario)
-    runs = [_run(scenario, dialect, tmp_path / "a"), _run(scenario, dialect, tmp_path / "b", stop_agent0_s=STOP_S)]
-    late = [e for e in read_events(tmp_path / "b" / "plant.events.jsonl")
+@pytest.mark.parametrize("ground_start_runs", ["ardupilot", "px4"], indirect=True)
+def test_free_formation_from_the_ground_is_repeatable_in_lockstep(ground_start_runs):
+    # the pair (tests/conftest.py, plant_helpers.ground_start_pair) is flown once: run a is also the trajectory hash
+    # test's free-formation run of this dialect
+    dialect, runs = ground_start_runs.dialect, ground_start_runs.runs
+    sc = load_scenario(ground_start_runs.scenario)
+    late = [e for e in read_events(ground_start_runs.outs[1] / "plant.events.jsonl")
             if e["event"] == "arm" and e["vehicle"] == 0 and e["armed"]]
     assert late and late[0]["t"] > 0.0, (
-        f"expected agent 0, stopped {STOP_S} s at its start, to arm after simulated time ran for the others' "
-        f"takeoffs (t > 0), got arm events {late}")
-    a, b = tmp_path / "a" / "truth.csv", tmp_path / "b" / "truth.csv"
+        f"expected agent 0, stopped {GROUND_START_STOP_S} s at its start, to arm after simulated time ran for the "
+        f"others' takeoffs (t > 0), got arm events {late}")
+    a, b = (out / "truth.csv" for out in ground_start_runs.outs)
     ta, tb = a.read_bytes(), b.read_bytes()
     tr = load_truth(a)
     if ta != tb:
@@ -109,9 +58,9 @@ def test_free_formation_from_the_ground_is_repeatable_in_lockstep(tmp_path, dial
         assert res.returncode == 0, f"expected loadshare run to exit 0, got {res.returncode}:\n{res.stderr[-3000:]}"
     steps = round(DURATION_S / sc.control_period_s)
     assert len(tr.t) == steps + 1, f"expected {steps + 1} truth rows, got {len(tr.t)}"
-    events = list(read_events(tmp_path / "a" / "plant.events.jsonl"))
-    for tag in ("a", "b"):
-        watchdog = [e for e in read_events(tmp_path / tag / "plant.events.jsonl") if e["event"] == "watchdog"]
+    events = list(read_events(ground_start_runs.outs[0] / "plant.events.jsonl"))
+    for tag, out in zip("ab", ground_start_runs.outs, strict=True):
+        watchdog = [e for e in read_events(out / "plant.events.jsonl") if e["event"] == "watchdog"]
         assert not watchdog, f"run {tag}: expected no vehicle given up by the watchdog before or after the gate, got {watchdog}"
     # the formation moved during the experiment (not a trivial constant file)
     assert np.ptp(tr.r[:, :, :2]) > 0.01, "expected the AMs to move horizontally after the gate"
