@@ -509,18 +509,23 @@ class ReleasingVehicle(FakeVehicle):
         super()._sample(stamp)
 
 
-def test_the_scenario_duration_counts_from_the_plants_start_gate(tmp_path):
-    """An agent in control before the gate (the others were not yet) stops duration after the gate, not before."""
-    base = free_port_block(140, tcp=True) + 93  # zenoh at base − 93, offboard at base, local at base + 40
-    sc = write_scenario(tmp_path, "wire-release", "px4", base, duration=2.0)
-    veh = ReleasingVehicle("px4", base)
+def _control_stamps_to_the_end(veh: ReleasingVehicle, sc) -> list[int]:
+    """Fly one agent against ``veh`` to its scenario's end (exit 0); the stamps [ms] its control setpoints answered."""
     with flying(veh, sc) as agent:
         try:
             agent.wait(60)
         except subprocess.TimeoutExpired:
             pytest.fail("the agent did not reach its scenario's end")
     assert agent.returncode == 0, agent.stderr.read()[-2000:]
-    control = [s["stamp"] for s in veh.setpoints if s["stamp"] != NOT_A_SAMPLE_MS]
+    return [s["stamp"] for s in veh.setpoints if s["stamp"] != NOT_A_SAMPLE_MS]
+
+
+def test_the_scenario_duration_counts_from_the_plants_start_gate(tmp_path):
+    """An agent in control before the gate (the others were not yet) stops duration after the gate, not before."""
+    base = free_port_block(140, tcp=True) + 93  # zenoh at base − 93, offboard at base, local at base + 40
+    sc = write_scenario(tmp_path, "wire-release", "px4", base, duration=2.0)
+    veh = ReleasingVehicle("px4", base)
+    control = _control_stamps_to_the_end(veh, sc)
     assert veh.release_ms is not None and veh.release_ms - control[0] >= 1000
     # the last control setpoint answers the sample just before gate + duration (50 Hz: 20 ms apart)
     assert veh.release_ms + 2000 - 40 <= control[-1] < veh.release_ms + 2000
@@ -534,13 +539,7 @@ def test_the_scenario_duration_does_not_count_while_the_plant_says_the_gate_is_p
     sc = write_scenario(tmp_path, "wire-pending", "px4", base, duration=2.0)
     veh = ReleasingVehicle("px4", base)
     veh.delay_ms, veh.pending = 3000, True  # the gate opens 3 s after the first control sample, 1 s after 2 s
-    with flying(veh, sc) as agent:
-        try:
-            agent.wait(60)
-        except subprocess.TimeoutExpired:
-            pytest.fail("the agent did not reach its scenario's end")
-    assert agent.returncode == 0, agent.stderr.read()[-2000:]
-    control = [s["stamp"] for s in veh.setpoints if s["stamp"] != NOT_A_SAMPLE_MS]
+    control = _control_stamps_to_the_end(veh, sc)
     assert veh.release_ms is not None and veh.release_ms - control[0] == 3000
     assert veh.release_ms + 2000 - 40 <= control[-1] < veh.release_ms + 2000, (
         f"expected the last control setpoint within 40 ms before the gate + 2 s ({veh.release_ms + 2000} ms), "
