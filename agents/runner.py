@@ -134,6 +134,10 @@ def run(args: argparse.Namespace) -> int:
     shared = args.zenoh_sessions == "per-host"
     configs = {"host": config_from_args(sc, ids, args)} if shared else {i: config_from_args(sc, i, args) for i in ids}
     events = EventWriter(args.events, "agents" if len(ids) > 1 else f"agent{ids[0]}") if args.events else NullEvents()
+    if args.lockstep:
+        # before the Zenoh session starts its threads (they inherit it): a sample's wake-up does not preempt
+        # the plant's publish burst (bridge/affinity.py)
+        batch_scheduling()
     inbox = Inbox()
     session = None
     logs = [EventLog(i, events=events) for i in ids]
@@ -147,10 +151,7 @@ def run(args: argparse.Namespace) -> int:
                         zenoh_config=None if shared else configs[i]) for i, lg in zip(ids, logs, strict=True)]
         if cpus is not None:
             pin(cpus)  # the loop's thread, after the shared session started its own threads: those stay free
-        # lockstep: a sample's wake-up does not preempt the plant's publish burst (bridge/affinity.py); the loop's
-        # thread only, as with the pinning: the Zenoh session's threads started before keep theirs
-        with batch_scheduling(args.lockstep):
-            Host(agents, inbox).run()
+        Host(agents, inbox).run()
     finally:
         if session is not None:
             session.close()

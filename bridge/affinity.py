@@ -11,7 +11,7 @@ cannot dodge other work on its core, so single stalls can be longer). ``loadshar
 session is open, so Zenoh's own threads stay free to run on any core (:func:`pin` pins the
 calling thread and the threads it starts later).
 
-In lockstep the plant's and the agent hosts' loops also run under ``SCHED_BATCH`` (:func:`batch_scheduling`):
+In lockstep the plant and the agent hosts also run under ``SCHED_BATCH`` (:func:`batch_scheduling`):
 a UDP datagram wakes its receiver as a synchronous wake-up, which the scheduler places on the sender's
 core, and under the default policy the woken process preempts the sender there. A lockstep step is a
 chain of such bursts (the plant's n samples, the host's n setpoints), so each datagram of a burst
@@ -25,8 +25,7 @@ policy made for it. Real time keeps the default policy (a wake-up there is a dea
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 
 from loadshare.bridge.errors import UserError
 
@@ -87,27 +86,18 @@ def plan_pinning(hosts: int, cpus: Sequence[int]) -> tuple[tuple[int, ...], list
     return (cpus[0],), [(rest[k % len(rest)],) for k in range(hosts)]
 
 
-@contextmanager
-def batch_scheduling(enabled: bool = True) -> Iterator[bool]:
-    """Run the calling thread (and the threads it starts meanwhile) under ``SCHED_BATCH`` (Linux) inside the block.
+def batch_scheduling() -> bool:
+    """Run this process (the calling thread and the threads it starts later) under ``SCHED_BATCH`` (Linux).
 
-    For lockstep loops (module docstring): their wake-ups by a datagram no longer preempt the process that sent
-    it. The thread's policy before the block is restored after it (a command run in-process, as tests do, leaves
-    its caller as it was). Yields True when the policy is set, False when ``enabled`` is false or the platform
-    has no such policy (the thread then keeps its own: this changes speed only, never results).
+    For lockstep loops (module docstring): its wake-ups by a datagram no longer preempt the process that
+    sent it. Call it before starting threads that should inherit it. Returns True when the policy is set,
+    False where the platform has none (the process then keeps its policy: this changes speed only, never
+    results).
     """
-    old = None
-    if enabled and hasattr(os, "sched_setscheduler") and hasattr(os, "SCHED_BATCH"):
-        try:
-            old = (os.sched_getscheduler(0), os.sched_getparam(0))
-            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
-        except OSError:
-            old = None
+    if not (hasattr(os, "sched_setscheduler") and hasattr(os, "SCHED_BATCH")):
+        return False
     try:
-        yield old is not None
-    finally:
-        if old is not None:
-            try:
-                os.sched_setscheduler(0, *old)
-            except OSError:
-                pass  # (from SCHED_BATCH back to a normal policy is always allowed)
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    except OSError:
+        return False
+    return True

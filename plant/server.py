@@ -855,36 +855,36 @@ def run(args: argparse.Namespace) -> int:
     """Run ``loadshare plant``."""
     if args.cpus is not None:
         pin(parse_cpus(args.cpus))  # first: every thread started later inherits the cores
+    if args.lockstep:
+        batch_scheduling()  # a setpoint's wake-up does not preempt the agent host's send burst (bridge/affinity.py)
     _setup_logging(args.log_level)
     sc = _scenario(args)
     events = EventWriter(args.events, "plant") if args.events else NullEvents()
     try:
-        # lockstep: a setpoint's wake-up does not preempt the agent host's send burst (bridge/affinity.py)
-        with batch_scheduling(args.lockstep):
-            try:
-                server = PlantServer(sc, lockstep=args.lockstep, speed=args.speed, out_dir=args.out,
-                                     lockstep_timeout_s=args.lockstep_timeout, linger_s=args.linger, events=events)
-            except OSError as exc:
-                raise UserError(str(exc)) from None
+        try:
+            server = PlantServer(sc, lockstep=args.lockstep, speed=args.speed, out_dir=args.out,
+                                 lockstep_timeout_s=args.lockstep_timeout, linger_s=args.linger, events=events)
+        except OSError as exc:
+            raise UserError(str(exc)) from None
 
-            def _stop(signum, _frame):
-                server.stop = True
-                server.notes("signal", signal=signal.Signals(signum).name)
+        def _stop(signum, _frame):
+            server.stop = True
+            server.notes("signal", signal=signal.Signals(signum).name)
 
-            old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
-            # everything built so far (modules, the scenario, the vehicles) lives as long as the process: frozen,
-            # out of the collector's reach (its collections no longer walk it in the loop), the start-up's garbage
-            # first; from here on the loop runs the collector between steps (bridge/gc_schedule.py)
-            server.gc.start()
-            try:
-                code = server.run()
-            finally:
-                server.gc.stop()
-                server.close()
-                for s, h in old.items():
-                    signal.signal(s, h)
-            if server.record_error is not None:
-                raise UserError(server.record_error)
-            return code
+        old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        # everything built so far (modules, the scenario, the vehicles) lives as long as the process: frozen,
+        # out of the collector's reach (its collections no longer walk it in the loop), the start-up's garbage
+        # first; from here on the loop runs the collector between steps (bridge/gc_schedule.py)
+        server.gc.start()
+        try:
+            code = server.run()
+        finally:
+            server.gc.stop()
+            server.close()
+            for s, h in old.items():
+                signal.signal(s, h)
+        if server.record_error is not None:
+            raise UserError(server.record_error)
+        return code
     finally:
         events.close()

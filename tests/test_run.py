@@ -14,12 +14,11 @@ from pathlib import Path
 import pytest
 from plant_helpers import SCENARIOS, isolated_scenario
 
-from loadshare.bridge.affinity import available_cpus, batch_scheduling, parse_cpus, plan_pinning
+from loadshare.bridge.affinity import available_cpus, parse_cpus, plan_pinning
 from loadshare.bridge.errors import UserError
 from loadshare.bridge.events import read_events
 from loadshare.bridge.mav import mavutil
 from loadshare.bridge.records import load_truth
-from loadshare.tools.cli import main
 from loadshare.tools.run import default_agent_hosts, plan_agent_hosts, vehicle_counters
 
 CLI = [sys.executable, "-m", "loadshare.tools.cli"]
@@ -273,23 +272,6 @@ def _cpus_allowed(pid: int) -> str | None:
     except OSError:
         return None
     return None
-
-
-@pytest.mark.skipif(not hasattr(os, "SCHED_BATCH"), reason="SCHED_BATCH is Linux's")
-def test_batch_scheduling_holds_only_inside_its_block_and_a_lockstep_agent_run_in_process_leaves_its_caller_as_it_was(
-        tmp_path, capsys):
-    before = os.sched_getscheduler(0)
-    assert before != os.SCHED_BATCH, "the test process itself must not be a batch process"
-    with batch_scheduling() as on:
-        assert on and os.sched_getscheduler(0) == os.SCHED_BATCH
-    assert os.sched_getscheduler(0) == before
-    with batch_scheduling(False) as on:
-        assert not on and os.sched_getscheduler(0) == before
-    # `loadshare agent` in this process (lockstep by default), failing in its loop: the caller keeps its policy
-    sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", tmp_path)
-    assert main(["agent", "--scenario", str(sc), "--id", "0", "--mavlink", "bogus:nothing"]) != 0
-    assert "cannot open MAVLink connection" in capsys.readouterr().err
-    assert os.sched_getscheduler(0) == before
 
 
 @integration
