@@ -24,7 +24,7 @@ from loadshare.agents.agent import Agent, AgentOptions
 from loadshare.agents.faults import agent_fault_options
 from loadshare.agents.host import Host
 from loadshare.agents.logs import EventLog
-from loadshare.bridge.affinity import batch_scheduling, parse_cpus, pin
+from loadshare.bridge.affinity import parse_cpus, pin
 from loadshare.bridge.errors import UserError
 from loadshare.bridge.events import EventWriter, NullEvents
 from loadshare.bridge.neighbours import Inbox
@@ -134,10 +134,6 @@ def run(args: argparse.Namespace) -> int:
     shared = args.zenoh_sessions == "per-host"
     configs = {"host": config_from_args(sc, ids, args)} if shared else {i: config_from_args(sc, i, args) for i in ids}
     events = EventWriter(args.events, "agents" if len(ids) > 1 else f"agent{ids[0]}") if args.events else NullEvents()
-    if args.lockstep:
-        # before the Zenoh session starts its threads (they inherit it): a sample's wake-up does not preempt
-        # the plant's publish burst (bridge/affinity.py)
-        batch_scheduling()
     inbox = Inbox()
     session = None
     logs = [EventLog(i, events=events) for i in ids]

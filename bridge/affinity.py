@@ -10,16 +10,6 @@ cannot dodge other work on its core, so single stalls can be longer). ``loadshar
 (it starts no threads), ``loadshare agent`` pins its loop's thread once its shared Zenoh
 session is open, so Zenoh's own threads stay free to run on any core (:func:`pin` pins the
 calling thread and the threads it starts later).
-
-In lockstep the plant and the agent hosts also run under ``SCHED_BATCH`` (:func:`batch_scheduling`):
-a UDP datagram wakes its receiver as a synchronous wake-up, which the scheduler places on the sender's
-core, and under the default policy the woken process preempts the sender there. A lockstep step is a
-chain of such bursts (the plant's n samples, the host's n setpoints), so each datagram of a burst
-cost a switch to the receiver and back (the agent host's 8 setpoint sends: ≈ 42 µs each instead of
-≈ 4 µs, docs/benchmarks.md, issue 22 fifth session). A ``SCHED_BATCH`` process woken by a datagram
-does not preempt the running one (it runs at the next tick or where a core is free), so a burst
-completes and its receiver takes it in one pass. Lockstep has no deadline, only throughput: the
-policy made for it. Real time keeps the default policy (a wake-up there is a deadline).
 """
 
 from __future__ import annotations
@@ -29,7 +19,7 @@ from collections.abc import Sequence
 
 from loadshare.bridge.errors import UserError
 
-__all__ = ["parse_cpus", "format_cpus", "pin", "available_cpus", "plan_pinning", "batch_scheduling"]
+__all__ = ["parse_cpus", "format_cpus", "pin", "available_cpus", "plan_pinning"]
 
 
 def available_cpus() -> list[int]:
@@ -84,20 +74,3 @@ def plan_pinning(hosts: int, cpus: Sequence[int]) -> tuple[tuple[int, ...], list
         raise UserError(f"--pin-cpus needs at least 2 cores (available: {cpus})")
     rest = cpus[1:]
     return (cpus[0],), [(rest[k % len(rest)],) for k in range(hosts)]
-
-
-def batch_scheduling() -> bool:
-    """Run this process (the calling thread and the threads it starts later) under ``SCHED_BATCH`` (Linux).
-
-    For lockstep loops (module docstring): its wake-ups by a datagram no longer preempt the process that
-    sent it. Call it before starting threads that should inherit it. Returns True when the policy is set,
-    False where the platform has none (the process then keeps its policy: this changes speed only, never
-    results).
-    """
-    if not (hasattr(os, "sched_setscheduler") and hasattr(os, "SCHED_BATCH")):
-        return False
-    try:
-        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
-    except OSError:
-        return False
-    return True

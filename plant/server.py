@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from loadshare.bridge import autopilots, signing
-from loadshare.bridge.affinity import batch_scheduling, parse_cpus, pin
+from loadshare.bridge.affinity import parse_cpus, pin
 from loadshare.bridge.errors import UserError
 from loadshare.bridge.events import EventWriter, NullEvents, format_fields
 from loadshare.bridge.gc_schedule import GcSchedule
@@ -855,8 +855,6 @@ def run(args: argparse.Namespace) -> int:
     """Run ``loadshare plant``."""
     if args.cpus is not None:
         pin(parse_cpus(args.cpus))  # first: every thread started later inherits the cores
-    if args.lockstep:
-        batch_scheduling()  # a setpoint's wake-up does not preempt the agent host's send burst (bridge/affinity.py)
     _setup_logging(args.log_level)
     sc = _scenario(args)
     events = EventWriter(args.events, "plant") if args.events else NullEvents()

@@ -275,44 +275,6 @@ def _cpus_allowed(pid: int) -> str | None:
 
 
 @integration
-@pytest.mark.skipif(not hasattr(os, "SCHED_BATCH"), reason="SCHED_BATCH is Linux's")
-def test_lockstep_plant_and_agents_run_under_sched_batch_real_time_ones_under_the_default_policy(tmp_path):
-    """bridge/affinity.batch_scheduling: in lockstep a datagram's wake-up must not preempt the burst that sent it."""
-    procs = {}
-    try:
-        for role, clock in (("plant", "lockstep"), ("plant", "realtime"), ("agent", "lockstep"), ("agent", "realtime")):
-            d = tmp_path / f"{role}-{clock}"
-            d.mkdir()
-            sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", d)  # its own ports: the four do not meet
-            events = d / "events.jsonl"
-            argv = [role, str(sc)] if role == "plant" else [role, "--id", "0", "--scenario", str(sc)]
-            procs[(role, clock)] = (subprocess.Popen(CLI + argv + [f"--{clock}", "--events", str(events)],
-                                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True), events)
-        # a process sets its policy before its first event (the plant's start, the agent's wait for a HEARTBEAT)
-        first = {"plant": "start", "agent": "waiting_heartbeat"}
-        deadline = time.monotonic() + 60
-        policies = {}
-        while len(policies) < len(procs) and time.monotonic() < deadline:
-            for (role, clock), (proc, events) in procs.items():
-                assert proc.poll() is None, f"{role} --{clock} exited: {proc.communicate()[1][-2000:]}"
-                if (role, clock) not in policies and events.exists() and \
-                        any(e["event"] == first[role] for e in read_events(events)):
-                    policies[(role, clock)] = os.sched_getscheduler(proc.pid)
-            time.sleep(0.1)
-        want = {(r, c): os.SCHED_BATCH if c == "lockstep" else os.SCHED_OTHER for r, c in procs}
-        assert policies == want, f"expected {want}, got {policies}"
-    finally:
-        for proc, _ in procs.values():
-            proc.terminate()
-        for proc, _ in procs.values():
-            try:
-                proc.communicate(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.communicate()
-
-
-@integration
 @pytest.mark.skipif(len(available_cpus()) < 2, reason="pinning separates processes onto two cores; this machine has one")
 def test_pin_cpus_runs_the_plant_and_the_agent_host_on_different_cores(tmp_path):
     sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", tmp_path)
