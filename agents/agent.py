@@ -746,7 +746,10 @@ class Agent:
         # that took control before the others did would stop early), not at all while the plant says the
         # gate is pending (lockstep: time may run long before it, for another vehicle's late takeoff), and
         # from the first control sample when the peer says neither (a real autopilot)
-        start = view.released_ms if view.released_ms is not None else None if view.gate_pending else self._first_stamp
+        if view.released_ms is not None:
+            start = view.released_ms
+        else:
+            start = None if view.gate_pending else self._first_stamp
         if start is not None and (stamp - start) / 1000.0 >= self.sc.duration_s - 1e-9:
             self.stop_reason = self.stop_reason or "end_of_scenario"
             return

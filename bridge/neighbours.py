@@ -685,14 +685,10 @@ class NeighbourBus:
                 if last.time_boot_ms >= time_boot_ms:
                     continue
                 if skip_stale:
-                    if sim:
-                        if time_boot_ms - last.time_boot_ms > self._staleness_ms:
-                            continue
-                    else:
-                        if now_wall is None:
-                            now_wall = time.monotonic()
-                        if now_wall - last.receive_wall_time > self.staleness_s:
-                            continue
+                    if now_wall is None:
+                        now_wall = 0.0 if sim else time.monotonic()
+                    if self._age_ms(last, time_boot_ms, now_wall) > self._staleness_ms:
+                        continue
             out[j] = time_boot_ms
         return out
 
@@ -731,6 +727,13 @@ class NeighbourBus:
         self._sync()
         return {j: h[-1] for j, h in self._history.items() if h}
 
+    def _age_ms(self, st: NeighbourState, now_ms: int, now_wall: float) -> float:
+        """Age [ms] of message ``st``, the staleness rule's measure: by stamp on the sim clock (against ``now_ms``),
+        by receipt on the wall clock (against ``now_wall`` [s, ``time.monotonic()``])."""
+        if self.clock == "sim":
+            return now_ms - st.time_boot_ms
+        return (now_wall - st.receive_wall_time) * 1000.0
+
     def fresh(self, now_ms: int) -> dict[int, NeighbourState]:
         """Neighbours whose latest message is not older than the staleness bound.
 
@@ -746,11 +749,8 @@ class NeighbourBus:
             st = hist[-1] if hist else None
             if st is None:
                 ok, age = False, None
-            elif self.clock == "sim":
-                age = now_ms - st.time_boot_ms
-                ok = age <= self._staleness_ms
             else:
-                age = (now_wall - st.receive_wall_time) * 1000.0
+                age = self._age_ms(st, now_ms, now_wall)
                 ok = age <= self._staleness_ms
             if ok:
                 out[j] = st

@@ -22,7 +22,14 @@ from loadshare.bridge.autopilots import CopterMode, Px4Mode, set_mode_params
 from loadshare.bridge.events import read_events
 from loadshare.bridge.mav import mavutil
 from loadshare.bridge.scenario import load_scenario
-from loadshare.tools.procs import AgentHostOptions, PlantOptions, agent_command, plant_command
+from loadshare.tools.procs import (
+    AgentHostOptions,
+    PlantOptions,
+    agent_command,
+    command_line,
+    descendants,
+    plant_command,
+)
 from loadshare.tools.pytest_plugin import (
     Motion,
     PlantProcess,
@@ -279,21 +286,6 @@ arming then comes 2-3 s of simulated time after the others' on the 2-core machin
 be used up)."""
 
 
-def _children(pid: int) -> dict[int, str]:
-    """Child processes of ``pid`` (Linux /proc): pid → command line."""
-    out = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            if ppid == pid:
-                out[int(entry.name)] = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except (OSError, IndexError, ValueError):
-            continue  # gone meanwhile
-    return out
-
-
 def lockstep_run_agent0_late(scenario: Path, dialect: str, out: Path, stop_s: float = GROUND_START_STOP_S,
                              duration_s: float = HASH_DURATION_S) -> subprocess.CompletedProcess:
     """:func:`lockstep_run` with one agent process per AM (``--agent-hosts`` n) and agent 0's process stopped
@@ -306,7 +298,7 @@ def lockstep_run_agent0_late(scenario: Path, dialect: str, out: Path, stop_s: fl
     try:
         events0 = str(out / "agents0.events.jsonl")  # agent host 0 runs agent 0 alone
         deadline = time.monotonic() + 60
-        while not (host := [pid for pid, cmd in _children(proc.pid).items() if events0 in cmd]):
+        while not (host := [pid for pid in descendants(proc.pid) if events0 in " ".join(command_line(pid) or ())]):
             assert proc.poll() is None and time.monotonic() < deadline, "expected agent host 0 to start"
             time.sleep(0.005)
         os.kill(host[0], signal.SIGSTOP)

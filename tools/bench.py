@@ -61,7 +61,7 @@ from loadshare.bridge.events import EventReader, read_events
 from loadshare.bridge.scenario import Scenario, load_scenario, parse_scenario
 from loadshare.plant.stats import percentiles
 from loadshare.tools import micro
-from loadshare.tools.procs import Overrides, RunOptions, events_path, role_of, run_command
+from loadshare.tools.procs import Overrides, RunOptions, command_line, descendants, events_path, role_of, run_command
 from loadshare.tools.reference import run_reference
 from loadshare.tools.scenario_text import with_keys
 from loadshare.tools.stalls import TIMER_PERIOD_S, lateness_summary, lateness_text, timer_lateness_ms
@@ -303,10 +303,15 @@ def explained_misses(row: dict, stalls: dict | None, timer_s: float | None) -> i
     return int(np.ceil(over * window / timer_s)) * row["n"]
 
 
+def _keys_text(keys: dict[str, float]) -> str:
+    """``control.kp = 640, …``: the keys :func:`scaled_to_n` changed."""
+    return ", ".join(f"{k} = {v:.4g}" for k, v in keys.items())
+
+
 def _flown(row: dict) -> str:
     """``; scaled to n: control.kp = 640, …`` for a row whose scenario was scaled to its n (else empty)."""
     keys = row.get("scaled_keys")
-    return "; scenario scaled to n: " + ", ".join(f"{k} = {v:.4g}" for k, v in keys.items()) if keys else ""
+    return "; scenario scaled to n: " + _keys_text(keys) if keys else ""
 
 
 def verdicts(bench: dict) -> list[dict[str, Any]]:
@@ -373,7 +378,7 @@ def scenario_lines(bench: dict) -> list[str]:
             continue
         keys = r.get("scaled_keys") or {}
         how = (", scaled to n the paper's way (the same attitude loop and payload size, tools/bench.py scaled_to_n): "
-               + ", ".join(f"{k} = {v:.4g}" for k, v in keys.items())) if keys else " as it is"
+               + _keys_text(keys)) if keys else " as it is"
         seen[key] = f"Real time n = {r['n']} at {r['rate_hz']:g} Hz flies {bench.get('scenario', '?')}{how} ({r['scenario_file']})."
     return [*seen.values(), ""] if seen else []
 
@@ -472,29 +477,11 @@ def machine() -> dict[str, Any]:
             "mem_gb": mem, "python": platform.python_version(), "versions": versions, "loadavg_start": _loadavg()}
 
 
-def _children_of(root: int) -> list[int]:
-    """Every live descendant of process ``root``."""
-    parents: dict[int, int] = {}
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                parents[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-    out, frontier = [], {root}
-    while frontier:
-        nxt = {p for p, pp in parents.items() if pp in frontier}
-        out += sorted(nxt)
-        frontier = nxt
-    return out
-
-
 def _role(pid: int) -> str | None:
-    try:
-        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-    except OSError:
+    argv = command_line(pid)
+    if argv is None:
         return None
-    role = role_of([a.decode(errors="replace") for a in argv])
+    role = role_of(argv)
     return f"{role}:{pid}" if role == "agents?" else role
 
 
@@ -538,7 +525,7 @@ class ProcSampler:
                 except (OSError, ValueError):
                     pass
             total = 0
-            for pid in _children_of(self.root):
+            for pid in descendants(self.root):
                 role = self.roles.get(pid) or _role(pid)
                 if role is None:
                     continue

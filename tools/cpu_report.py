@@ -36,6 +36,8 @@ from pathlib import Path
 
 import pytest
 
+from loadshare.tools.procs import command_line
+
 SAMPLE_S = 0.1
 """Period of the /proc sampler [s, wall]."""
 TOP = 30
@@ -52,11 +54,7 @@ def _cpu(who: int) -> float:
 def _command(pid: int) -> str | None:
     """A short name of a process: ``loadshare <sub-command>``, ``python -m <module>``, ``python <script>`` or the
     executable's name."""
-    try:
-        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-    except OSError:
-        return None
-    words = [a.decode(errors="replace") for a in argv if a]
+    words = command_line(pid)
     if not words:
         return None
     if Path(words[0]).name == "loadshare":

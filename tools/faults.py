@@ -3,8 +3,8 @@
 * :class:`FaultDirector` kills agent ``faults.kill_agent`` (alone in its process) with SIGKILL
   when the plant's truth reaches ``faults.kill_at_s`` and starts it again at
   ``faults.restart_at_s`` (sim time seen in truth.csv). The restarted agent rediscovers its
-  vehicle, runs its lifecycle (offboard/guided) and rejoins; it is stopped with SIGTERM at the
-  end of the scenario. Its return is read from the plant's ``mode`` events.
+  vehicle, runs its lifecycle (offboard/guided) and rejoins; it ends with the others at the gate + the
+  scenario's duration (the plant's ``LS_RELEASE`` before every HEARTBEAT gives it the gate). Its return is read from the plant's ``mode`` events.
 * :func:`recovery_time`: sim seconds from a time until the max formation error and the attitude
   error are below thresholds for good.
 * ``python -m loadshare.tools.faults sweep SCENARIO ...``: ``loadshare run`` over a grid of Zenoh
@@ -106,23 +106,13 @@ class FaultDirector:
             self.restarted = sw.spawn_agents(f"{self.killed.name}-restart", self.killed.agents)
             sw.agents.append(self.restarted)
             self.events["restarted_at_s"] = t
-        if self.restarted is not None and t >= sw.sc.duration_s - 0.5 * sw.sc.control_period_s:
-            # (its events as the run last read them, Swarm.poll_events: polling them here would hide new ones from it)
-            if (self.restarted.proc.poll() is None and "end_sent" not in self.events
-                    and not self.restarted.events.seen("summary")):
-                # one that counts its duration from its own first sample: end it with the scenario. One that
-                # learned the gate from the plant's HEARTBEAT ended by itself (its summary is written): a SIGTERM
-                # now would reach it after its loop restored the default handler and kill it (exit -15; this
-                # director reads the sim time from truth.csv, up to ~1 s late, later still on a loaded machine)
-                self.restarted.proc.send_signal(signal.SIGTERM)
-                self.events["end_sent"] = t
 
     def summary(self, tr, sc, mode_events: list[dict[str, Any]]) -> dict[str, Any]:
         """``faults`` entry of summary.json: kill/restart times, rejoin, recovery time.
 
         ``mode_events`` are the plant's ``mode`` events ({vehicle, t, mode}).
         """
-        out: dict[str, Any] = {"agent": self.f.kill_agent, **{k: v for k, v in self.events.items() if k != "end_sent"}}
+        out: dict[str, Any] = {"agent": self.f.kill_agent, **self.events}
         t0 = self.events.get("restarted_at_s")
         back = [float(e["t"]) for e in mode_events
                 if t0 is not None and e.get("vehicle") == self.f.kill_agent and e.get("mode") in ("OFFBOARD", "GUIDED")

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from loadshare.bridge.affinity import format_cpus
 
-__all__ = ["CLI", "Overrides", "PlantOptions", "AgentHostOptions", "RunOptions", "plant_command", "agent_command",
+__all__ = ["CLI", "descendants", "command_line", "Overrides", "PlantOptions", "AgentHostOptions", "RunOptions", "plant_command", "agent_command",
            "run_command", "events_path", "role_of", "PLANT", "AGENT", "RUN", "CLOCKS"]
 
 CLI = (sys.executable, "-m", "loadshare.tools.cli")
@@ -201,3 +201,29 @@ def role_of(argv: Sequence[str]) -> str | None:
             return Path(argv[argv.index("--events") + 1]).name.split(".")[0]
         return "agents?"
     return None
+
+
+def descendants(root: int) -> list[int]:
+    """Every live descendant of process ``root`` (Linux /proc), nearest generation first."""
+    parents: dict[int, int] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                parents[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue  # gone meanwhile
+    out, frontier = [], {root}
+    while frontier:
+        nxt = {p for p, pp in parents.items() if pp in frontier}
+        out += sorted(nxt)
+        frontier = nxt
+    return out
+
+
+def command_line(pid: int) -> list[str] | None:
+    """The arguments process ``pid`` runs (Linux /proc), None if it is gone."""
+    try:
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return None
+    return [a.decode(errors="replace") for a in argv if a]
