@@ -215,10 +215,9 @@ def test_swarm_over_three_hosts_survives_router_restart_cut_link_and_host_restar
         plant.wait(WALL_LIMIT_S - (time.monotonic() - t_wall0))
         assert plant.returncode == 0, (tmp_path / "plant.log").read_text()[-3000:]
         assert b.wait(30) == 0, "host B's agents end with the scenario by themselves"
-        # the restarted agents count the scenario from their own start: the supervisor stops them
-        # at its end (SIGTERM, as loadshare run stops a restarted agent), and they leave cleanly
+        # the restarted agents learn the start gate from the plant's LS_RELEASE announcement before every
+        # HEARTBEAT, so they count the scenario from the swarm's start and end with it by themselves too
         c1 = procs.live["c1"]
-        os.killpg(c1.pid, signal.SIGTERM)
         assert c1.wait(30) == 0, (tmp_path / "c1.log").read_text()[-2000:]
     finally:
         tail.close()
@@ -255,6 +254,7 @@ def test_swarm_over_three_hosts_survives_router_restart_cut_link_and_host_restar
     # the restarted host flew its agents to the end of the scenario
     for i in HOSTS["c"]:
         assert _events(ec1, "connected", i) and _events(ec1, "summary", i)
+        assert _events(ec1, "summary", i)[-1]["stop"] == "end_of_scenario", _events(ec1, "summary", i)
         assert _events(ec1, "exit", i)[-1]["code"] == 0
     # host B's process was never restarted: one summary per agent, after the whole scenario
     for i in HOSTS["b"]:
