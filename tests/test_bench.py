@@ -18,6 +18,7 @@ from loadshare.tools.bench import (
     QUICK,
     VERDICTS,
     _lockstep_row,
+    bracketed_floor,
     largest_holding,
     lateness_summary,
     layout_label,
@@ -27,6 +28,7 @@ from loadshare.tools.bench import (
     parse_proc_stat,
     parse_proc_status,
     plan_rows,
+    reference_floor,
     row_scenario_text,
     scenario_text_with_rate,
     timer_lateness_ms,
@@ -385,3 +387,37 @@ def test_verdicts_apply_the_issue_rules_to_the_measured_rows():
     assert _by_rule(v, "lockstep n = 8: sim/wall")["holds"] is False  # 0.1 < 0.15
     table = markdown_table({**_verdict_bench(9, [9.0]), "machine": {}})
     assert "**does not hold**" in table and "**holds**" in table and "**not measured**" in table
+
+
+def test_floor_repeats_the_reference_run_until_its_wall_time_is_spent():
+    one = reference_floor(str(ROOT / "scenarios" / "paper-nominal.toml"), 3, 0.2, min_wall_s=0.0)
+    assert one["runs"] == 1 and one["duration_s"] == pytest.approx(0.2, abs=0.011)
+    many = reference_floor(str(ROOT / "scenarios" / "paper-nominal.toml"), 3, 0.2, min_wall_s=5 * one["wall_s"])
+    assert many["runs"] > 1 and many["wall_s"] >= 5 * one["wall_s"]
+    assert many["realtime_factor"] == pytest.approx(many["runs"] * many["duration_s"] / many["wall_s"])
+
+
+def test_bracketed_floor_is_both_runs_total_with_their_spread():
+    before = {"duration_s": 10.0, "runs": 5, "wall_s": 1.0, "realtime_factor": 50.0}
+    after = {"duration_s": 10.0, "runs": 10, "wall_s": 1.0, "realtime_factor": 100.0}
+    b = bracketed_floor(before, after)
+    assert b["realtime_factor"] == pytest.approx(75.0) and b["spread"] == pytest.approx(2.0)
+    assert (b["before"], b["after"]) == (50.0, 100.0)
+
+
+@pytest.mark.parametrize(("rtf", "before", "after", "holds"), [
+    (16.0, 100.0, 80.0, True),    # ≥ 0.15 even against the faster floor
+    (10.0, 100.0, 70.0, False),   # < 0.15 even against the slower floor (0.143)
+    (14.0, 100.0, 90.0, False),   # between, the floors agree within 1.2: against both runs' 94.7, 0.148
+    (14.5, 100.0, 92.0, True),    # the same, against 95.8: 0.151
+    (15.5, 110.0, 55.0, None),    # between and the floor moved ×2 during the row: no verdict
+])
+def test_lockstep_ratio_verdict_reads_the_floor_on_both_sides_of_the_row(rtf, before, after, holds):
+    floor = 2.0 / (1.0 / before + 1.0 / after)  # equal sim time on each side: the harmonic mean
+    bench = _verdict_bench(0, [])
+    bench["lockstep"][0].update(realtime_factor=rtf, floor_realtime_factor=floor, ratio_to_floor=rtf / floor,
+                                floor_before=before, floor_after=after)
+    rule = _by_rule(verdicts(bench), "lockstep n = 8: sim/wall")
+    assert rule["holds"] is holds, rule
+    assert f"{before:.2f} before the row, {after:.2f} after" in rule["how"]
+    assert ("run it again" in rule["how"]) is (holds is None)

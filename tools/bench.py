@@ -9,7 +9,9 @@ One invocation measures, on the machine it runs on:
    stall longer than a period misses a deadline whatever the swarm does);
 2. **lockstep** — ``loadshare run --lockstep`` for every n: sim/wall ratio of the stepping
    phase (the plant's ``plant_stats.json``; the run's own ``realtime_factor`` includes the
-   stop) and its ratio to the in-process floor of the same n, CPU per control step;
+   stop) and its ratio to the in-process floor of the same n, measured just before and just
+   after the row (:func:`bracketed_floor`: this machine's speed moves by ×2 within a minute),
+   CPU per control step;
 3. **realtime** — ``loadshare run --realtime`` at each control rate for every n (the scenario scaled
    to that n the paper's way, :func:`scaled_to_n`, so that the row measures a swarm that flies): the plant's
    telemetry-to-setpoint latency (p50/p99/max) and missed deadlines, the Zenoh neighbour
@@ -20,7 +22,8 @@ One invocation measures, on the machine it runs on:
 5. **micro** — the cost of every operation of one lockstep step, timed alone in this process
    (:mod:`loadshare.tools.micro`: pymavlink encode and parse, the plant's setpoint handling and
    dynamics, the control law, the neighbour bus, a datagram), their sum for the key lockstep
-   n beside that row's measured CPU per step: what the step spends around its operations.
+   n beside that row's measured CPU per step (timed right after that row): what the step spends around
+   its operations.
 
 Every row runs in one of two agent layouts: ``hosted`` (``loadshare run``'s own choice of
 agent host processes for this machine) or ``per-agent`` (``--agent-hosts n``: one process
@@ -283,6 +286,12 @@ TARGETS = {"lockstep_ratio": 0.15, "around_per_operation": 1.5, "p99_share_of_pe
 largest lockstep n ≤ 1.25× that at n = 8 ("flat"; the issue names no figure, this is the bench's)."""
 
 
+def _floor_sides(r: dict) -> str:
+    """`` (before 52.0, after 97.2)``: a floor's runs either side of its lockstep row (empty without them)."""
+    b, a = r.get("floor_before", r.get("before")), r.get("floor_after", r.get("after"))
+    return "" if b is None or a is None else f" (before {_fmt(b)}, after {_fmt(a)})"
+
+
 def _row(rows: list[dict], n: int, rate: float | None = None, layout: str = HOSTED) -> dict | None:
     return next((r for r in rows if r["n"] == n and r.get("layout", HOSTED) == layout
                  and (rate is None or r.get("rate_hz") == rate)), None)
@@ -314,6 +323,29 @@ def _flown(row: dict) -> str:
     return "; scenario scaled to n: " + _keys_text(keys) if keys else ""
 
 
+def _ratio_verdict(row: dict | None, target: float) -> dict[str, Any]:
+    """``holds`` and ``how`` of the lockstep ratio rule. With the floor measured just before and just after the
+    row, the ratio holds when it holds against the faster of the two floors and fails when it fails against the
+    slower; between them (the floor moved across the target) it is read against both runs' total when the two
+    agree within :data:`FLOOR_SPREAD_LIMIT`, and gives no verdict when they do not."""
+    ratio = row.get("ratio_to_floor") if row else None
+    if ratio is None:
+        return {"holds": None, "how": ""}
+    how = f"{row['realtime_factor']:.2f} ÷ {row['floor_realtime_factor']:.2f}"
+    before, after = row.get("floor_before"), row.get("floor_after")
+    if before is None or after is None:
+        return {"holds": ratio >= target, "how": how}
+    lo, hi = sorted((before, after))
+    how += f" (floor {before:.2f} before the row, {after:.2f} after)"
+    if row["realtime_factor"] / hi >= target:
+        return {"holds": True, "how": how}
+    if row["realtime_factor"] / lo < target:
+        return {"holds": False, "how": how}
+    if hi / lo <= FLOOR_SPREAD_LIMIT:
+        return {"holds": ratio >= target, "how": how}
+    return {"holds": None, "how": how + f"; the floor moved ×{hi / lo:.2f} across the target during the row: run it again"}
+
+
 def verdicts(bench: dict) -> list[dict[str, Any]]:
     """Issue 22's rules, one row each: what was measured, its floor or target, ``holds`` (True / False,
     None when the bench did not measure it) and how the verdict was reached."""
@@ -326,8 +358,7 @@ def verdicts(bench: dict) -> list[dict[str, Any]]:
     ratio = r8.get("ratio_to_floor") if r8 else None
     out.append({"rule": "lockstep n = 8: sim/wall ÷ in-process floor ≥ 0.15",
                 "measured": ratio, "floor": r8.get("floor_realtime_factor") if r8 else None,
-                "holds": None if ratio is None else ratio >= TARGETS["lockstep_ratio"],
-                "how": "" if ratio is None else f"{r8['realtime_factor']:.2f} ÷ {r8['floor_realtime_factor']:.2f}"})
+                **_ratio_verdict(r8, TARGETS["lockstep_ratio"])})
     m, b = mic.get("measured"), mic.get("budget_ms")
     around = (m["cpu_ms_per_step"] - b["total_ms"]) / b["total_ms"] if (m and b and b.get("total_ms")) else None
     out.append({"rule": "lockstep n = 8: CPU around the operations ≤ 1.5× the operations",
@@ -399,7 +430,7 @@ def markdown_table(bench: dict) -> str:
             lines.append(f"| machine stalls: a lone process waking every {1e3 * TIMER_PERIOD_S:g} ms for {_fmt(fl.get('timer_s'), 0)} s, "
                          f"lateness p50 / p99 / p99.9 / max [ms] (wake-ups later than …) | {lateness_text(w)} |")
         for n, r in sorted(fl.get("reference", {}).items(), key=lambda kv: int(kv[0])):
-            lines.append(f"| in-process reference n = {n}: sim/wall | {_fmt(r.get('realtime_factor'))} |")
+            lines.append(f"| in-process reference n = {n}: sim/wall{_floor_sides(r)} | {_fmt(r.get('realtime_factor'))} |")
         lines.append("")
     if bench.get("lockstep"):
         lines += ["| n | layout (processes × agents) | lockstep sim/wall | ratio to floor | floor sim/wall | "
@@ -408,7 +439,7 @@ def markdown_table(bench: dict) -> str:
                   "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in bench["lockstep"]:
             lines.append(f"| {r['n']} | {layout_label(r)} | {_fmt(r.get('realtime_factor'))} | {_fmt(r.get('ratio_to_floor'), 3)} | "
-                         f"{_fmt(r.get('floor_realtime_factor'))} | {_fmt(r.get('cpu_ms_per_step'))} | "
+                         f"{_fmt(r.get('floor_realtime_factor'))}{_floor_sides(r)} | {_fmt(r.get('cpu_ms_per_step'))} | "
                          f"{_fmt(r.get('cpu_ms_per_step_per_am'), 3)} | {_fmt(r.get('run_realtime_factor'))} | "
                          f"{_fmt(r.get('startup_s'), 1)} | {_fmt(r.get('total_rss_mb'), 0)} | {_fmt(r.get('other_cpu_pct'), 0)} |")
         lines.append("")
@@ -619,15 +650,40 @@ def udp_rtt_us(pings: int) -> dict[str, float | None]:
             child.wait()
 
 
-def reference_floor(scenario: str, n: int, duration_s: float) -> dict[str, float]:
-    """Wall time and sim/wall ratio of the in-process reference run of ``scenario`` with n AMs."""
+FLOOR_MIN_WALL_S = 1.0
+"""The in-process floor repeats the reference run until it has stepped this long [s wall]: one 10 s run of
+n = 8 takes 0.1–0.2 s here, short enough for one scheduling hiccup or a cold cache to move it by tens of %."""
+
+
+def reference_floor(scenario: str, n: int, duration_s: float, min_wall_s: float = FLOOR_MIN_WALL_S) -> dict[str, float]:
+    """Wall time and sim/wall ratio of the in-process reference run of ``scenario`` with n AMs, run again
+    until ``min_wall_s`` of wall time is spent (``runs``: how many; the ratio is their total sim ÷ total wall)."""
 
     sc = load_scenario(scenario).with_n(n)
     sc = dataclasses.replace(sc, duration_s=duration_s)
-    t0 = time.perf_counter()
-    tr = run_reference(sc)
-    wall = time.perf_counter() - t0
-    return {"duration_s": float(tr.t[-1]), "wall_s": wall, "realtime_factor": float(tr.t[-1]) / wall}
+    sim = wall = 0.0
+    runs = 0
+    while runs == 0 or wall < min_wall_s:
+        t0 = time.perf_counter()
+        tr = run_reference(sc)
+        wall += time.perf_counter() - t0
+        sim += float(tr.t[-1])
+        runs += 1
+    return {"duration_s": sim / runs, "wall_s": wall, "runs": runs, "realtime_factor": sim / wall}
+
+
+FLOOR_SPREAD_LIMIT = 1.2
+"""Above this ratio between the floor measured just before and just after a lockstep row, the machine's speed
+changed during the row (a shared host's other tenants, frequency steps: seen here 52× and 97× a minute apart)."""
+
+
+def bracketed_floor(before: dict[str, float], after: dict[str, float]) -> dict[str, Any]:
+    """The in-process floor of a lockstep row from the runs just before and just after it: total sim ÷ total
+    wall of both (``realtime_factor``), each side's ratio and their spread (the larger ÷ the smaller)."""
+    lo, hi = sorted((before["realtime_factor"], after["realtime_factor"]))
+    return {"realtime_factor": (before["duration_s"] * before["runs"] + after["duration_s"] * after["runs"])
+            / (before["wall_s"] + after["wall_s"]),
+            "before": before["realtime_factor"], "after": after["realtime_factor"], "spread": hi / lo}
 
 
 def _swarm(scenario: str, out: Path, n: int, duration_s: float, lockstep: bool, layout: str, log,
@@ -703,6 +759,7 @@ def _lockstep_row(n: int, layout: str, res: dict, floor: dict | None) -> dict[st
     row = {"n": n, "exit_code": res["exit_code"], "realtime_factor": rtf,
            "run_realtime_factor": (res.get("summary") or {}).get("realtime_factor"),
            "floor_realtime_factor": floor["realtime_factor"] if floor else None,
+           "floor_before": floor.get("before") if floor else None, "floor_after": floor.get("after") if floor else None,
            **_layout_fields(n, layout, res)}
     row["ratio_to_floor"] = rtf / floor["realtime_factor"] if (rtf and floor) else None
     usage = res.get("usage") or {}
@@ -823,25 +880,32 @@ def run(args: argparse.Namespace) -> int:
     bench: dict[str, Any] = {"machine": machine(), "command": "loadshare bench " + " ".join(sys.argv[2:]),
                              "scenario": args.scenario, "config": {**cfg, "layout": layout, "rows": rows}}
     t_start = time.monotonic()
-    floors: dict[int, dict] = {}
     if "floor" not in args.skip:
-        log("floor: UDP round trip, machine stalls (with the real-time part), in-process reference")
+        log("floor: UDP round trip, machine stalls (with the real-time part); the in-process reference runs beside each lockstep row")
         bench["floor"] = {"udp_rtt_us": udp_rtt_us(cfg["udp_pings"]), "reference": {}}
         if "realtime" not in args.skip:
             bench["floor"]["timer_lateness_ms"] = timer_lateness_ms(cfg["timer_s"])
             bench["floor"]["timer_s"] = cfg["timer_s"]
-        for n in sorted({n for n, _ in rows["lockstep"]}) if "lockstep" not in args.skip else ():
-            floors[n] = reference_floor(args.scenario, n, cfg["lockstep_s"])  # (the lockstep rows' floors only)
-            bench["floor"]["reference"][str(n)] = floors[n]
     if "lockstep" not in args.skip:
-        log("lockstep")
+        log("lockstep (each row between two in-process floor runs of its n)")
         bench["lockstep"] = []
         for n, layout in rows["lockstep"]:
+            floor = "floor" not in args.skip
+            before = reference_floor(args.scenario, n, cfg["lockstep_s"]) if floor else None
             res = _swarm(args.scenario, out / f"lockstep-n{n}-{layout}", n, cfg["lockstep_s"], True, layout, log,
                          run_args=run_args)
-            bench["lockstep"].append(_lockstep_row(n, layout, res, floors.get(n)))
+            bracket = bracketed_floor(before, reference_floor(args.scenario, n, cfg["lockstep_s"])) if floor else None
+            if floor:
+                bench["floor"]["reference"].setdefault(str(n), bracket)  # the first row's of this n
+            bench["lockstep"].append(_lockstep_row(n, layout, res, bracket))
             _save(out, bench)
-    if "micro" not in args.skip:
+            if "micro" not in args.skip and "micro" not in bench and (n, layout) == (KEY_ROWS["lockstep"][0], HOSTED):
+                # right after the row it is set beside, before the machine's speed moves on (the floor's did ×1.8
+                # within a minute here)
+                log("micro: the operations of one step, timed alone")
+                bench["micro"] = micro_part(args.scenario, bench["lockstep"])
+                _save(out, bench)
+    if "micro" not in args.skip and "micro" not in bench:
         log("micro: the operations of one step, timed alone")
         bench["micro"] = micro_part(args.scenario, bench.get("lockstep", []))
         _save(out, bench)
