@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import math
 import re
+import signal
 from pathlib import Path
 
 import zenoh
@@ -149,12 +150,19 @@ def run(args: argparse.Namespace) -> int:
             pin(cpus)  # the loop's thread, after the shared session started its own threads: those stay free
         Host(agents, inbox).run()
     finally:
-        if session is not None:
-            session.close()
-        inbox.close()
-        for lg in logs:
-            lg.close()
-        events.close()
+        # the agents are done (or failed): a stop signal now asks for what is happening, and must not cut the
+        # closing of the session and the records short (tools/cli.console covers the interpreter's wind-down)
+        stops = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            if session is not None:
+                session.close()
+            inbox.close()
+            for lg in logs:
+                lg.close()
+            events.close()
+        finally:
+            for s, h in stops.items():
+                signal.signal(s, h)
     failed = [a for a in agents if a.exit_code]
     if not failed:
         return 0

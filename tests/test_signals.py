@@ -118,3 +118,24 @@ def _is_plant(pid: int, out: Path) -> bool:
     except OSError:
         return False
     return b"plant" in cmd and str(out).encode() in cmd
+
+
+def test_a_stop_signal_after_the_command_returned_leaves_its_exit_status_alone(tmp_path):
+    """A supervisor's SIGTERM (or a Ctrl-C) that reaches a process winding down after its command returned
+    (records closed, last events written) asks for what is already happening: the status stays the command's.
+    The signal is sent from an exit hook of the process itself, i.e. inside that window, deterministically."""
+    sc = isolated_scenario(SCENARIOS / "paper-nominal.toml", tmp_path)
+    hook = ("import atexit, os, signal, sys, time\n"
+            "from loadshare.tools import cli\n"
+            "def late(): os.kill(os.getpid(), signal.SIGTERM); os.kill(os.getpid(), signal.SIGINT); time.sleep(0.2)\n"
+            "atexit.register(late)\n"
+            "sys.argv = ['loadshare', *sys.argv[1:]]\n"
+            "cli.console()\n")
+    argv = [sys.executable, "-c", hook, "reference", str(sc), "--duration", "0.2", "--no-plots", "--out", str(tmp_path / "o")]
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, (proc.returncode, proc.stderr[-2000:])
+    assert (tmp_path / "o" / "truth.csv").exists()
+    # and the status is still the command's own when that is an error
+    bad = subprocess.run([*argv[:3], "reference", str(tmp_path / "missing.toml"), "--no-plots"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and bad.stderr.strip().startswith("loadshare: error:"), (bad.returncode, bad.stderr)

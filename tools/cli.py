@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
 
 from loadshare.bridge.errors import UserError
@@ -101,5 +102,18 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def console() -> None:
+    """The ``loadshare`` console script and ``python -m loadshare.tools.cli``: :func:`main`, then exit with its status.
+
+    Once the command has returned, its records are closed and its last events written; what is left is the
+    interpreter winding down (measured ≈ 0.2 s for an agent host: its Zenoh session's threads, numpy, scipy).
+    A SIGINT or SIGTERM in that window asks for what is already happening, so it no longer turns a clean
+    exit into a death by signal (a supervisor stopping an agent that had just ended saw status −15)."""
+    code = main()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console()

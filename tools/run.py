@@ -115,7 +115,8 @@ END_WAIT_S = 60.0
 """Once the plant ended, how long [s wall] the run waits for the agent processes and the plant to exit by
 themselves before it stops them (SIGTERM, then SIGKILL): a failure guard, not a pace. They end within a second
 or two of the plant on an idle machine; 15 s ran out in a test suite at two workers per core beside other work,
-and the agent it then stopped with SIGTERM, done and its summary written, made the run fail."""
+and the agent it then stopped with SIGTERM, done and its summary written, died of it and made the run fail
+(a stop signal after an agent's loop ended no longer changes its status: agents/runner.py, tools/cli.console)."""
 REALTIME_WAIT_PERIODS = 0.5
 """Real time: bound of the agents' same-stamp neighbour wait [control periods] (``loadshare agent
 --realtime-wait``). Every vehicle of our plant shares one clock, so the neighbours' messages of a
