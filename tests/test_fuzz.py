@@ -59,21 +59,29 @@ class _Progress:
             self._f.close()
 
 
-def _blast(ports: list[int], frames: int, fuzzer: FrameFuzzer, per_step: float, progress: _Progress,
-           sent: list[int]) -> None:
-    """Send ``frames`` hostile datagrams, paced to ``per_step`` per control step the plant completed
+def _frames(seed: int, count: int) -> list[bytes]:
+    """``count`` hostile datagrams of :class:`FrameFuzzer` ``seed``, made before the run: made while it ran (7 µs a
+    frame, beside the other sender and the Zenoh garbage under one GIL) they once came too slowly on a loaded
+    2-core machine, and the lockstep run ended before the last of them was sent."""
+    fuzzer = FrameFuzzer(seed, N)
+    return [fuzzer.frame() for _ in range(count)]
+
+
+def _blast(ports: list[int], frames: list[bytes], per_step: float, progress: _Progress, sent: list[int]) -> None:
+    """Send the hostile datagrams ``frames``, paced to ``per_step`` per control step the plant completed
     (so the flood follows the plant's speed on any machine and is spread over the run)."""
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     deadline = time.monotonic() + 240
+    total = len(frames)
     try:
         k = 0
-        while k < frames and time.monotonic() < deadline:
-            allowed = min(frames, int((progress.steps() + 20) * per_step))
+        while k < total and time.monotonic() < deadline:
+            allowed = min(total, int((progress.steps() + 20) * per_step))
             if k >= allowed:
                 time.sleep(0.005)
                 continue
             for _ in range(min(allowed - k, 20)):
-                s.sendto(fuzzer.frame(), ("127.0.0.1", ports[k % len(ports)]))
+                s.sendto(frames[k], ("127.0.0.1", ports[k % len(ports)]))
                 k += 1
             sent[0] = k
     finally:
@@ -87,6 +95,7 @@ def fuzzed_run(tmp_path_factory):
     sc = load_scenario(path).with_n(N)
     lay = layout(sc)
     out = d / "out"
+    plant_frames, agent_frames = _frames(1, PLANT_FRAMES), _frames(2, AGENT_FRAMES)
     proc = subprocess.Popen(CLI + ["run", str(path), "--out", str(out), "--quiet", "--no-plots", "--n", str(N), "--duration", str(DURATION_S)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
@@ -103,10 +112,10 @@ def fuzzed_run(tmp_path_factory):
     progress = _Progress(out / "truth.csv")
     # everything is sent by 80 % of the run
     threads = [
-        threading.Thread(target=_blast, args=([lay.local_port(i) for i in range(N)], PLANT_FRAMES,
-                                              FrameFuzzer(1, N), PLANT_FRAMES / (0.8 * STEPS), progress, plant_sent)),
-        threading.Thread(target=_blast, args=([lay.offboard_port(i) for i in range(N)], AGENT_FRAMES,
-                                              FrameFuzzer(2, N), AGENT_FRAMES / (0.8 * STEPS), progress, agent_sent)),
+        threading.Thread(target=_blast, args=([lay.local_port(i) for i in range(N)], plant_frames,
+                                              PLANT_FRAMES / (0.8 * STEPS), progress, plant_sent)),
+        threading.Thread(target=_blast, args=([lay.offboard_port(i) for i in range(N)], agent_frames,
+                                              AGENT_FRAMES / (0.8 * STEPS), progress, agent_sent)),
     ]
     for t in threads:
         t.start()
