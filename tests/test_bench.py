@@ -421,3 +421,22 @@ def test_lockstep_ratio_verdict_reads_the_floor_on_both_sides_of_the_row(rtf, be
     assert rule["holds"] is holds, rule
     assert f"{before:.2f} before the row, {after:.2f} after" in rule["how"]
     assert ("run it again" in rule["how"]) is (holds is None)
+
+
+@pytest.mark.parametrize(("cpu", "before", "after", "holds"), [
+    (2.0, 0.9, 1.0, True),     # (2.0 − 0.9) ÷ 0.9 = 1.22 ≤ 1.5 even at the side that reads worst
+    (3.0, 1.0, 1.1, False),    # (3.0 − 1.1) ÷ 1.1 = 1.73 > 1.5 even at the best
+    (2.4, 0.95, 1.0, True),    # between (1.53 / 1.40), the sides within 1.2: at their mean 0.975, 1.46
+    (2.3, 0.6, 1.4, None),     # between, and the operations' time moved ×2.3: no verdict
+])
+def test_glue_verdict_reads_the_operations_timed_on_both_sides_of_the_row(cpu, before, after, holds):
+    bench = _verdict_bench(0, [])
+    mean = 0.5 * (before + after)
+    bench["micro"].update(budget_ms={"plant_ms": mean / 2, "agents_ms": mean / 2, "total_ms": mean, "mavlink_ms": 0.1},
+                          measured={"cpu_ms_per_step": cpu}, sides_ms={"before": before, "after": after})
+    rule = _by_rule(verdicts(bench), "lockstep n = 8: CPU around")
+    assert rule["measured"] == pytest.approx((cpu - mean) / mean)
+    assert rule["holds"] is holds, rule
+    assert f"operations {before:.2f} ms before the row, {after:.2f} after" in rule["how"]
+    assert ("run it again" in rule["how"]) is (holds is None)
+    assert "timed just before / just after the lockstep row" in markdown_table({**bench, "machine": {}})

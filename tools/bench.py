@@ -323,11 +323,23 @@ def _flown(row: dict) -> str:
     return "; scenario scaled to n: " + _keys_text(keys) if keys else ""
 
 
+def _read_between(measured: float, worst: float, best: float, spread: float, ok) -> bool | None:
+    """A rule read from a figure measured against a floor on both sides of its row: holds when it holds at the
+    side that reads worst, fails when it fails even at the best, and between them is read at ``measured`` (both
+    sides' total) when the sides agree within :data:`FLOOR_SPREAD_LIMIT`; None (no verdict) when they do not."""
+    if ok(worst):
+        return True
+    if not ok(best):
+        return False
+    return ok(measured) if spread <= FLOOR_SPREAD_LIMIT else None
+
+
+_AGAIN = "; the floor moved ×{:.2f} across the target during the row: run it again"
+
+
 def _ratio_verdict(row: dict | None, target: float) -> dict[str, Any]:
-    """``holds`` and ``how`` of the lockstep ratio rule. With the floor measured just before and just after the
-    row, the ratio holds when it holds against the faster of the two floors and fails when it fails against the
-    slower; between them (the floor moved across the target) it is read against both runs' total when the two
-    agree within :data:`FLOOR_SPREAD_LIMIT`, and gives no verdict when they do not."""
+    """``holds`` and ``how`` of the lockstep ratio rule, read against the in-process floor measured just before and
+    just after the row (:func:`_read_between`; a row without both sides: against its one floor)."""
     ratio = row.get("ratio_to_floor") if row else None
     if ratio is None:
         return {"holds": None, "how": ""}
@@ -337,13 +349,28 @@ def _ratio_verdict(row: dict | None, target: float) -> dict[str, Any]:
         return {"holds": ratio >= target, "how": how}
     lo, hi = sorted((before, after))
     how += f" (floor {before:.2f} before the row, {after:.2f} after)"
-    if row["realtime_factor"] / hi >= target:
-        return {"holds": True, "how": how}
-    if row["realtime_factor"] / lo < target:
-        return {"holds": False, "how": how}
-    if hi / lo <= FLOOR_SPREAD_LIMIT:
-        return {"holds": ratio >= target, "how": how}
-    return {"holds": None, "how": how + f"; the floor moved ×{hi / lo:.2f} across the target during the row: run it again"}
+    rtf = row["realtime_factor"]
+    holds = _read_between(ratio, rtf / hi, rtf / lo, hi / lo, lambda x: x >= target)
+    return {"holds": holds, "how": how + ("" if holds is not None else _AGAIN.format(hi / lo))}
+
+
+def _around_verdict(mic: dict, target: float) -> dict[str, Any]:
+    """``measured``, ``floor``, ``holds`` and ``how`` of the glue rule: the CPU around the operations per the
+    operations' own time, the operations timed just before and just after the lockstep row (the micro part's
+    ``sides_ms``; read as :func:`_ratio_verdict`), or once (older benches)."""
+    m, b = mic.get("measured"), mic.get("budget_ms")
+    if not (m and b and b.get("total_ms")):
+        return {"measured": None, "floor": b.get("total_ms") if b else None, "holds": None, "how": ""}
+    cpu, ops = m["cpu_ms_per_step"], b["total_ms"]
+    around = (cpu - ops) / ops
+    out = {"measured": around, "floor": ops, "how": f"({cpu:.2f} − {ops:.2f}) ÷ {ops:.2f} ms"}
+    sides = mic.get("sides_ms")
+    if not sides:
+        return {**out, "holds": around <= target}
+    lo, hi = sorted((sides["before"], sides["after"]))
+    out["how"] += f" (operations {sides['before']:.2f} ms before the row, {sides['after']:.2f} after)"
+    holds = _read_between(around, (cpu - lo) / lo, (cpu - hi) / hi, hi / lo, lambda x: x <= target)
+    return {**out, "holds": holds, "how": out["how"] + ("" if holds is not None else _AGAIN.format(hi / lo))}
 
 
 def verdicts(bench: dict) -> list[dict[str, Any]]:
@@ -359,12 +386,8 @@ def verdicts(bench: dict) -> list[dict[str, Any]]:
     out.append({"rule": "lockstep n = 8: sim/wall ÷ in-process floor ≥ 0.15",
                 "measured": ratio, "floor": r8.get("floor_realtime_factor") if r8 else None,
                 **_ratio_verdict(r8, TARGETS["lockstep_ratio"])})
-    m, b = mic.get("measured"), mic.get("budget_ms")
-    around = (m["cpu_ms_per_step"] - b["total_ms"]) / b["total_ms"] if (m and b and b.get("total_ms")) else None
     out.append({"rule": "lockstep n = 8: CPU around the operations ≤ 1.5× the operations",
-                "measured": around, "floor": b.get("total_ms") if b else None,
-                "holds": None if around is None else around <= TARGETS["around_per_operation"],
-                "how": "" if around is None else f"({m['cpu_ms_per_step']:.2f} − {b['total_ms']:.2f}) ÷ {b['total_ms']:.2f} ms"})
+                **_around_verdict(mic, TARGETS["around_per_operation"])})
     for rate, n in KEY_ROWS["realtime"]:
         r = _row(rt, n, rate)
         if r is None:
@@ -821,17 +844,33 @@ def _realtime_row(n: int, rate: float, window: float, layout: str, res: dict) ->
     return row
 
 
-def micro_part(scenario: str, lockstep_rows: list[dict], number: int = 2000) -> dict[str, Any]:
+MICRO_NUMBER = 2000
+"""Calls per round of every operation the micro part times (tools/micro.py ``time_call_us``)."""
+
+
+def micro_costs(scenario: str, number: int = MICRO_NUMBER) -> dict[str, float]:
+    """The micro part's operation costs [µs per call] for the key lockstep n (tools/micro.py ``measure``)."""
+    return micro.measure(load_scenario(scenario).with_n(KEY_ROWS["lockstep"][0]), number)
+
+
+def micro_part(scenario: str, lockstep_rows: list[dict], number: int = MICRO_NUMBER,
+               before: dict[str, float] | None = None) -> dict[str, Any]:
     """``bench["micro"]``: operation costs [µs] for the key lockstep n, their step budget [ms] and,
-    when the bench ran that lockstep row (hosted), its measured CPU per step beside it."""
+    when the bench ran that lockstep row (hosted), its measured CPU per step beside it. ``before``: the
+    costs timed just before that row; the costs are then the mean of both sides, and ``sides_ms`` keeps
+    each side's step total (the glue rule reads both, as the ratio rule reads the floor's)."""
     n = KEY_ROWS["lockstep"][0]
     sc = load_scenario(scenario).with_n(n)
-    costs = micro.measure(sc, number)
+    after = micro_costs(scenario, number)
+    costs = after if before is None else {k: 0.5 * (before[k] + after[k]) for k in after if k in before}
     row = next((r for r in lockstep_rows if r["n"] == n and r.get("layout") == HOSTED
                 and r.get("cpu_ms_per_step") is not None), None)
-    return {"n": n, "control_period_s": sc.control_period_s, "costs_us": costs, "budget_ms": micro.step_budget(costs, n),
-            "measured": None if row is None else {"cpu_ms_per_step": row["cpu_ms_per_step"], "layout": layout_label(row),
-                                                  "plant_cpu_ms_per_step": row.get("plant_cpu_ms_per_step")}}
+    out = {"n": n, "control_period_s": sc.control_period_s, "costs_us": costs, "budget_ms": micro.step_budget(costs, n),
+           "measured": None if row is None else {"cpu_ms_per_step": row["cpu_ms_per_step"], "layout": layout_label(row),
+                                                 "plant_cpu_ms_per_step": row.get("plant_cpu_ms_per_step")}}
+    if before is not None:
+        out["sides_ms"] = {"before": micro.step_budget(before, n)["total_ms"], "after": micro.step_budget(after, n)["total_ms"]}
+    return out
 
 
 def _save(out: Path, bench: dict) -> None:
@@ -891,6 +930,10 @@ def run(args: argparse.Namespace) -> int:
         bench["lockstep"] = []
         for n, layout in rows["lockstep"]:
             floor = "floor" not in args.skip
+            key = "micro" not in args.skip and "micro" not in bench and (n, layout) == (KEY_ROWS["lockstep"][0], HOSTED)
+            if key:  # the operations the row is compared with, timed on both sides of it (as its floor is)
+                log("micro: the operations of one step, timed alone (before the row)")
+                micro_before = micro_costs(args.scenario)
             before = reference_floor(args.scenario, n, cfg["lockstep_s"]) if floor else None
             res = _swarm(args.scenario, out / f"lockstep-n{n}-{layout}", n, cfg["lockstep_s"], True, layout, log,
                          run_args=run_args)
@@ -899,11 +942,9 @@ def run(args: argparse.Namespace) -> int:
                 bench["floor"]["reference"].setdefault(str(n), bracket)  # the first row's of this n
             bench["lockstep"].append(_lockstep_row(n, layout, res, bracket))
             _save(out, bench)
-            if "micro" not in args.skip and "micro" not in bench and (n, layout) == (KEY_ROWS["lockstep"][0], HOSTED):
-                # right after the row it is set beside, before the machine's speed moves on (the floor's did ×1.8
-                # within a minute here)
-                log("micro: the operations of one step, timed alone")
-                bench["micro"] = micro_part(args.scenario, bench["lockstep"])
+            if key:  # and right after it, before the machine's speed moves on (the floor's did ×1.8 within a minute)
+                log("micro: the operations of one step, timed alone (after the row)")
+                bench["micro"] = micro_part(args.scenario, bench["lockstep"], before=micro_before)
                 _save(out, bench)
     if "micro" not in args.skip and "micro" not in bench:
         log("micro: the operations of one step, timed alone")

@@ -252,6 +252,9 @@ def markdown_table(micro: dict) -> list[str]:
                   f"| plant: sum of its operations | {b['plant_ms']:.3f} |",
                   f"| agents: sum of their operations | {b['agents_ms']:.3f} |",
                   f"| both (pymavlink encode + parse of it) | {b['total_ms']:.3f} ({b['mavlink_ms']:.3f}) |"]
+        sides = micro.get("sides_ms")
+        if sides:  # the costs above are the mean of the operations timed on both sides of the lockstep row
+            lines.append(f"| … timed just before / just after the lockstep row | {sides['before']:.3f} / {sides['after']:.3f} |")
         m = micro.get("measured")
         if m:
             lines += [f"| measured in the lockstep row (all processes) | {m['cpu_ms_per_step']:.3f} |",
