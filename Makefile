@@ -31,9 +31,9 @@ reference: $(STAMP)
 # them starts last. TEST_WORKERS=auto make test runs one worker per core; `--cpu-report=FILE` (pytest) lists what
 # each test costs in CPU.
 TEST_WORKERS ?= $(shell $(PYTHON) -c 'import os; print(2 * len(os.sched_getaffinity(0)))')
-# The package folders are compiled first (skipped when up to date): where PYTHONDONTWRITEBYTECODE is set, as on the
-# machines CI runs on, no process writes .pyc files, so each of the suite's ~300 plants, agent hosts and runs would
-# compile our modules again from source (≈ 0.27 s of CPU a process importing plant, agents and the CLI).
+# The package folders are compiled first (skipped when up to date): where PYTHONDONTWRITEBYTECODE is set, as in this
+# workplace's sessions, no process writes .pyc files, so each of the suite's ~300 plants, agent hosts and runs would
+# compile our modules again from source (0.1-0.27 s of CPU a process importing plant, agents and the CLI, medians).
 test: $(STAMP)
 	$(BIN)/python -m compileall -q plant agents bridge tools
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist worksteal

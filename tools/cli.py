@@ -106,7 +106,7 @@ def console() -> None:
     """The ``loadshare`` console script and ``python -m loadshare.tools.cli``: :func:`main`, then exit with its status.
 
     Once the command has returned, its records are closed and its last events written; what is left is the
-    interpreter winding down (measured ≈ 0.2 s for an agent host: its Zenoh session's threads, numpy, scipy).
+    interpreter winding down (an agent host's exit_group came 0.21 s after its exit event, measured with strace).
     A SIGINT or SIGTERM in that window asks for what is already happening, so it no longer turns a clean
     exit into a death by signal (a supervisor stopping an agent that had just ended saw status −15)."""
     code = main()
